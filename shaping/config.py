@@ -1,0 +1,317 @@
+"""Scenario configuration: typed dataclasses loaded with Drake's
+``yaml_load_typed``. A scenario is data, never code.
+
+A scenario file holds named scenarios at its top level::
+
+    sponge_bend:
+      object: {kind: sponge}
+      scripted_motion: {...}
+
+``load_scenario(file, name, overlay_text)`` reads one of them and applies a
+YAML overlay (``--scenario_text``). Unknown keys, at any depth, are errors
+that name the key, its path and the keys that would be valid there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import yaml
+
+from shaping import objects
+
+
+class ScenarioError(ValueError):
+    """A scenario is malformed: unknown key, bad value, missing scenario."""
+
+
+@dataclasses.dataclass
+class MaterialConfig:
+    """Linear-elastic material. The damping terms are Rayleigh coefficients
+    used by the plant's dynamic simulation (mass: 1/s, stiffness: s)."""
+
+    youngs_modulus: float = 2.5e6
+    poissons_ratio: float = 0.3
+    mass_density: float = 10.0
+    mass_damping: float = 0.0
+    stiffness_damping: float = 0.0
+
+
+@dataclasses.dataclass
+class MeshConfig:
+    """Mesh resolution: a target node count (met within 5 %) or an element
+    size [m]; the visual mesh is `visual_refinement` times finer."""
+
+    target_nodes: Optional[int] = None
+    element_size: Optional[float] = None
+    visual_refinement: float = 2.0
+
+
+@dataclasses.dataclass
+class ObjectConfig:
+    """The held object: a catalogue kind (see shaping.objects) and its size;
+    unset sizes take the kind's defaults. `position`/`rpy_deg` place the
+    object's frame (long axis +y) in the world at the grasp."""
+
+    kind: str = "sponge"
+    length: Optional[float] = None
+    width: Optional[float] = None
+    thickness: Optional[float] = None
+    radius: Optional[float] = None
+    wave_amplitude: Optional[float] = None
+    wave_length: Optional[float] = None
+    neck_width: Optional[float] = None
+    neck_length: Optional[float] = None
+    mesh_file: str = ""
+    color: Optional[List[float]] = None
+    position: List[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
+    rpy_deg: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    def size(self) -> dict:
+        return {k: getattr(self, k) for k in objects.SIZE_KEYS}
+
+
+@dataclasses.dataclass
+class GraspConfig:
+    """How the grippers hold the object: the last `depth` metres of each end
+    are inside the jaws; the holding box (whose nodes move rigidly with the
+    gripper) covers that length and the whole cross-section plus `margin`."""
+
+    depth: float = 0.03
+    margin: float = 0.01
+
+
+@dataclasses.dataclass
+class CameraSettings:
+    """A RealSense-D435-like RGB-D camera (colour and aligned depth share the
+    intrinsics), placed at `position` looking at `look_at` (world frame)."""
+
+    name: str = "camera"
+    width: int = 640
+    height: int = 480
+    fx: float = 615.0
+    fy: float = 615.0
+    cx: Optional[float] = None
+    cy: Optional[float] = None
+    z_near: float = 0.2
+    z_far: float = 3.0
+    position: List[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
+    look_at: List[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
+    background: List[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
+
+
+@dataclasses.dataclass
+class StationConfig:
+    """The simulated cell: plant step, gravity, directives, drivers."""
+
+    time_step: float = 0.01
+    gravity: bool = True
+    directives_file: str = "package://shaping_models/two_iiwa_green_grippers.dmd.yaml"
+    iiwa_kp_gains: Optional[List[float]] = None
+    ik_joint_margin_deg: float = 5.0
+
+
+@dataclasses.dataclass
+class GripperDisplacement:
+    """A gripper displacement from its grasp pose, in the world frame: a
+    translation [m] and a rotation (roll-pitch-yaw, degrees) about the grasp
+    point."""
+
+    translation: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy_deg: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclasses.dataclass
+class Keyframe:
+    time: float = 0.0
+    left: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+    right: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+
+
+@dataclasses.dataclass
+class ScriptedMotion:
+    """Open-loop gripper motion through keyframes (IK per keyframe, joint
+    positions interpolated smoothly). Empty: the arms hold the grasp."""
+
+    keyframes: List[Keyframe] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class Scenario:
+    random_seed: int = 0
+    simulation_duration: float = 4.0
+    object: ObjectConfig = dataclasses.field(default_factory=ObjectConfig)
+    plant_mesh: MeshConfig = dataclasses.field(default_factory=lambda: MeshConfig(target_nodes=135))
+    model_mesh: MeshConfig = dataclasses.field(default_factory=lambda: MeshConfig(target_nodes=579))
+    plant_material: MaterialConfig = dataclasses.field(
+        default_factory=lambda: MaterialConfig(
+            youngs_modulus=1.0e5, poissons_ratio=0.4, mass_density=30.0, mass_damping=5.0, stiffness_damping=0.01
+        )
+    )
+    estimator_material: MaterialConfig = dataclasses.field(default_factory=MaterialConfig)
+    grasp: GraspConfig = dataclasses.field(default_factory=GraspConfig)
+    camera: CameraSettings = dataclasses.field(default_factory=CameraSettings)
+    station: StationConfig = dataclasses.field(default_factory=StationConfig)
+    scripted_motion: ScriptedMotion = dataclasses.field(default_factory=ScriptedMotion)
+
+
+# ----------------------------------------------------------------------------
+# Loading
+
+
+def _schema_of(tp):
+    """The dataclass inside Optional[...] / List[...], or None."""
+    origin = typing.get_origin(tp)
+    if origin in (list, List):
+        return ("list", _schema_of(typing.get_args(tp)[0]))
+    if origin is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _schema_of(args[0]) if len(args) == 1 else None
+    if dataclasses.is_dataclass(tp):
+        return tp
+    return None
+
+
+def _check_keys(raw, schema, path: str) -> None:
+    if raw is None:
+        return
+    if isinstance(schema, tuple):  # ("list", inner)
+        if not isinstance(raw, list):
+            raise ScenarioError(f"{path} must be a list, got {type(raw).__name__}")
+        for i, item in enumerate(raw):
+            _check_keys(item, schema[1], f"{path}[{i}]")
+        return
+    if schema is None:
+        return
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{path or 'scenario'} must be a mapping of keys, got {raw!r}")
+    hints = typing.get_type_hints(schema)
+    names = [f.name for f in dataclasses.fields(schema)]
+    for key, value in raw.items():
+        where = f"{path}.{key}" if path else str(key)
+        if key not in names:
+            raise ScenarioError(
+                f"unknown scenario key '{where}'; valid keys{' under ' + path if path else ''}: "
+                + ", ".join(names)
+            )
+        _check_keys(value, _schema_of(hints[key]), where)
+
+
+def load_scenario(
+    scenario_file: str | Path | None = None,
+    scenario_name: str | None = None,
+    scenario_text: str = "{}",
+) -> Scenario:
+    """Loads a named scenario from a file, applies a YAML overlay, validates."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    scenario = Scenario()
+    if scenario_file is not None:
+        path = Path(scenario_file)
+        if not path.is_file():
+            raise ScenarioError(f"scenario file '{path}' does not exist")
+        raw = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(raw, dict):
+            raise ScenarioError(f"{path}: a scenario file maps scenario names to scenarios")
+        if scenario_name is None:
+            if len(raw) != 1:
+                raise ScenarioError(
+                    f"{path} holds {len(raw)} scenarios; pick one with --scenario_name: {', '.join(raw)}"
+                )
+            scenario_name = next(iter(raw))
+        if scenario_name not in raw:
+            raise ScenarioError(
+                f"no scenario named '{scenario_name}' in {path}; it has: {', '.join(map(str, raw))}"
+            )
+        _check_keys(raw[scenario_name], Scenario, "")
+        try:
+            scenario = yaml_load_typed(
+                schema=Scenario, data=yaml.safe_dump(raw[scenario_name] or {}), defaults=scenario
+            )
+        except (RuntimeError, ValueError, TypeError) as e:
+            raise ScenarioError(f"scenario '{scenario_name}' in {path}: {e}") from e
+    elif scenario_name is not None:
+        raise ScenarioError("--scenario_name needs --scenario_file")
+    try:
+        overlay = yaml.safe_load(scenario_text) if scenario_text else None
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"--scenario_text is not valid YAML: {e}") from e
+    if overlay:
+        _check_keys(overlay, Scenario, "")
+        try:
+            scenario = yaml_load_typed(schema=Scenario, data=yaml.safe_dump(overlay), defaults=scenario)
+        except (RuntimeError, ValueError, TypeError) as e:
+            raise ScenarioError(f"--scenario_text: {e}") from e
+    validate_scenario(scenario)
+    return scenario
+
+
+def _vec(value, n: int, name: str) -> np.ndarray:
+    a = np.asarray(value, float)
+    if a.shape != (n,) or not np.isfinite(a).all():
+        raise ScenarioError(f"{name} must be {n} finite numbers, got {value}")
+    return a
+
+
+def validate_scenario(s: Scenario) -> None:
+    """Range checks that yaml typing cannot express; errors name the key."""
+    try:
+        objects.resolve_size(s.object.kind, s.object.size())
+    except ValueError as e:
+        raise ScenarioError(f"object: {e}") from e
+    _vec(s.object.position, 3, "object.position")
+    _vec(s.object.rpy_deg, 3, "object.rpy_deg")
+    if s.object.color is not None:
+        c = _vec(s.object.color, 4, "object.color")
+        if ((c < 0) | (c > 1)).any():
+            raise ScenarioError("object.color components must lie in [0, 1]")
+    for name in ("plant_mesh", "model_mesh"):
+        m: MeshConfig = getattr(s, name)
+        if m.target_nodes is not None and m.element_size is not None:
+            raise ScenarioError(f"{name}: give target_nodes or element_size, not both")
+        if m.target_nodes is not None and not 20 <= m.target_nodes <= 200000:
+            raise ScenarioError(f"{name}.target_nodes must be in [20, 200000], got {m.target_nodes}")
+        if m.element_size is not None and not m.element_size > 0:
+            raise ScenarioError(f"{name}.element_size must be positive, got {m.element_size}")
+    for name in ("plant_material", "estimator_material"):
+        m: MaterialConfig = getattr(s, name)
+        if not m.youngs_modulus > 0:
+            raise ScenarioError(f"{name}.youngs_modulus must be positive, got {m.youngs_modulus}")
+        if not -1.0 < m.poissons_ratio < 0.5:
+            raise ScenarioError(f"{name}.poissons_ratio must be in (-1, 0.5), got {m.poissons_ratio}")
+        if not m.mass_density > 0:
+            raise ScenarioError(f"{name}.mass_density must be positive, got {m.mass_density}")
+        if m.mass_damping < 0 or m.stiffness_damping < 0:
+            raise ScenarioError(f"{name}: damping coefficients must be >= 0")
+    if not s.grasp.depth > 0 or s.grasp.margin < 0:
+        raise ScenarioError("grasp.depth must be positive and grasp.margin >= 0")
+    c = s.camera
+    if c.width <= 0 or c.height <= 0 or c.fx <= 0 or c.fy <= 0:
+        raise ScenarioError("camera width, height, fx and fy must be positive")
+    if not 0 < c.z_near < c.z_far:
+        raise ScenarioError("camera needs 0 < z_near < z_far")
+    p, t = _vec(c.position, 3, "camera.position"), _vec(c.look_at, 3, "camera.look_at")
+    if np.linalg.norm(t - p) < 1e-6:
+        raise ScenarioError("camera.look_at must differ from camera.position")
+    if not 0 < s.station.time_step <= 0.05:
+        raise ScenarioError(f"station.time_step must be in (0, 0.05] s, got {s.station.time_step}")
+    if s.station.iiwa_kp_gains is not None:
+        g = _vec(s.station.iiwa_kp_gains, 7, "station.iiwa_kp_gains")
+        if (g <= 0).any():
+            raise ScenarioError("station.iiwa_kp_gains must be positive")
+    if not s.simulation_duration > 0:
+        raise ScenarioError("simulation_duration must be positive")
+    last = -math.inf
+    for i, k in enumerate(s.scripted_motion.keyframes):
+        if not k.time > last:
+            raise ScenarioError(f"scripted_motion.keyframes[{i}].time must increase ({k.time} after {last})")
+        last = k.time
+        for side in ("left", "right"):
+            d = getattr(k, side)
+            _vec(d.translation, 3, f"scripted_motion.keyframes[{i}].{side}.translation")
+            _vec(d.rpy_deg, 3, f"scripted_motion.keyframes[{i}].{side}.rpy_deg")

@@ -1,0 +1,223 @@
+"""Grasp geometry and the arms' kinematics: where each gripper holds the
+object, which nodes it holds, and the inverse kinematics that puts both
+arms there.
+
+The grasp frame G of a gripper sits at the centre of its jaws with z along
+the approach direction (into the object) and x across the jaws. For an
+object whose frame O has its long axis along +y, the left gripper holds the
++y end and the right gripper the -y end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import Box
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.parsing import LoadModelDirectives, Parser, ProcessModelDirectives
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.solvers import Solve
+
+from shaping.config import GraspConfig, GripperDisplacement
+from shaping.mesh import ObjectMesh
+
+SIDES = ("left", "right")
+ARM = {"left": "iiwa_left", "right": "iiwa_right"}
+GRIPPER = {"left": "gripper_left", "right": "gripper_right"}
+NUM_ARM_JOINTS = 7
+
+# Rotation of each grasp frame in the object frame (columns x_G, y_G, z_G).
+R_OG = {
+    "left": RotationMatrix(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], float)),
+    "right": RotationMatrix(np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0]], float)),
+}
+
+
+class UnreachableError(RuntimeError):
+    """The arms cannot reach a requested gripper pose within joint limits."""
+
+
+def models_dir() -> Path:
+    return Path(str(resources.files("shaping.models")))
+
+
+def add_models_package(parser: Parser) -> None:
+    """Registers our package.xml so `package://shaping_models/...` resolves
+    from the installed package, never from the working directory."""
+    pm = parser.package_map()
+    if not pm.Contains("shaping_models"):
+        pm.Add("shaping_models", str(models_dir()))
+
+
+def resolve_url(url: str) -> str:
+    if url.startswith("package://"):
+        pkg, _, rel = url[len("package://"):].partition("/")
+        if pkg != "shaping_models":
+            raise FileNotFoundError(f"unknown package '{pkg}' in {url} (only shaping_models is bundled)")
+        return str(models_dir() / rel)
+    return url
+
+
+def load_arms(plant: MultibodyPlant, directives_file: str):
+    """Adds the table, both arms and grippers from the directives file."""
+    parser = Parser(plant)
+    add_models_package(parser)
+    path = resolve_url(directives_file)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"directives file '{directives_file}' not found")
+    return ProcessModelDirectives(LoadModelDirectives(path), plant, parser)
+
+
+def make_arms_plant(directives_file: str) -> MultibodyPlant:
+    """A finalized kinematic plant of arms + grippers + table, no object: the
+    controller's view of the robot (forward kinematics, Jacobians, IK)."""
+    plant = MultibodyPlant(0.0)
+    load_arms(plant, directives_file)
+    plant.Finalize()
+    for side in SIDES:
+        inst = plant.GetModelInstanceByName(ARM[side])
+        if plant.num_positions(inst) != NUM_ARM_JOINTS:
+            raise ValueError(f"{ARM[side]} must have {NUM_ARM_JOINTS} joints")
+    return plant
+
+
+def grasp_frame(plant: MultibodyPlant, side: str):
+    return plant.GetFrameByName("grasp", plant.GetModelInstanceByName(GRIPPER[side]))
+
+
+def arm_positions(plant: MultibodyPlant, context, side: str) -> np.ndarray:
+    return plant.GetPositions(context, plant.GetModelInstanceByName(ARM[side]))
+
+
+def set_arm_positions(plant: MultibodyPlant, context, q14: np.ndarray) -> None:
+    for i, side in enumerate(SIDES):
+        plant.SetPositions(context, plant.GetModelInstanceByName(ARM[side]), q14[7 * i : 7 * i + 7])
+
+
+def object_pose(position, rpy_deg) -> RigidTransform:
+    return RigidTransform(RollPitchYaw(np.radians(rpy_deg)), np.asarray(position, float))
+
+
+@dataclasses.dataclass(frozen=True)
+class HoldingBox:
+    """A box in a grasp frame G: the nodes inside it move rigidly with G."""
+
+    size: np.ndarray  # (3,) full extents along x_G, y_G, z_G
+    X_GB: RigidTransform  # box centre pose in G
+
+    def shape(self) -> Box:
+        return Box(*self.size)
+
+    def contains(self, X_WG: RigidTransform, points_W: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        X_BW = (X_WG @ self.X_GB).inverse()
+        p_B = points_W @ X_BW.rotation().matrix().T + X_BW.translation()
+        return (np.abs(p_B) <= self.size / 2 + tol).all(axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Grasp:
+    """Both grippers' grasp poses (world) and holding boxes."""
+
+    X_WG: dict  # side -> RigidTransform
+    box: dict  # side -> HoldingBox
+
+
+def compute_grasp(mesh_O: ObjectMesh, X_WO: RigidTransform, cfg: GraspConfig) -> Grasp:
+    """Grasp frames at `depth`/2 from each end of the object's long (y) axis,
+    holding boxes covering the last `depth` metres and the whole section."""
+    lo, hi = mesh_O.extent()
+    length = hi[1] - lo[1]
+    if cfg.depth * 2 >= length:
+        raise ValueError(
+            f"grasp.depth {cfg.depth} m leaves nothing between the grippers of a {length:.3f} m object"
+        )
+    centre_xz = (lo + hi) / 2
+    section = hi - lo
+    slack = 0.02  # the box reaches past the object's end: only its inner face matters
+    size = np.array([section[2] + 2 * cfg.margin, section[0] + 2 * cfg.margin, cfg.depth + slack])
+    X_WG, box = {}, {}
+    for side, y in (("left", hi[1] - cfg.depth / 2), ("right", lo[1] + cfg.depth / 2)):
+        p_OG = np.array([centre_xz[0], y, centre_xz[2]])
+        X_WG[side] = X_WO @ RigidTransform(R_OG[side], p_OG)
+        box[side] = HoldingBox(size=size, X_GB=RigidTransform([0.0, 0.0, -slack / 2]))
+    return Grasp(X_WG=X_WG, box=box)
+
+
+def displaced_pose(X_WG0: RigidTransform, d: GripperDisplacement) -> RigidTransform:
+    """The grasp pose moved by a world-frame translation and a rotation
+    about the grasp point (roll-pitch-yaw in degrees, world axes)."""
+    R = RollPitchYaw(np.radians(d.rpy_deg)).ToRotationMatrix()
+    return RigidTransform(R @ X_WG0.rotation(), X_WG0.translation() + np.asarray(d.translation, float))
+
+
+# A comfortable elbow-up posture reaching forward and inward; IK starts here.
+_Q_SEED = {
+    "left": np.array([-0.3, 0.7, 0.0, -1.5, -1.2, -1.0, 0.0]),
+    "right": np.array([0.3, 0.7, 0.0, -1.5, 1.2, -1.0, 0.0]),
+}
+
+
+def solve_ik(
+    plant: MultibodyPlant,
+    X_WG: dict,
+    q_guess: np.ndarray | None = None,
+    joint_margin: float = np.radians(5.0),
+    position_tolerance: float = 1e-4,
+    angle_tolerance: float = 1e-3,
+) -> np.ndarray:
+    """Joint positions (14: left then right) that put both grasp frames at
+    X_WG, inside the joint limits less a margin, closest to q_guess.
+    Raises UnreachableError naming the side when no solution is found."""
+    context = plant.CreateDefaultContext()
+    lower = plant.GetPositionLowerLimits() + joint_margin
+    upper = plant.GetPositionUpperLimits() - joint_margin
+    seeds = []
+    if q_guess is not None:
+        seeds.append(np.asarray(q_guess, float))
+    seeds.append(np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
+    rng = np.random.default_rng(0)
+    seeds += [rng.uniform(lower * 0.6, upper * 0.6) for _ in range(6)]
+    q_nominal = seeds[0]
+    for seed in seeds:
+        ik = InverseKinematics(plant, context, with_joint_limits=False)
+        q = ik.q()
+        prog = ik.get_mutable_prog()
+        prog.AddBoundingBoxConstraint(lower, upper, q)
+        for side in SIDES:
+            G = grasp_frame(plant, side)
+            p = X_WG[side].translation()
+            ik.AddPositionConstraint(G, np.zeros(3), plant.world_frame(), p - position_tolerance, p + position_tolerance)
+            ik.AddOrientationConstraint(plant.world_frame(), X_WG[side].rotation(), G, RotationMatrix(), angle_tolerance)
+        prog.AddQuadraticErrorCost(np.eye(len(q_nominal)), q_nominal, q)
+        prog.SetInitialGuess(q, np.clip(seed, lower, upper))
+        result = Solve(prog)
+        if result.is_success():
+            return result.GetSolution(q)
+    # Say which side failed, solving each alone.
+    for side in SIDES:
+        other = "right" if side == "left" else "left"
+        try_X = dict(X_WG)
+        plant.SetPositions(context, np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
+        try_X[other] = plant.CalcRelativeTransform(context, plant.world_frame(), grasp_frame(plant, other))
+        ik = InverseKinematics(plant, context, with_joint_limits=False)
+        ik.get_mutable_prog().AddBoundingBoxConstraint(lower, upper, ik.q())
+        G = grasp_frame(plant, side)
+        p = X_WG[side].translation()
+        ik.AddPositionConstraint(G, np.zeros(3), plant.world_frame(), p - position_tolerance, p + position_tolerance)
+        ik.AddOrientationConstraint(plant.world_frame(), X_WG[side].rotation(), G, RotationMatrix(), angle_tolerance)
+        ik.get_mutable_prog().SetInitialGuess(ik.q(), np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
+        if not Solve(ik.prog()).is_success():
+            raise UnreachableError(
+                f"the {side} arm cannot reach the gripper pose p={np.round(p, 3).tolist()} "
+                f"within its joint limits (margin {np.degrees(joint_margin):.1f} deg)"
+            )
+    raise UnreachableError("no joint configuration reaches both gripper poses at once")
+
+
+def forward_kinematics(plant: MultibodyPlant, context, q14: np.ndarray) -> dict:
+    set_arm_positions(plant, context, q14)
+    return {s: plant.CalcRelativeTransform(context, plant.world_frame(), grasp_frame(plant, s)) for s in SIDES}
