@@ -12,7 +12,6 @@ YAML overlay (``--scenario_text``). Unknown keys, at any depth, are errors
 that name the key, its path and the keys that would be valid there.
 """
 
-from __future__ import annotations
 
 import dataclasses
 import math
@@ -68,9 +67,9 @@ class ObjectConfig:
     neck_width: Optional[float] = None
     neck_length: Optional[float] = None
     mesh_file: str = ""
-    color: Optional[List[float]] = None
-    position: List[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
-    rpy_deg: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    color: Optional[list[float]] = None
+    position: list[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
+    rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
 
     def size(self) -> dict:
         return {k: getattr(self, k) for k in objects.SIZE_KEYS}
@@ -100,19 +99,27 @@ class CameraSettings:
     cy: Optional[float] = None
     z_near: float = 0.2
     z_far: float = 3.0
-    position: List[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
-    look_at: List[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
-    background: List[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
+    position: list[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
+    look_at: list[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
+    background: list[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
 
 
 @dataclasses.dataclass
 class StationConfig:
-    """The simulated cell: plant step, gravity, directives, drivers."""
+    """The simulated cell: plant step, gravity, directives, drivers.
+
+    `iiwa_kp_gains` are the IIWA driver's inverse-dynamics gains (1/s^2);
+    `joint_stiffness` [N m/rad] and `joint_damping_ratio` [s] (damping =
+    ratio * stiffness) are the joint servos' implicit PD gains."""
 
     time_step: float = 0.01
     gravity: bool = True
     directives_file: str = "package://shaping_models/two_iiwa_green_grippers.dmd.yaml"
-    iiwa_kp_gains: Optional[List[float]] = None
+    iiwa_kp_gains: Optional[list[float]] = None
+    joint_stiffness: list[float] = dataclasses.field(
+        default_factory=lambda: [4000.0, 4000.0, 2000.0, 2000.0, 1000.0, 500.0, 500.0]
+    )
+    joint_damping_ratio: float = 0.05
     ik_joint_margin_deg: float = 5.0
 
 
@@ -122,8 +129,8 @@ class GripperDisplacement:
     translation [m] and a rotation (roll-pitch-yaw, degrees) about the grasp
     point."""
 
-    translation: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    rpy_deg: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    translation: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 @dataclasses.dataclass
@@ -138,7 +145,7 @@ class ScriptedMotion:
     """Open-loop gripper motion through keyframes (IK per keyframe, joint
     positions interpolated smoothly). Empty: the arms hold the grasp."""
 
-    keyframes: List[Keyframe] = dataclasses.field(default_factory=list)
+    keyframes: list[Keyframe] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -304,6 +311,9 @@ def validate_scenario(s: Scenario) -> None:
         g = _vec(s.station.iiwa_kp_gains, 7, "station.iiwa_kp_gains")
         if (g <= 0).any():
             raise ScenarioError("station.iiwa_kp_gains must be positive")
+    k = _vec(s.station.joint_stiffness, 7, "station.joint_stiffness")
+    if (k <= 0).any() or not s.station.joint_damping_ratio > 0:
+        raise ScenarioError("station.joint_stiffness and joint_damping_ratio must be positive")
     if not s.simulation_duration > 0:
         raise ScenarioError("simulation_duration must be positive")
     last = -math.inf

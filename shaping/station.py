@@ -71,6 +71,7 @@ from pydrake.multibody.fem import DeformableBodyConfig
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Multiplexer
 from pydrake.systems.sensors import CameraConfig, CameraInfo, RgbdSensor
 
 from shaping import objects
@@ -306,6 +307,22 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     if np.intersect1d(held["left"], held["right"]).size:
         raise ValueError("the two holding boxes overlap: the object is too short for this grasp.depth")
 
+    # Joint servo stiffness: an IIWA's position controller is stiff (the
+    # object's load barely deflects it). The IIWA driver's inverse dynamics
+    # (below) scales its gains by the arm's mass matrix, which leaves the
+    # light wrist joints soft under an object's torque, so the plant's own
+    # PD actuators (integrated implicitly by SAP, hence stable at any gain)
+    # supply the stiffness and the driver supplies gravity/Coriolis
+    # feed-forward. Effort limits still clamp the total.
+    from pydrake.multibody.tree import PdControllerGains
+
+    kp_joint = np.asarray(st.joint_stiffness, float)
+    for side in SIDES:
+        inst = plant.GetModelInstanceByName(ARM[side])
+        for j in range(7):
+            plant.GetJointActuatorByName(f"iiwa_joint_{j + 1}", inst).set_controller_gains(
+                PdControllerGains(p=kp_joint[j], d=st.joint_damping_ratio * kp_joint[j])
+            )
     plant.Finalize()
     for i, side in enumerate(SIDES):
         plant.SetDefaultPositions(plant.GetModelInstanceByName(ARM[side]), q_grasp[7 * i : 7 * i + 7])
@@ -322,6 +339,10 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
         )
         driver.set_name(f"{ARM[side]}_driver")
         builder.ExportInput(driver.GetInputPort("position"), f"{ARM[side]}.position")
+        mux = builder.AddSystem(Multiplexer([7, 7]))
+        builder.Connect(driver.GetOutputPort("position_commanded"), mux.get_input_port(0))
+        builder.Connect(driver.GetOutputPort("velocity_commanded"), mux.get_input_port(1))
+        builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(plant.GetModelInstanceByName(ARM[side])))
         for signal in ("position_commanded", "position_measured", "velocity_estimated",
                        "torque_measured", "torque_external"):
             builder.ExportOutput(driver.GetOutputPort(signal), f"{ARM[side]}.{signal}")

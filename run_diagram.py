@@ -1,0 +1,90 @@
+#!/usr/bin/env python3
+"""Runs a shaping scenario on the simulated dual-arm station.
+
+    python run_diagram.py                                   # the default demo
+    python run_diagram.py --scenario_file diagrams/station.yaml --scenario_name noodle_wave
+    python run_diagram.py --scenario_text "{object: {kind: foam_noodle}}" --no-meshcat
+
+Until the controller exists the scenario's scripted motion is played: both
+grippers move through keyframes (IK per keyframe), the object deforms in
+Drake's FEM, Meshcat shows it (localhost), and the camera's final frame is
+saved as a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_FILE = HERE / "diagrams" / "station.yaml"
+DEFAULT_NAME = "sponge_bend_twist"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario_file", default=None, help=f"scenario YAML (default {DEFAULT_FILE.relative_to(HERE)})")
+    ap.add_argument("--scenario_name", default=None, help=f"scenario in the file (default {DEFAULT_NAME})")
+    ap.add_argument("--scenario_text", default="{}", help="YAML overlay applied on top of the scenario")
+    ap.add_argument("--meshcat", dest="meshcat", action="store_true", default=True, help="show in Meshcat (default)")
+    ap.add_argument("--no-meshcat", dest="meshcat", action="store_false")
+    ap.add_argument("--duration", type=float, default=None, help="sim seconds (default: the scenario's)")
+    ap.add_argument("--report", default=None, help="write a JSON report here")
+    ap.add_argument("--camera_png", default="out/camera.png", help="save the camera's last frame here ('' for none)")
+    ap.add_argument("--realtime_rate", type=float, default=None,
+                    help="target real-time rate (default 1 with Meshcat, else as fast as possible)")
+    ap.add_argument("--keep_open", action="store_true", help="keep Meshcat serving until Ctrl-C")
+    args = ap.parse_args(argv)
+
+    from shaping.config import ScenarioError, load_scenario
+    from shaping.run import make_meshcat, run_scripted, write_report
+
+    scenario_file = args.scenario_file
+    scenario_name = args.scenario_name
+    if scenario_file is None:
+        scenario_file = DEFAULT_FILE
+        scenario_name = scenario_name or DEFAULT_NAME
+    try:
+        scenario = load_scenario(scenario_file, scenario_name, args.scenario_text)
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    meshcat = None
+    if args.meshcat:
+        meshcat = make_meshcat()
+        print(f"Meshcat: {meshcat.web_url()}", flush=True)
+    rate = args.realtime_rate if args.realtime_rate is not None else (1.0 if meshcat else 0.0)
+    try:
+        report = run_scripted(
+            scenario, scenario_name or "", meshcat, args.duration,
+            Path(args.camera_png) if args.camera_png else None, rate,
+        )
+    except Exception as e:  # a clear one-line error for users; the trace with -X dev
+        if sys.flags.dev_mode:
+            raise
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    summary = {k: report[k] for k in ("scenario", "object", "sim_time_s", "wall_time_s", "realtime_factor",
+                                      "arm_tracking_error_max_rad", "grasp_tracking_error_max_m",
+                                      "object_max_displacement_m")}
+    print(json.dumps(summary, indent=1))
+    if "camera_png" in report:
+        print(f"camera frame: {report['camera_png']}")
+    if args.report:
+        write_report(Path(args.report), report)
+        print(f"report: {args.report}")
+    if meshcat is not None and args.keep_open:
+        print("Meshcat is serving; Ctrl-C to stop.", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

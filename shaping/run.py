@@ -1,0 +1,150 @@
+"""Running a scenario: the station driven by the scenario's scripted motion,
+logged, scored and reported. ``run_diagram.py`` is a thin CLI over this.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import Meshcat, MeshcatParams
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import Demultiplexer, LogVectorOutput, TrajectorySource
+
+from shaping.config import Scenario
+from shaping.grasp import SIDES, forward_kinematics
+from shaping.scripted_motion import make_joint_trajectory
+from shaping.station import MakeStation, Station
+
+
+def rgb_array(image) -> np.ndarray:
+    """(h, w, 3) uint8 RGB from a Drake ImageRgba8U."""
+    return np.array(image.data, copy=True)[:, :, :3]
+
+
+def depth_array(image) -> np.ndarray:
+    """(h, w) float32 depth [m], inf/0 where nothing was seen, from ImageDepth32F."""
+    return np.array(image.data, copy=True)[:, :, 0]
+
+
+def save_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+
+
+def make_meshcat() -> Meshcat:
+    """Meshcat bound to localhost only."""
+    return Meshcat(MeshcatParams(host="localhost"))
+
+
+def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, log_period: float = 0.05):
+    """Station + joint-trajectory source + loggers, as one diagram."""
+    station = MakeStation(scenario, meshcat)
+    traj = make_joint_trajectory(
+        station.arms_plant, station.grasp, station.q_grasp, scenario.scripted_motion,
+        joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
+    )
+    builder = DiagramBuilder()
+    st = builder.AddSystem(station.diagram)
+    source = builder.AddSystem(TrajectorySource(traj))
+    demux = builder.AddSystem(Demultiplexer([7, 7]))
+    builder.Connect(source.get_output_port(), demux.get_input_port())
+    logs = {}
+    for i, side in enumerate(SIDES):
+        builder.Connect(demux.get_output_port(i), st.GetInputPort(f"iiwa_{side}.position"))
+        logs[f"cmd_{side}"] = LogVectorOutput(st.GetOutputPort(f"iiwa_{side}.position_commanded"), builder, log_period)
+        logs[f"meas_{side}"] = LogVectorOutput(st.GetOutputPort(f"iiwa_{side}.position_measured"), builder, log_period)
+    logs["truth"] = LogVectorOutput(st.GetOutputPort("object.sim_ground_truth_positions"), builder, log_period)
+    diagram = builder.Build()
+    return diagram, station, st, logs, traj
+
+
+def grasp_tracking_error(station: Station, q_meas: np.ndarray, truth: np.ndarray) -> float:
+    """Max distance [m] between the held plant vertices and where a rigid
+    grasp would put them, given the measured arm joints (one time sample)."""
+    ctx = station.arms_plant.CreateDefaultContext()
+    X0 = forward_kinematics(station.arms_plant, ctx, station.q_grasp)
+    X = forward_kinematics(station.arms_plant, ctx, q_meas)
+    worst = 0.0
+    for side in SIDES:
+        idx = station.held_vertices[side]
+        rest = station.plant_mesh.nodes[idx]
+        X_rel = X[side] @ X0[side].inverse()
+        expect = rest @ X_rel.rotation().matrix().T + X_rel.translation()
+        worst = max(worst, float(np.linalg.norm(truth.reshape(-1, 3)[idx] - expect, axis=1).max()))
+    return worst
+
+
+def run_scripted(
+    scenario: Scenario,
+    scenario_name: str = "",
+    meshcat: Meshcat | None = None,
+    duration: float | None = None,
+    camera_png: Path | None = None,
+    realtime_rate: float = 0.0,
+) -> dict:
+    """Simulates the scripted motion; returns the report (a JSON-able dict)."""
+    t_build = time.perf_counter()
+    diagram, station, st, logs, traj = build_scripted_diagram(scenario, meshcat)
+    build_s = time.perf_counter() - t_build
+    duration = scenario.simulation_duration if duration is None else duration
+    if not duration > 0:
+        raise ValueError(f"duration must be positive, got {duration}")
+    simulator = Simulator(diagram)
+    simulator.set_target_realtime_rate(realtime_rate)
+    context = simulator.get_mutable_context()
+    simulator.Initialize()
+    if meshcat is not None:
+        meshcat.StartRecording(set_visualizations_while_recording=True)
+    t0 = time.perf_counter()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - t0
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+
+    st_ctx = st.GetMyContextFromRoot(context)
+    report = {
+        "scenario": scenario_name,
+        "object": scenario.object.kind,
+        "plant_nodes": station.plant_mesh.num_nodes,
+        "model_nodes": station.model_mesh.num_nodes,
+        "sim_time_s": float(context.get_time()),
+        "wall_time_s": wall,
+        "build_time_s": build_s,
+        "realtime_factor": float(context.get_time() / wall) if wall > 0 else None,
+    }
+    log_ctx = {k: v.FindLog(context) for k, v in logs.items()}
+    lag = {}
+    for side in SIDES:
+        cmd, meas = log_ctx[f"cmd_{side}"].data(), log_ctx[f"meas_{side}"].data()
+        n = min(cmd.shape[1], meas.shape[1])
+        lag[side] = float(np.abs(cmd[:, :n] - meas[:, :n]).max()) if n else 0.0
+    report["arm_tracking_error_max_rad"] = lag
+    truth = log_ctx["truth"].data()
+    meas = np.vstack([log_ctx["meas_left"].data(), log_ctx["meas_right"].data()])
+    n = min(truth.shape[1], meas.shape[1])
+    report["grasp_tracking_error_max_m"] = max(
+        (grasp_tracking_error(station, meas[:, i], truth[:, i]) for i in range(0, n, max(1, n // 40))),
+        default=0.0,
+    )
+    final = st.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx).reshape(-1, 3)
+    report["object_max_displacement_m"] = float(np.linalg.norm(final - station.plant_mesh.nodes, axis=1).max())
+    if camera_png is not None:
+        rgb = rgb_array(st.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
+        save_png(camera_png, rgb)
+        report["camera_png"] = str(camera_png)
+    return report
+
+
+def write_report(path: Path, report: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")
