@@ -117,7 +117,7 @@ class StationConfig:
     directives_file: str = "package://shaping_models/two_iiwa_green_grippers.dmd.yaml"
     iiwa_kp_gains: Optional[list[float]] = None
     joint_stiffness: list[float] = dataclasses.field(
-        default_factory=lambda: [4000.0, 4000.0, 2000.0, 2000.0, 1000.0, 500.0, 500.0]
+        default_factory=lambda: [20000.0, 20000.0, 10000.0, 10000.0, 5000.0, 2000.0, 2000.0]
     )
     joint_damping_ratio: float = 0.05
     ik_joint_margin_deg: float = 5.0

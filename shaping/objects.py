@@ -37,7 +37,7 @@ import numpy as np
 
 from shaping.mesh import MeshError, ObjectMesh, read_vtk
 
-CATALOGUE_VERSION = 3
+CATALOGUE_VERSION = 4
 
 KINDS = (
     "sponge",
@@ -189,7 +189,9 @@ def _mesh_at(kind: str, s: dict[str, float], h: float, visual_h: float | None):
         _build_geometry(gmsh, kind, s)
         gmsh.option.setNumber("Mesh.MeshSizeMin", h * 0.5)
         gmsh.option.setNumber("Mesh.MeshSizeMax", h)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        # Rods: at least 8 points around the section, so the polygonal
+        # section keeps ~95 % of the circle's area even on coarse meshes.
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 8 if kind in ("foam_noodle", "rope") else 0)
         gmsh.option.setNumber("Mesh.Optimize", 1)
         gmsh.model.mesh.generate(3)
         nodes, tets = _collect(gmsh, 3)

@@ -1,0 +1,73 @@
+"""Scenario loading: typed, strict, with errors that name the key."""
+
+import textwrap
+
+import pytest
+
+from shaping.config import Scenario, ScenarioError, load_scenario
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "s.yaml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def test_defaults_and_named_scenario_with_overlay(tmp_path):
+    p = _write(tmp_path, """
+        a:
+          object: {kind: foam_noodle, radius: 0.02}
+          plant_material: {youngs_modulus: 2.0e5}
+        b:
+          object: {kind: rope}
+    """)
+    s = load_scenario(p, "a", "{plant_material: {poissons_ratio: 0.45}, station: {gravity: false}}")
+    assert s.object.kind == "foam_noodle" and s.object.radius == 0.02
+    assert s.plant_material.youngs_modulus == 2.0e5
+    assert s.plant_material.poissons_ratio == 0.45
+    # Defaults not named stay: the paper's unknown-material values for the estimator.
+    assert s.estimator_material.youngs_modulus == 2.5e6
+    assert s.estimator_material.poissons_ratio == 0.3
+    assert s.estimator_material.mass_density == 10.0
+    assert s.station.gravity is False
+    assert load_scenario(p, "b").object.kind == "rope"
+    assert load_scenario().object.kind == Scenario().object.kind
+
+
+def test_unknown_keys_are_named_with_their_path(tmp_path):
+    p = _write(tmp_path, "a:\n  object: {kind: sponge, colour: [1, 0, 0, 1]}\n")
+    with pytest.raises(ScenarioError, match=r"unknown scenario key 'object.colour'.*color"):
+        load_scenario(p, "a")
+    with pytest.raises(ScenarioError, match=r"unknown scenario key 'plant_materials'"):
+        load_scenario(scenario_text="{plant_materials: {youngs_modulus: 1}}")
+    with pytest.raises(ScenarioError, match=r"scripted_motion.keyframes\[0\].left.rotation"):
+        load_scenario(scenario_text="{scripted_motion: {keyframes: [{time: 1, left: {rotation: [0,0,0]}}]}}")
+
+
+def test_missing_scenario_and_file_are_clear(tmp_path):
+    p = _write(tmp_path, "a: {}\nb: {}\n")
+    with pytest.raises(ScenarioError, match="no scenario named 'c'.*a, b"):
+        load_scenario(p, "c")
+    with pytest.raises(ScenarioError, match="pick one with --scenario_name"):
+        load_scenario(p)
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario(tmp_path / "nope.yaml")
+
+
+@pytest.mark.parametrize("overlay, message", [
+    ("{object: {kind: banana}}", "unknown object kind 'banana'"),
+    ("{object: {kind: sponge, radius: 0.1}}", "radius.*does not apply to a sponge"),
+    ("{plant_material: {poissons_ratio: 0.5}}", "plant_material.poissons_ratio"),
+    ("{estimator_material: {youngs_modulus: -3}}", "estimator_material.youngs_modulus"),
+    ("{model_mesh: {target_nodes: 5}}", "model_mesh.target_nodes"),
+    ("{plant_mesh: {target_nodes: 100, element_size: 0.01}}", "not both"),
+    ("{camera: {look_at: [1.15, 0.0, 0.95]}}", "look_at must differ"),
+    ("{station: {time_step: 1.0}}", "station.time_step"),
+    ("{object: {position: [1, 2]}}", "object.position must be 3"),
+    ("{scripted_motion: {keyframes: [{time: 2}, {time: 1}]}}", "must increase"),
+    ("{plant_material: {youngs_modulus: stiff}}", "could not convert|youngs_modulus"),
+    ("{object: [1, 2]}", "object must be a mapping"),
+])
+def test_bad_values_are_refused_by_name(overlay, message):
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(scenario_text=overlay)

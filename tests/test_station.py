@@ -1,0 +1,145 @@
+"""The simulated station: ports, grasp, constraints, camera, Meshcat."""
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from shaping.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
+from shaping.grasp import SIDES, forward_kinematics
+from shaping.run import build_scripted_diagram, depth_array, grasp_tracking_error, rgb_array
+from shaping.station import MakeStation, look_at
+
+HARDWARE_PORTS = [
+    "iiwa_left.position_measured", "iiwa_right.position_measured", "iiwa_left.position_commanded",
+    "iiwa_left.velocity_estimated", "iiwa_left.torque_measured", "iiwa_left.torque_external",
+    "camera.rgb_image", "camera.depth_image",
+]
+
+
+def test_ports_follow_the_naming_convention(default_station):
+    d = default_station.diagram
+    inputs = {d.get_input_port(i).get_name() for i in range(d.num_input_ports())}
+    outputs = {d.get_output_port(i).get_name() for i in range(d.num_output_ports())}
+    assert inputs == {"iiwa_left.position", "iiwa_right.position"}
+    assert set(HARDWARE_PORTS) <= outputs
+    # The only port beyond what hardware gives says it is simulation ground truth.
+    extra = outputs - set(HARDWARE_PORTS) - {"iiwa_right.position_commanded", "iiwa_right.velocity_estimated",
+                                              "iiwa_right.torque_measured", "iiwa_right.torque_external"}
+    assert extra == {"object.sim_ground_truth_positions"}
+
+
+def test_held_at_rest_and_plant_mesh_differs_from_model(default_station):
+    st = default_station
+    assert abs(st.plant_mesh.num_nodes - 135) <= 14 and abs(st.model_mesh.num_nodes - 579) <= 58
+    d = st.diagram
+    ctx = d.CreateDefaultContext()
+    d.GetInputPort("iiwa_left.position").FixValue(ctx, st.q_grasp[:7])
+    d.GetInputPort("iiwa_right.position").FixValue(ctx, st.q_grasp[7:])
+    truth0 = d.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx).reshape(-1, 3)
+    np.testing.assert_allclose(truth0, st.plant_mesh.nodes, atol=1e-12)
+    Simulator(d, ctx).AdvanceTo(0.5)
+    for side in SIDES:
+        q = d.GetOutputPort(f"iiwa_{side}.position_measured").Eval(ctx)
+        np.testing.assert_allclose(q, st.q_grasp[:7] if side == "left" else st.q_grasp[7:], atol=2e-3)
+    truth = d.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx).reshape(-1, 3)
+    # Light sponge under gravity, held at both ends: it barely sags.
+    assert np.linalg.norm(truth - truth0, axis=1).max() < 0.005
+
+
+def test_a_commanded_stretch_moves_the_held_vertices_with_the_grippers():
+    scenario = load_scenario("diagrams/station.yaml", "sponge_stretch")
+    diagram, station, st, logs, _ = build_scripted_diagram(scenario)
+    sim = Simulator(diagram)
+    sim.AdvanceTo(1.6)
+    ctx = st.GetMyContextFromRoot(sim.get_context())
+    q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
+    truth = st.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx)
+    # The grippers really moved 1 cm apart each (a 2 cm stretch) ...
+    arms = station.arms_plant
+    X0 = forward_kinematics(arms, arms.CreateDefaultContext(), station.q_grasp)
+    X = forward_kinematics(arms, arms.CreateDefaultContext(), q)
+    dl = X["left"].translation() - X0["left"].translation()
+    dr = X["right"].translation() - X0["right"].translation()
+    np.testing.assert_allclose(dl, [0, 0.01, 0], atol=1e-3)
+    np.testing.assert_allclose(dr, [0, -0.01, 0], atol=1e-3)
+    # ... and the held vertices followed them within 2 mm.
+    assert grasp_tracking_error(station, q, truth) < 0.002
+    # The free middle stretched less than the ends moved (it is elastic, not rigid).
+    t = truth.reshape(-1, 3)
+    mid = np.abs(station.plant_mesh.nodes[:, 1]) < 0.02
+    assert np.abs(t[mid, 1] - station.plant_mesh.nodes[mid, 1]).max() < 0.004
+
+
+def _project(points_W, X_WC, info):
+    p_C = (points_W - X_WC.translation()) @ X_WC.rotation().matrix()
+    u = info.focal_x() * p_C[:, 0] / p_C[:, 2] + info.center_x()
+    v = info.focal_y() * p_C[:, 1] / p_C[:, 2] + info.center_y()
+    return np.column_stack([u, v]), p_C[:, 2]
+
+
+def test_camera_sees_the_object_where_the_geometry_says(default_station):
+    st = default_station
+    d = st.diagram
+    ctx = d.CreateDefaultContext()
+    d.GetInputPort("iiwa_left.position").FixValue(ctx, st.q_grasp[:7])
+    d.GetInputPort("iiwa_right.position").FixValue(ctx, st.q_grasp[7:])
+    rgb = rgb_array(d.GetOutputPort("camera.rgb_image").Eval(ctx))
+    depth = depth_array(d.GetOutputPort("camera.depth_image").Eval(ctx))
+    assert rgb.shape == (480, 640, 3) and depth.shape == (480, 640)
+    info = st.camera_info
+    assert (info.width(), info.height()) == (640, 480) and info.focal_x() == pytest.approx(615.0)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    # The sponge's yellow (hue ~ 24 deg on OpenCV's 0-180 scale), saturated.
+    mask = (np.abs(hsv[..., 0].astype(int) - 24) <= 6) & (hsv[..., 1] > 100) & (hsv[..., 2] > 60)
+    # Antialiased green/brown edge pixels can be yellowish: open the mask.
+    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
+    assert mask.sum() > 3000
+    uv, z = _project(st.plant_mesh.nodes, st.X_WC, info)
+    ys, xs = np.nonzero(mask)
+    # Object pixels sit inside the projected object's bounding box ...
+    assert xs.min() >= uv[:, 0].min() - 3 and xs.max() <= uv[:, 0].max() + 3
+    assert ys.min() >= uv[:, 1].min() - 3 and ys.max() <= uv[:, 1].max() + 3
+    # ... with valid depth in the object's range of distances.
+    dz = depth[mask]
+    assert np.isfinite(dz).mean() > 0.99
+    assert z.min() - 0.01 <= np.median(dz) <= z.max() + 0.01
+    # Grippers are green and visible.
+    green = (np.abs(hsv[..., 0].astype(int) - 62) <= 10) & (hsv[..., 1] > 100)
+    assert green.sum() > 1000
+
+
+def test_look_at_builds_a_drake_camera_frame():
+    X = look_at([1, 0, 0], [0, 0, 0])
+    R = X.rotation().matrix()
+    np.testing.assert_allclose(R[:, 2], [-1, 0, 0])  # z forward
+    np.testing.assert_allclose(R[:, 1], [0, 0, -1])  # y down
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_meshcat_shows_the_deformed_object():
+    from shaping.run import make_meshcat
+
+    meshcat = make_meshcat()
+    assert meshcat.web_url().startswith("http://localhost")
+    station = MakeStation(Scenario(), meshcat)
+    d = station.diagram
+    ctx = d.CreateDefaultContext()
+    d.GetInputPort("iiwa_left.position").FixValue(ctx, station.q_grasp[:7])
+    d.GetInputPort("iiwa_right.position").FixValue(ctx, station.q_grasp[7:])
+    d.ForcedPublish(ctx)
+    assert meshcat.HasPath("/object/plant_ground_truth")
+    assert meshcat.HasPath("/drake/visualizer/iiwa_left")
+
+
+def test_unreachable_or_too_fast_motion_is_refused_before_moving():
+    from shaping.scripted_motion import MotionError
+
+    far = Scenario(scripted_motion=ScriptedMotion(keyframes=[
+        Keyframe(time=1.0, left=GripperDisplacement(translation=[1.5, 0, 0]))]))
+    with pytest.raises(MotionError, match="keyframe 0.*unreachable"):
+        build_scripted_diagram(far)
+    fast = Scenario(scripted_motion=ScriptedMotion(keyframes=[
+        Keyframe(time=0.05, left=GripperDisplacement(rpy_deg=[40, 0, 0]))]))
+    with pytest.raises(MotionError, match="rad/s.*space the keyframes"):
+        build_scripted_diagram(fast)
