@@ -1,0 +1,116 @@
+"""The controller's quasi-static corotated FEM (pure functions)."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from shaping import objects
+from shaping.config import GraspConfig
+from shaping.fem import CorotatedFem, FemError, polar_rotations
+from shaping.grasp import compute_grasp, object_pose
+from shaping.mesh import MeshError, tet_signed_volumes
+
+
+@pytest.fixture(scope="module")
+def sponge():
+    m = objects.make_object_mesh("sponge", target_nodes=374)
+    g = compute_grasp(m, object_pose([0, 0, 0], [0, 0, 0]), GraspConfig())
+    H = {s: np.flatnonzero(g.box[s].contains(g.X_WG[s], m.nodes)) for s in ("left", "right")}
+    return m, g, H
+
+
+def _targets(m, g, H, X_left, X_right):
+    out = []
+    for side, X in (("left", X_left), ("right", X_right)):
+        rel = X @ g.X_WG[side].inverse()
+        out.append(m.nodes[H[side]] @ rel.rotation().matrix().T + rel.translation())
+    return np.concatenate([H["left"], H["right"]]), np.vstack(out)
+
+
+def test_polar_rotations_match_svd():
+    rng = np.random.default_rng(1)
+    R = np.stack([RollPitchYaw(*a).ToRotationMatrix().matrix() for a in rng.uniform(-3, 3, (50, 3))])
+    S = np.eye(3) + 0.2 * rng.standard_normal((50, 3, 3))
+    S = 0.5 * (S + S.transpose(0, 2, 1)) + np.eye(3)  # symmetric positive definite stretch
+    np.testing.assert_allclose(polar_rotations(R @ S), R, atol=1e-10)
+
+
+def test_rigid_motion_of_both_grippers_is_rigid_and_stress_free(sponge):
+    m, g, H = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    T = RigidTransform(RollPitchYaw(0.4, -0.3, 0.9), [0.1, -0.05, 0.2])
+    nodes, pos = _targets(m, g, H, T @ g.X_WG["left"], T @ g.X_WG["right"])
+    x, _ = fem.solve(nodes, pos)
+    np.testing.assert_allclose(x, m.nodes @ T.rotation().matrix().T + T.translation(), atol=1e-6)
+    vm, vm_node = fem.stress(x)
+    assert vm.max() < 1e-3 * 2.5e6 * 1e-3  # far below any strain of interest
+    # The barycentric map carries the visual mesh along.
+    np.testing.assert_allclose(m.visual_positions(x), m.visual_nodes @ T.rotation().matrix().T + T.translation(),
+                               atol=1e-6)
+
+
+def test_stretch_matches_the_analytic_bar():
+    """A bar whose end faces are clamped and pulled apart, nu = 0: exactly
+    uniaxial, which P1 elements reproduce (the patch test); the bar strains
+    uniformly by d/L and the stress is E * strain."""
+    m = objects.make_object_mesh("sponge", {"length": 0.4, "width": 0.04, "thickness": 0.04}, element_size=0.02)
+    E, d = 1e5, 0.004
+    fem = CorotatedFem(m.nodes, m.tets, E, 0.0)
+    y = m.nodes[:, 1]
+    lo, hi = y.min(), y.max()
+    held_r, held_l = np.flatnonzero(np.isclose(y, lo)), np.flatnonzero(np.isclose(y, hi))
+    pos = np.vstack([m.nodes[held_l] + [0, d / 2, 0], m.nodes[held_r] - [0, d / 2, 0]])
+    x, info = fem.solve(np.concatenate([held_l, held_r]), pos, xtol=1e-10)
+    strain = d / (hi - lo)
+    np.testing.assert_allclose(x[:, 1] - y, strain * y, atol=1e-7)
+    np.testing.assert_allclose(x[:, [0, 2]], m.nodes[:, [0, 2]], atol=1e-7)
+    vm, vm_node = fem.stress(x)
+    np.testing.assert_allclose(vm, E * strain, rtol=1e-3)
+    np.testing.assert_allclose(vm_node, E * strain, rtol=1e-3)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_rotating_one_gripper_keeps_the_volume(sponge, axis):
+    m, g, H = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rpy = np.zeros(3)
+    rpy[axis] = np.pi / 10
+    Xr = g.X_WG["right"]
+    X = RigidTransform(RollPitchYaw(rpy).ToRotationMatrix() @ Xr.rotation(), Xr.translation())
+    x, _ = fem.solve(*_targets(m, g, H, g.X_WG["left"], X))
+    v0, v = fem.vol.sum(), tet_signed_volumes(x, m.tets).sum()
+    assert abs(v / v0 - 1) < 0.01
+    assert fem.stress(x)[0].max() > 1e3  # it did deform
+
+
+def test_warm_start_converges_faster(sponge):
+    m, g, H = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    Xr = g.X_WG["right"]
+    X1 = RigidTransform(RollPitchYaw(0.2, 0.1, 0.1).ToRotationMatrix() @ Xr.rotation(), Xr.translation() + [0.01, 0.01, 0])
+    X2 = RigidTransform(X1.rotation(), X1.translation() + [0.003, 0, 0])
+    x1, cold = fem.solve(*_targets(m, g, H, g.X_WG["left"], X1))
+    x2, warm = fem.solve(*_targets(m, g, H, g.X_WG["left"], X2), x0=x1)
+    x2c, _ = fem.solve(*_targets(m, g, H, g.X_WG["left"], X2))
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(x2, x2c, atol=1e-4)
+
+
+def test_bad_setups_give_clear_errors(sponge):
+    m, g, H = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    with pytest.raises(FemError, match="no fixed nodes"):
+        fem.solve(np.array([], int), np.zeros((0, 3)))
+    with pytest.raises(FemError, match="out of range"):
+        fem.solve(np.array([10**6]), np.zeros((1, 3)))
+    with pytest.raises(FemError, match="did not converge"):
+        nodes, pos = _targets(m, g, H, g.X_WG["left"],
+                              RigidTransform(RollPitchYaw(0.5, 0.5, 0.5).ToRotationMatrix() @ g.X_WG["right"].rotation(),
+                                             g.X_WG["right"].translation()))
+        fem.solve(nodes, pos, max_iterations=1, xtol=1e-12)
+    bad = m.tets.copy()
+    bad[0] = bad[0][[0, 2, 1, 3]]
+    with pytest.raises(MeshError, match="inverted"):
+        CorotatedFem(m.nodes, bad, 2.5e6, 0.3)
+    with pytest.raises(FemError, match="material"):
+        CorotatedFem(m.nodes, m.tets, 2.5e6, 0.5)
