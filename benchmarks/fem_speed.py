@@ -1,0 +1,94 @@
+#!/usr/bin/env python3
+"""FEM solve time against mesh size (the controller's quasi-static model).
+
+For each size: a cold solve of the paper's Fig. 4 displacement on the right
+gripper (0.02 m and pi/10 on each axis), then 10 control-step solves (the
+right gripper moved a further 3 mm and 0.5 deg each step), warm-started from
+the previous solution; the median control-step time is the budget number
+(10 ms at 579 nodes). The growth exponent is fitted on log(time) vs log(n).
+
+    python benchmarks/fem_speed.py [--nodes 100 374 579 1000 2000 5000]
+
+Prints a table and writes benchmarks/results/fem_speed.json. (The issue's
+comparison against Drake's dynamic simulation to the same equilibrium is
+not in this script yet.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--nodes", type=int, nargs="+", default=[100, 374, 579, 1000, 2000, 5000])
+    ap.add_argument("--steps", type=int, default=10)
+    args = ap.parse_args()
+
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from shaping import objects
+    from shaping.config import GraspConfig
+    from shaping.fem import CorotatedFem
+    from shaping.grasp import compute_grasp, object_pose
+
+    rows = []
+    for n in args.nodes:
+        m = objects.make_object_mesh("sponge", target_nodes=n)
+        g = compute_grasp(m, object_pose([0, 0, 0], [0, 0, 0]), GraspConfig())
+        H = {s: np.flatnonzero(g.box[s].contains(g.X_WG[s], m.nodes)) for s in ("left", "right")}
+        fixed = np.concatenate([H["left"], H["right"]])
+
+        def targets(X_right):
+            rel = X_right @ g.X_WG["right"].inverse()
+            return np.vstack([m.nodes[H["left"]], m.nodes[H["right"]] @ rel.rotation().matrix().T + rel.translation()])
+
+        t0 = time.perf_counter()
+        fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+        setup = time.perf_counter() - t0
+        Xr = g.X_WG["right"]
+        X = RigidTransform(RollPitchYaw(np.pi / 10, np.pi / 10, np.pi / 10).ToRotationMatrix() @ Xr.rotation(),
+                           Xr.translation() + [0.02, 0.02, 0.02])
+        t0 = time.perf_counter()
+        x, info = fem.solve(fixed, targets(X))
+        cold = time.perf_counter() - t0
+        step_R = RollPitchYaw(np.radians(0.5), 0, 0).ToRotationMatrix()
+        times, its = [], []
+        for _ in range(args.steps):
+            X = RigidTransform(step_R @ X.rotation(), X.translation() + [0.003, 0, 0])
+            t0 = time.perf_counter()
+            x, info = fem.solve(fixed, targets(X), x0=x)
+            times.append(time.perf_counter() - t0)
+            its.append(info.iterations)
+        rows.append({"target_nodes": n, "nodes": m.num_nodes, "tets": m.num_tets, "setup_s": setup,
+                     "cold_fig4_s": cold, "step_ms_median": 1e3 * float(np.median(times)),
+                     "step_ms_p95": 1e3 * float(np.percentile(times, 95)),
+                     "step_iterations_median": float(np.median(its))})
+    n = np.array([r["nodes"] for r in rows], float)
+    t = np.array([r["step_ms_median"] for r in rows])
+    slope = float(np.polyfit(np.log(n), np.log(t), 1)[0]) if len(n) > 1 else None
+    print(f"{'nodes':>6} {'tets':>6} {'setup s':>8} {'cold s':>7} {'step ms':>8} {'p95 ms':>7} {'iters':>5}")
+    for r in rows:
+        print(f"{r['nodes']:6d} {r['tets']:6d} {r['setup_s']:8.3f} {r['cold_fig4_s']:7.3f} {r['step_ms_median']:8.1f} "
+              f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f}")
+    if slope is not None:
+        print(f"control-step time grows as n^{slope:.2f}")
+    out = ROOT / "benchmarks" / "results" / "fem_speed.json"
+    out.write_text(json.dumps({
+        "benchmark": "fem_speed", "date": time.strftime("%Y-%m-%d"),
+        "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "growth_exponent": slope, "rows": rows}, indent=2) + "\n")
+    print(f"wrote {out.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
