@@ -211,6 +211,24 @@ class Station:
     held_vertices: dict  # side -> indices of plant-mesh vertices under fixed constraint
     meshcat: Meshcat | None = None
 
+    def __post_init__(self):
+        from shaping.mesh import barycentric_coordinates
+
+        # Model nodes embedded in the plant's rest mesh, for scoring the
+        # controller's model against the plant's (different) mesh.
+        self._truth_tet, self._truth_w = barycentric_coordinates(
+            self.plant_mesh.nodes, self.plant_mesh.tets, self.model_mesh.nodes
+        )
+
+    def truth_at_model_nodes(self, ground_truth_positions: np.ndarray) -> np.ndarray:
+        """Sim-only scoring: the plant's deformed object (the
+        `object.sim_ground_truth_positions` vector) interpolated at the
+        controller model's nodes, (n_model, 3), through the plant tets."""
+        q = np.asarray(ground_truth_positions, float).reshape(-1, 3)
+        if q.shape != self.plant_mesh.nodes.shape:
+            raise ValueError(f"expected {self.plant_mesh.num_nodes} plant vertices, got {q.shape}")
+        return np.einsum("sk,skj->sj", self._truth_w, q[self.plant_mesh.tets[self._truth_tet]])
+
     def GetInputPort(self, name):
         return self.diagram.GetInputPort(name)
 

@@ -42,6 +42,8 @@ def test_held_at_rest_and_plant_mesh_differs_from_model(default_station):
     for side in SIDES:
         q = d.GetOutputPort(f"iiwa_{side}.position_measured").Eval(ctx)
         np.testing.assert_allclose(q, st.q_grasp[:7] if side == "left" else st.q_grasp[7:], atol=2e-3)
+    # Scoring interpolates the plant's mesh at the model's nodes: exact at rest.
+    np.testing.assert_allclose(st.truth_at_model_nodes(truth0), st.model_mesh.nodes, atol=1e-12)
     truth = d.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx).reshape(-1, 3)
     # Light sponge under gravity, held at both ends: it barely sags.
     assert np.linalg.norm(truth - truth0, axis=1).max() < 0.005
@@ -69,6 +71,10 @@ def test_a_commanded_stretch_moves_the_held_vertices_with_the_grippers():
     t = truth.reshape(-1, 3)
     mid = np.abs(station.plant_mesh.nodes[:, 1]) < 0.02
     assert np.abs(t[mid, 1] - station.plant_mesh.nodes[mid, 1]).max() < 0.004
+    # The model-node interpolation of the truth sees the same stretch.
+    tm = station.truth_at_model_nodes(truth)
+    end = station.model_mesh.nodes[:, 1] > 0.14
+    assert np.median(tm[end, 1] - station.model_mesh.nodes[end, 1]) == pytest.approx(0.01, abs=0.002)
 
 
 def _project(points_W, X_WC, info):
