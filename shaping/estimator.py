@@ -1,0 +1,112 @@
+"""The controller's shape estimator: gripper poses from measured joints, and
+the FEM prediction of the whole object from the two gripper poses.
+
+Thin LeafSystems over ``shaping.fem`` and the arms' kinematic plant; they
+read only what a real cell gives (measured joint positions).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.framework import LeafSystem
+
+from shaping.config import MaterialConfig
+from shaping.fem import CorotatedFem
+from shaping.grasp import SIDES, Grasp, forward_kinematics
+from shaping.mesh import ObjectMesh
+
+
+class GripperPoses(LeafSystem):
+    """Grasp-frame poses of both grippers from measured joint positions,
+    through the arms' kinematic plant.
+
+    .. pydrake_system::
+
+        name: GripperPoses
+        input_ports:
+        - iiwa_left.position_measured
+        - iiwa_right.position_measured
+        output_ports:
+        - X_WE_left
+        - X_WE_right
+    """
+
+    def __init__(self, arms_plant: MultibodyPlant):
+        super().__init__()
+        self._plant = arms_plant
+        self._ctx = arms_plant.CreateDefaultContext()
+        self._q = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
+        for side in SIDES:
+            self.DeclareAbstractOutputPort(
+                f"X_WE_{side}", lambda: AbstractValue.Make(RigidTransform()),
+                lambda context, out, side=side: out.set_value(self._poses(context)[side]),
+            )
+
+    def _poses(self, context) -> dict:
+        q = np.concatenate([p.Eval(context) for p in self._q])
+        if not np.isfinite(q).all():
+            raise ValueError("measured joint positions contain NaN or inf")
+        return forward_kinematics(self._plant, self._ctx, q)
+
+
+class FemShapeEstimator(LeafSystem):
+    """Predicted object shape (quasi-static corotated FEM) from the two
+    gripper poses: the holding nodes (inside each gripper's box at the
+    grasp) move rigidly with their gripper, the rest settles.
+
+    .. pydrake_system::
+
+        name: FemShapeEstimator
+        input_ports:
+        - X_WE_left
+        - X_WE_right
+        output_ports:
+        - tet_positions
+        - visual_positions
+        - von_mises_node
+        - von_mises_element
+    """
+
+    def __init__(self, mesh: ObjectMesh, grasp: Grasp, material: MaterialConfig, gravity: bool = False):
+        super().__init__()
+        self.mesh = mesh
+        self.grasp = grasp
+        self.fem = CorotatedFem(mesh.nodes, mesh.tets, material.youngs_modulus, material.poissons_ratio,
+                                material.mass_density, gravity=[0, 0, -9.81] if gravity else None)
+        self.holding = {s: np.flatnonzero(grasp.box[s].contains(grasp.X_WG[s], mesh.nodes)) for s in SIDES}
+        for s in SIDES:
+            if len(self.holding[s]) == 0:
+                raise ValueError(f"the {s} holding box contains no node of the model mesh")
+        if np.intersect1d(self.holding["left"], self.holding["right"]).size:
+            raise ValueError("the holding boxes overlap")
+        self._fixed = np.concatenate([self.holding[s] for s in SIDES])
+        self._inputs = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform()))
+                        for s in SIDES]
+        n, v, m = mesh.num_nodes, len(mesh.visual_nodes), mesh.num_tets
+        self.DeclareVectorOutputPort("tet_positions", 3 * n, lambda c, o: o.SetFromVector(self._solve(c)[0].ravel()))
+        self.DeclareVectorOutputPort(
+            "visual_positions", 3 * v, lambda c, o: o.SetFromVector(self.mesh.visual_positions(self._solve(c)[0]).ravel()))
+        self.DeclareVectorOutputPort("von_mises_node", n, lambda c, o: o.SetFromVector(self._solve(c)[2]))
+        self.DeclareVectorOutputPort("von_mises_element", m, lambda c, o: o.SetFromVector(self._solve(c)[1]))
+        self._memo = (None, None)
+        self._last = mesh.nodes.copy()  # warm start for the next solve
+
+    def holding_targets(self, X_WE: dict) -> np.ndarray:
+        out = []
+        for s in SIDES:
+            rel = X_WE[s] @ self.grasp.X_WG[s].inverse()
+            out.append(self.mesh.nodes[self.holding[s]] @ rel.rotation().matrix().T + rel.translation())
+        return np.vstack(out)
+
+    def _solve(self, context):
+        X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
+        key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes()
+        if self._memo[0] != key:
+            x, _ = self.fem.solve(self._fixed, self.holding_targets(X), x0=self._last)
+            self._last = x
+            vm_e, vm_n = self.fem.stress(x)
+            self._memo = (key, (x, vm_e, vm_n))
+        return self._memo[1]
