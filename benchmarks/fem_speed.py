@@ -39,18 +39,17 @@ def main() -> None:
     from shaping import objects
     from shaping.config import GraspConfig
     from shaping.fem import CorotatedFem
-    from shaping.grasp import compute_grasp, object_pose
+    from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
 
     rows = []
     for n in args.nodes:
         m = objects.make_object_mesh("sponge", target_nodes=n)
         g = compute_grasp(m, object_pose([0, 0, 0], [0, 0, 0]), GraspConfig())
-        H = {s: np.flatnonzero(g.box[s].contains(g.X_WG[s], m.nodes)) for s in ("left", "right")}
+        H = holding_nodes(g, m.nodes)
         fixed = np.concatenate([H["left"], H["right"]])
 
         def targets(X_right):
-            rel = X_right @ g.X_WG["right"].inverse()
-            return np.vstack([m.nodes[H["left"]], m.nodes[H["right"]] @ rel.rotation().matrix().T + rel.translation()])
+            return holding_targets(g, m.nodes, H, {"left": g.X_WG["left"], "right": X_right})
 
         t0 = time.perf_counter()
         fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)

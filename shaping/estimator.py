@@ -15,7 +15,7 @@ from pydrake.systems.framework import LeafSystem
 
 from shaping.config import MaterialConfig
 from shaping.fem import CorotatedFem
-from shaping.grasp import SIDES, Grasp, forward_kinematics
+from shaping.grasp import SIDES, Grasp, forward_kinematics, holding_nodes, holding_targets
 from shaping.mesh import ObjectMesh
 
 
@@ -76,7 +76,7 @@ class FemShapeEstimator(LeafSystem):
         self.grasp = grasp
         self.fem = CorotatedFem(mesh.nodes, mesh.tets, material.youngs_modulus, material.poissons_ratio,
                                 material.mass_density, gravity=[0, 0, -9.81] if gravity else None)
-        self.holding = {s: np.flatnonzero(grasp.box[s].contains(grasp.X_WG[s], mesh.nodes)) for s in SIDES}
+        self.holding = holding_nodes(grasp, mesh.nodes)
         for s in SIDES:
             if len(self.holding[s]) == 0:
                 raise ValueError(f"the {s} holding box contains no node of the model mesh")
@@ -94,18 +94,12 @@ class FemShapeEstimator(LeafSystem):
         self._memo = (None, None)
         self._last = mesh.nodes.copy()  # warm start for the next solve
 
-    def holding_targets(self, X_WE: dict) -> np.ndarray:
-        out = []
-        for s in SIDES:
-            rel = X_WE[s] @ self.grasp.X_WG[s].inverse()
-            out.append(self.mesh.nodes[self.holding[s]] @ rel.rotation().matrix().T + rel.translation())
-        return np.vstack(out)
-
     def _solve(self, context):
         X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
         key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes()
         if self._memo[0] != key:
-            x, _ = self.fem.solve(self._fixed, self.holding_targets(X), x0=self._last)
+            x, _ = self.fem.solve(self._fixed, holding_targets(self.grasp, self.mesh.nodes, self.holding, X),
+                                  x0=self._last)
             self._last = x
             vm_e, vm_n = self.fem.stress(x)
             self._memo = (key, (x, vm_e, vm_n))

@@ -142,25 +142,19 @@ class CorotatedFem:
         Ds = np.stack([x[self.tets[:, k]] - x[self.tets[:, 0]] for k in (1, 2, 3)], axis=2)
         return Ds @ self.Dm_inv
 
-    def _rotated(self, R):
-        """Per-element warped stiffness R K R^T (m,12,12) and R K X (m,12)."""
-        m = len(R)
-        Rb = np.zeros((m, 12, 12))
-        for a in range(4):
-            Rb[:, 3 * a:3 * a + 3, 3 * a:3 * a + 3] = R
-        Kr = Rb @ self.Ke @ Rb.transpose(0, 2, 1)
-        RKX = np.einsum("mij,mj->mi", Rb, self.KX)
-        return Kr, RKX
-
     def _assemble_vec(self, fe):
         return np.bincount(self.dofs.ravel(), weights=fe.ravel(), minlength=3 * self.n)
 
     def internal_forces(self, x: np.ndarray) -> np.ndarray:
         """Elastic forces on the nodes (3n), the negative of the residual."""
+        x = np.asarray(x, float)
         R = polar_rotations(self.deformation_gradients(x))
-        Kr, RKX = self._rotated(R)
-        fe = np.einsum("mij,mj->mi", Kr, x[self.tets].reshape(-1, 12)) - RKX
-        return -self._assemble_vec(fe)
+        return -self._assemble_vec(self._element_forces(R, x.ravel()))
+
+    def _element_forces(self, R: np.ndarray, xf: np.ndarray) -> np.ndarray:
+        """R K (R^T x_e - X_e) per element (m, 12)."""
+        RKX = (self.KX.reshape(-1, 4, 3) @ R.transpose(0, 2, 1)).reshape(-1, 12)
+        return self._apply_rotated(R, xf[self.dofs]) - RKX
 
     # -- the solve ------------------------------------------------------------
     def _lu(self, fixed_dofs: np.ndarray):
@@ -236,8 +230,7 @@ class CorotatedFem:
         nf = len(free)
         for it in range(1, max_iterations + 1):
             R = polar_rotations(self.deformation_gradients(xf.reshape(-1, 3)))
-            RKX = (self.KX.reshape(-1, 4, 3) @ R.transpose(0, 2, 1)).reshape(-1, 12)
-            r = self._assemble_vec(self._apply_rotated(R, xf[self.dofs]) - RKX) - self.f_ext
+            r = self._assemble_vec(self._element_forces(R, xf)) - self.f_ext
             rF = r[free]
 
             def matvec(v, R=R):

@@ -161,6 +161,25 @@ _Q_SEED = {
 }
 
 
+def _solve_pose_ik(plant, context, targets: dict, lower, upper, q_nominal, seed,
+                   position_tolerance, angle_tolerance):
+    """One IK attempt: the grasp frames of the sides in `targets` at their
+    poses, joints in [lower, upper], closest to q_nominal. None on failure."""
+    ik = InverseKinematics(plant, context, with_joint_limits=False)
+    q = ik.q()
+    prog = ik.get_mutable_prog()
+    prog.AddBoundingBoxConstraint(lower, upper, q)
+    for side, X in targets.items():
+        G = grasp_frame(plant, side)
+        p = X.translation()
+        ik.AddPositionConstraint(G, np.zeros(3), plant.world_frame(), p - position_tolerance, p + position_tolerance)
+        ik.AddOrientationConstraint(plant.world_frame(), X.rotation(), G, RotationMatrix(), angle_tolerance)
+    prog.AddQuadraticErrorCost(np.eye(len(q_nominal)), q_nominal, q)
+    prog.SetInitialGuess(q, np.clip(seed, lower, upper))
+    result = Solve(prog)
+    return result.GetSolution(q) if result.is_success() else None
+
+
 def solve_ik(
     plant: MultibodyPlant,
     X_WG: dict,
@@ -175,47 +194,40 @@ def solve_ik(
     context = plant.CreateDefaultContext()
     lower = plant.GetPositionLowerLimits() + joint_margin
     upper = plant.GetPositionUpperLimits() - joint_margin
-    seeds = []
-    if q_guess is not None:
-        seeds.append(np.asarray(q_guess, float))
-    seeds.append(np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
+    q_seed = np.concatenate([_Q_SEED["left"], _Q_SEED["right"]])
+    seeds = [] if q_guess is None else [np.asarray(q_guess, float)]
+    seeds.append(q_seed)
     rng = np.random.default_rng(0)
     seeds += [rng.uniform(lower * 0.6, upper * 0.6) for _ in range(6)]
-    q_nominal = seeds[0]
     for seed in seeds:
-        ik = InverseKinematics(plant, context, with_joint_limits=False)
-        q = ik.q()
-        prog = ik.get_mutable_prog()
-        prog.AddBoundingBoxConstraint(lower, upper, q)
-        for side in SIDES:
-            G = grasp_frame(plant, side)
-            p = X_WG[side].translation()
-            ik.AddPositionConstraint(G, np.zeros(3), plant.world_frame(), p - position_tolerance, p + position_tolerance)
-            ik.AddOrientationConstraint(plant.world_frame(), X_WG[side].rotation(), G, RotationMatrix(), angle_tolerance)
-        prog.AddQuadraticErrorCost(np.eye(len(q_nominal)), q_nominal, q)
-        prog.SetInitialGuess(q, np.clip(seed, lower, upper))
-        result = Solve(prog)
-        if result.is_success():
-            return result.GetSolution(q)
+        q = _solve_pose_ik(plant, context, X_WG, lower, upper, seeds[0], seed, position_tolerance, angle_tolerance)
+        if q is not None:
+            return q
     # Say which side failed, solving each alone.
     for side in SIDES:
-        other = "right" if side == "left" else "left"
-        try_X = dict(X_WG)
-        plant.SetPositions(context, np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
-        try_X[other] = plant.CalcRelativeTransform(context, plant.world_frame(), grasp_frame(plant, other))
-        ik = InverseKinematics(plant, context, with_joint_limits=False)
-        ik.get_mutable_prog().AddBoundingBoxConstraint(lower, upper, ik.q())
-        G = grasp_frame(plant, side)
-        p = X_WG[side].translation()
-        ik.AddPositionConstraint(G, np.zeros(3), plant.world_frame(), p - position_tolerance, p + position_tolerance)
-        ik.AddOrientationConstraint(plant.world_frame(), X_WG[side].rotation(), G, RotationMatrix(), angle_tolerance)
-        ik.get_mutable_prog().SetInitialGuess(ik.q(), np.concatenate([_Q_SEED["left"], _Q_SEED["right"]]))
-        if not Solve(ik.prog()).is_success():
+        if _solve_pose_ik(plant, context, {side: X_WG[side]}, lower, upper, q_seed, q_seed,
+                          position_tolerance, angle_tolerance) is None:
+            p = X_WG[side].translation()
             raise UnreachableError(
                 f"the {side} arm cannot reach the gripper pose p={np.round(p, 3).tolist()} "
                 f"within its joint limits (margin {np.degrees(joint_margin):.1f} deg)"
             )
     raise UnreachableError("no joint configuration reaches both gripper poses at once")
+
+
+def holding_nodes(grasp: "Grasp", nodes_W: np.ndarray) -> dict:
+    """Indices of the nodes inside each gripper's holding box at the grasp."""
+    return {s: np.flatnonzero(grasp.box[s].contains(grasp.X_WG[s], nodes_W)) for s in SIDES}
+
+
+def holding_targets(grasp: "Grasp", nodes_W: np.ndarray, held: dict, X_WE: dict) -> np.ndarray:
+    """Where the held nodes go (left's then right's, stacked) when each
+    gripper moves rigidly from its grasp pose to X_WE[side]."""
+    out = []
+    for s in SIDES:
+        rel = X_WE[s] @ grasp.X_WG[s].inverse()
+        out.append(nodes_W[held[s]] @ rel.rotation().matrix().T + rel.translation())
+    return np.vstack(out)
 
 
 def forward_kinematics(plant: MultibodyPlant, context, q14: np.ndarray) -> dict:

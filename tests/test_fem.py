@@ -7,7 +7,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from shaping import objects
 from shaping.config import GraspConfig
 from shaping.fem import CorotatedFem, FemError, polar_rotations
-from shaping.grasp import compute_grasp, object_pose
+from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
 from shaping.mesh import MeshError, tet_signed_volumes
 
 
@@ -15,16 +15,12 @@ from shaping.mesh import MeshError, tet_signed_volumes
 def sponge():
     m = objects.make_object_mesh("sponge", target_nodes=374)
     g = compute_grasp(m, object_pose([0, 0, 0], [0, 0, 0]), GraspConfig())
-    H = {s: np.flatnonzero(g.box[s].contains(g.X_WG[s], m.nodes)) for s in ("left", "right")}
-    return m, g, H
+    return m, g, holding_nodes(g, m.nodes)
 
 
 def _targets(m, g, H, X_left, X_right):
-    out = []
-    for side, X in (("left", X_left), ("right", X_right)):
-        rel = X @ g.X_WG[side].inverse()
-        out.append(m.nodes[H[side]] @ rel.rotation().matrix().T + rel.translation())
-    return np.concatenate([H["left"], H["right"]]), np.vstack(out)
+    return (np.concatenate([H["left"], H["right"]]),
+            holding_targets(g, m.nodes, H, {"left": X_left, "right": X_right}))
 
 
 def test_polar_rotations_match_svd():
@@ -42,6 +38,7 @@ def test_rigid_motion_of_both_grippers_is_rigid_and_stress_free(sponge):
     nodes, pos = _targets(m, g, H, T @ g.X_WG["left"], T @ g.X_WG["right"])
     x, _ = fem.solve(nodes, pos)
     np.testing.assert_allclose(x, m.nodes @ T.rotation().matrix().T + T.translation(), atol=1e-6)
+    assert np.abs(fem.internal_forces(x)).max() < 1e-6
     vm, vm_node = fem.stress(x)
     assert vm.max() < 1e-3 * 2.5e6 * 1e-3  # far below any strain of interest
     # The barycentric map carries the visual mesh along.
