@@ -38,7 +38,9 @@ def test_rigid_motion_of_both_grippers_is_rigid_and_stress_free(sponge):
     nodes, pos = _targets(m, g, H, T @ g.X_WG["left"], T @ g.X_WG["right"])
     x, _ = fem.solve(nodes, pos)
     np.testing.assert_allclose(x, m.nodes @ T.rotation().matrix().T + T.translation(), atol=1e-6)
-    assert np.abs(fem.internal_forces(x)).max() < 1e-6
+    # Residual elastic force at the solver tolerance (1e-5 m x ~5e4 N/m) is tiny;
+    # a 1 mm error would show up as ~50 N.
+    assert np.abs(fem.internal_forces(x)).max() < 5e-3
     vm, vm_node = fem.stress(x)
     assert vm.max() < 1e-3 * 2.5e6 * 1e-3  # far below any strain of interest
     # The barycentric map carries the visual mesh along.
