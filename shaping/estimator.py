@@ -7,6 +7,8 @@ read only what a real cell gives (measured joint positions).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
@@ -17,6 +19,37 @@ from shaping.config import MaterialConfig
 from shaping.fem import CorotatedFem
 from shaping.grasp import SIDES, Grasp, forward_kinematics, holding_nodes, holding_targets
 from shaping.mesh import ObjectMesh
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeCorrection:
+    """Extra Dirichlet sets for the FEM model: tet nodes `nodes` (k,) placed
+    at world positions `positions` (k, 3). The ICP correction moves a slice
+    of nodes by the gap it observed (`translated_slice`). Nodes that a
+    gripper holds stay with the gripper: its pose is measured, the cloud
+    is not."""
+
+    nodes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+
+    def __post_init__(self):
+        nodes = np.asarray(self.nodes, np.int64).ravel()
+        pos = np.asarray(self.positions, float).reshape(-1, 3)
+        if len(nodes) != len(pos):
+            raise ValueError(f"a correction needs one position per node ({len(nodes)} nodes, {len(pos)} positions)")
+        if not np.isfinite(pos).all():
+            raise ValueError("correction positions must be finite")
+        object.__setattr__(self, "nodes", nodes)
+        object.__setattr__(self, "positions", pos)
+
+    @staticmethod
+    def translated_slice(nodes, x: np.ndarray, translation) -> "ShapeCorrection":
+        """The nodes `nodes` of the current shape x (n, 3), all moved by `translation`."""
+        nodes = np.asarray(nodes, np.int64).ravel()
+        return ShapeCorrection(nodes, x[nodes] + np.asarray(translation, float))
+
+    def key(self) -> bytes:
+        return self.nodes.tobytes() + self.positions.tobytes()
 
 
 class GripperPoses(LeafSystem):
@@ -55,7 +88,9 @@ class GripperPoses(LeafSystem):
 class FemShapeEstimator(LeafSystem):
     """Predicted object shape (quasi-static corotated FEM) from the two
     gripper poses: the holding nodes (inside each gripper's box at the
-    grasp) move rigidly with their gripper, the rest settles.
+    grasp) move rigidly with their gripper, the nodes of an optional
+    ``correction`` (a ShapeCorrection) are placed where it says, and the
+    rest settles. An unconnected correction port means no correction.
 
     .. pydrake_system::
 
@@ -63,6 +98,7 @@ class FemShapeEstimator(LeafSystem):
         input_ports:
         - X_WE_left
         - X_WE_right
+        - correction (optional)
         output_ports:
         - tet_positions
         - visual_positions
@@ -85,6 +121,7 @@ class FemShapeEstimator(LeafSystem):
         self._fixed = np.concatenate([self.holding[s] for s in SIDES])
         self._inputs = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform()))
                         for s in SIDES]
+        self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(ShapeCorrection()))
         n, v, m = mesh.num_nodes, len(mesh.visual_nodes), mesh.num_tets
         self.DeclareVectorOutputPort("tet_positions", 3 * n, lambda c, o: o.SetFromVector(self._solve(c)[0].ravel()))
         self.DeclareVectorOutputPort(
@@ -96,11 +133,24 @@ class FemShapeEstimator(LeafSystem):
 
     def _solve(self, context):
         X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
-        key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes()
+        corr = self._correction.Eval(context) if self._correction.HasValue(context) else ShapeCorrection()
+        key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes() + corr.key()
         if self._memo[0] != key:
-            x, _ = self.fem.solve(self._fixed, holding_targets(self.grasp, self.mesh.nodes, self.holding, X),
-                                  x0=self._last)
+            nodes, pos = self.dirichlet(X, corr)
+            x, _ = self.fem.solve(nodes, pos, x0=self._last)
             self._last = x
             vm_e, vm_n = self.fem.stress(x)
             self._memo = (key, (x, vm_e, vm_n))
         return self._memo[1]
+
+    def dirichlet(self, X_WE: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:
+        """All prescribed nodes and their positions: the held nodes with
+        their grippers, then the correction's nodes that no gripper holds."""
+        c = correction
+        if len(c.nodes) and (c.nodes.min() < 0 or c.nodes.max() >= self.mesh.num_nodes):
+            raise ValueError(f"correction node index out of range 0..{self.mesh.num_nodes - 1}")
+        keep = ~np.isin(c.nodes, self._fixed)
+        nodes, first = np.unique(c.nodes[keep], return_index=True)
+        return (np.concatenate([self._fixed, nodes]),
+                np.vstack([holding_targets(self.grasp, self.mesh.nodes, self.holding, X_WE),
+                           c.positions[keep][first]]))

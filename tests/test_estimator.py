@@ -1,11 +1,13 @@
 """GripperPoses and FemShapeEstimator as systems: context, fixed inputs, outputs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.config import Scenario
-from shaping.estimator import FemShapeEstimator, GripperPoses
+from shaping.estimator import FemShapeEstimator, GripperPoses, ShapeCorrection
 from shaping.grasp import SIDES, make_arms_plant
 
 
@@ -50,3 +52,37 @@ def test_estimator_rest_and_displaced(estimator):
     vis = est.GetOutputPort("visual_positions").Eval(ctx).reshape(-1, 3)
     np.testing.assert_allclose(vis, st.model_mesh.visual_positions(x), atol=1e-12)
     assert est.GetOutputPort("von_mises_element").Eval(ctx).max() > 1e3
+
+
+def test_correction_moves_its_nodes_and_the_rest_follows(estimator):
+    st, est = estimator
+    ctx = est.CreateDefaultContext()
+    for side in SIDES:
+        est.GetInputPort(f"X_WE_{side}").FixValue(ctx, st.grasp.X_WG[side])
+    x0 = est.GetOutputPort("tet_positions").Eval(ctx).reshape(-1, 3).copy()
+    nodes = st.model_mesh.nodes
+    mid = np.flatnonzero(np.abs(nodes[:, 1] - nodes[:, 1].mean()) < 0.01)  # a slice across the middle
+    held = est.holding["left"][:3]  # held nodes in a correction stay with their gripper
+    corr = ShapeCorrection.translated_slice(np.concatenate([mid, held]), x0, [0.0, 0.0, 0.01])
+    est.GetInputPort("correction").FixValue(ctx, corr)
+    x = est.GetOutputPort("tet_positions").Eval(ctx).reshape(-1, 3)
+    np.testing.assert_allclose(x[mid], x0[mid] + [0, 0, 0.01], atol=1e-12)
+    np.testing.assert_allclose(x[held], x0[held], atol=1e-12)
+    # Neighbours of the slice are dragged up part of the way, the grippers' ends not at all.
+    near = np.flatnonzero((np.abs(nodes[:, 1] - nodes[:, 1].mean()) > 0.02) & (np.abs(nodes[:, 1] - nodes[:, 1].mean()) < 0.05))
+    dz = x[near, 2] - x0[near, 2]
+    assert (dz > 1e-3).all() and (dz < 0.01).all()
+    assert est.GetOutputPort("von_mises_node").Eval(ctx).max() > 1e3
+    with pytest.raises(ValueError, match="one position per node"):
+        ShapeCorrection(np.array([1, 2]), np.zeros((1, 3)))
+    est.GetInputPort("correction").FixValue(ctx, ShapeCorrection(np.array([10**6]), np.zeros((1, 3))))
+    with pytest.raises(ValueError, match="out of range"):
+        est.GetOutputPort("tet_positions").Eval(ctx)
+
+
+def test_empty_holding_box_is_refused(default_station):
+    st = default_station
+    g = st.grasp
+    far = dataclasses.replace(g, X_WG={**g.X_WG, "left": RigidTransform(g.X_WG["left"].rotation(), [5.0, 5.0, 5.0])})
+    with pytest.raises(ValueError, match="left holding box contains no node"):
+        FemShapeEstimator(st.model_mesh, far, Scenario().estimator_material)
