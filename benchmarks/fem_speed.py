@@ -7,11 +7,14 @@ right gripper moved a further 3 mm and 0.5 deg each step), warm-started from
 the previous solution; the median control-step time is the budget number
 (10 ms at 579 nodes). The growth exponent is fitted on log(time) vs log(n).
 
+In the same run, for meshes up to --drake_max_nodes, Drake's dynamic
+deformable simulation (shaping.validation) is run from rest to the same
+Fig. 4 equilibrium: its wall time against our cold solve is the ratio, and
+the largest node deviation between the two is printed too.
+
     python benchmarks/fem_speed.py [--nodes 100 374 579 1000 2000 5000]
 
-Prints a table and writes benchmarks/results/fem_speed.json. (The issue's
-comparison against Drake's dynamic simulation to the same equilibrium is
-not in this script yet.)
+Prints a table and writes benchmarks/results/fem_speed.json.
 """
 
 from __future__ import annotations
@@ -32,14 +35,22 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--nodes", type=int, nargs="+", default=[100, 374, 579, 1000, 2000, 5000])
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--drake_max_nodes", type=int, default=2100,
+                    help="skip Drake's simulation above this size (its cost grows about as n^2)")
     args = ap.parse_args()
 
     from pydrake.math import RigidTransform, RollPitchYaw
 
     from shaping import objects
-    from shaping.config import GraspConfig
+    from shaping.config import GraspConfig, MaterialConfig
     from shaping.fem import CorotatedFem
     from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
+    from shaping.validation import drake_equilibrium
+
+    # Compile the element loops once (numba caches them on disk) so the
+    # first size's timings are not the compiler's.
+    warm = objects.make_object_mesh("sponge", target_nodes=100)
+    CorotatedFem(warm.nodes, warm.tets, 2.5e6, 0.3).internal_forces(warm.nodes)
 
     rows = []
     for n in args.nodes:
@@ -60,6 +71,11 @@ def main() -> None:
         t0 = time.perf_counter()
         x, info = fem.solve(fixed, targets(X))
         cold = time.perf_counter() - t0
+        drake = None
+        if m.num_nodes <= args.drake_max_nodes:
+            d = drake_equilibrium(m, g, MaterialConfig(), {"left": g.X_WG["left"], "right": X})
+            drake = {"wall_s": d.wall_time_s, "sim_s": d.sim_time_s, "settled": d.settled,
+                     "max_deviation_m": float(np.linalg.norm(d.positions - x, axis=1).max())}
         step_R = RollPitchYaw(np.radians(0.5), 0, 0).ToRotationMatrix()
         times, its = [], []
         for _ in range(args.steps):
@@ -71,14 +87,19 @@ def main() -> None:
         rows.append({"target_nodes": n, "nodes": m.num_nodes, "tets": m.num_tets, "setup_s": setup,
                      "cold_fig4_s": cold, "step_ms_median": 1e3 * float(np.median(times)),
                      "step_ms_p95": 1e3 * float(np.percentile(times, 95)),
-                     "step_iterations_median": float(np.median(its))})
+                     "step_iterations_median": float(np.median(its)), "drake": drake,
+                     "drake_over_ours": drake["wall_s"] / cold if drake else None})
     n = np.array([r["nodes"] for r in rows], float)
     t = np.array([r["step_ms_median"] for r in rows])
     slope = float(np.polyfit(np.log(n), np.log(t), 1)[0]) if len(n) > 1 else None
-    print(f"{'nodes':>6} {'tets':>6} {'setup s':>8} {'cold s':>7} {'step ms':>8} {'p95 ms':>7} {'iters':>5}")
+    print(f"{'nodes':>6} {'tets':>6} {'setup s':>8} {'cold s':>7} {'step ms':>8} {'p95 ms':>7} {'iters':>5} "
+          f"{'drake s':>8} {'ratio':>7} {'dev mm':>7}")
     for r in rows:
+        d = r["drake"]
+        tail = (f"{d['wall_s']:8.2f} {r['drake_over_ours']:7.0f} {1e3 * d['max_deviation_m']:7.3f}" if d
+                else f"{'-':>8} {'-':>7} {'-':>7}")
         print(f"{r['nodes']:6d} {r['tets']:6d} {r['setup_s']:8.3f} {r['cold_fig4_s']:7.3f} {r['step_ms_median']:8.1f} "
-              f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f}")
+              f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f} {tail}")
     if slope is not None:
         print(f"control-step time grows as n^{slope:.2f}")
     out = ROOT / "benchmarks" / "results" / "fem_speed.json"

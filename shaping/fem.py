@@ -6,24 +6,34 @@ rigidly with each gripper, and any extra Dirichlet sets such as an ICP
 correction), the other nodes settle to static equilibrium.
 
 Why written here: Drake's FEM is dynamic only (no quasi-static solve is
-exposed in pydrake) and scikit-fem has no corotated model; scipy gives the
-sparse LU. What is ours is the small amount of element math:
+exposed in pydrake; ``shaping.validation`` runs it to equilibrium to check
+this one) and scikit-fem has no corotated model; scipy gives the sparse LU
+and CG, numba compiles the element loops (``shaping._fem_kernels``). What is
+ours is the element math and the solve:
 
-* element stiffness of isotropic linear elasticity, K_ab = V (lambda g_a g_b^T +
-  mu g_b g_a^T + mu (g_a . g_b) I), g_a the P1 shape gradients (standard);
-* corotation ("stiffness warping", Mueller & Gross 2004): each element's
-  rotation R from the polar decomposition of F = Ds Dm^-1 (batched SVD);
-  element force f = R K (R^T x - X), so rigid motions give zero force at any
-  angle, which plain linear elasticity does not;
-* the solve: inexact Newton on the free nodes with the warped tangent
-  sum R K R^T applied matrix-free, inner conjugate gradients preconditioned by
-  the LU factorisation of the rest stiffness (one per Dirichlet set, cached).
-  A control-step solve (a few mm of gripper motion, warm-started) needs a few
-  iterations of a few cheap vectorised products.
+* isotropic linear elasticity in each element's rotated frame
+  (corotation, Mueller & Gross 2004): F = Ds Dm^-1 = R S (polar
+  decomposition by Higham's scaled Newton iteration), stress
+  sigma = 2 mu (S - I) + lambda tr(S - I) I, first Piola stress P = R sigma,
+  nodal force V P grad N_a. Rigid motions give zero force at any angle,
+  which plain linear elasticity does not;
+* the exact tangent: dR = R Omega with omega = (tr(S) I - S)^-1
+  axial(R^T dF - dF^T R) (the polar factor's derivative),
+  dP = R (Omega sigma + C : sym(R^T dF - Omega S)). Because S and sigma
+  commute the force is the gradient of the corotated energy, so the tangent
+  is a symmetric Hessian (checked against finite differences in the tests);
+* the solve: Newton, each step by conjugate gradients applied matrix-free,
+  preconditioned by a sparse LU of the warped stiffness sum R K R^T at an
+  earlier solution (kept between calls, refreshed when CG needs more than 8
+  iterations). A warm start's first step is a tangent predictor at the last
+  solution with the prescribed motion on the right-hand side; a cold start
+  begins from the rigid motion that best fits the prescribed nodes and uses
+  the (always positive definite) warped tangent until steps are small. An
+  exact step that raises the residual is undone and replaced by a warped
+  one. A control step (a few mm of gripper motion) takes two Newton steps.
 
-Stress: small-strain Cauchy stress in the element's rotated frame,
-sigma = 2 mu eps + lambda tr(eps) I with eps = sym(R^T F) - I; von Mises per
-element, and per node as the volume-weighted mean of its elements.
+Stress: the same rotated-frame sigma; von Mises per element, and per node as
+the volume-weighted mean of its elements.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from shaping import _fem_kernels as _k
 from shaping.mesh import MeshError, tet_signed_volumes, validate_tet_mesh
 
 
@@ -54,33 +65,25 @@ def lame(youngs_modulus: float, poissons_ratio: float) -> tuple[float, float]:
     return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
 
 
-def polar_rotations(F: np.ndarray, tol: float = 1e-12, max_iterations: int = 30) -> np.ndarray:
-    """Rotation part of each 3x3 matrix (m, 3, 3) by the scaled Newton
-    iteration X <- (g X + X^-T / g) / 2 (Higham), with X^-T from cofactors:
-    ten times faster than a batched SVD and quadratically convergent. A
-    matrix with det <= 0 (an inverted element) falls back to the SVD."""
-    X = np.array(F, float, copy=True)
-    bad = None
-    for _ in range(max_iterations):
-        c0, c1, c2 = X[:, :, 0], X[:, :, 1], X[:, :, 2]
-        cof = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=2)
-        det = np.einsum("mi,mi->m", c0, cof[:, :, 0])
-        if bad is None:
-            bad = det <= 1e-300
-            if bad.any():
-                det = np.where(bad, 1.0, det)
-        g = np.abs(det) ** (-1.0 / 3.0)
-        Xn = 0.5 * (g[:, None, None] * X + cof / (g * det)[:, None, None])
-        change = np.abs(Xn - X).max()
-        X = Xn
-        if change < tol:
-            break
-    if bad.any():
-        U, _, Vt = np.linalg.svd(F[bad])
-        d = np.sign(np.linalg.det(U @ Vt))
-        U[:, :, 2] *= d[:, None]
-        X[bad] = U @ Vt
-    return X
+@dataclasses.dataclass
+class RigidFit:
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        return p @ self.R.T + self.t
+
+
+def rigid_fit(A: np.ndarray, B: np.ndarray) -> RigidFit:
+    """The rotation and translation that best map points A onto B (k, 3),
+    least squares (Kabsch, by SVD of the cross-covariance)."""
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    if len(A) < 3:
+        return RigidFit(np.eye(3), cb - ca)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return RigidFit(R, cb - R @ ca)
 
 
 def von_mises(sigma: np.ndarray) -> np.ndarray:
@@ -126,8 +129,6 @@ class CorotatedFem:
         cols = np.tile(self.dofs, (1, 12)).ravel()
         self._rows, self._cols = rows, cols
         self.K0 = sp.csr_matrix((self.Ke.ravel(), (rows, cols)), shape=(3 * self.n, 3 * self.n))
-        self.X_e = nodes[tets].reshape(len(tets), 12)
-        self.KX = np.einsum("mij,mj->mi", self.Ke, self.X_e)  # K (X) per element, rest frame
         # Lumped gravity load (rho g V / 4 per node of each element).
         self.f_ext = np.zeros(3 * self.n)
         if gravity is not None:
@@ -137,24 +138,10 @@ class CorotatedFem:
         self._lu_cache: dict = {}
         self._node_vol = np.bincount(tets.ravel(), weights=np.repeat(np.abs(self.vol), 4), minlength=self.n)
 
-    # -- element kinematics --------------------------------------------------
-    def deformation_gradients(self, x: np.ndarray) -> np.ndarray:
-        Ds = np.stack([x[self.tets[:, k]] - x[self.tets[:, 0]] for k in (1, 2, 3)], axis=2)
-        return Ds @ self.Dm_inv
-
-    def _assemble_vec(self, fe):
-        return np.bincount(self.dofs.ravel(), weights=fe.ravel(), minlength=3 * self.n)
-
     def internal_forces(self, x: np.ndarray) -> np.ndarray:
         """Elastic forces on the nodes (3n), the negative of the residual."""
-        x = np.asarray(x, float)
-        R = polar_rotations(self.deformation_gradients(x))
-        return -self._assemble_vec(self._element_forces(R, x.ravel()))
-
-    def _element_forces(self, R: np.ndarray, xf: np.ndarray) -> np.ndarray:
-        """R K (R^T x_e - X_e) per element (m, 12)."""
-        RKX = (self.KX.reshape(-1, 4, 3) @ R.transpose(0, 2, 1)).reshape(-1, 12)
-        return self._apply_rotated(R, xf[self.dofs]) - RKX
+        _, forces = self._element_state(np.asarray(x, float).ravel())
+        return -forces
 
     # -- the solve ------------------------------------------------------------
     def _lu(self, fixed_dofs: np.ndarray):
@@ -184,12 +171,25 @@ class CorotatedFem:
         K = sp.csr_matrix((Kr.ravel(), (self._rows, self._cols)), shape=(3 * self.n, 3 * self.n))
         return spla.splu(K[free][:, free].tocsc())
 
-    def _apply_rotated(self, R: np.ndarray, v_e: np.ndarray) -> np.ndarray:
-        """Per element R K R^T v_e without forming R K R^T (m, 12)."""
-        m = len(R)
-        local = (v_e.reshape(m, 4, 3) @ R).reshape(m, 12, 1)  # rows R^T v_a
-        f = (self.Ke @ local).reshape(m, 4, 3)
-        return (f @ R.transpose(0, 2, 1)).reshape(m, 12)  # rows R f_a
+    def _element_state(self, xf: np.ndarray):
+        """Per element R, S = sym(R^T F), sigma and (tr(S) I - S)^-1, and the
+        assembled elastic forces (3n) at the positions xf (compiled loop)."""
+        m = len(self.tets)
+        R, S, sig, Ainv = (np.empty((m, 3, 3)) for _ in range(4))
+        forces = np.empty(3 * self.n)
+        _k.element_state(np.ascontiguousarray(xf).reshape(-1, 3), self.tets, self.Dm_inv, self.vol, self.grads,
+                         self.lam, self.mu, R, S, sig, Ainv, forces)
+        return (R, S, sig, Ainv), forces
+
+    def _hessian_vector(self, state, v_full: np.ndarray, out: np.ndarray, exact: bool = True) -> np.ndarray:
+        """Exact tangent of the forces applied to v (3n). With F = R S:
+        dR = R Omega, omega = (tr(S) I - S)^-1 axial(R^T dF - dF^T R),
+        dS = sym(R^T dF - Omega S), dP = R (Omega sigma + C : dS). The force
+        is the gradient of the corotated energy (S and sigma commute), so this
+        tangent is the energy's Hessian: symmetric, and CG applies."""
+        _k.hessian_vector(v_full, self.tets, self.Dm_inv, self.vol, self.grads, self.lam, self.mu, *state, exact,
+                          out)
+        return out
 
     def solve(self, fixed_nodes: np.ndarray, fixed_positions: np.ndarray, x0: np.ndarray | None = None,
               xtol: float = 1e-5, max_iterations: int = 60, cg_tol: float = 1e-3) -> tuple[np.ndarray, SolveInfo]:
@@ -218,25 +218,55 @@ class CorotatedFem:
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
         free, lu0 = self._lu(fixed_dofs)
         key = fixed_dofs.tobytes()
-        x = (self.X if x0 is None else np.asarray(x0, float)).copy()
+        cold = x0 is None
+        x = (self.X if cold else np.asarray(x0, float)).copy()
         if x.shape != self.X.shape or not np.isfinite(x).all():
             raise FemError(f"warm start must be a finite {self.X.shape} array")
-        x[fixed_nodes] = fixed_positions
+        if cold:  # start from the rigid motion that best fits the prescribed nodes
+            x = rigid_fit(x[fixed_nodes], fixed_positions).apply(x)
+        jump = np.zeros_like(x)
+        jump[fixed_nodes] = fixed_positions - x[fixed_nodes]
+        jump = jump.ravel()
+        if cold:
+            x[fixed_nodes] = fixed_positions
+            jump[:] = 0.0
         xf = x.ravel()
         pre = getattr(self, "_pre", None)
         lu = pre[1] if pre is not None and pre[0] == key else lu0
         cg_total = 0
         step = np.inf
         nf = len(free)
+        full = np.zeros(3 * self.n)
+        hv = np.empty(3 * self.n)
+        prev_step = np.inf
+        # Newton on the exact tangent near equilibrium (quadratic); the
+        # warped tangent (SPD, linear rate) while far from it or when an
+        # exact step fails to reduce the residual. A warm start's first step
+        # is a tangent predictor: linearised at the last solution, with the
+        # prescribed nodes' motion on the right-hand side, so that the free
+        # nodes are not first judged in the distorted state of a jump.
+        exact = not cold
+        last = None  # (x, |r|) before the last exact step
         for it in range(1, max_iterations + 1):
-            R = polar_rotations(self.deformation_gradients(xf.reshape(-1, 3)))
-            r = self._assemble_vec(self._element_forces(R, xf)) - self.f_ext
+            state, forces = self._element_state(xf)
+            r = forces - self.f_ext
             rF = r[free]
+            rn = float(np.linalg.norm(rF))
+            if last is not None and rn > last[1]:  # the exact step went uphill: retreat and warp
+                xf[:] = last[0]
+                state, forces = self._element_state(xf)
+                r = forces - self.f_ext
+                rF = r[free]
+                rn = last[1]
+                exact, prev_step = False, np.inf
+            last = None
+            predictor = it == 1 and not cold
+            if predictor:
+                rF = rF + self._hessian_vector(state, jump, hv, True)[free]
 
-            def matvec(v, R=R):
-                full = np.zeros(3 * self.n)
+            def matvec(v, state=state, exact=exact):
                 full[free] = v
-                return self._assemble_vec(self._apply_rotated(R, full[self.dofs]))[free]
+                return self._hessian_vector(state, full, hv, exact)[free]
 
             count = [0]
             delta, _ = spla.cg(
@@ -246,14 +276,25 @@ class CorotatedFem:
             )
             cg_total += count[0]
             if count[0] > 8:  # the preconditioner has drifted from the tangent: refresh it
-                lu = self._tangent_lu(R, free)
+                lu = self._tangent_lu(state[0], free)
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
                 raise FemError("the FEM solve produced non-finite positions (inverted elements?)")
+            if predictor:  # judge it against the plain jump
+                xf += jump
+                last = (xf.copy(), float(np.linalg.norm((self._element_state(xf)[1] - self.f_ext)[free])))
+            elif exact:
+                last = (xf.copy(), rn)
             xf[free] += delta
             step = float(np.abs(delta).max()) if nf else 0.0
-            if step < xtol:
+            exact = exact or step < 1e-3
+            # Stop when the step, or the error still left by a contracting
+            # iteration (step * rho / (1 - rho), rho the observed rate), is
+            # below xtol: Newton's quadratic rate saves the confirming pass.
+            rho = step / prev_step if np.isfinite(prev_step) else 1.0
+            if step < xtol or (rho < 0.5 and step * rho / (1 - rho) < xtol):
                 break
+            prev_step = step
         else:
             raise FemError(
                 f"quasi-static solve did not converge in {max_iterations} iterations "
@@ -269,12 +310,7 @@ class CorotatedFem:
     # -- stress ---------------------------------------------------------------
     def stress(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """von Mises stress [Pa] per element (m,) and per node (n,)."""
-        F = self.deformation_gradients(np.asarray(x, float))
-        R = polar_rotations(F)
-        S = np.einsum("mji,mjk->mik", R, F)
-        eps = 0.5 * (S + S.transpose(0, 2, 1)) - np.eye(3)
-        tr = np.trace(eps, axis1=1, axis2=2)
-        sigma = 2 * self.mu * eps + self.lam * tr[:, None, None] * np.eye(3)
+        (_, _, sigma, _), _ = self._element_state(np.asarray(x, float).ravel())
         vm = von_mises(sigma)
         w = np.abs(self.vol) * vm
         node = np.bincount(self.tets.ravel(), weights=np.repeat(w, 4), minlength=self.n) / self._node_vol

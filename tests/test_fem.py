@@ -6,7 +6,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping import objects
 from shaping.config import GraspConfig
-from shaping.fem import CorotatedFem, FemError, polar_rotations
+from shaping.fem import CorotatedFem, FemError, rigid_fit
 from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
 from shaping.mesh import MeshError, tet_signed_volumes
 
@@ -23,12 +23,47 @@ def _targets(m, g, H, X_left, X_right):
             holding_targets(g, m.nodes, H, {"left": X_left, "right": X_right}))
 
 
-def test_polar_rotations_match_svd():
+def test_element_rotations_are_the_polar_factor(sponge):
+    """The compiled element loop's R is the rotation of each F = R S (S
+    symmetric positive definite), against a batched SVD."""
+    m, _, _ = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
     rng = np.random.default_rng(1)
-    R = np.stack([RollPitchYaw(*a).ToRotationMatrix().matrix() for a in rng.uniform(-3, 3, (50, 3))])
-    S = np.eye(3) + 0.2 * rng.standard_normal((50, 3, 3))
-    S = 0.5 * (S + S.transpose(0, 2, 1)) + np.eye(3)  # symmetric positive definite stretch
-    np.testing.assert_allclose(polar_rotations(R @ S), R, atol=1e-10)
+    x = m.nodes @ RollPitchYaw(0.3, -1.2, 2.5).ToRotationMatrix().matrix().T + 0.002 * rng.standard_normal(m.nodes.shape)
+    (R, S, _, _), _ = fem._element_state(x.ravel())
+    Ds = np.stack([x[m.tets[:, k]] - x[m.tets[:, 0]] for k in (1, 2, 3)], axis=2)
+    U, _, Vt = np.linalg.svd(Ds @ fem.Dm_inv)
+    np.testing.assert_allclose(R, U @ Vt, atol=1e-9)
+    assert (np.linalg.eigvalsh(S) > 0).all()
+
+
+def test_tangent_is_the_symmetric_derivative_of_the_forces(sponge):
+    """The exact corotated tangent against central finite differences of the
+    assembled forces, and its symmetry (it is an energy's Hessian)."""
+    m, _, _ = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rng = np.random.default_rng(0)
+    x = (m.nodes @ RollPitchYaw(0.2, 0.4, -0.3).ToRotationMatrix().matrix().T
+         + 0.001 * rng.standard_normal(m.nodes.shape)).ravel()
+    state, _ = fem._element_state(x)
+    v, u = rng.standard_normal((2, x.size))
+    h = 1e-7
+    fd = (fem._element_state(x + h * v)[1] - fem._element_state(x - h * v)[1]) / (2 * h)
+    hv = fem._hessian_vector(state, v, np.empty_like(v))
+    assert np.abs(fd - hv).max() < 1e-6 * np.abs(fd).max()
+    hu = fem._hessian_vector(state, u, np.empty_like(u))
+    assert abs(u @ hv - v @ hu) < 1e-9 * abs(u @ hv)
+    warped = fem._hessian_vector(state, v, np.empty_like(v), exact=False)
+    assert np.abs(warped - hv).max() > 1e-3 * np.abs(hv).max()  # the rotation term is not negligible here
+
+
+def test_rigid_fit_recovers_a_rigid_motion():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((20, 3))
+    R = RollPitchYaw(0.7, -0.2, 2.0).ToRotationMatrix().matrix()
+    fit = rigid_fit(A, A @ R.T + [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(fit.R, R, atol=1e-12)
+    np.testing.assert_allclose(fit.t, [1.0, 2.0, 3.0], atol=1e-12)
 
 
 def test_rigid_motion_of_both_grippers_is_rigid_and_stress_free(sponge):

@@ -1,0 +1,201 @@
+"""Compiled per-element loops of the corotated FEM (numba).
+
+The element math is 3x3 algebra repeated over thousands of tets; as numpy
+it is dozens of small batched calls per product, each paying its own
+overhead, so a control-step solve at 579 nodes took 25-30 ms. The same
+loops compiled with numba run in well under a millisecond. Only the loops
+live here; ``shaping.fem`` owns the method and says where each formula
+comes from.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_OPTS = dict(cache=True)
+
+
+@nb.njit(**_OPTS)
+def _polar(F, R, tol, max_iterations):
+    """Rotation of F into R (3x3) by the scaled Newton iteration
+    X <- (g X + X^-T / g) / 2 (Higham). Returns False if det F <= 0."""
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = F[i, j]
+    C = np.empty((3, 3))
+    for _ in range(max_iterations):
+        # cofactor matrix (= det * X^-T)
+        C[0, 0] = R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]
+        C[0, 1] = R[1, 2] * R[2, 0] - R[1, 0] * R[2, 2]
+        C[0, 2] = R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]
+        C[1, 0] = R[0, 2] * R[2, 1] - R[0, 1] * R[2, 2]
+        C[1, 1] = R[0, 0] * R[2, 2] - R[0, 2] * R[2, 0]
+        C[1, 2] = R[0, 1] * R[2, 0] - R[0, 0] * R[2, 1]
+        C[2, 0] = R[0, 1] * R[1, 2] - R[0, 2] * R[1, 1]
+        C[2, 1] = R[0, 2] * R[1, 0] - R[0, 0] * R[1, 2]
+        C[2, 2] = R[0, 0] * R[1, 1] - R[0, 1] * R[1, 0]
+        det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
+        if det <= 1e-300:
+            return False
+        g = det ** (-1.0 / 3.0)
+        change = 0.0
+        for i in range(3):
+            for j in range(3):
+                v = 0.5 * (g * R[i, j] + C[i, j] / (g * det))
+                change = max(change, abs(v - R[i, j]))
+                R[i, j] = v
+        if change < tol:
+            break
+    return True
+
+
+@nb.njit(**_OPTS)
+def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, forces):
+    """For each element: F = Ds Dm^-1, R (polar), S = sym(R^T F),
+    sigma = C : (S - I), (tr S I - S)^-1; and the assembled elastic
+    forces sum_e V (R sigma) grad N_a into `forces` (3n). Returns the
+    number of elements whose F has det <= 0 (left with R = I)."""
+    m = tets.shape[0]
+    forces[:] = 0.0
+    F = np.empty((3, 3))
+    Rk = np.empty((3, 3))
+    P = np.empty((3, 3))
+    bad = 0
+    for e in range(m):
+        a0 = tets[e, 0]
+        for i in range(3):
+            d1 = x[tets[e, 1], i] - x[a0, i]
+            d2 = x[tets[e, 2], i] - x[a0, i]
+            d3 = x[tets[e, 3], i] - x[a0, i]
+            for j in range(3):
+                F[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
+        if not _polar(F, Rk, 1e-12, 30):
+            bad += 1
+            for i in range(3):
+                for j in range(3):
+                    Rk[i, j] = 1.0 if i == j else 0.0
+        for i in range(3):
+            for j in range(3):
+                R[e, i, j] = Rk[i, j]
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += Rk[k, i] * F[k, j]
+                S[e, i, j] = s
+        for i in range(3):
+            for j in range(i + 1, 3):
+                v = 0.5 * (S[e, i, j] + S[e, j, i])
+                S[e, i, j] = v
+                S[e, j, i] = v
+        tr = S[e, 0, 0] + S[e, 1, 1] + S[e, 2, 2]
+        treps = tr - 3.0
+        for i in range(3):
+            for j in range(3):
+                eps = S[e, i, j] - (1.0 if i == j else 0.0)
+                sigma[e, i, j] = 2.0 * mu * eps + (lam * treps if i == j else 0.0)
+        # A = tr(S) I - S and its inverse (zero where near-singular)
+        a00, a01, a02 = tr - S[e, 0, 0], -S[e, 0, 1], -S[e, 0, 2]
+        a10, a11, a12 = -S[e, 1, 0], tr - S[e, 1, 1], -S[e, 1, 2]
+        a20, a21, a22 = -S[e, 2, 0], -S[e, 2, 1], tr - S[e, 2, 2]
+        c00 = a11 * a22 - a12 * a21
+        c01 = a12 * a20 - a10 * a22
+        c02 = a10 * a21 - a11 * a20
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        if abs(det) > 1e-8:
+            inv = 1.0 / det
+            Ainv[e, 0, 0] = c00 * inv
+            Ainv[e, 1, 0] = c01 * inv
+            Ainv[e, 2, 0] = c02 * inv
+            Ainv[e, 0, 1] = (a02 * a21 - a01 * a22) * inv
+            Ainv[e, 1, 1] = (a00 * a22 - a02 * a20) * inv
+            Ainv[e, 2, 1] = (a01 * a20 - a00 * a21) * inv
+            Ainv[e, 0, 2] = (a01 * a12 - a02 * a11) * inv
+            Ainv[e, 1, 2] = (a02 * a10 - a00 * a12) * inv
+            Ainv[e, 2, 2] = (a00 * a11 - a01 * a10) * inv
+        else:
+            for i in range(3):
+                for j in range(3):
+                    Ainv[e, i, j] = 0.0
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += Rk[i, k] * sigma[e, k, j]
+                P[i, j] = s
+        V = vol[e]
+        for a in range(4):
+            node = tets[e, a]
+            for i in range(3):
+                s = 0.0
+                for j in range(3):
+                    s += P[i, j] * grads[e, a, j]
+                forces[3 * node + i] += V * s
+    return bad
+
+
+@nb.njit(**_OPTS)
+def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exact, out):
+    """out = H v, H the exact tangent of the assembled forces: per element
+    dF = dDs Dm^-1, Y = R^T dF, omega = Ainv axial(Y - Y^T),
+    dS = sym(Y - Omega S), dP = R (Omega sigma + C : dS). With exact False
+    the rotation is held fixed (Omega = 0): the warped stiffness R K R^T,
+    always positive definite, for far-from-equilibrium steps."""
+    m = tets.shape[0]
+    out[:] = 0.0
+    dF = np.empty((3, 3))
+    Y = np.empty((3, 3))
+    Om = np.empty((3, 3))
+    dS = np.empty((3, 3))
+    T = np.empty((3, 3))
+    for e in range(m):
+        a0 = tets[e, 0]
+        for i in range(3):
+            d1 = v[3 * tets[e, 1] + i] - v[3 * a0 + i]
+            d2 = v[3 * tets[e, 2] + i] - v[3 * a0 + i]
+            d3 = v[3 * tets[e, 3] + i] - v[3 * a0 + i]
+            for j in range(3):
+                dF[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += R[e, k, i] * dF[k, j]
+                Y[i, j] = s
+        w0 = Y[2, 1] - Y[1, 2]
+        w1 = Y[0, 2] - Y[2, 0]
+        w2 = Y[1, 0] - Y[0, 1]
+        if not exact:
+            w0 = w1 = w2 = 0.0
+        o0 = Ainv[e, 0, 0] * w0 + Ainv[e, 0, 1] * w1 + Ainv[e, 0, 2] * w2
+        o1 = Ainv[e, 1, 0] * w0 + Ainv[e, 1, 1] * w1 + Ainv[e, 1, 2] * w2
+        o2 = Ainv[e, 2, 0] * w0 + Ainv[e, 2, 1] * w1 + Ainv[e, 2, 2] * w2
+        Om[0, 0], Om[0, 1], Om[0, 2] = 0.0, -o2, o1
+        Om[1, 0], Om[1, 1], Om[1, 2] = o2, 0.0, -o0
+        Om[2, 0], Om[2, 1], Om[2, 2] = -o1, o0, 0.0
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += Om[i, k] * S[e, k, j]
+                dS[i, j] = Y[i, j] - s
+        tr = dS[0, 0] + dS[1, 1] + dS[2, 2]
+        for i in range(3):
+            for j in range(3):
+                sym = 0.5 * (dS[i, j] + dS[j, i])
+                s = 0.0
+                for k in range(3):
+                    s += Om[i, k] * sigma[e, k, j]
+                T[i, j] = s + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
+        V = vol[e]
+        for a in range(4):
+            node = tets[e, a]
+            for i in range(3):
+                s = 0.0
+                for j in range(3):
+                    p = 0.0
+                    for k in range(3):
+                        p += R[e, i, k] * T[k, j]
+                    s += p * grads[e, a, j]
+                out[3 * node + i] += V * s
