@@ -149,6 +149,54 @@ class ScriptedMotion:
 
 
 @dataclasses.dataclass
+class TargetConfig:
+    """A target shape, chosen as the paper does: both grippers' displacements
+    from their grasp poses (world frame); the target mesh m* is the
+    estimator's prediction at those poses."""
+
+    left: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+    right: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+
+
+@dataclasses.dataclass
+class ControllerConfig:
+    """The shape servo (paper eq. 6-8, 15-22, 28) and its dual-arm QP (eq. 23-24).
+
+    Initialisation: `num_samples` (D) random gripper poses, each within
+    `sample_translation` [m] and `sample_rotation_deg` of the grasp per axis,
+    with the grippers' distance changed by at most `sample_max_stretch` [m].
+    Control: `num_features` (k) principal components; `gains` (one, or k)
+    the diagonal of Lambda; `interpolation_steps` (n) for the intermediate
+    targets; each pose step is scaled to at most `max_step_translation` [m]
+    and `max_step_rotation_deg` per gripper. Stops: error (eq. 28) below
+    `error_threshold` [m], von Mises above `von_mises_limit` [Pa] (none if
+    unset), `max_iterations`, or a step the arms cannot make.
+    Motion: joints move at most `joint_velocity_fraction` of their rated
+    speed, accelerate at most `joint_acceleration_limit` [rad/s^2], grippers
+    at most `max_gripper_speed` [m/s]; `settle_time` [s] is waited after a
+    step before the shape is measured; `diffik_period` [s] is the QP rate."""
+
+    num_samples: int = 17
+    num_features: int = 12
+    gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
+    interpolation_steps: int = 5
+    error_threshold: float = 0.05
+    max_iterations: int = 200
+    max_step_translation: float = 0.01
+    max_step_rotation_deg: float = 3.0
+    sample_translation: float = 0.02
+    sample_rotation_deg: float = 10.0
+    sample_max_stretch: float = 0.01
+    von_mises_limit: Optional[float] = None
+    joint_velocity_fraction: float = 0.3
+    joint_acceleration_limit: float = 5.0
+    max_gripper_speed: float = 0.1
+    settle_time: float = 0.1
+    diffik_period: float = 0.01
+    motion_timeout: float = 3.0
+
+
+@dataclasses.dataclass
 class Scenario:
     random_seed: int = 0
     simulation_duration: float = 4.0
@@ -165,6 +213,8 @@ class Scenario:
     camera: CameraSettings = dataclasses.field(default_factory=CameraSettings)
     station: StationConfig = dataclasses.field(default_factory=StationConfig)
     scripted_motion: ScriptedMotion = dataclasses.field(default_factory=ScriptedMotion)
+    target: Optional[TargetConfig] = None
+    controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
 
 
 # ----------------------------------------------------------------------------
@@ -325,3 +375,38 @@ def validate_scenario(s: Scenario) -> None:
             d = getattr(k, side)
             _vec(d.translation, 3, f"scripted_motion.keyframes[{i}].{side}.translation")
             _vec(d.rpy_deg, 3, f"scripted_motion.keyframes[{i}].{side}.rpy_deg")
+    if s.target is not None:
+        if s.scripted_motion.keyframes:
+            raise ScenarioError("a scenario has a target (closed-loop shaping) or scripted_motion, not both")
+        for side in ("left", "right"):
+            d = getattr(s.target, side)
+            _vec(d.translation, 3, f"target.{side}.translation")
+            _vec(d.rpy_deg, 3, f"target.{side}.rpy_deg")
+    validate_controller(s.controller)
+
+
+def validate_controller(c: "ControllerConfig") -> None:
+    if c.num_samples < 2:
+        raise ScenarioError(f"controller.num_samples (D) must be at least 2, got {c.num_samples}")
+    if not 1 <= c.num_features <= 12:
+        raise ScenarioError(f"controller.num_features (k) must be in [1, 12], got {c.num_features}")
+    g = np.asarray(c.gains, float)
+    if g.ndim != 1 or len(g) not in (1, c.num_features) or not np.isfinite(g).all() or (g <= 0).any():
+        raise ScenarioError(f"controller.gains must be one or num_features ({c.num_features}) positive numbers, "
+                            f"got {c.gains}")
+    if c.interpolation_steps < 1:
+        raise ScenarioError("controller.interpolation_steps (n) must be at least 1")
+    if c.max_iterations < 1:
+        raise ScenarioError("controller.max_iterations must be at least 1")
+    positive = ("error_threshold", "max_step_translation", "max_step_rotation_deg", "sample_translation",
+                "sample_rotation_deg", "sample_max_stretch", "joint_acceleration_limit", "max_gripper_speed",
+                "diffik_period", "motion_timeout")
+    for name in positive:
+        if not getattr(c, name) > 0:
+            raise ScenarioError(f"controller.{name} must be positive, got {getattr(c, name)}")
+    if not 0 < c.joint_velocity_fraction <= 1:
+        raise ScenarioError("controller.joint_velocity_fraction must be in (0, 1]")
+    if c.settle_time < 0:
+        raise ScenarioError("controller.settle_time must be >= 0")
+    if c.von_mises_limit is not None and not c.von_mises_limit > 0:
+        raise ScenarioError("controller.von_mises_limit must be positive when set")

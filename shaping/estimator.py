@@ -16,7 +16,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import LeafSystem
 
 from shaping.config import MaterialConfig
-from shaping.fem import CorotatedFem
+from shaping.fem import CorotatedFem, FemError
 from shaping.grasp import SIDES, Grasp, forward_kinematics, holding_nodes, holding_targets
 from shaping.mesh import ObjectMesh
 
@@ -130,6 +130,7 @@ class FemShapeEstimator(LeafSystem):
         self.DeclareVectorOutputPort("von_mises_element", m, lambda c, o: o.SetFromVector(self._solve(c)[1]))
         self._memo = (None, None)
         self._last = mesh.nodes.copy()  # warm start for the next solve
+        self.last_error = ""
 
     def _solve(self, context):
         X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
@@ -137,11 +138,31 @@ class FemShapeEstimator(LeafSystem):
         key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes() + corr.key()
         if self._memo[0] != key:
             nodes, pos = self.dirichlet(X, corr)
-            x, _ = self.fem.solve(nodes, pos, x0=self._last)
+            try:
+                x, _ = self.fem.solve(nodes, pos, x0=self._last)
+            except FemError as e:
+                # No shape for these poses (e.g. a buckling load): say so with
+                # NaN outputs, which the servo treats as a fault and stops on;
+                # the warm start stays at the last good shape.
+                self.last_error = str(e)
+                nan = (np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
+                       np.full(self.mesh.num_nodes, np.nan))
+                self._memo = (key, nan)
+                return nan
             self._last = x
             vm_e, vm_n = self.fem.stress(x)
             self._memo = (key, (x, vm_e, vm_n))
         return self._memo[1]
+
+    def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,
+                warm: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The model's shape (n, 3) and nodal von Mises stress (n,) at gripper
+        poses X_WE, without touching the system's own warm start: for
+        initial samples, target selection and look-ahead checks. warm=False
+        solves from rest. Raises FemError when there is no equilibrium."""
+        nodes, pos = self.dirichlet(X_WE, correction or ShapeCorrection())
+        x, _ = self.fem.solve(nodes, pos, x0=self._last if warm else None)
+        return x, self.fem.stress(x)[1]
 
     def dirichlet(self, X_WE: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:
         """All prescribed nodes and their positions: the held nodes with

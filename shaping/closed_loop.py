@@ -1,0 +1,190 @@
+"""The closed shaping loop on the simulated station (paper Fig. 2 without
+vision, as in its simulated experiments): measured joints -> gripper poses
+-> FEM shape estimate -> PCA servo -> dual-arm QP -> joint commands.
+
+`build_shaping_diagram` wires it; `run_shaping` simulates until the servo
+stops and returns the report. Ground truth (the plant's deformable state)
+is read only here, for scoring, never by the controller's systems.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+from pydrake.geometry import Meshcat
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, EventStatus
+
+from shaping.config import Scenario
+from shaping.diffik import DiffIkLimits, DualArmDiffIk
+from shaping.estimator import FemShapeEstimator, GripperPoses
+from shaping.fem import FemError
+from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
+from shaping.servo import PcaServo, ServoState, initial_window
+from shaping.station import DeformableMeshcatVisualizer, MakeStation, Station
+
+
+@dataclasses.dataclass
+class ShapingSetup:
+    diagram: object
+    station: Station
+    station_system: object
+    estimator: FemShapeEstimator
+    servo: PcaServo
+    diffik: DualArmDiffIk
+    X_target: dict
+    target_mesh: np.ndarray  # (n, 3) m*, the estimator's prediction at the target poses
+    discarded_samples: int
+    target_check: str  # "" or the reason the target was refused
+
+
+def target_poses(station: Station, scenario: Scenario) -> dict:
+    t = scenario.target
+    return {s: displaced_pose(station.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
+
+
+def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) -> ShapingSetup:
+    if scenario.target is None:
+        raise ValueError("this scenario has no target: add target: {left: ..., right: ...} to shape the object")
+    cfg = scenario.controller
+    station = MakeStation(scenario, meshcat)
+    margin = np.radians(scenario.station.ik_joint_margin_deg)
+    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material)
+    X0 = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), station.q_grasp)
+
+    # Target selection: the model's shape at the target gripper poses, refused
+    # before anything moves if the arms cannot reach it or it overstresses.
+    X_target = target_poses(station, scenario)
+    target_check = ""
+    try:
+        solve_ik(station.arms_plant, X_target, q_guess=station.q_grasp, joint_margin=margin)
+    except UnreachableError:
+        target_check = "target_unreachable"
+    try:
+        m_star, vm_star = estimator.predict(X_target, warm=False)
+    except FemError as e:
+        raise ValueError(f"the target gripper poses give the model no equilibrium shape ({e}); "
+                         "choose a target that does not buckle or crush the object") from e
+    if not target_check and cfg.von_mises_limit is not None and vm_star.max() > cfg.von_mises_limit:
+        target_check = "target_over_stress_limit"
+
+    rng = np.random.default_rng(scenario.random_seed)
+    window, discarded = initial_window(estimator.predict, X0, cfg, rng)
+
+    builder = DiagramBuilder()
+    st = builder.AddSystem(station.diagram)
+    poses = builder.AddSystem(GripperPoses(station.arms_plant))
+    builder.AddSystem(estimator)
+    servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check))
+    limits = DiffIkLimits.from_plant(station.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
+                                     margin)
+    diffik = builder.AddSystem(DualArmDiffIk(station.arms_plant, limits, period=cfg.diffik_period,
+                                             max_speed=cfg.max_gripper_speed, q_nominal=station.q_grasp))
+    for s in SIDES:
+        builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), poses.GetInputPort(f"iiwa_{s}.position_measured"))
+        builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), diffik.GetInputPort(f"iiwa_{s}.position_measured"))
+        builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), estimator.GetInputPort(f"X_WE_{s}"))
+        builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), servo.GetInputPort(f"X_WE_{s}"))
+        builder.Connect(servo.GetOutputPort(f"X_WE_goal_{s}"), diffik.GetInputPort(f"X_WE_goal_{s}"))
+        builder.Connect(diffik.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
+    builder.Connect(estimator.GetOutputPort("tet_positions"), servo.GetInputPort("shape"))
+    builder.Connect(estimator.GetOutputPort("von_mises_node"), servo.GetInputPort("von_mises_node"))
+    builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
+    if meshcat is not None:
+        mesh = station.model_mesh
+        target_vis = builder.AddSystem(DeformableMeshcatVisualizer(
+            meshcat, "/shaping/target", mesh, rgba=(0.9, 0.1, 0.1, 1.0), publish_period=1.0, wireframe=True))
+        from pydrake.systems.primitives import ConstantVectorSource
+
+        src = builder.AddSystem(ConstantVectorSource(m_star.ravel()))
+        builder.Connect(src.get_output_port(), target_vis.get_input_port(0))
+        est_vis = builder.AddSystem(DeformableMeshcatVisualizer(
+            meshcat, "/shaping/estimate", mesh, rgba=(0.1, 0.3, 0.9, 1.0), publish_period=0.2, wireframe=True))
+        builder.Connect(estimator.GetOutputPort("tet_positions"), est_vis.get_input_port(0))
+    diagram = builder.Build()
+    return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, discarded, target_check)
+
+
+def _stats(values) -> dict:
+    a = np.asarray([v for v in values if np.isfinite(v)], float)
+    if a.size == 0:
+        return {"median": None, "p95": None, "n": 0}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | None = None,
+                max_sim_time: float | None = None, realtime_rate: float = 0.0,
+                setup: ShapingSetup | None = None) -> dict:
+    """Simulates the closed loop until the servo stops (or max_sim_time);
+    returns the report (JSON-able)."""
+    t_build = time.perf_counter()
+    s = setup or build_shaping_diagram(scenario, meshcat)
+    build_s = time.perf_counter() - t_build
+    cfg = scenario.controller
+    if max_sim_time is None:  # generous: every iteration may use its whole motion timeout
+        max_sim_time = (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.settle_time + 2 * cfg.diffik_period)
+    simulator = Simulator(s.diagram)
+    simulator.set_target_realtime_rate(realtime_rate)
+    root = simulator.get_mutable_context()
+    servo_ctx = s.servo.GetMyContextFromRoot(root)
+    st_ctx = s.station_system.GetMyContextFromRoot(root)
+    m_star = s.target_mesh.ravel()
+    true_err, true_rms = [], []
+
+    def monitor(context):
+        state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
+        while len(true_err) < len(state.log.estimated_error_m):  # a new measurement: score it on ground truth
+            gt = s.station_system.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx)
+            d = s.station.truth_at_model_nodes(gt).ravel() - m_star
+            true_err.append(float(np.linalg.norm(d)))
+            true_rms.append(float(np.sqrt(np.mean(np.sum(d.reshape(-1, 3) ** 2, axis=1)))))
+        if state.phase == "stopped":
+            return EventStatus.ReachedTermination(s.servo, state.stop_reason)
+        return EventStatus.DidNothing()
+
+    simulator.set_monitor(monitor)
+    simulator.Initialize()
+    if meshcat is not None:
+        meshcat.StartRecording(set_visualizations_while_recording=True)
+    t0 = time.perf_counter()
+    simulator.AdvanceTo(max_sim_time)
+    wall = time.perf_counter() - t0
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
+    log = state.log
+    stop = state.stop_reason or "sim_time_limit"
+    iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
+    report = {
+        "scenario": scenario_name,
+        "object": scenario.object.kind,
+        "model_nodes": s.station.model_mesh.num_nodes,
+        "plant_nodes": s.station.plant_mesh.num_nodes,
+        "success": stop == "converged",
+        "stop_reason": stop,
+        "iterations": state.iteration,
+        "error_threshold_m": cfg.error_threshold,
+        "estimated_error_m": log.estimated_error_m,
+        "true_error_m": true_err,
+        "true_rms_m": true_rms,
+        "final_estimated_error_m": log.estimated_error_m[-1] if log.estimated_error_m else None,
+        "final_true_error_m": true_err[-1] if true_err else None,
+        "final_true_rms_m": true_rms[-1] if true_rms else None,
+        "max_von_mises_pa": max(log.max_von_mises_pa) if log.max_von_mises_pa else None,
+        "explained_variance_k": log.explained_variance,
+        "step_fraction": log.step_fraction,
+        "discarded_initial_samples": s.discarded_samples,
+        "sim_time_s": float(root.get_time()),
+        "wall_time_s": wall,
+        "build_time_s": build_s,
+        "timing_ms": {
+            "estimator": _stats(log.estimator_ms),
+            "servo": _stats(log.servo_ms),
+            "diffik_tick": _stats(1e3 * np.asarray(s.diffik.solve_times_s)),
+            "iteration": _stats(iter_wall),
+        },
+    }
+    return report

@@ -1,0 +1,203 @@
+"""Dual-arm differential IK: the 12-D gripper pose step to both arms' 14
+joint positions (paper eq. 23-24).
+
+Each tick solves Drake's differential-IK QP (`DoDifferentialInverseKinematics`,
+the recipe of Manipulation ch. 10.6) on the stacked Jacobian
+J = [J_l; J_r] (12 x 14) of the two grasp frames:
+
+    max alpha, min |P (v - K (q_nominal - q))|^2  s.t.  J v = alpha V,
+    0 <= alpha <= 1, q + v dt within position limits, v within velocity
+    limits, (v - v_prev) / dt within acceleration limits,
+
+so the grippers move along the commanded direction, as far as the limits
+allow and never beyond them; the nullspace is pulled toward a nominal
+posture (the grasp's). (The newer `DifferentialInverseKinematicsSystem` handles many
+frames too but has no acceleration limit, which the paper asks for.)
+V is the remaining pose error over dt, capped at a gripper speed. The
+commanded positions integrate v; the plant's measured positions are read
+only to start from where the arms are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.inverse_kinematics import (
+    DifferentialInverseKinematicsParameters,
+    DifferentialInverseKinematicsStatus,
+    DoDifferentialInverseKinematics,
+)
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from shaping.grasp import SIDES, forward_kinematics, grasp_frame
+
+MOVING, REACHED, STUCK, FAULT = 0, 1, 2, 3
+STATUS_NAMES = {MOVING: "moving", REACHED: "reached", STUCK: "stuck", FAULT: "fault"}
+
+
+@dataclasses.dataclass
+class DiffIkLimits:
+    """Joint limits the QP enforces; arrays of 14 (left arm then right)."""
+
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+
+    @staticmethod
+    def from_plant(plant: MultibodyPlant, velocity_fraction: float, acceleration: float,
+                   position_margin: float) -> "DiffIkLimits":
+        return DiffIkLimits(plant.GetPositionLowerLimits() + position_margin,
+                            plant.GetPositionUpperLimits() - position_margin,
+                            velocity_fraction * plant.GetVelocityUpperLimits(),
+                            np.full(plant.num_velocities(), float(acceleration)))
+
+
+def pose_error(X_cur: dict, X_goal: dict) -> np.ndarray:
+    """Stacked spatial error [w_l, v_l, w_r, v_r] (12), Drake's [angular; linear] order."""
+    from shaping.servo import rotation_vector
+
+    out = []
+    for s in SIDES:
+        out.append(rotation_vector(X_goal[s].rotation() @ X_cur[s].rotation().inverse()))
+        out.append(X_goal[s].translation() - X_cur[s].translation())
+    return np.concatenate(out)
+
+
+def stacked_jacobian(plant: MultibodyPlant, context) -> np.ndarray:
+    """J (12 x 14): each grasp frame's spatial velocity in the world, about its origin."""
+    W = plant.world_frame()
+    return np.vstack([plant.CalcJacobianSpatialVelocity(context, JacobianWrtVariable.kV, grasp_frame(plant, s),
+                                                        np.zeros(3), W, W) for s in SIDES])
+
+
+def desired_velocity(err: np.ndarray, dt: float, max_speed: float, max_angular_speed: float,
+                     max_acceleration: float = 0.5, max_angular_acceleration: float = 2.0) -> np.ndarray:
+    """err / dt, scaled down uniformly so that no gripper exceeds the speeds,
+    nor the speed from which it can still stop at the goal
+    (sqrt(2 a d), a trapezoidal profile): the arms arrive without overshoot."""
+    V = err / dt
+    d_lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
+    d_ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
+    cap_lin = min(max_speed, np.sqrt(2 * max_acceleration * d_lin))
+    cap_ang = min(max_angular_speed, np.sqrt(2 * max_angular_acceleration * d_ang))
+    lin, ang = d_lin / dt, d_ang / dt
+    scale = min(1.0, cap_lin / lin if lin > 0 else np.inf, cap_ang / ang if ang > 0 else np.inf)
+    return V * scale
+
+
+class DualArmDiffIk(LeafSystem):
+    """Both arms' joint position commands that carry the grasp frames to the
+    goal poses, through the differential-IK QP at `period` (see module doc).
+
+    .. pydrake_system::
+
+        name: DualArmDiffIk
+        input_ports:
+        - X_WE_goal_left
+        - X_WE_goal_right
+        - iiwa_left.position_measured
+        - iiwa_right.position_measured
+        output_ports:
+        - iiwa_left.position
+        - iiwa_right.position
+        - motion_status
+
+    motion_status: 0 moving, 1 reached (within `position_tolerance` [m] and
+    `angle_tolerance` [rad]), 2 stuck (the limits allow no progress), 3
+    fault (a non-finite goal; the arms hold).
+    """
+
+    def __init__(self, arms_plant: MultibodyPlant, limits: DiffIkLimits, period: float = 0.01,
+                 max_speed: float = 0.1, max_angular_speed: float = 0.5, position_tolerance: float = 2e-5,
+                 angle_tolerance: float = 2e-4, centering_gain: float = 1.0,
+                 q_nominal: np.ndarray | None = None):
+        super().__init__()
+        self._plant = arms_plant
+        self._ctx = arms_plant.CreateDefaultContext()
+        self.limits = limits
+        self.period = period
+        self.max_speed, self.max_angular_speed = max_speed, max_angular_speed
+        self.tol = (position_tolerance, angle_tolerance)
+        nq = arms_plant.num_positions()
+        p = DifferentialInverseKinematicsParameters(nq, nq)
+        p.set_time_step(period)
+        p.set_joint_position_limits((limits.q_lower, limits.q_upper))
+        p.set_joint_velocity_limits((-limits.v_max, limits.v_max))
+        p.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
+        p.set_joint_centering_gain(centering_gain * np.eye(nq))
+        self._params = p
+        self._q_nominal = None if q_nominal is None else np.asarray(q_nominal, float).copy()
+        self._goals = [self.DeclareAbstractInputPort(f"X_WE_goal_{s}", AbstractValue.Make(RigidTransform()))
+                       for s in SIDES]
+        self._q_meas = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
+        # state: q_cmd (14), v_cmd (14), status, stuck ticks
+        self._state = self.DeclareDiscreteState(2 * nq + 2)
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialise)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        for i, s in enumerate(SIDES):
+            self.DeclareVectorOutputPort(
+                f"iiwa_{s}.position", 7,
+                lambda c, o, i=i: o.SetFromVector(c.get_discrete_state(self._state).value()[7 * i:7 * i + 7]),
+                prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareVectorOutputPort(
+            "motion_status", 1, lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._state).value()[2 * nq]),
+            prerequisites_of_calc={self.xd_ticket()})
+        self.solve_times_s: list[float] = []
+
+    def _initialise(self, context, state):
+        q = np.concatenate([p.Eval(context) for p in self._q_meas])
+        x = np.zeros(2 * len(q) + 2)
+        x[:len(q)] = np.clip(q, self.limits.q_lower, self.limits.q_upper)
+        x[2 * len(q)] = REACHED
+        state.get_mutable_vector(self._state).SetFromVector(x)
+
+    def _update(self, context, state):
+        nq = self._plant.num_positions()
+        x = context.get_discrete_state(self._state).value().copy()
+        q, v = x[:nq], x[nq:2 * nq]
+        goal = {s: p.Eval(context) for s, p in zip(SIDES, self._goals)}
+        t0 = time.perf_counter()
+        v_next, status, stuck = self.step(q, v, goal, int(x[2 * nq + 1]))
+        self.solve_times_s.append(time.perf_counter() - t0)
+        q_next = np.clip(q + v_next * self.period, self.limits.q_lower, self.limits.q_upper)
+        x[:nq], x[nq:2 * nq], x[2 * nq], x[2 * nq + 1] = q_next, v_next, status, stuck
+        state.get_mutable_vector(self._state).SetFromVector(x)
+
+    def decelerate(self, v: np.ndarray) -> np.ndarray:
+        """The velocity one tick closer to rest within the acceleration limit."""
+        dv = np.clip(-v, -self.limits.a_max * self.period, self.limits.a_max * self.period)
+        return v + dv
+
+    def step(self, q: np.ndarray, v: np.ndarray, goal: dict, stuck: int) -> tuple[np.ndarray, int, int]:
+        """One QP tick: (v_next, status, consecutive stuck ticks)."""
+        if not all(np.isfinite(X.GetAsMatrix4()).all() for X in goal.values()):
+            return self.decelerate(v), FAULT, stuck
+        self._plant.SetPositions(self._ctx, q)
+        X_cur = {s: self._plant.CalcRelativeTransform(self._ctx, self._plant.world_frame(), grasp_frame(self._plant, s))
+                 for s in SIDES}
+        err = pose_error(X_cur, goal)
+        lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
+        ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
+        if lin < self.tol[0] and ang < self.tol[1]:
+            v_next = self.decelerate(v)
+            return v_next, REACHED if np.abs(v_next).max() < 1e-9 else MOVING, 0
+        V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed)
+        J = stacked_jacobian(self._plant, self._ctx)
+        self._params.set_nominal_joint_position(q if self._q_nominal is None else self._q_nominal)
+        result = DoDifferentialInverseKinematics(q, v, V, J, self._params)
+        if result.status != DifferentialInverseKinematicsStatus.kSolutionFound or result.joint_velocities is None:
+            v_next = self.decelerate(v)
+            stuck += 1
+        else:
+            v_next = np.asarray(result.joint_velocities).ravel()
+            progress = float(V @ (J @ v_next)) / max(float(V @ V), 1e-300)
+            stuck = stuck + 1 if progress < 0.01 else 0
+        v_next = np.clip(v_next, -self.limits.v_max, self.limits.v_max)
+        return v_next, STUCK if stuck >= 10 else MOVING, stuck

@@ -1,0 +1,393 @@
+"""Shape servoing with PCA features and a data-driven inverse interaction
+matrix (paper: Initialization eq. 6-8, Controller Design eq. 15-22, task
+error eq. 28).
+
+Pure functions first (poses as 12-vectors, PCA, L^-1, the control step, the
+random initial samples), then `PcaServo`, the LeafSystem that runs the
+iteration: measure the shape, refresh the data window, stop or command
+the next gripper poses, wait for the arms, repeat.
+
+Pose vector r = [p_l, rho_l, p_r, rho_r] (12): grasp-point positions and
+angle-axis vectors, world frame; a pose step delta_r holds translation
+differences and the angle-axis of R_i R_{i-1}^T (eq. 7).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import LeafSystem
+
+from shaping.config import ControllerConfig
+from shaping.fem import FemError
+from shaping.grasp import SIDES
+
+# -- poses --------------------------------------------------------------------
+
+
+def rotation_vector(R: RotationMatrix) -> np.ndarray:
+    aa = AngleAxis(R.matrix())
+    return aa.angle() * aa.axis()
+
+
+def rotation_from_vector(rho: np.ndarray) -> RotationMatrix:
+    rho = np.asarray(rho, float)
+    angle = float(np.linalg.norm(rho))
+    if angle < 1e-15:
+        return RotationMatrix()
+    return RotationMatrix(AngleAxis(angle, rho / angle))
+
+
+def pose_step(X_from: dict, X_to: dict) -> np.ndarray:
+    """delta_r (12) from poses X_from to X_to (eq. 7)."""
+    out = []
+    for s in SIDES:
+        out.append(X_to[s].translation() - X_from[s].translation())
+        out.append(rotation_vector(X_to[s].rotation() @ X_from[s].rotation().inverse()))
+    return np.concatenate(out)
+
+
+def apply_pose_step(X: dict, dr: np.ndarray) -> dict:
+    dr = np.asarray(dr, float)
+    out = {}
+    for i, s in enumerate(SIDES):
+        dp, rho = dr[6 * i:6 * i + 3], dr[6 * i + 3:6 * i + 6]
+        out[s] = RigidTransform(rotation_from_vector(rho) @ X[s].rotation(), X[s].translation() + dp)
+    return out
+
+
+def bound_step(dr: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:
+    """dr scaled down (direction kept) so that no gripper translates more
+    than max_translation [m] or rotates more than max_rotation [rad]."""
+    dr = np.asarray(dr, float)
+    t = max(np.linalg.norm(dr[0:3]), np.linalg.norm(dr[6:9]))
+    r = max(np.linalg.norm(dr[3:6]), np.linalg.norm(dr[9:12]))
+    scale = min(1.0, max_translation / t if t > 0 else np.inf, max_rotation / r if r > 0 else np.inf)
+    return dr * scale
+
+
+def gripper_distance(X: dict) -> float:
+    return float(np.linalg.norm(X["left"].translation() - X["right"].translation()))
+
+
+# -- features and the inverse interaction matrix -------------------------------
+
+
+@dataclasses.dataclass
+class Pca:
+    mean: np.ndarray  # (3n,)
+    U: np.ndarray  # (3n, k) principal directions
+    explained: np.ndarray  # (rank,) variance ratios of all components, eq. 26
+
+    def features(self, m: np.ndarray) -> np.ndarray:
+        """s = U_k^T (m - mean) (eq. 16)."""
+        return self.U.T @ (np.ravel(m) - self.mean)
+
+    def cumulative(self) -> np.ndarray:
+        """Cumulative explained variance CP(i) (eq. 27)."""
+        return np.cumsum(self.explained)
+
+
+def pca(M: np.ndarray, k: int) -> Pca:
+    """PCA of the shape matrix M (3n, D+1), one shape a column (eq. 15-16).
+    The eigenvectors of the covariance are the left singular vectors of the
+    centred M (no 3n x 3n matrix is formed)."""
+    M = np.asarray(M, float)
+    if M.ndim != 2 or M.shape[1] < 2:
+        raise ValueError(f"PCA needs a (3n, D+1) matrix with D >= 1, got shape {M.shape}")
+    mean = M.mean(axis=1)
+    U, sv, _ = np.linalg.svd(M - mean[:, None], full_matrices=False)
+    lam = sv ** 2
+    total = lam.sum()
+    explained = lam / total if total > 0 else np.zeros_like(lam)
+    return Pca(mean, U[:, :k], explained)
+
+
+def inverse_interaction(S: np.ndarray, dR: np.ndarray, rcond: float = 1e-6) -> np.ndarray:
+    """L^-1 = Delta R Delta S^+ (eq. 17-19) from features S (k, D+1) of the
+    window's shapes and its pose steps dR (12, D)."""
+    dS = np.diff(np.asarray(S, float), axis=1)
+    dR = np.asarray(dR, float)
+    if dS.shape[1] != dR.shape[1]:
+        raise ValueError(f"{dS.shape[1]} feature steps but {dR.shape[1]} pose steps")
+    return dR @ np.linalg.pinv(dS, rcond=rcond)
+
+
+def shape_error(m: np.ndarray, m_star: np.ndarray) -> float:
+    """Task error e = ||m* - m|| over all node coordinates (eq. 28), m."""
+    return float(np.linalg.norm(np.ravel(m_star) - np.ravel(m)))
+
+
+def control_step(m: np.ndarray, m_star: np.ndarray, p: Pca, L_inv: np.ndarray, gains: np.ndarray,
+                 n: int) -> np.ndarray:
+    """delta_r = Lambda L^-1 (s*_i - s_i) toward the intermediate target
+    m_i + (m* - m_i) / n (eq. 20-22), unbounded."""
+    m, m_star = np.ravel(m), np.ravel(m_star)
+    m_i_star = m + (m_star - m) / n
+    ds = p.features(m_i_star) - p.features(m)
+    return L_inv @ (np.broadcast_to(gains, ds.shape) * ds)
+
+
+# -- the data window ------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class DataWindow:
+    """The last D+1 shapes (columns of M, eq. 6) and the D pose steps between
+    them (Delta R, eq. 8); `X_last` is the pose of the last shape."""
+
+    M: np.ndarray  # (3n, D+1)
+    dR: np.ndarray  # (12, D)
+    X_last: dict
+
+    def push(self, m: np.ndarray, X: dict) -> None:
+        """Slide the window: drop the oldest shape, append m at pose X."""
+        self.M = np.column_stack([self.M[:, 1:], np.ravel(m)])
+        self.dR = np.column_stack([self.dR[:, 1:], pose_step(self.X_last, X)])
+        self.X_last = X
+
+    def model(self, k: int) -> tuple[Pca, np.ndarray]:
+        """PCA of the window and L^-1 from it (eq. 15-19)."""
+        p = pca(self.M, k)
+        S = p.U.T @ (self.M - p.mean[:, None])  # eq. 17
+        return p, inverse_interaction(S, self.dR)
+
+
+def sample_poses(X0: dict, count: int, rng: np.random.Generator, translation: float, rotation: float,
+                 max_stretch: float, max_tries: int = 1000) -> list[dict]:
+    """`count` random gripper poses around X0: each axis within
+    +-translation [m] and +-rotation [rad] (rotation vector components), the
+    grippers' distance within max_stretch of X0's."""
+    d0 = gripper_distance(X0)
+    out = []
+    for _ in range(max_tries):
+        dr = np.concatenate([np.concatenate([rng.uniform(-translation, translation, 3),
+                                             rng.uniform(-rotation, rotation, 3)]) for _ in SIDES])
+        X = apply_pose_step(X0, dr)
+        if abs(gripper_distance(X) - d0) <= max_stretch:
+            out.append(X)
+            if len(out) == count:
+                return out
+    raise ValueError(f"could not draw {count} poses with the grippers' distance within {max_stretch} m "
+                     f"of the grasp in {max_tries} tries; raise controller.sample_max_stretch")
+
+
+Predictor = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # X_WE -> (nodes (n, 3), von Mises per node)
+
+
+def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.random.Generator,
+                   max_draws: int | None = None) -> tuple[DataWindow, int]:
+    """The initial data (eq. 6-8): D random poses around X0 then X0 itself,
+    their predicted shapes; samples over the von Mises limit are discarded
+    and redrawn. Returns the window and how many samples were discarded."""
+    D = cfg.num_samples
+    limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
+    max_draws = max_draws or 20 * D
+    shapes, poses, discarded = [], [], 0
+    while len(poses) < D:
+        if discarded + len(poses) >= max_draws:
+            raise ValueError(f"{discarded} of {discarded + len(poses)} initial samples exceed the von Mises "
+                             f"limit {limit:.3g} Pa or have no equilibrium; reduce "
+                             "controller.sample_translation/sample_rotation_deg")
+        (X,) = sample_poses(X0, 1, rng, cfg.sample_translation, np.radians(cfg.sample_rotation_deg),
+                            cfg.sample_max_stretch)
+        try:
+            x, vm = predict(X)
+        except FemError:  # no equilibrium at this pose (buckling): draw another
+            discarded += 1
+            continue
+        if vm.max() > limit:
+            discarded += 1
+            continue
+        shapes.append(np.ravel(x))
+        poses.append(X)
+    x0, _ = predict(X0)
+    shapes.append(np.ravel(x0))
+    poses.append(X0)
+    dR = np.column_stack([pose_step(poses[i - 1], poses[i]) for i in range(1, len(poses))])
+    return DataWindow(np.column_stack(shapes), dR, X0), discarded
+
+
+# -- the system ------------------------------------------------------------------
+
+STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "target_unreachable",
+                "target_over_stress_limit", "fault")
+
+
+@dataclasses.dataclass
+class ServoLog:
+    """What each measurement saw (one entry per iteration, the first at the start)."""
+
+    time_s: list = dataclasses.field(default_factory=list)
+    estimated_error_m: list = dataclasses.field(default_factory=list)
+    max_von_mises_pa: list = dataclasses.field(default_factory=list)
+    step_fraction: list = dataclasses.field(default_factory=list)  # of the last commanded step, achieved
+    explained_variance: list = dataclasses.field(default_factory=list)  # CP(k) of the window
+    estimator_ms: list = dataclasses.field(default_factory=list)
+    servo_ms: list = dataclasses.field(default_factory=list)
+    wall_s: list = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class ServoState:
+    phase: str  # "measure", "moving", "settling", "stopped"
+    iteration: int
+    window: DataWindow
+    goal: dict
+    commanded_step: np.ndarray | None = None
+    step_start: dict | None = None
+    t_phase: float = 0.0
+    stop_reason: str = ""
+    log: ServoLog = dataclasses.field(default_factory=ServoLog)
+
+
+class PcaServo(LeafSystem):
+    """The shape servo loop (paper Fig. 2 without vision): at each
+    iteration, once the arms have finished the last step and settled, it
+    reads the shape estimate and the measured gripper poses, refreshes the
+    data window (eq. 6-8), recomputes PCA and L^-1 (eq. 15-19), and either
+    stops or sets new goal poses delta_r away (eq. 20-22) for the QP.
+
+    .. pydrake_system::
+
+        name: PcaServo
+        input_ports:
+        - shape
+        - von_mises_node
+        - X_WE_left
+        - X_WE_right
+        - motion_status
+        output_ports:
+        - X_WE_goal_left
+        - X_WE_goal_right
+        - servo_state
+
+    `shape` is the estimated (later: camera-corrected) tet mesh (3n); the
+    goals start at the initial poses, and on a stop they are the poses
+    measured then, so the arms hold. `servo_state` carries the iteration,
+    the stop reason and the log (a ServoState).
+    """
+
+    def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
+                 predict: Predictor | None = None, stop_reason: str = ""):
+        super().__init__()
+        from shaping.diffik import FAULT, REACHED, STUCK
+
+        self._codes = (REACHED, STUCK, FAULT)
+        self.cfg = cfg
+        self.m_star = np.ravel(target_shape).astype(float)
+        self._predict = predict
+        self._gains = np.asarray(cfg.gains, float)
+        n3 = len(self.m_star)
+        if window.M.shape[0] != n3:
+            raise ValueError(f"the target has {n3} coordinates but the data window's shapes have {window.M.shape[0]}")
+        if stop_reason and stop_reason not in STOP_REASONS:
+            raise ValueError(f"unknown stop reason '{stop_reason}'")
+        self._shape = self.DeclareVectorInputPort("shape", n3)
+        self._vm = self.DeclareVectorInputPort("von_mises_node", n3 // 3)
+        self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
+        self._status = self.DeclareVectorInputPort("motion_status", 1)
+        init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
+                          goal=dict(window.X_last), stop_reason=stop_reason)
+        self._state = self.DeclareAbstractState(AbstractValue.Make(init))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(cfg.diffik_period, 0.0, self._update)
+        for s in SIDES:
+            self.DeclareAbstractOutputPort(
+                f"X_WE_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
+                lambda c, o, s=s: o.set_value(c.get_abstract_state(self._state).get_value().goal[s]),
+                prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+        self.DeclareAbstractOutputPort(
+            "servo_state", lambda: AbstractValue.Make(init),
+            lambda c, o: o.set_value(c.get_abstract_state(self._state).get_value()),
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+
+    def _update(self, context, state):
+        import copy
+        import time as _time
+
+        st: ServoState = copy.copy(context.get_abstract_state(self._state).get_value())
+        t = context.get_time()
+        REACHED, STUCK, FAULT = self._codes
+        if st.phase == "stopped":
+            return
+        if st.phase == "moving":
+            code = int(self._status.Eval(context)[0])
+            if code == FAULT:
+                self._stop(st, "fault", {s: p.Eval(context) for s, p in zip(SIDES, self._X)})
+            elif code in (REACHED, STUCK) or t - st.t_phase > self.cfg.motion_timeout:
+                st.phase, st.t_phase = "settling", t
+        if st.phase == "settling" and t - st.t_phase >= self.cfg.settle_time - 1e-9:
+            st.phase = "measure"
+        if st.phase == "measure":
+            t0 = _time.perf_counter()
+            m = self._shape.Eval(context)
+            vm = self._vm.Eval(context)
+            X = {s: p.Eval(context) for s, p in zip(SIDES, self._X)}
+            t1 = _time.perf_counter()
+            self._iterate(st, m, vm, X, t)
+            st.log.estimator_ms.append(1e3 * (t1 - t0))
+            st.log.servo_ms.append(1e3 * (_time.perf_counter() - t1))
+            st.log.wall_s.append(_time.perf_counter())
+        state.get_mutable_abstract_state(self._state).set_value(st)
+
+    def _stop(self, st: ServoState, reason: str, X: dict) -> None:
+        """Stop, holding the arms where they were measured."""
+        st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
+
+    def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float) -> None:
+        cfg = self.cfg
+        st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
+        st.log = copy_log(st.log)
+        if not (np.isfinite(m).all() and np.isfinite(vm).all()):
+            return self._stop(st, "fault", X)
+        fraction = np.nan
+        if st.commanded_step is not None:
+            # how much of the commanded step the grippers made (rotations weighed
+            # at 0.1 m per rad, so that both parts count)
+            w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
+            a, c = w * pose_step(st.step_start, X), w * st.commanded_step
+            fraction = float(a @ c / max(c @ c, 1e-300))
+            st.window.push(m, X)
+        e = shape_error(m, self.m_star)
+        st.log.time_s.append(t)
+        st.log.estimated_error_m.append(e)
+        st.log.max_von_mises_pa.append(float(vm.max()))
+        st.log.step_fraction.append(fraction)
+        limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
+        p, L_inv = st.window.model(cfg.num_features)
+        st.log.explained_variance.append(float(p.cumulative()[min(cfg.num_features, len(p.explained)) - 1]))
+        if e < cfg.error_threshold:
+            return self._stop(st, "converged", X)
+        if vm.max() > limit:
+            return self._stop(st, "stress_limit", X)
+        if st.commanded_step is not None and fraction < 0.1 and np.abs(st.commanded_step).max() > 1e-4:
+            return self._stop(st, "infeasible_step", X)  # the arms could not make a real step
+        if st.iteration >= cfg.max_iterations:
+            return self._stop(st, "max_iterations", X)
+        dr = control_step(m, self.m_star, p, L_inv, self._gains, cfg.interpolation_steps)
+        dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
+        if not np.isfinite(dr).all():
+            return self._stop(st, "fault", X)
+        # The step is added to the last goal, not to the measured pose: under
+        # the object's load the arms sit a little off their commands, and
+        # re-basing on the measurement would undo that much of every step.
+        goal = apply_pose_step(st.goal, dr)
+        if self._predict is not None and np.isfinite(limit):
+            try:
+                _, vm_next = self._predict(goal)
+            except FemError:
+                return self._stop(st, "infeasible_step", X)
+            if vm_next.max() > limit:  # look ahead: never command a step the model says overstresses
+                return self._stop(st, "stress_limit", X)
+        st.goal, st.commanded_step, st.step_start = goal, dr, X
+        st.phase, st.t_phase = "moving", t
+        st.iteration += 1
+
+
+def copy_log(log: ServoLog) -> ServoLog:
+    return ServoLog(**{f.name: list(getattr(log, f.name)) for f in dataclasses.fields(ServoLog)})
