@@ -1,14 +1,20 @@
 #!/usr/bin/env python3
 """Runs a shaping scenario on the simulated dual-arm station.
 
-    python run_diagram.py                                   # the default demo
+    python run_diagram.py                                   # the default demo: bend the sponge
+    python run_diagram.py --scenario_name sponge_torsion --report out/report.json
     python run_diagram.py --scenario_file diagrams/station.yaml --scenario_name noodle_wave
-    python run_diagram.py --scenario_text "{object: {kind: foam_noodle}}" --no-meshcat
+    python run_diagram.py --scenario_text "{controller: {num_samples: 25}}" --no-meshcat
 
-Until the controller exists the scenario's scripted motion is played: both
-grippers move through keyframes (IK per keyframe), the object deforms in
-Drake's FEM, Meshcat shows it (localhost), and the camera's final frame is
-saved as a PNG.
+A scenario with a `target` is shaped in closed loop: the controller reads
+the measured joints, predicts the object's shape with its FEM model, servos
+it toward the target (PCA features, data-driven inverse interaction
+matrix) and moves both arms through a QP, until the error is below the
+threshold or it stops for a stated reason. A scenario with a
+`scripted_motion` plays it open loop. Meshcat (localhost) shows the plant's
+object (yellow), the controller's estimate (blue wireframe) and the target
+(red wireframe); the camera's last frame is saved as a PNG with the target
+(red) and estimate (blue) nodes drawn on it.
 """
 
 from __future__ import annotations
@@ -20,8 +26,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_FILE = HERE / "diagrams" / "station.yaml"
-DEFAULT_NAME = "sponge_bend_twist"
+DEFAULT_FILE = HERE / "diagrams" / "shaping.yaml"
+DEFAULT_NAME = "sponge_bend_z"
 
 
 def main(argv=None) -> int:
@@ -31,7 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario_text", default="{}", help="YAML overlay applied on top of the scenario")
     ap.add_argument("--meshcat", dest="meshcat", action="store_true", default=True, help="show in Meshcat (default)")
     ap.add_argument("--no-meshcat", dest="meshcat", action="store_false")
-    ap.add_argument("--duration", type=float, default=None, help="sim seconds (default: the scenario's)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="sim seconds (scripted: default the scenario's; shaping: a cap, default generous)")
     ap.add_argument("--report", default=None, help="write a JSON report here")
     ap.add_argument("--camera_png", default="out/camera.png", help="save the camera's last frame here ('' for none)")
     ap.add_argument("--realtime_rate", type=float, default=None,
@@ -40,6 +47,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from shaping.config import ScenarioError, load_scenario
+    from shaping.closed_loop import run_shaping
     from shaping.run import make_meshcat, run_scripted, write_report
 
     scenario_file = args.scenario_file
@@ -57,19 +65,26 @@ def main(argv=None) -> int:
         meshcat = make_meshcat()
         print(f"Meshcat: {meshcat.web_url()}", flush=True)
     rate = args.realtime_rate if args.realtime_rate is not None else (1.0 if meshcat else 0.0)
+    png = Path(args.camera_png) if args.camera_png else None
     try:
-        report = run_scripted(
-            scenario, scenario_name or "", meshcat, args.duration,
-            Path(args.camera_png) if args.camera_png else None, rate,
-        )
+        if scenario.target is not None:
+            report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png)
+        else:
+            report = run_scripted(scenario, scenario_name or "", meshcat, args.duration, png, rate)
     except Exception as e:  # a clear one-line error for users; the trace with -X dev
         if sys.flags.dev_mode:
             raise
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    summary = {k: report[k] for k in ("scenario", "object", "sim_time_s", "wall_time_s", "realtime_factor",
-                                      "arm_tracking_error_max_rad", "grasp_tracking_error_max_m",
-                                      "object_max_displacement_m")}
+    if scenario.target is not None:
+        keys = ("scenario", "object", "success", "stop_reason", "iterations", "final_estimated_error_m",
+                "final_true_error_m", "final_true_rms_m", "sim_time_s", "wall_time_s")
+        summary = {k: report[k] for k in keys}
+        summary["iteration_ms_median"] = report["timing_ms"]["iteration"]["median"]
+    else:
+        summary = {k: report[k] for k in ("scenario", "object", "sim_time_s", "wall_time_s", "realtime_factor",
+                                          "arm_tracking_error_max_rad", "grasp_tracking_error_max_m",
+                                          "object_max_displacement_m")}
     print(json.dumps(summary, indent=1))
     if "camera_png" in report:
         print(f"camera frame: {report['camera_png']}")

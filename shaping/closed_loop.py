@@ -36,6 +36,7 @@ class ShapingSetup:
     diffik: DualArmDiffIk
     X_target: dict
     target_mesh: np.ndarray  # (n, 3) m*, the estimator's prediction at the target poses
+    target_max_von_mises_pa: float
     discarded_samples: int
     target_check: str  # "" or the reason the target was refused
 
@@ -55,20 +56,25 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     X0 = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), station.q_grasp)
 
     # Target selection: the model's shape at the target gripper poses, refused
-    # before anything moves if the arms cannot reach it or it overstresses.
+    # before anything moves if the arms cannot reach it. A target over the
+    # stress limit is not refused: the servo goes toward it and stops before
+    # a step that would cross the limit (the paper's Fig. 22).
     X_target = target_poses(station, scenario)
     target_check = ""
     try:
         solve_ik(station.arms_plant, X_target, q_guess=station.q_grasp, joint_margin=margin)
     except UnreachableError:
         target_check = "target_unreachable"
-    try:
-        m_star, vm_star = estimator.predict(X_target, warm=False)
-    except FemError as e:
-        raise ValueError(f"the target gripper poses give the model no equilibrium shape ({e}); "
-                         "choose a target that does not buckle or crush the object") from e
-    if not target_check and cfg.von_mises_limit is not None and vm_star.max() > cfg.von_mises_limit:
-        target_check = "target_over_stress_limit"
+    if target_check:
+        # The servo starts stopped and never uses a target shape; the model's
+        # shape at poses the arms cannot reach is not computed.
+        m_star, vm_star = station.model_mesh.nodes.copy(), np.zeros(station.model_mesh.num_nodes)
+    else:
+        try:
+            m_star, vm_star = estimator.predict(X_target, warm=False)
+        except FemError as e:
+            raise ValueError(f"the target gripper poses give the model no equilibrium shape ({e}); "
+                             "choose a target that does not buckle or crush the object") from e
 
     rng = np.random.default_rng(scenario.random_seed)
     window, discarded = initial_window(estimator.predict, X0, cfg, rng)
@@ -104,7 +110,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
             meshcat, "/shaping/estimate", mesh, rgba=(0.1, 0.3, 0.9, 1.0), publish_period=0.2, wireframe=True))
         builder.Connect(estimator.GetOutputPort("tet_positions"), est_vis.get_input_port(0))
     diagram = builder.Build()
-    return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, discarded, target_check)
+    return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
+                        discarded, target_check)
 
 
 def _stats(values) -> dict:
@@ -114,9 +121,33 @@ def _stats(values) -> dict:
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
 
 
+def project_points(points_W: np.ndarray, X_WC, info) -> np.ndarray:
+    """Pixel coordinates (k, 2) of world points seen by a pinhole camera
+    (Drake camera frame: z forward, x right, y down); NaN behind it."""
+    X_CW = X_WC.inverse()
+    p = points_W @ X_CW.rotation().matrix().T + X_CW.translation()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = info.focal_x() * p[:, 0] / p[:, 2] + info.center_x()
+        v = info.focal_y() * p[:, 1] / p[:, 2] + info.center_y()
+    uv = np.column_stack([u, v])
+    uv[p[:, 2] <= 0] = np.nan
+    return uv
+
+
+def overlay(rgb: np.ndarray, layers) -> np.ndarray:
+    """Draws point layers [(uv (k, 2), (r, g, b))] on a copy of an RGB image."""
+    import cv2
+
+    out = np.ascontiguousarray(rgb.copy())
+    for uv, color in layers:
+        for u, v in uv[np.isfinite(uv).all(axis=1)]:
+            cv2.circle(out, (int(round(u)), int(round(v))), 1, tuple(int(c) for c in color), -1)
+    return out
+
+
 def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | None = None,
                 max_sim_time: float | None = None, realtime_rate: float = 0.0,
-                setup: ShapingSetup | None = None) -> dict:
+                setup: ShapingSetup | None = None, camera_png=None) -> dict:
     """Simulates the closed loop until the servo stops (or max_sim_time);
     returns the report (JSON-able)."""
     t_build = time.perf_counter()
@@ -132,8 +163,14 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     st_ctx = s.station_system.GetMyContextFromRoot(root)
     m_star = s.target_mesh.ravel()
     true_err, true_rms = [], []
+    plant = s.station.plant
+    plant_ctx = plant.GetMyContextFromRoot(root)
+    q_lo, q_hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    margin = [np.inf]
 
     def monitor(context):
+        q = plant.GetPositions(plant_ctx)  # (arm joints only; the object is a deformable body)
+        margin[0] = min(margin[0], float(np.min(np.minimum(q - q_lo, q_hi - q))))
         state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
         while len(true_err) < len(state.log.estimated_error_m):  # a new measurement: score it on ground truth
             gt = s.station_system.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx)
@@ -174,6 +211,9 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "final_true_error_m": true_err[-1] if true_err else None,
         "final_true_rms_m": true_rms[-1] if true_rms else None,
         "max_von_mises_pa": max(log.max_von_mises_pa) if log.max_von_mises_pa else None,
+        "target_max_von_mises_pa": s.target_max_von_mises_pa,
+        "von_mises_limit_pa": cfg.von_mises_limit,
+        "min_joint_limit_margin_rad": margin[0],
         "explained_variance_k": log.explained_variance,
         "step_fraction": log.step_fraction,
         "discarded_initial_samples": s.discarded_samples,
@@ -187,4 +227,15 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
             "iteration": _stats(iter_wall),
         },
     }
+    if s.estimator.last_error:
+        report["estimator_error"] = s.estimator.last_error
+    if camera_png is not None:
+        from shaping.run import rgb_array, save_png
+
+        rgb = rgb_array(s.station_system.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
+        est = s.estimator.GetOutputPort("tet_positions").Eval(s.estimator.GetMyContextFromRoot(root)).reshape(-1, 3)
+        info, X_WC = s.station.camera_info, s.station.X_WC
+        save_png(camera_png, overlay(rgb, [(project_points(s.target_mesh, X_WC, info), (230, 30, 30)),
+                                           (project_points(est, X_WC, info), (30, 80, 230))]))
+        report["camera_png"] = str(camera_png)
     return report

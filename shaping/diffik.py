@@ -199,5 +199,9 @@ class DualArmDiffIk(LeafSystem):
             v_next = np.asarray(result.joint_velocities).ravel()
             progress = float(V @ (J @ v_next)) / max(float(V @ V), 1e-300)
             stuck = stuck + 1 if progress < 0.01 else 0
-        v_next = np.clip(v_next, -self.limits.v_max, self.limits.v_max)
+        # The QP solver meets its constraints to a tolerance; clip so that the
+        # limits hold exactly (velocity, acceleration, and position next tick).
+        a_dt = self.limits.a_max * self.period
+        v_next = np.clip(v_next, np.maximum(-self.limits.v_max, v - a_dt), np.minimum(self.limits.v_max, v + a_dt))
+        v_next = np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)
         return v_next, STUCK if stuck >= 10 else MOVING, stuck

@@ -215,8 +215,7 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
 
 # -- the system ------------------------------------------------------------------
 
-STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "target_unreachable",
-                "target_over_stress_limit", "fault")
+STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "target_unreachable", "fault")
 
 
 @dataclasses.dataclass
@@ -296,6 +295,7 @@ class PcaServo(LeafSystem):
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
         self.DeclarePeriodicUnrestrictedUpdateEvent(cfg.diffik_period, 0.0, self._update)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)  # one tick on demand (tests, stepping by hand)
         for s in SIDES:
             self.DeclareAbstractOutputPort(
                 f"X_WE_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
@@ -318,7 +318,7 @@ class PcaServo(LeafSystem):
         if st.phase == "moving":
             code = int(self._status.Eval(context)[0])
             if code == FAULT:
-                self._stop(st, "fault", {s: p.Eval(context) for s, p in zip(SIDES, self._X)})
+                self._stop(st, "fault", self._measured_poses(context))
             elif code in (REACHED, STUCK) or t - st.t_phase > self.cfg.motion_timeout:
                 st.phase, st.t_phase = "settling", t
         if st.phase == "settling" and t - st.t_phase >= self.cfg.settle_time - 1e-9:
@@ -327,13 +327,18 @@ class PcaServo(LeafSystem):
             t0 = _time.perf_counter()
             m = self._shape.Eval(context)
             vm = self._vm.Eval(context)
-            X = {s: p.Eval(context) for s, p in zip(SIDES, self._X)}
+            X = self._measured_poses(context)
             t1 = _time.perf_counter()
             self._iterate(st, m, vm, X, t)
             st.log.estimator_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (_time.perf_counter() - t1))
             st.log.wall_s.append(_time.perf_counter())
         state.get_mutable_abstract_state(self._state).set_value(st)
+
+    def _measured_poses(self, context) -> dict:
+        # Copies: Eval returns the upstream cache's storage, which is
+        # overwritten in place when it is recomputed.
+        return {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
 
     def _stop(self, st: ServoState, reason: str, X: dict) -> None:
         """Stop, holding the arms where they were measured."""

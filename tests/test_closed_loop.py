@@ -1,0 +1,65 @@
+"""The whole shaping loop on the simulated station: measured joints ->
+FEM estimate -> PCA servo -> dual-arm QP -> plant, scored on the plant's
+ground truth."""
+
+import numpy as np
+import pytest
+
+from shaping.closed_loop import build_shaping_diagram, run_shaping
+from shaping.config import load_scenario
+
+SMALL_BEND = ("{target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "
+              "right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -10]}}, controller: {max_iterations: 30}}")
+
+
+@pytest.fixture(scope="module")
+def bend_report():
+    return run_shaping(load_scenario(scenario_text=SMALL_BEND), "small_bend")
+
+
+def test_the_loop_converges_on_the_true_shape(bend_report):
+    r = bend_report
+    assert r["success"] and r["stop_reason"] == "converged", r["stop_reason"]
+    assert r["final_estimated_error_m"] < 0.05
+    assert r["iterations"] <= 30
+    # The plant (its own mesh, material E = 1e5, nu = 0.4, gravity) really took the shape:
+    # its error fell to under a third (the rest is the model's mismatch, which
+    # the camera corrects) and is a few millimetres per node.
+    assert r["final_true_error_m"] < 0.3 * r["true_error_m"][0]
+    assert r["final_true_rms_m"] < 0.004
+    assert len(r["true_error_m"]) == len(r["estimated_error_m"]) == r["iterations"] + 1
+    # the errors fell steadily and every step was made by the arms
+    assert all(b < a + 1e-3 for a, b in zip(r["estimated_error_m"], r["estimated_error_m"][1:]))
+    assert min(r["step_fraction"][1:]) > 0.8
+    for stage in ("estimator", "servo", "diffik_tick", "iteration"):
+        assert r["timing_ms"][stage]["median"] > 0
+
+
+def test_an_unreachable_target_stops_before_moving():
+    sc = load_scenario(scenario_text="{target: {left: {translation: [0.0, 0.0, 1.2]}}}")
+    s = build_shaping_diagram(sc)
+    r = run_shaping(sc, setup=s)
+    assert r["stop_reason"] == "target_unreachable" and not r["success"] and r["iterations"] == 0
+    assert r["sim_time_s"] < 0.1
+
+
+def test_the_stress_limit_stops_the_loop_before_crossing_it():
+    """A bend the model says overstresses (the paper's Fig. 22): the servo
+    goes toward it and stops before a step that would cross the limit."""
+    sc = load_scenario(scenario_text="{target: {left: {rpy_deg: [0, 0, 25]}, right: {rpy_deg: [0, 0, -25]}}, "
+                                     "controller: {von_mises_limit: 3.0e5, max_iterations: 40}}")
+    r = run_shaping(sc)
+    assert r["target_max_von_mises_pa"] > 3.0e5
+    assert r["stop_reason"] == "stress_limit" and not r["success"]
+    assert r["iterations"] > 0 and r["final_estimated_error_m"] < r["estimated_error_m"][0]
+    assert r["max_von_mises_pa"] <= 3.0e5
+    assert r["min_joint_limit_margin_rad"] > 0
+
+
+def test_a_scenario_without_target_is_refused():
+    with pytest.raises(ValueError, match="no target"):
+        build_shaping_diagram(load_scenario())
+
+
+def test_arms_stay_within_joint_limits(bend_report):
+    assert bend_report["min_joint_limit_margin_rad"] > 0.0

@@ -1,0 +1,103 @@
+"""The dual-arm differential-IK QP: limits and realised steps."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+
+from shaping.config import Scenario
+from shaping.diffik import FAULT, REACHED, STUCK, DiffIkLimits, DualArmDiffIk
+from shaping.grasp import SIDES, forward_kinematics, make_arms_plant
+from shaping.servo import apply_pose_step, pose_step
+
+
+@pytest.fixture(scope="module")
+def arms(default_station):
+    plant = make_arms_plant(Scenario().station.directives_file)
+    return plant, default_station.q_grasp
+
+
+def _limits(plant):
+    return DiffIkLimits.from_plant(plant, 0.3, 5.0, np.radians(5))
+
+
+def _drive(ik, q, goal, ticks):
+    """Integrates the QP like the system does; returns q, v histories and statuses."""
+    v = np.zeros_like(q)
+    qs, vs, status, stuck = [q], [v], [], 0
+    for _ in range(ticks):
+        v, code, stuck = ik.step(q, v, goal, stuck)
+        q = np.clip(q + v * ik.period, ik.limits.q_lower, ik.limits.q_upper)
+        qs.append(q)
+        vs.append(v)
+        status.append(code)
+        if code in (REACHED, STUCK):
+            break
+    return np.array(qs), np.array(vs), status
+
+
+def _assert_within_limits(ik, qs, vs):
+    lim = ik.limits
+    assert np.isfinite(qs).all() and np.isfinite(vs).all()
+    assert (qs >= lim.q_lower - 1e-12).all() and (qs <= lim.q_upper + 1e-12).all()
+    assert (np.abs(vs) <= lim.v_max + 1e-9).all()
+    acc = np.abs(np.diff(vs, axis=0)) / ik.period
+    assert (acc <= lim.a_max + 1e-6).all(), acc.max()
+
+
+def test_a_feasible_step_is_realised_on_both_arms_within_limits(arms):
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    dr = np.r_[0.01, -0.005, 0.008, 0.02, -0.03, 0.05, -0.006, 0.01, 0.0, -0.04, 0.02, 0.0]
+    goal = apply_pose_step(X0, dr)
+    qs, vs, status = _drive(ik, q0, goal, 400)
+    assert status[-1] == REACHED
+    _assert_within_limits(ik, qs, vs)
+    X = forward_kinematics(plant, plant.CreateDefaultContext(), qs[-1])
+    err = pose_step(X, goal)
+    assert np.abs(err[[0, 1, 2, 6, 7, 8]]).max() < 1e-4
+    assert np.abs(err[[3, 4, 5, 9, 10, 11]]).max() < 1e-3
+    # the grippers went along the commanded direction the whole way
+    for q in qs[1::10]:
+        d = pose_step(X0, forward_kinematics(plant, plant.CreateDefaultContext(), q))
+        assert d @ dr / (np.linalg.norm(d) * np.linalg.norm(dr) + 1e-15) > 0.95 or np.linalg.norm(d) < 1e-4
+
+
+def test_an_unreachable_goal_is_met_as_far_as_the_limits_allow(arms):
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    far = {"left": RigidTransform(X0["left"].rotation(), X0["left"].translation() + [0.0, 0.0, 1.5]),
+           "right": X0["right"]}
+    qs, vs, status = _drive(ik, q0, far, 3000)
+    assert status[-1] == STUCK
+    _assert_within_limits(ik, qs, vs)
+    X = forward_kinematics(plant, plant.CreateDefaultContext(), qs[-1])
+    rise = X["left"].translation()[2] - X0["left"].translation()[2]
+    assert 0.1 < rise < 1.5  # it went up as far as it could, not to the goal
+    np.testing.assert_allclose(X["right"].translation(), X0["right"].translation(), atol=2e-3)
+
+
+def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms):
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    ctx = ik.CreateDefaultContext()
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    for i, s in enumerate(SIDES):
+        ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
+        ik.GetInputPort(f"X_WE_goal_{s}").FixValue(ctx, X0[s])
+    sim = Simulator(ik, ctx)
+    sim.Initialize()
+    sim.AdvanceTo(0.05)
+    q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
+    np.testing.assert_allclose(q, q0, atol=1e-9)
+    assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == REACHED
+    bad = RigidTransform()
+    bad.set_translation([np.nan, 0.0, 0.0])
+    ik.GetInputPort("X_WE_goal_left").FixValue(ctx, bad)
+    sim.AdvanceTo(0.1)
+    assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == FAULT
+    q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
+    assert np.isfinite(q).all()
+    np.testing.assert_allclose(q, q0, atol=1e-9)

@@ -1,0 +1,242 @@
+"""The PCA shape servo: pure functions on synthetic data, then the system."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from shaping.config import ControllerConfig
+from shaping.grasp import SIDES
+from shaping.servo import (
+    DataWindow,
+    PcaServo,
+    apply_pose_step,
+    bound_step,
+    control_step,
+    gripper_distance,
+    initial_window,
+    inverse_interaction,
+    pca,
+    pose_step,
+    sample_poses,
+    shape_error,
+)
+
+X0 = {"left": RigidTransform(RollPitchYaw(0.1, 0.2, 0.3), [0.6, 0.15, 0.35]),
+      "right": RigidTransform(RollPitchYaw(-0.2, 0.1, 0.0), [0.6, -0.15, 0.35])}
+
+
+def test_pose_step_round_trip():
+    rng = np.random.default_rng(0)
+    dr = rng.uniform(-0.2, 0.2, 12)
+    X1 = apply_pose_step(X0, dr)
+    np.testing.assert_allclose(pose_step(X0, X1), dr, atol=1e-12)
+    for s in SIDES:  # rotations are about the grasp point, in the world frame
+        np.testing.assert_allclose(X1[s].translation() - X0[s].translation(), dr[:3] if s == "left" else dr[6:9])
+
+
+def test_bound_step_keeps_direction_and_limits():
+    dr = np.r_[0.03, 0, 0, 0, 0, 0.2, 0, 0.01, 0, 0, 0, 0]
+    b = bound_step(dr, 0.01, np.radians(3))
+    assert np.linalg.norm(b[:3]) <= 0.01 + 1e-12 and np.linalg.norm(b[3:6]) <= np.radians(3) + 1e-12
+    np.testing.assert_allclose(b / np.linalg.norm(b), dr / np.linalg.norm(dr))
+    small = 1e-4 * dr
+    np.testing.assert_allclose(bound_step(small, 0.01, 0.05), small)
+
+
+def _linear_world(rng, n3=300):
+    """Shapes that depend linearly on the pose: m = m0 + A r (3n x 12)."""
+    A = rng.standard_normal((n3, 12))
+    m0 = rng.standard_normal(n3)
+    return m0, A
+
+
+def test_pca_and_inverse_interaction_recover_a_known_linear_map():
+    rng = np.random.default_rng(1)
+    m0, A = _linear_world(rng)
+    R = rng.uniform(-0.05, 0.05, (12, 19))  # 19 poses (D = 18)
+    M = m0[:, None] + A @ R
+    p = pca(M, 12)
+    assert p.cumulative()[11] == pytest.approx(1.0, abs=1e-9)  # rank 12 data: 12 components explain all
+    S = p.U.T @ (M - p.mean[:, None])
+    L_inv = inverse_interaction(S, np.diff(R, axis=1))
+    # The true inverse: s = U^T A r  =>  r = (U^T A)^-1 s
+    np.testing.assert_allclose(L_inv, np.linalg.inv(p.U.T @ A), rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError, match="pose steps"):
+        inverse_interaction(S, np.diff(R, axis=1)[:, :-1])
+    with pytest.raises(ValueError, match="D >= 1"):
+        pca(M[:, :1], 3)
+
+
+def test_explained_variance_ranks_components():
+    rng = np.random.default_rng(2)
+    basis = np.linalg.qr(rng.standard_normal((200, 3)))[0]
+    M = basis @ (np.diag([10.0, 3.0, 1.0]) @ rng.standard_normal((3, 40)))
+    p = pca(M, 3)
+    assert (np.diff(p.explained) <= 1e-12).all()
+    assert p.explained[0] > 0.8 and p.cumulative()[2] == pytest.approx(1.0)
+
+
+def test_control_step_points_downhill():
+    """On a linear world with an exact L^-1 the step moves the shape 1/n of
+    the way to the target; the error falls."""
+    rng = np.random.default_rng(3)
+    m0, A = _linear_world(rng)
+    R = rng.uniform(-0.05, 0.05, (12, 19))
+    M = m0[:, None] + A @ R
+    p = pca(M, 12)
+    L_inv = inverse_interaction(p.U.T @ (M - p.mean[:, None]), np.diff(R, axis=1))
+    r, r_star = np.zeros(12), rng.uniform(-0.05, 0.05, 12)
+    m_star = m0 + A @ r_star
+    errors = []
+    for _ in range(30):
+        m = m0 + A @ r
+        errors.append(shape_error(m, m_star))
+        r = r + control_step(m, m_star, p, L_inv, np.ones(12), n=4)
+    assert all(b < a for a, b in zip(errors, errors[1:]))
+    np.testing.assert_allclose(errors[1] / errors[0], 0.75, rtol=1e-6)  # exactly 1/n of the way per step
+    assert errors[-1] < 1e-3 * errors[0]
+
+
+def test_window_slides():
+    rng = np.random.default_rng(4)
+    M = rng.standard_normal((30, 4))
+    w = DataWindow(M.copy(), rng.standard_normal((12, 3)), X0)
+    X1 = apply_pose_step(X0, np.full(12, 0.01))
+    w.push(np.ones(30), X1)
+    np.testing.assert_allclose(w.M[:, :3], M[:, 1:])
+    np.testing.assert_allclose(w.M[:, 3], 1.0)
+    np.testing.assert_allclose(w.dR[:, 2], 0.01, atol=1e-12)
+    assert w.X_last is X1
+
+
+def test_samples_respect_spans_and_stretch():
+    rng = np.random.default_rng(5)
+    poses = sample_poses(X0, 50, rng, 0.02, np.radians(10), 0.005)
+    d0 = gripper_distance(X0)
+    for X in poses:
+        dr = pose_step(X0, X)
+        assert abs(gripper_distance(X) - d0) <= 0.005 + 1e-12
+        assert np.abs(dr[[0, 1, 2, 6, 7, 8]]).max() <= 0.02 + 1e-12
+    with pytest.raises(ValueError, match="sample_max_stretch"):
+        sample_poses(X0, 5, rng, 0.5, 0.0, 1e-9, max_tries=50)
+
+
+def _fake_predictor(n_nodes=20, stress_scale=1e4):
+    """A smooth, known 'model': nodes move linearly with the pose step,
+    stress grows with the step size."""
+    rng = np.random.default_rng(6)
+    A = rng.standard_normal((3 * n_nodes, 12))
+    base = rng.standard_normal(3 * n_nodes)
+
+    def predict(X):
+        dr = pose_step(X0, X)
+        return (base + A @ dr).reshape(-1, 3), np.full(n_nodes, stress_scale * np.linalg.norm(dr))
+
+    return predict
+
+
+def test_initial_window_discards_overstressed_samples():
+    cfg = ControllerConfig(num_samples=13, von_mises_limit=2.5e3)
+    seen = []
+    base = _fake_predictor()
+
+    def predict(X):
+        x, vm = base(X)
+        seen.append(vm.max())
+        return x, vm
+
+    window, discarded = initial_window(predict, X0, cfg, np.random.default_rng(0))
+    assert window.M.shape == (60, 14) and window.dR.shape == (12, 13)
+    assert discarded > 0 and sum(v > cfg.von_mises_limit for v in seen) == discarded
+    np.testing.assert_allclose(window.M[:, -1], predict(X0)[0].ravel())  # it ends at the current pose
+    with pytest.raises(ValueError, match="von Mises"):
+        initial_window(predict, X0, ControllerConfig(num_samples=13, von_mises_limit=1.0),
+                       np.random.default_rng(0))
+
+
+def _servo(cfg, predict, target_dr):
+    window, _ = initial_window(predict, X0, cfg, np.random.default_rng(0))
+    m_star = predict(apply_pose_step(X0, target_dr))[0]
+    return PcaServo(m_star, window, cfg, predict=predict), m_star
+
+
+def _fix(servo, ctx, m, vm, X, status):
+    servo.GetInputPort("shape").FixValue(ctx, np.ravel(m))
+    servo.GetInputPort("von_mises_node").FixValue(ctx, vm)
+    for s in SIDES:
+        servo.GetInputPort(f"X_WE_{s}").FixValue(ctx, X[s])
+    servo.GetInputPort("motion_status").FixValue(ctx, [status])
+
+
+def _tick(servo, ctx):
+    """One periodic update of the servo, applied to its context."""
+    servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
+
+
+def test_servo_system_steps_toward_the_target_and_stops_converged():
+    from shaping.diffik import MOVING, REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    predict = _fake_predictor()
+    target_dr = np.r_[0.01, 0, 0, 0, 0, 0.02, 0, -0.01, 0, 0, 0, 0]
+    servo, m_star = _servo(cfg, predict, target_dr)
+    ctx = servo.CreateDefaultContext()
+    X = X0
+    errors = []
+    for _ in range(40):
+        m, vm = predict(X)
+        _fix(servo, ctx, m, vm, X, REACHED)
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        if st.phase == "stopped":
+            break
+        X = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}  # the arms make the step exactly
+        errors.append(st.log.estimated_error_m[-1])
+        _fix(servo, ctx, m, vm, X, MOVING)
+    assert st.stop_reason == "converged"
+    assert st.log.estimated_error_m[-1] < 1e-3
+    assert errors[-1] < 0.1 * errors[0]
+
+
+def test_servo_stops_on_stress_fault_and_budget():
+    from shaping.diffik import REACHED
+
+    predict = _fake_predictor(stress_scale=1e4)
+    target_dr = np.r_[0.02, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    # stress: the look-ahead refuses a step the model says crosses the limit
+    cfg = ControllerConfig(num_samples=13, von_mises_limit=30.0, sample_translation=0.001, sample_rotation_deg=0.1)
+    servo, _ = _servo(cfg, predict, target_dr)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)
+    _fix(servo, ctx, m, vm, X0, REACHED)
+    _tick(servo, ctx)
+    st = servo.GetOutputPort("servo_state").Eval(ctx)
+    assert st.stop_reason == "stress_limit" and st.iteration == 0
+    for s in SIDES:  # stopped: the goal is where the arms are
+        assert servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx).IsExactlyEqualTo(X0[s])
+    # fault: a NaN shape
+    servo, _ = _servo(ControllerConfig(num_samples=13), predict, target_dr)
+    ctx = servo.CreateDefaultContext()
+    _fix(servo, ctx, np.full_like(m, np.nan), vm, X0, REACHED)
+    _tick(servo, ctx)
+    assert servo.GetOutputPort("servo_state").Eval(ctx).stop_reason == "fault"
+    # budget
+    servo, _ = _servo(ControllerConfig(num_samples=13, max_iterations=1, settle_time=0.0), predict, target_dr)
+    ctx = servo.CreateDefaultContext()
+    _fix(servo, ctx, m, vm, X0, REACHED)
+    _tick(servo, ctx)
+    X1 = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}
+    m1, vm1 = predict(X1)
+    _fix(servo, ctx, m1, vm1, X1, REACHED)
+    _tick(servo, ctx)
+    st = servo.GetOutputPort("servo_state").Eval(ctx)
+    assert st.stop_reason == "max_iterations" and st.iteration == 1
+
+
+def test_servo_refuses_mismatched_sizes():
+    predict = _fake_predictor()
+    window, _ = initial_window(predict, X0, ControllerConfig(num_samples=13), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="coordinates"):
+        PcaServo(np.zeros(9), window, ControllerConfig(num_samples=13))
+    with pytest.raises(ValueError, match="stop reason"):
+        PcaServo(np.zeros(60), window, ControllerConfig(num_samples=13), stop_reason="tired")
