@@ -24,23 +24,30 @@ from shaping.mesh import ObjectMesh
 @dataclasses.dataclass(frozen=True)
 class ShapeCorrection:
     """Extra Dirichlet sets for the FEM model: tet nodes `nodes` (k,) placed
-    at world positions `positions` (k, 3). The ICP correction moves a slice
-    of nodes by the gap it observed (`translated_slice`). Nodes that a
-    gripper holds stay with the gripper: its pose is measured, the cloud
-    is not."""
+    at world positions `positions` (k, 3); and `holding_offsets` (2, 3), a
+    translation of each gripper's holding nodes (left, right) from where
+    the measured gripper pose puts them: the correction of a model whose
+    grasp sits off the real one (the paper's Fig. 19). Nodes that a gripper
+    holds stay with the gripper in `nodes`: its pose is measured, the
+    cloud is not."""
 
     nodes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    holding_offsets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((2, 3)))
 
     def __post_init__(self):
         nodes = np.asarray(self.nodes, np.int64).ravel()
         pos = np.asarray(self.positions, float).reshape(-1, 3)
+        off = np.asarray(self.holding_offsets, float)
         if len(nodes) != len(pos):
             raise ValueError(f"a correction needs one position per node ({len(nodes)} nodes, {len(pos)} positions)")
-        if not np.isfinite(pos).all():
-            raise ValueError("correction positions must be finite")
+        if off.shape != (2, 3):
+            raise ValueError(f"holding_offsets must be (2, 3) (left, right), got {off.shape}")
+        if not (np.isfinite(pos).all() and np.isfinite(off).all()):
+            raise ValueError("correction positions and offsets must be finite")
         object.__setattr__(self, "nodes", nodes)
         object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "holding_offsets", off)
 
     @staticmethod
     def translated_slice(nodes, x: np.ndarray, translation) -> "ShapeCorrection":
@@ -48,8 +55,19 @@ class ShapeCorrection:
         nodes = np.asarray(nodes, np.int64).ravel()
         return ShapeCorrection(nodes, x[nodes] + np.asarray(translation, float))
 
+    def combined(self, later: "ShapeCorrection") -> "ShapeCorrection":
+        """This correction and a later one (which wins on shared nodes)."""
+        keep = ~np.isin(self.nodes, later.nodes)
+        return ShapeCorrection(np.concatenate([self.nodes[keep], later.nodes]),
+                               np.vstack([self.positions[keep], later.positions]),
+                               self.holding_offsets + later.holding_offsets)
+
+    @property
+    def empty(self) -> bool:
+        return len(self.nodes) == 0 and not self.holding_offsets.any()
+
     def key(self) -> bytes:
-        return self.nodes.tobytes() + self.positions.tobytes()
+        return self.nodes.tobytes() + self.positions.tobytes() + self.holding_offsets.tobytes()
 
 
 class GripperPoses(LeafSystem):
@@ -172,6 +190,8 @@ class FemShapeEstimator(LeafSystem):
             raise ValueError(f"correction node index out of range 0..{self.mesh.num_nodes - 1}")
         keep = ~np.isin(c.nodes, self._fixed)
         nodes, first = np.unique(c.nodes[keep], return_index=True)
-        return (np.concatenate([self._fixed, nodes]),
-                np.vstack([holding_targets(self.grasp, self.mesh.nodes, self.holding, X_WE),
-                           c.positions[keep][first]]))
+        held = holding_targets(self.grasp, self.mesh.nodes, self.holding, X_WE)
+        nl = len(self.holding["left"])
+        held[:nl] += c.holding_offsets[0]
+        held[nl:] += c.holding_offsets[1]
+        return np.concatenate([self._fixed, nodes]), np.vstack([held, c.positions[keep][first]])

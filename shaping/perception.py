@@ -1,0 +1,252 @@
+"""From RGB-D frames to the object's point cloud in the world frame (paper:
+Image Processing, Fig. 7), and a D435-like depth noise model for the sim
+camera.
+
+The steps, each a pure function on numpy images (OpenCV does the image
+work):
+
+1. the green grippers by colour (HSV threshold);
+2. keep only pixels inside the region the grippers span (the convex hull of
+   their pixels, so the object between them), not the grippers themselves,
+   and not deeper than the nearest gripper pixel plus a margin (0.5 m);
+3. on the first frame, k-means on the hue of what is left gives the
+   object's dominant colour; every frame is then segmented by that hue;
+4. back-projection with the intrinsics, then the camera pose X_WC.
+
+`CameraPerception` is the LeafSystem; `DepthNoise` degrades a depth image
+the way a stereo depth camera does (noise growing as z^2, dropped pixels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionParams:
+    gripper_hue: tuple = (40, 85)  # OpenCV hue (0..179) range of the green grippers
+    gripper_min_saturation: int = 80
+    gripper_min_value: int = 40
+    depth_margin: float = 0.5  # drop pixels deeper than the nearest gripper pixel + this [m]
+    gripper_dilation_px: int = 3  # grow the gripper mask before removing it (its edges)
+    hue_clusters: int = 3
+    min_hue_halfwidth: float = 8.0
+    min_saturation: int = 50  # pixels greyer than this are never the object (arms, table shadows)
+    voxel_size: float = 0.003  # the cloud is downsampled on this grid [m] (0: not)
+    min_points: int = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectHue:
+    center: float  # OpenCV hue units (0..179)
+    halfwidth: float
+
+
+class PerceptionError(ValueError):
+    """The frame cannot be processed (wrong image type or size, no grippers seen)."""
+
+
+def hsv_of(rgb: np.ndarray) -> np.ndarray:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise PerceptionError(f"expected an (h, w, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+
+
+def gripper_mask(hsv: np.ndarray, p: PerceptionParams) -> np.ndarray:
+    lo = np.array([p.gripper_hue[0], p.gripper_min_saturation, p.gripper_min_value], np.uint8)
+    hi = np.array([p.gripper_hue[1], 255, 255], np.uint8)
+    return cv2.inRange(hsv, lo, hi) > 0
+
+
+def between_grippers(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams) -> np.ndarray:
+    """Pixels inside the convex hull of the gripper pixels, minus the
+    (dilated) grippers, with a valid depth no deeper than the nearest
+    gripper pixel + margin. Empty if no gripper is seen."""
+    h, w = grip.shape
+    ys, xs = np.nonzero(grip)
+    if len(xs) < 10:
+        return np.zeros_like(grip)
+    hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32))
+    region = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(region, hull, 1)
+    k = 2 * p.gripper_dilation_px + 1
+    grown = cv2.dilate(grip.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    valid = np.isfinite(depth) & (depth > 0)
+    gd = depth[grip & valid]
+    if gd.size == 0:
+        return np.zeros_like(grip)
+    return (region > 0) & ~grown & valid & (depth <= gd.min() + p.depth_margin)
+
+
+def _hue_angle(h: np.ndarray) -> np.ndarray:
+    return h.astype(np.float32) * (2 * np.pi / 180.0)
+
+
+def hue_distance(h: np.ndarray, center: float) -> np.ndarray:
+    """Circular distance in OpenCV hue units (the hue wheel wraps at 180)."""
+    d = np.abs(h.astype(np.float32) - center) % 180.0
+    return np.minimum(d, 180.0 - d)
+
+
+def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: int = 0) -> ObjectHue:
+    """k-means on the hue (embedded on the unit circle, as hue wraps) of the
+    saturated pixels in mask; the largest cluster is the object's colour."""
+    sel = mask & (hsv[:, :, 1] >= p.min_saturation)
+    h = hsv[:, :, 0][sel]
+    if h.size < p.min_points:
+        raise PerceptionError(f"only {h.size} coloured pixels between the grippers: is the object in view?")
+    a = _hue_angle(h)
+    data = np.column_stack([np.cos(a), np.sin(a)]).astype(np.float32)
+    k = min(p.hue_clusters, len(data))
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    _, labels, centers = cv2.kmeans(data, k, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+    labels = labels.ravel()
+    best = np.bincount(labels, minlength=k).argmax()
+    c = centers[best]
+    center = (np.degrees(np.arctan2(c[1], c[0])) % 360.0) / 2.0
+    spread = hue_distance(h[labels == best], center)
+    return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())))
+
+
+def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: PerceptionParams) -> np.ndarray:
+    return region & (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth) & (hsv[:, :, 1] >= p.min_saturation)
+
+
+def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo) -> np.ndarray:
+    """Camera-frame points (k, 3) of the masked pixels (Drake's camera frame:
+    z forward, x right, y down), pinhole model."""
+    v, u = np.nonzero(mask)
+    z = depth[v, u].astype(float)
+    x = (u - info.center_x()) * z / info.focal_x()
+    y = (v - info.center_y()) * z / info.focal_y()
+    return np.column_stack([x, y, z])
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the mean) per occupied voxel."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    out = np.zeros((len(counts), 3))
+    np.add.at(out, inv, points)
+    return out / counts[:, None]
+
+
+def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: RigidTransform,
+                 hue: ObjectHue | None, p: PerceptionParams = PerceptionParams()) -> tuple[np.ndarray, ObjectHue]:
+    """The object's points in the world frame (k, 3), and the hue used (the
+    one given, or found on this frame when None)."""
+    if depth.shape != rgb.shape[:2]:
+        raise PerceptionError(f"colour {rgb.shape[:2]} and depth {depth.shape} images differ in size")
+    hsv = hsv_of(rgb)
+    region = between_grippers(gripper_mask(hsv, p), depth, p)
+    if hue is None:
+        hue = dominant_hue(hsv, region, p)
+    pts_C = back_project(depth, object_mask(hsv, region, hue, p), info)
+    pts_W = pts_C @ X_WC.rotation().matrix().T + X_WC.translation()
+    return voxel_downsample(pts_W, p.voxel_size), hue
+
+
+class CameraPerception(LeafSystem):
+    """The object's point cloud in the world frame from the RGB-D frames.
+    The object's hue is found on the first frame (at initialisation) and
+    kept in the state; an empty cloud (object out of view, occluded) is an
+    empty (0, 3) array, not an error.
+
+    .. pydrake_system::
+
+        name: CameraPerception
+        input_ports:
+        - rgb_image
+        - depth_image
+        output_ports:
+        - point_cloud_W
+    """
+
+    def __init__(self, info: CameraInfo, X_WC: RigidTransform, params: PerceptionParams = PerceptionParams()):
+        super().__init__()
+        self.info, self.X_WC, self.params = info, X_WC, params
+        self._rgb = self.DeclareAbstractInputPort("rgb_image", AbstractValue.Make(ImageRgba8U()))
+        self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
+        self._hue = self.DeclareAbstractState(AbstractValue.Make(ObjectHue(-1.0, 0.0)))
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._first_frame)
+        self.DeclareAbstractOutputPort("point_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))), self._cloud,
+                                       prerequisites_of_calc={self.all_input_ports_ticket(),
+                                                              self.abstract_state_ticket(self._hue)})
+        self.process_ms: list[float] = []  # instrumentation: time per processed frame
+
+    def _images(self, context):
+        rgb = np.array(self._rgb.Eval(context).data, copy=False)[:, :, :3]
+        depth = np.array(self._depth.Eval(context).data, copy=False)[:, :, 0]
+        return np.ascontiguousarray(rgb), depth
+
+    def _first_frame(self, context, state):
+        rgb, depth = self._images(context)
+        _, hue = object_cloud(rgb, depth, self.info, self.X_WC, None, self.params)
+        state.get_mutable_abstract_state(self._hue).set_value(hue)
+
+    def _cloud(self, context, output):
+        t0 = time.perf_counter()
+        hue = context.get_abstract_state(self._hue).get_value()
+        rgb, depth = self._images(context)
+        cloud, _ = object_cloud(rgb, depth, self.info, self.X_WC, hue if hue.center >= 0 else None, self.params)
+        output.set_value(cloud)
+        self.process_ms.append(1e3 * (time.perf_counter() - t0))
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthNoiseParams:
+    """A stereo depth camera's errors: Gaussian noise with std
+    `std_at_1m` * z^2 (RealSense D435 at 848 px, 0.08 px subpixel: about
+    2.6 mm at 1 m), and a fraction `dropout` of pixels returning no depth."""
+
+    std_at_1m: float = 0.0026
+    dropout: float = 0.02
+    seed: int = 0
+
+
+def noisy_depth(depth: np.ndarray, p: DepthNoiseParams, rng: np.random.Generator) -> np.ndarray:
+    d = depth.astype(np.float32, copy=True)
+    ok = np.isfinite(d) & (d > 0)
+    d[ok] += (p.std_at_1m * d[ok] ** 2 * rng.standard_normal(int(ok.sum()))).astype(np.float32)
+    d[ok & (rng.random(d.shape) < p.dropout)] = 0.0  # no return
+    return d
+
+
+class DepthNoise(LeafSystem):
+    """A depth image degraded by `noisy_depth`; the noise of a frame depends
+    only on the seed and the time, so a rerun is the same run.
+
+    .. pydrake_system::
+
+        name: DepthNoise
+        input_ports:
+        - depth_image
+        output_ports:
+        - depth_image
+    """
+
+    def __init__(self, params: DepthNoiseParams, width: int, height: int):
+        super().__init__()
+        self.params = params
+        self._in = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
+        self.DeclareAbstractOutputPort("depth_image", lambda: AbstractValue.Make(ImageDepth32F(width, height)),
+                                       self._calc)
+
+    def _calc(self, context, output):
+        img = self._in.Eval(context)
+        d = np.array(img.data, copy=False)[:, :, 0]
+        rng = np.random.default_rng([self.params.seed, int(round(context.get_time() * 1e6))])
+        out = output.get_mutable_value()
+        np.array(out.mutable_data, copy=False)[:, :, 0] = noisy_depth(d, self.params, rng)
