@@ -1,6 +1,8 @@
-"""The closed shaping loop on the simulated station (paper Fig. 2 without
-vision, as in its simulated experiments): measured joints -> gripper poses
--> FEM shape estimate -> PCA servo -> dual-arm QP -> joint commands.
+"""The closed shaping loop on the simulated station (paper Fig. 2):
+measured joints -> gripper poses -> FEM shape estimate -> (camera cloud ->
+ICP correction) -> PCA servo -> dual-arm QP -> joint commands. With
+`vision.enabled: false` the servo reads the FEM estimate alone, as in the
+paper's simulated experiments.
 
 `build_shaping_diagram` wires it; `run_shaping` simulates until the servo
 stops and returns the report. Ground truth (the plant's deformable state)
@@ -21,6 +23,8 @@ from shaping.config import Scenario
 from shaping.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.estimator import FemShapeEstimator, GripperPoses
 from shaping.fem import FemError
+from shaping.icp import STATUS, IcpCorrection, IcpParams
+from shaping.perception import CameraPerception, PerceptionParams
 from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
 from shaping.servo import PcaServo, ServoState, initial_window
 from shaping.station import DeformableMeshcatVisualizer, MakeStation, Station
@@ -39,6 +43,8 @@ class ShapingSetup:
     target_max_von_mises_pa: float
     discarded_samples: int
     target_check: str  # "" or the reason the target was refused
+    perception: CameraPerception | None = None
+    icp: IcpCorrection | None = None
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -83,7 +89,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     st = builder.AddSystem(station.diagram)
     poses = builder.AddSystem(GripperPoses(station.arms_plant))
     builder.AddSystem(estimator)
-    servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check))
+    servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check,
+                                       error_in_cloud_frame=scenario.vision.use_icp_transform))
     limits = DiffIkLimits.from_plant(station.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
     diffik = builder.AddSystem(DualArmDiffIk(station.arms_plant, limits, period=cfg.diffik_period,
@@ -95,7 +102,28 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), servo.GetInputPort(f"X_WE_{s}"))
         builder.Connect(servo.GetOutputPort(f"X_WE_goal_{s}"), diffik.GetInputPort(f"X_WE_goal_{s}"))
         builder.Connect(diffik.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
-    builder.Connect(estimator.GetOutputPort("tet_positions"), servo.GetInputPort("shape"))
+    shape_port = estimator.GetOutputPort("tet_positions")
+    perception = icp = None
+    if scenario.vision.enabled:
+        v = scenario.vision
+        perception = builder.AddSystem(CameraPerception(station.camera_info, station.X_WC,
+                                                        PerceptionParams(depth_margin=v.depth_margin)))
+        icp = builder.AddSystem(IcpCorrection(
+            station.model_mesh, estimator.holding, lambda X, c: estimator.predict(X, c)[0],
+            IcpParams(fitness_threshold=v.fitness_threshold, fitness_distance=v.fitness_distance,
+                      max_corrections=v.max_corrections, method=v.icp_method, max_translation=v.max_icp_translation,
+                      max_rotation_deg=v.max_icp_rotation_deg, use_transform=v.use_icp_transform)))
+        cam = scenario.camera.name
+        builder.Connect(st.GetOutputPort(f"{cam}.rgb_image"), perception.GetInputPort("rgb_image"))
+        builder.Connect(st.GetOutputPort(f"{cam}.depth_image"), perception.GetInputPort("depth_image"))
+        builder.Connect(perception.GetOutputPort("point_cloud_W"), icp.GetInputPort("point_cloud_W"))
+        builder.Connect(estimator.GetOutputPort("tet_positions"), icp.GetInputPort("tet_positions"))
+        for s in SIDES:
+            builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), icp.GetInputPort(f"X_WE_{s}"))
+        builder.Connect(icp.GetOutputPort("X_MC"), servo.GetInputPort("X_MC"))
+        builder.Connect(icp.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
+        shape_port = icp.GetOutputPort("corrected_positions")
+    builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(estimator.GetOutputPort("von_mises_node"), servo.GetInputPort("von_mises_node"))
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
     if meshcat is not None:
@@ -108,10 +136,10 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(src.get_output_port(), target_vis.get_input_port(0))
         est_vis = builder.AddSystem(DeformableMeshcatVisualizer(
             meshcat, "/shaping/estimate", mesh, rgba=(0.1, 0.3, 0.9, 1.0), publish_period=0.2, wireframe=True))
-        builder.Connect(estimator.GetOutputPort("tet_positions"), est_vis.get_input_port(0))
+        builder.Connect(shape_port, est_vis.get_input_port(0))
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
-                        discarded, target_check)
+                        discarded, target_check, perception, icp)
 
 
 def _stats(values) -> dict:
@@ -220,6 +248,12 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "sim_time_s": float(root.get_time()),
         "wall_time_s": wall,
         "build_time_s": build_s,
+        "vision": s.icp is not None,
+        "icp_fitness": log.icp_fitness,
+        "corrections": log.corrections,
+        "total_corrections": int(np.sum(log.corrections)),
+        "vision_status": [STATUS[k] if k >= 0 else "none" for k in log.vision_status],
+        "iterations_without_cloud": sum(1 for k in log.vision_status if k >= 0 and STATUS[k] == "no_cloud"),
         "timing_ms": {
             "estimator": _stats(log.estimator_ms),
             "servo": _stats(log.servo_ms),
@@ -227,6 +261,15 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
             "iteration": _stats(iter_wall),
         },
     }
+    # The paper's Table 5 stages, per iteration (medians, seconds): SIM the FEM
+    # solve, IMPROC the cloud (render included), CORREC ICP and corrections,
+    # CTRL the rest of an iteration (servo, QP, the arms' motion and settling).
+    sim = _stats(s.estimator.solve_ms)["median"] or 0.0
+    improc = _stats(s.perception.process_ms)["median"] if s.perception else 0.0
+    correc = _stats(s.icp.correct_ms)["median"] if s.icp else 0.0
+    it = report["timing_ms"]["iteration"]["median"]
+    report["stages_s"] = {"SIM": sim / 1e3, "IMPROC": (improc or 0.0) / 1e3, "CORREC": (correc or 0.0) / 1e3,
+                          "CTRL": (it - sim - (improc or 0.0) - (correc or 0.0)) / 1e3 if it else None}
     if s.estimator.last_error:
         report["estimator_error"] = s.estimator.last_error
     if camera_png is not None:

@@ -102,6 +102,10 @@ class CameraSettings:
     position: list[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
     look_at: list[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
     background: list[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
+    # D435-like depth errors (0: a perfect depth image): noise std = depth_noise_std_at_1m * z^2 [m],
+    # and the fraction of pixels with no depth.
+    depth_noise_std_at_1m: float = 0.0
+    depth_dropout: float = 0.0
 
 
 @dataclasses.dataclass
@@ -170,7 +174,8 @@ class ControllerConfig:
     targets; each pose step is scaled to at most `max_step_translation` [m]
     and `max_step_rotation_deg` per gripper. Stops: error (eq. 28) below
     `error_threshold` [m], von Mises above `von_mises_limit` [Pa] (none if
-    unset), `max_iterations`, or a step the arms cannot make.
+    unset), `max_iterations`, a step the arms cannot make, or no 2 %
+    improvement of the best error in `stall_iterations` (0: never).
     Motion: joints move at most `joint_velocity_fraction` of their rated
     speed, accelerate at most `joint_acceleration_limit` [rad/s^2], grippers
     at most `max_gripper_speed` [m/s]; `settle_time` [s] is waited after a
@@ -182,6 +187,7 @@ class ControllerConfig:
     interpolation_steps: int = 5
     error_threshold: float = 0.05
     max_iterations: int = 200
+    stall_iterations: int = 20
     max_step_translation: float = 0.01
     max_step_rotation_deg: float = 3.0
     sample_translation: float = 0.02
@@ -194,6 +200,34 @@ class ControllerConfig:
     settle_time: float = 0.1
     diffik_period: float = 0.01
     motion_timeout: float = 3.0
+
+
+@dataclasses.dataclass
+class VisionConfig:
+    """The camera loop (paper: Image Processing, Vision-Based Correction).
+    `enabled` false: the servo reads the model's prediction alone. ICP:
+    `fitness_threshold` on the fraction of cloud points within
+    `fitness_distance` [m] of the model surface; below it up to
+    `max_corrections` slice corrections; `icp_method` point_to_plane or
+    point_to_point; alignments beyond `max_icp_translation` [m] or
+    `max_icp_rotation_deg` are rejected. `depth_margin` [m]: pixels deeper
+    than the nearest gripper pixel by more are dropped. The servo reads the
+    corrected mesh."""
+
+    enabled: bool = True
+    fitness_threshold: float = 0.8
+    fitness_distance: float = 0.005
+    max_corrections: int = 5
+    icp_method: str = "point_to_plane"
+    max_icp_translation: float = 0.03
+    max_icp_rotation_deg: float = 10.0
+    depth_margin: float = 0.5
+    # The paper's use of the ICP transform T: corrections against the aligned
+    # cloud and eq. 28 as printed, e = ||m* - T^-1 m~||. Off by default: with
+    # a calibrated camera and measured grippers the world frame is right, and
+    # on a flat sponge T carries a 1-2 mm bias (sliding along the faces,
+    # partial view) that at 579 nodes is an error floor of ~0.05-0.07 m.
+    use_icp_transform: bool = False
 
 
 @dataclasses.dataclass
@@ -215,6 +249,11 @@ class Scenario:
     scripted_motion: ScriptedMotion = dataclasses.field(default_factory=ScriptedMotion)
     target: Optional[TargetConfig] = None
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
+    vision: VisionConfig = dataclasses.field(default_factory=VisionConfig)
+    # Where the controller's model mesh sits off the real object at the grasp
+    # (translation [m], rotation about the object's centre): the paper's
+    # misaligned noodle. The camera correction has to find it.
+    model_offset: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
 
 
 # ----------------------------------------------------------------------------
@@ -383,6 +422,20 @@ def validate_scenario(s: Scenario) -> None:
             _vec(d.translation, 3, f"target.{side}.translation")
             _vec(d.rpy_deg, 3, f"target.{side}.rpy_deg")
     validate_controller(s.controller)
+    v = s.vision
+    if not 0 < v.fitness_threshold <= 1:
+        raise ScenarioError("vision.fitness_threshold must be in (0, 1]")
+    for name in ("fitness_distance", "max_icp_translation", "max_icp_rotation_deg", "depth_margin"):
+        if not getattr(v, name) > 0:
+            raise ScenarioError(f"vision.{name} must be positive, got {getattr(v, name)}")
+    if v.max_corrections < 0:
+        raise ScenarioError("vision.max_corrections must be >= 0")
+    if v.icp_method not in ("point_to_plane", "point_to_point"):
+        raise ScenarioError(f"vision.icp_method must be point_to_plane or point_to_point, got '{v.icp_method}'")
+    if c.depth_noise_std_at_1m < 0 or not 0 <= c.depth_dropout < 1:
+        raise ScenarioError("camera.depth_noise_std_at_1m must be >= 0 and camera.depth_dropout in [0, 1)")
+    _vec(s.model_offset.translation, 3, "model_offset.translation")
+    _vec(s.model_offset.rpy_deg, 3, "model_offset.rpy_deg")
 
 
 def validate_controller(c: "ControllerConfig") -> None:
@@ -398,6 +451,8 @@ def validate_controller(c: "ControllerConfig") -> None:
         raise ScenarioError("controller.interpolation_steps (n) must be at least 1")
     if c.max_iterations < 1:
         raise ScenarioError("controller.max_iterations must be at least 1")
+    if c.stall_iterations < 0:
+        raise ScenarioError("controller.stall_iterations must be >= 0")
     positive = ("error_threshold", "max_step_translation", "max_step_rotation_deg", "sample_translation",
                 "sample_rotation_deg", "sample_max_stretch", "joint_acceleration_limit", "max_gripper_speed",
                 "diffik_period", "motion_timeout")

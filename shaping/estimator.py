@@ -8,6 +8,7 @@ read only what a real cell gives (measured joint positions).
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -149,6 +150,7 @@ class FemShapeEstimator(LeafSystem):
         self._memo = (None, None)
         self._last = mesh.nodes.copy()  # warm start for the next solve
         self.last_error = ""
+        self.solve_ms: list[float] = []  # instrumentation: time per solve of the system's own output
 
     def _solve(self, context):
         X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
@@ -156,6 +158,7 @@ class FemShapeEstimator(LeafSystem):
         key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes() + corr.key()
         if self._memo[0] != key:
             nodes, pos = self.dirichlet(X, corr)
+            t0 = time.perf_counter()
             try:
                 x, _ = self.fem.solve(nodes, pos, x0=self._last)
             except FemError as e:
@@ -170,6 +173,7 @@ class FemShapeEstimator(LeafSystem):
             self._last = x
             vm_e, vm_n = self.fem.stress(x)
             self._memo = (key, (x, vm_e, vm_n))
+            self.solve_ms.append(1e3 * (time.perf_counter() - t0))
         return self._memo[1]
 
     def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,

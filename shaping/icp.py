@@ -1,7 +1,12 @@
 """Vision-based correction of the FEM model (paper: eq. 10-12, Fig. 8, 9, 19).
 
 Point-to-plane ICP (Open3D) aligns the camera's cloud of the object with
-the model's predicted surface; the fitness (eq. 10) is the fraction of
+the model's predicted surface. On a flat object (a sponge at rest) the
+point-to-plane normal equations are singular along the faces and Open3D's
+step can fly off (11 m in a test); such a jump falls back to point-to-point,
+and if that jumps too, to the identity: the camera is calibrated and the
+grippers' poses are measured, so a large rigid motion is not believed.
+The fitness (eq. 10) is the fraction of
 cloud points within `fitness_distance` of that surface after alignment
 (Open3D's definition: inliers over the cloud's points). Below the
 threshold, the farthest cloud point from the model (eq. 11, by
@@ -11,13 +16,29 @@ the grippers' axis (eq. 12), by the gap, through the FEM; when the slice
 meets a gripper's holding nodes, that gripper's holding nodes move instead
 (Fig. 19). This repeats until the fitness passes or `max_corrections`.
 
+By default (`use_transform` false) the ICP transform is computed and
+reported but not applied: the camera is calibrated and the grippers are
+measured, so the fitness and the corrections compare the model with the
+cloud where the camera put it. An ICP alignment can hide a deformation as
+a rigid motion (a 1.5 cm error at one end became a 2.3 cm slide along the
+sponge in a test), and a corrected mesh in the aligned frame is off in the
+world by that motion. `use_transform` true is the paper's scheme.
+
+Cloud points farther than `outlier_distance` from the model are dropped
+first: the grippers are measured, so the object is near the model, and such
+a point is something else of the object's colour. A correction the FEM
+cannot solve (no equilibrium) ends the loop with the last good shape
+(status `correction_failed`).
+
 Corrections are recomputed at every iteration from the model's fresh
 prediction (nothing accumulates between iterations), so a correction that
 was right once cannot drag the model later. An empty or tiny cloud leaves
 the prediction as it is (status `no_cloud`); an ICP that moves the cloud
 more than `max_translation` / `max_rotation_deg` is a jump, not an
-alignment, and is rejected (status `icp_rejected`): the prediction is used
-uncorrected and the transform is the identity.
+alignment, and is rejected: the transform is the identity, and the model
+is corrected (if needed) against the cloud where the camera put it
+(`icp_rejected` is set; the status is `icp_rejected` if no correction was
+needed).
 """
 
 from __future__ import annotations
@@ -30,13 +51,14 @@ import numpy as np
 import open3d as o3d
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from shaping.estimator import ShapeCorrection
+from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.mesh import ObjectMesh
 
-STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected")
+STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,8 +72,10 @@ class IcpParams:
     max_translation: float = 0.03  # larger ICP motions are rejected [m]
     max_rotation_deg: float = 10.0
     min_points: int = 50
-    surface_spacing: float = 0.003  # model surface sampled about this densely [m]
-    method: str = "point_to_point"  # or "point_to_plane" (the paper's; see the module doc)
+    surface_spacing: float = 0.004  # model surface sampled about this densely [m]
+    method: str = "point_to_plane"  # the paper's; "point_to_point" is the fallback (module doc)
+    use_transform: bool = False  # correct against the ICP-aligned cloud (the paper) or the cloud as seen
+    outlier_distance: float = 0.05  # cloud points farther than this from the model are not the object [m]
 
 
 @dataclasses.dataclass
@@ -63,6 +87,7 @@ class IcpResult:
     corrections: int
     status: str
     correction: ShapeCorrection
+    icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
 
 
 class SurfaceSampler:
@@ -108,12 +133,25 @@ def icp_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray,
         est = reg.TransformationEstimationPointToPlane()
     elif p.method == "point_to_point":
         est = reg.TransformationEstimationPointToPoint()
+
     else:
-        raise ValueError(f"unknown ICP method '{p.method}' (point_to_point or point_to_plane)")
+        raise ValueError(f"unknown ICP method '{p.method}' (point_to_plane or point_to_point)")
     res = reg.registration_icp(src, dst, p.icp_distance, init, est,
                                reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations))
     ev = reg.evaluate_registration(src, dst, p.fitness_distance, res.transformation)
     return np.asarray(res.transformation), float(ev.fitness)
+
+
+def robust_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: IcpParams,
+                 init: np.ndarray | None = None) -> tuple[np.ndarray, float, bool]:
+    """ICP with the configured method; if that jumps, point-to-point; if that
+    jumps too, the identity (rejected). Returns (T, fitness at T, rejected)."""
+    T, fit = icp_align(cloud, surf_pts, surf_normals, p, init)
+    if _is_jump(T, p) and p.method != "point_to_point":
+        T, fit = icp_align(cloud, surf_pts, surf_normals, dataclasses.replace(p, method="point_to_point"), init)
+    if _is_jump(T, p) or not np.isfinite(T).all():
+        return np.eye(4), fitness(cloud, surf_pts, np.eye(4), p.fitness_distance), True
+    return T, fit, False
 
 
 def fitness(cloud: np.ndarray, surf_pts: np.ndarray, T: np.ndarray, distance: float) -> float:
@@ -152,12 +190,19 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
     if cloud is None or len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none)
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
-    T, fit = icp_align(cloud, pts, nrm, p)
-    if _is_jump(T, p):
-        return IcpResult(x_pred, RigidTransform(), fitness(cloud, pts, np.eye(4), p.fitness_distance), fit, 0,
-                         "icp_rejected", none)
+    # The grippers are measured, so the object is near the model: a point far
+    # from it is something else (a surface of the object's colour behind it).
+    d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(pts)))
+    cloud = cloud[d <= p.outlier_distance]
+    if len(cloud) < p.min_points:
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none)
+    T, fit, rejected = robust_align(cloud, pts, nrm, p)
+    X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
+    if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
+        T, rejected = np.eye(4), True
+        fit = fitness(cloud, pts, T, p.fitness_distance)
     first = fit
-    x, corr, n_corr = x_pred, none, 0
+    x, corr, n_corr, failed = x_pred, none, 0, False
     axis = X_WE["left"].translation() - X_WE["right"].translation()
     while fit < p.fitness_threshold and n_corr < p.max_corrections:
         aligned = cloud @ T[:3, :3].T + T[:3, 3]
@@ -173,20 +218,29 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
             step = ShapeCorrection(holding_offsets=off)
         else:
             step = ShapeCorrection.translated_slice(sl, x, gap)
-        corr = corr.combined(step)
-        x = predict(X_WE, corr)
+        try:
+            x_new = predict(X_WE, corr.combined(step))
+        except FemError:  # the model has no equilibrium with this correction: keep the last good one
+            failed = True
+            break
+        corr, x = corr.combined(step), x_new
         n_corr += 1
         pts, nrm = sampler.points_normals(mesh.visual_positions(x))
-        T, fit = icp_align(cloud, pts, nrm, p, init=T)
-        if _is_jump(T, p):
-            T = np.eye(4)
+        if rejected:  # a distrusted alignment stays off: judge the corrected model in place
             fit = fitness(cloud, pts, T, p.fitness_distance)
-    if n_corr == 0:
+        else:
+            T, fit, rejected = robust_align(cloud, pts, nrm, p, init=T)
+    if p.use_transform:
+        X_MC = RigidTransform(_rotation(T), T[:3, 3])
+    if failed:
+        status = "correction_failed"
+    elif rejected and p.use_transform and n_corr == 0:
+        status = "icp_rejected"
+    elif n_corr == 0:
         status = "aligned"
     else:
         status = "corrected" if fit >= p.fitness_threshold else "max_corrections"
-    return IcpResult(x, RigidTransform(_rotation(T), T[:3, 3]), fit, first,
-                     n_corr, status, corr)
+    return IcpResult(x if n_corr else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -225,10 +279,10 @@ class IcpCorrection(LeafSystem):
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
+        blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned", ShapeCorrection())
         self._result = self.DeclareCacheEntry(
-            "icp_result", lambda: AbstractValue.Make(IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned",
-                                                               ShapeCorrection())),
-            self._calc, prerequisites_of_calc={self.all_input_ports_ticket()})
+            "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
+            prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("corrected_positions", 3 * n,
                                      lambda c, o: o.SetFromVector(self._get(c).corrected.ravel()),
                                      prerequisites_of_calc={self._result.ticket()})
@@ -248,10 +302,10 @@ class IcpCorrection(LeafSystem):
         return self._result.Eval(context)
 
     def _calc(self, context, value):
-        t0 = time.perf_counter()
-        x = self._x.Eval(context).reshape(-1, 3)
+        x = self._x.Eval(context).reshape(-1, 3)  # (upstream work: the FEM solve, the image processing)
         X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
         cloud = np.asarray(self._pc.Eval(context))
+        t0 = time.perf_counter()
         if not np.isfinite(x).all():  # no model shape: nothing to correct
             value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud",
                                       ShapeCorrection()))

@@ -46,8 +46,14 @@ class PerceptionParams:
 
 @dataclasses.dataclass(frozen=True)
 class ObjectHue:
-    center: float  # OpenCV hue units (0..179)
+    """The object's colour: a hue (OpenCV units, 0..179) with a half-width,
+    and the brightness (HSV value) band of the same cluster, which keeps a
+    dark surface of a similar hue (a brown table under an orange noodle) out."""
+
+    center: float
     halfwidth: float
+    value_lo: float = 0.0
+    value_hi: float = 255.0
 
 
 class PerceptionError(ValueError):
@@ -114,11 +120,17 @@ def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: i
     c = centers[best]
     center = (np.degrees(np.arctan2(c[1], c[0])) % 360.0) / 2.0
     spread = hue_distance(h[labels == best], center)
-    return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())))
+    v = hsv[:, :, 2][sel][labels == best].astype(float)
+    lo, hi = np.percentile(v, [2, 98])
+    pad = max(20.0, 0.5 * (hi - lo))
+    return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())), float(lo - pad),
+                     float(hi + pad))
 
 
 def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: PerceptionParams) -> np.ndarray:
-    return region & (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth) & (hsv[:, :, 1] >= p.min_saturation)
+    v = hsv[:, :, 2]
+    return (region & (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth) & (hsv[:, :, 1] >= p.min_saturation)
+            & (v >= hue.value_lo) & (v <= hue.value_hi))
 
 
 def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo) -> np.ndarray:

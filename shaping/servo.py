@@ -215,7 +215,8 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
 
 # -- the system ------------------------------------------------------------------
 
-STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "target_unreachable", "fault")
+STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "stalled", "target_unreachable",
+                "fault")
 
 
 @dataclasses.dataclass
@@ -227,6 +228,9 @@ class ServoLog:
     max_von_mises_pa: list = dataclasses.field(default_factory=list)
     step_fraction: list = dataclasses.field(default_factory=list)  # of the last commanded step, achieved
     explained_variance: list = dataclasses.field(default_factory=list)  # CP(k) of the window
+    icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
+    corrections: list = dataclasses.field(default_factory=list)
+    vision_status: list = dataclasses.field(default_factory=list)
     estimator_ms: list = dataclasses.field(default_factory=list)
     servo_ms: list = dataclasses.field(default_factory=list)
     wall_s: list = dataclasses.field(default_factory=list)
@@ -261,19 +265,25 @@ class PcaServo(LeafSystem):
         - X_WE_left
         - X_WE_right
         - motion_status
+        - X_MC (optional)
+        - shape_quality (optional)
         output_ports:
         - X_WE_goal_left
         - X_WE_goal_right
         - servo_state
 
-    `shape` is the estimated (later: camera-corrected) tet mesh (3n); the
-    goals start at the initial poses, and on a stop they are the poses
-    measured then, so the arms hold. `servo_state` carries the iteration,
+    `shape` is the estimated or camera-corrected tet mesh (3n). With the
+    camera, X_MC is the ICP transform from the cloud to the model; with
+    error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
+    ||m* - m~||, see VisionConfig); shape_quality ([fitness,
+    corrections, status index], from IcpCorrection) is logged. The goals
+    start at the initial poses, and on a stop they are the poses measured
+    then, so the arms hold. `servo_state` carries the iteration,
     the stop reason and the log (a ServoState).
     """
 
     def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
-                 predict: Predictor | None = None, stop_reason: str = ""):
+                 predict: Predictor | None = None, stop_reason: str = "", error_in_cloud_frame: bool = False):
         super().__init__()
         from shaping.diffik import FAULT, REACHED, STUCK
 
@@ -281,6 +291,7 @@ class PcaServo(LeafSystem):
         self.cfg = cfg
         self.m_star = np.ravel(target_shape).astype(float)
         self._predict = predict
+        self._cloud_frame = error_in_cloud_frame
         self._gains = np.asarray(cfg.gains, float)
         n3 = len(self.m_star)
         if window.M.shape[0] != n3:
@@ -291,6 +302,8 @@ class PcaServo(LeafSystem):
         self._vm = self.DeclareVectorInputPort("von_mises_node", n3 // 3)
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._status = self.DeclareVectorInputPort("motion_status", 1)
+        self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
+        self._quality = self.DeclareVectorInputPort("shape_quality", 3)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -328,8 +341,10 @@ class PcaServo(LeafSystem):
             m = self._shape.Eval(context)
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
+            X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
+            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(3, np.nan)
             t1 = _time.perf_counter()
-            self._iterate(st, m, vm, X, t)
+            self._iterate(st, m, vm, X, t, X_MC, quality)
             st.log.estimator_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (_time.perf_counter() - t1))
             st.log.wall_s.append(_time.perf_counter())
@@ -344,7 +359,8 @@ class PcaServo(LeafSystem):
         """Stop, holding the arms where they were measured."""
         st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
 
-    def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float) -> None:
+    def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
+                 X_MC: RigidTransform | None = None, quality: np.ndarray | None = None) -> None:
         cfg = self.cfg
         st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
         st.log = copy_log(st.log)
@@ -358,7 +374,15 @@ class PcaServo(LeafSystem):
             a, c = w * pose_step(st.step_start, X), w * st.commanded_step
             fraction = float(a @ c / max(c @ c, 1e-300))
             st.window.push(m, X)
-        e = shape_error(m, self.m_star)
+        m_seen = m
+        if X_MC is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
+            X_CM = X_MC.inverse()
+            m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
+        e = shape_error(m_seen, self.m_star)
+        q = np.full(3, np.nan) if quality is None else quality
+        st.log.icp_fitness.append(float(q[0]))
+        st.log.corrections.append(int(q[1]) if np.isfinite(q[1]) else 0)
+        st.log.vision_status.append(int(q[2]) if np.isfinite(q[2]) else -1)
         st.log.time_s.append(t)
         st.log.estimated_error_m.append(e)
         st.log.max_von_mises_pa.append(float(vm.max()))
@@ -370,8 +394,16 @@ class PcaServo(LeafSystem):
             return self._stop(st, "converged", X)
         if vm.max() > limit:
             return self._stop(st, "stress_limit", X)
-        if st.commanded_step is not None and fraction < 0.1 and np.abs(st.commanded_step).max() > 1e-4:
-            return self._stop(st, "infeasible_step", X)  # the arms could not make a real step
+        c = st.commanded_step
+        if (c is not None and fraction < 0.1
+                and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
+            # the arms did not make a real step (over 1 mm or 0.2 deg; smaller
+            # ones drown in the arms' compliance under the object's load)
+            return self._stop(st, "infeasible_step", X)
+        w = cfg.stall_iterations
+        errs = st.log.estimated_error_m
+        if w and len(errs) > w and min(errs[-w:]) > 0.98 * min(errs[:-w]):
+            return self._stop(st, "stalled", X)
         if st.iteration >= cfg.max_iterations:
             return self._stop(st, "max_iterations", X)
         dr = control_step(m, self.m_star, p, L_inv, self._gains, cfg.interpolation_steps)

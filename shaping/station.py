@@ -66,7 +66,7 @@ from pydrake.geometry import (
     Role,
 )
 from pydrake.manipulation import IiwaDriver, SimIiwaDriver
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RollPitchYaw, RigidTransform, RotationMatrix
 from pydrake.multibody.fem import DeformableBodyConfig
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
@@ -202,7 +202,8 @@ class Station:
     scene_graph: object
     arms_plant: MultibodyPlant  # kinematics only: the controller's view
     plant_mesh: ObjectMesh  # the simulated object's mesh, world frame at rest
-    model_mesh: ObjectMesh  # the controller's model mesh, world frame at rest
+    model_mesh: ObjectMesh  # the controller's model mesh, world frame at rest (where the controller believes)
+    model_material_points: np.ndarray  # (n, 3) where the model's nodes really are on the object at rest
     grasp: Grasp
     q_grasp: np.ndarray  # (14,) joint positions at the grasp
     X_WC: RigidTransform  # camera pose (a calibrated, known quantity)
@@ -217,7 +218,7 @@ class Station:
         # Model nodes embedded in the plant's rest mesh, for scoring the
         # controller's model against the plant's (different) mesh.
         self._truth_tet, self._truth_w = barycentric_coordinates(
-            self.plant_mesh.nodes, self.plant_mesh.tets, self.model_mesh.nodes
+            self.plant_mesh.nodes, self.plant_mesh.tets, self.model_material_points
         )
 
     def truth_at_model_nodes(self, ground_truth_positions: np.ndarray) -> np.ndarray:
@@ -275,7 +276,13 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     model_mesh_O = build_object_mesh(scenario, scenario.model_mesh)
     R, p = X_WO.rotation().matrix(), X_WO.translation()
     plant_mesh = plant_mesh_O.transformed(R, p)
-    model_mesh = model_mesh_O.transformed(R, p)
+    model_true = model_mesh_O.transformed(R, p)  # the model's nodes as material points of the real object
+    # The controller's belief of where the object sits: off by model_offset
+    # (rotation about the object's centre, then translation; world frame).
+    off = scenario.model_offset
+    R_off = RollPitchYaw(np.radians(off.rpy_deg)).ToRotationMatrix().matrix()
+    c = p
+    model_mesh = model_true.transformed(R_off, c - R_off @ c + np.asarray(off.translation, float))
 
     # Grasp: poses from the object's geometry, joint positions by IK.
     arms_plant = make_arms_plant(st.directives_file)
@@ -376,7 +383,17 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     sensor.set_name("rgbd_sensor")
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     builder.ExportOutput(sensor.color_image_output_port(), f"{scenario.camera.name}.rgb_image")
-    builder.ExportOutput(sensor.depth_image_32F_output_port(), f"{scenario.camera.name}.depth_image")
+    depth_port = sensor.depth_image_32F_output_port()
+    cam = scenario.camera
+    if cam.depth_noise_std_at_1m > 0 or cam.depth_dropout > 0:
+        from shaping.perception import DepthNoise, DepthNoiseParams
+
+        noise = builder.AddSystem(DepthNoise(
+            DepthNoiseParams(cam.depth_noise_std_at_1m, cam.depth_dropout, scenario.random_seed), cam.width, cam.height))
+        noise.set_name("depth_noise")
+        builder.Connect(depth_port, noise.get_input_port(0))
+        depth_port = noise.get_output_port(0)
+    builder.ExportOutput(depth_port, f"{scenario.camera.name}.depth_image")
 
     # Sim-only ground truth of the object.
     gt = builder.AddSystem(ObjectGroundTruth(dm.GetGeometryId(body_id), plant_mesh.num_nodes))
@@ -402,7 +419,8 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     diagram.set_name("station")
     station = Station(
         diagram=diagram, plant=plant, scene_graph=scene_graph, arms_plant=arms_plant,
-        plant_mesh=plant_mesh, model_mesh=model_mesh, grasp=grasp, q_grasp=q_grasp, X_WC=X_WC,
+        plant_mesh=plant_mesh, model_mesh=model_mesh, model_material_points=model_true.nodes, grasp=grasp,
+        q_grasp=q_grasp, X_WC=X_WC,
         camera_info=color_camera.core().intrinsics(), object_body_id=body_id, held_vertices=held,
         meshcat=meshcat,
     )

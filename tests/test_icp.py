@@ -1,0 +1,156 @@
+"""IcpCorrection: alignment, correction of a wrong model, and the cases a
+real camera produces (no cloud, a jump)."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from shaping.config import Scenario
+from shaping.estimator import FemShapeEstimator, ShapeCorrection
+from shaping.grasp import SIDES, forward_kinematics
+from shaping.icp import IcpCorrection, IcpParams, SurfaceSampler, correct_shape, icp_align
+from shaping.servo import apply_pose_step
+
+
+@pytest.fixture(scope="module")
+def model(default_station):
+    st = default_station
+    est = FemShapeEstimator(st.model_mesh, st.grasp, Scenario().estimator_material)
+    X0 = forward_kinematics(st.arms_plant, st.arms_plant.CreateDefaultContext(), st.q_grasp)
+    sampler = SurfaceSampler(st.model_mesh, IcpParams().surface_spacing)
+    return st, est, X0, sampler
+
+
+def _seen_cloud(st, sampler, x, keep=0.4, noise=0.0, seed=0):
+    """Points of the surface of shape x that the camera faces (a synthetic cloud)."""
+    pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x))
+    facing = np.einsum("ij,ij->i", nrm, st.X_WC.translation() - pts) > 0
+    rng = np.random.default_rng(seed)
+    c = pts[facing][rng.random(facing.sum()) < keep]
+    return c + noise * rng.standard_normal(c.shape)
+
+
+def _predict(est):
+    return lambda X, c: est.predict(X, c)[0]
+
+
+def test_icp_recovers_a_known_rigid_offset(model):
+    st, est, X0, sampler = model
+    # a bent sponge: its curvature pins every direction (a flat box would slide along itself)
+    X = apply_pose_step(X0, np.r_[0, -0.01, 0, 0, 0, np.radians(15), 0, 0.01, 0, 0, 0, -np.radians(15)])
+    x, _ = est.predict(X)
+    pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x))
+    off = RigidTransform(RollPitchYaw(0.02, -0.015, 0.03), [0.006, -0.004, 0.005])
+    cloud = _seen_cloud(st, sampler, x, noise=0.001)
+    cloud = cloud @ off.rotation().matrix().T + off.translation()
+    T, fit = icp_align(cloud, pts, nrm, IcpParams())
+    residual = RigidTransform(T) @ off
+    assert np.linalg.norm(residual.translation()) < 0.002
+    assert residual.rotation().ToAngleAxis().angle() < np.radians(0.5)
+    assert fit > 0.95
+
+
+def _sagged(st, est, X0):
+    x0, _ = est.predict(X0)
+    nodes = st.model_mesh.nodes
+    mid = np.flatnonzero(np.abs(nodes[:, 1] - nodes[:, 1].mean()) < 0.01)
+    truth, _ = est.predict(X0, ShapeCorrection.translated_slice(mid, x0, [0, 0, -0.012]))  # it sags in the middle
+    return x0, truth
+
+
+def test_a_correction_brings_a_wrong_model_toward_the_truth(model):
+    st, est, X0, sampler = model
+    x0, truth = _sagged(st, est, X0)
+    cloud = _seen_cloud(st, sampler, truth)
+    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+    assert r.status == "corrected" and r.corrections >= 1
+    assert r.initial_fitness < 0.8 <= r.fitness
+    before = np.linalg.norm(x0 - truth, axis=1)
+    after = np.linalg.norm(r.corrected - truth, axis=1)
+    assert after.mean() < 0.6 * before.mean() and after.max() < 0.6 * before.max()
+
+
+def test_the_papers_scheme_corrects_in_the_aligned_frame(model):
+    """use_transform: the cloud is first aligned by ICP, and the corrected
+    mesh matches the cloud after that alignment (eq. 28's T^-1 m~)."""
+    st, est, X0, sampler = model
+    x0, truth = _sagged(st, est, X0)
+    cloud = _seen_cloud(st, sampler, truth)
+    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
+                      IcpParams(use_transform=True, fitness_threshold=0.9))
+    assert r.corrections >= 1 and r.fitness >= 0.9
+    back = r.X_MC.inverse()
+    in_cloud = r.corrected @ back.rotation().matrix().T + back.translation()
+    mid = np.abs(st.model_mesh.nodes[:, 1] - st.model_mesh.nodes[:, 1].mean()) < 0.03
+    assert np.linalg.norm(in_cloud - truth, axis=1)[mid].mean() < 0.7 * np.linalg.norm(x0 - truth, axis=1)[mid].mean()
+
+
+def test_a_slice_at_a_gripper_moves_that_grippers_particle(model):
+    """Fig. 19: the model's left grasp sits 1.5 cm too low; the correction
+    uses the left gripper's holding nodes, not a slice through them."""
+    st, est, X0, sampler = model
+    x0, _ = est.predict(X0)
+    off = np.zeros((2, 3))
+    off[0, 2] = 0.015
+    truth, _ = est.predict(X0, ShapeCorrection(holding_offsets=off))
+    cloud = _seen_cloud(st, sampler, truth)
+    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
+                      IcpParams(fitness_threshold=0.95))
+    assert r.corrections >= 1
+    assert np.linalg.norm(r.correction.holding_offsets[0]) > 0.005
+    assert np.allclose(r.correction.holding_offsets[1], 0)
+
+
+def test_no_cloud_keeps_the_prediction(model):
+    st, est, X0, sampler = model
+    x0, _ = est.predict(X0)
+    for cloud in (np.zeros((0, 3)), np.random.default_rng(0).random((10, 3))):
+        r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+        assert r.status == "no_cloud" and r.corrections == 0
+        assert r.corrected is x0 and r.X_MC.IsExactlyEqualTo(RigidTransform())
+
+
+def test_a_jumping_icp_is_rejected(model):
+    """The rendered flat sponge: point-to-plane ICP is singular along the
+    faces and flies off; the jump is not applied."""
+    from shaping.perception import object_cloud
+    from shaping.run import depth_array, rgb_array
+
+    st, est, X0, sampler = model
+    ctx = st.diagram.CreateDefaultContext()
+    for i, s in enumerate(SIDES):
+        st.GetInputPort(f"iiwa_{s}.position").FixValue(ctx, st.q_grasp[7 * i:7 * i + 7])
+    cloud, _ = object_cloud(rgb_array(st.GetOutputPort("camera.rgb_image").Eval(ctx)),
+                            depth_array(st.GetOutputPort("camera.depth_image").Eval(ctx)), st.camera_info, st.X_WC,
+                            None)
+    x0, _ = est.predict(X0)
+    pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x0))
+    T, _ = icp_align(cloud, pts, nrm, IcpParams(method="point_to_plane", max_translation=0.01))
+    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
+                      IcpParams(use_transform=True))
+    assert np.linalg.norm(r.X_MC.translation()) < 0.01  # whatever the raw ICP did, no jump came out
+    if np.linalg.norm(T[:3, 3]) > 0.03:  # it did jump here (it does on this frame with Open3D 0.20)
+        assert r.icp_rejected or r.status == "aligned"
+    assert r.fitness > 0.95 and r.corrections == 0 and r.corrected is x0
+    # A cloud 1.5 cm off with a 1 cm limit: the alignment is rejected and the
+    # model is corrected against the cloud where the camera put it.
+    lifted = _seen_cloud(st, sampler, x0) + [0.0, 0.0, 0.015]
+    r = correct_shape(x0, lifted, X0, st.model_mesh, est.holding, sampler, _predict(est),
+                      IcpParams(max_translation=0.01, use_transform=True))
+    assert r.icp_rejected and r.X_MC.IsExactlyEqualTo(RigidTransform())
+    assert r.corrections >= 1 and (r.corrected[:, 2] - x0[:, 2]).max() > 0.005
+
+
+def test_the_system_outputs(model):
+    st, est, X0, sampler = model
+    x0, _ = est.predict(X0)
+    sys = IcpCorrection(st.model_mesh, est.holding, _predict(est))
+    ctx = sys.CreateDefaultContext()
+    sys.GetInputPort("tet_positions").FixValue(ctx, x0.ravel())
+    for s in SIDES:
+        sys.GetInputPort(f"X_WE_{s}").FixValue(ctx, X0[s])
+    sys.GetInputPort("point_cloud_W").FixValue(ctx, _seen_cloud(st, sampler, x0))
+    q = sys.GetOutputPort("quality").Eval(ctx)
+    assert q[0] > 0.95 and q[1] == 0
+    np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel())
+    assert np.linalg.norm(sys.GetOutputPort("X_MC").Eval(ctx).translation()) < 0.003

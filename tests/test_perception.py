@@ -1,0 +1,128 @@
+"""CameraPerception: rendered frames and a synthetic image with a known answer."""
+
+import numpy as np
+import open3d as o3d
+import pytest
+from pydrake.math import RigidTransform
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
+
+from shaping.grasp import SIDES
+from shaping.mesh import boundary_triangles
+from shaping.perception import (
+    CameraPerception,
+    DepthNoise,
+    DepthNoiseParams,
+    PerceptionError,
+    PerceptionParams,
+    dominant_hue,
+    hsv_of,
+    noisy_depth,
+    object_cloud,
+)
+from shaping.run import depth_array, rgb_array
+
+
+@pytest.fixture(scope="module")
+def frames(default_station):
+    st = default_station
+    ctx = st.diagram.CreateDefaultContext()
+    for i, s in enumerate(SIDES):
+        st.GetInputPort(f"iiwa_{s}.position").FixValue(ctx, st.q_grasp[7 * i:7 * i + 7])
+    rgb = st.GetOutputPort("camera.rgb_image").Eval(ctx)
+    depth = st.GetOutputPort("camera.depth_image").Eval(ctx)
+    return st, rgb, depth
+
+
+def _surface_distance(mesh_nodes, tets, points):
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh_nodes.astype(np.float32)),
+                        o3d.core.Tensor(boundary_triangles(tets).astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def test_rendered_frame_gives_the_object_cloud(frames):
+    st, rgb, depth = frames
+    cloud, hue = object_cloud(rgb_array(rgb), depth_array(depth), st.camera_info, st.X_WC, None)
+    assert len(cloud) > 1000
+    assert 20 < hue.center < 30  # the sponge's yellow (OpenCV hue 0..179)
+    d = _surface_distance(st.plant_mesh.nodes, st.plant_mesh.tets, cloud)
+    assert np.median(d) < 0.002 and np.percentile(d, 99) < 0.004  # on the true surface
+    # no gripper, arm or background point: every point is on the object's surface
+    assert d.max() < 0.005
+    lo, hi = st.plant_mesh.extent()
+    assert (cloud >= lo - 0.002).all() and (cloud <= hi + 0.002).all()
+
+
+def test_the_system_finds_the_hue_on_the_first_frame(frames):
+    st, rgb, depth = frames
+    sys = CameraPerception(st.camera_info, st.X_WC)
+    ctx = sys.CreateDefaultContext()
+    sys.GetInputPort("rgb_image").FixValue(ctx, rgb)
+    sys.GetInputPort("depth_image").FixValue(ctx, depth)
+    sys.ExecuteInitializationEvents(ctx)
+    cloud = sys.GetOutputPort("point_cloud_W").Eval(ctx)
+    assert cloud.shape[1] == 3 and len(cloud) > 1000
+    # the object leaves the view: an empty cloud, not an error
+    empty = ImageRgba8U(rgb.width(), rgb.height())
+    sys.GetInputPort("rgb_image").FixValue(ctx, empty)
+    assert sys.GetOutputPort("point_cloud_W").Eval(ctx).shape == (0, 3)
+
+
+def _synthetic():
+    """A 120 x 160 frame: grey background 3 m away, two green grippers at
+    1 m, a red object between them at 1.1 m, a red patch between them but
+    2 m deep (beyond the gripper + 0.5 m), a blue patch outside the hull."""
+    h, w = 120, 160
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    depth = np.full((h, w), 3.0, np.float32)
+    rgb[40:80, 10:30] = rgb[40:80, 130:150] = (0, 200, 0)
+    depth[40:80, 10:30] = depth[40:80, 130:150] = 1.0
+    rgb[50:70, 35:125] = (220, 30, 30)
+    depth[50:70, 35:125] = 1.1
+    rgb[42:46, 60:80] = (220, 30, 30)
+    depth[42:46, 60:80] = 2.0
+    rgb[5:15, 60:80] = (30, 30, 220)
+    depth[5:15, 60:80] = 1.0
+    return rgb, depth, CameraInfo(w, h, 100.0, 100.0, w / 2 - 0.5, h / 2 - 0.5)
+
+
+def test_synthetic_frame_known_answer():
+    rgb, depth, info = _synthetic()
+    X_WC = RigidTransform([1.0, 2.0, 3.0])
+    cloud, hue = object_cloud(rgb, depth, info, X_WC, None, PerceptionParams(voxel_size=0.0))
+    assert hue.center < 5 or hue.center > 175  # red (hue wraps at 180)
+    v, u = np.mgrid[50:70, 35:125]
+    expect = np.column_stack([(u.ravel() - info.center_x()) * 1.1 / 100, (v.ravel() - info.center_y()) * 1.1 / 100,
+                              np.full(u.size, 1.1)]) + [1.0, 2.0, 3.0]
+    got = cloud[np.lexsort(cloud.T[::-1])]
+    np.testing.assert_allclose(got, expect[np.lexsort(expect.T[::-1])], atol=1e-9)
+
+
+def test_bad_frames_are_named():
+    rgb, depth, info = _synthetic()
+    with pytest.raises(PerceptionError, match="differ in size"):
+        object_cloud(rgb, depth[:10], info, RigidTransform(), None)
+    with pytest.raises(PerceptionError, match="uint8"):
+        hsv_of(rgb.astype(float))
+    grey = np.full_like(rgb, 128)
+    with pytest.raises(PerceptionError, match="in view"):
+        dominant_hue(hsv_of(grey), np.ones(grey.shape[:2], bool), PerceptionParams())
+
+
+def test_depth_noise_is_d435_like_and_repeatable():
+    d = np.full((200, 200), 0.8, np.float32)
+    p = DepthNoiseParams(std_at_1m=0.0026, dropout=0.05, seed=3)
+    out = noisy_depth(d, p, np.random.default_rng(0))
+    ok = out > 0
+    assert abs((~ok).mean() - 0.05) < 0.01
+    assert abs(out[ok].std() - 0.0026 * 0.8 ** 2) < 0.1 * 0.0026 * 0.8 ** 2
+    assert abs(out[ok].mean() - 0.8) < 1e-4
+    sys = DepthNoise(p, 200, 200)
+    ctx = sys.CreateDefaultContext()
+    img = ImageDepth32F(200, 200)
+    np.array(img.mutable_data, copy=False)[:, :, 0] = d
+    sys.get_input_port(0).FixValue(ctx, img)
+    a = np.array(sys.get_output_port(0).Eval(ctx).data, copy=True)
+    ctx2 = sys.CreateDefaultContext()
+    sys.get_input_port(0).FixValue(ctx2, img)
+    np.testing.assert_array_equal(a, np.array(sys.get_output_port(0).Eval(ctx2).data))
