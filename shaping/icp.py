@@ -76,6 +76,7 @@ class IcpParams:
     method: str = "point_to_plane"  # the paper's; "point_to_point" is the fallback (module doc)
     use_transform: bool = False  # correct against the ICP-aligned cloud (the paper) or the cloud as seen
     outlier_distance: float = 0.05  # cloud points farther than this from the model are not the object [m]
+    max_gap: float = 0.02  # a single correction moves its nodes at most this far [m]
 
 
 @dataclasses.dataclass
@@ -211,10 +212,16 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
         n_star = vis[k]
         sl = correction_slice(x, n_star, axis, p.slice_halfwidth)
         gap = p_star - n_star
+        g = np.linalg.norm(gap)
+        if g > p.max_gap:  # one step never moves the model more than this
+            gap *= p.max_gap / g
         hit = [i for i, s in enumerate(SIDES) if np.intersect1d(sl, holding[s]).size]
-        if hit:  # Fig. 19: the gripper's own particle carries the correction
+        if hit:  # Fig. 19: the gripper's own particle carries the correction,
+            # across the object only: along its axis the jaws hold it, and a
+            # partial view cannot tell a slide from a stretch
+            a = axis / np.linalg.norm(axis)
             off = np.zeros((2, 3))
-            off[hit[0]] = gap
+            off[hit[0]] = gap - (gap @ a) * a
             step = ShapeCorrection(holding_offsets=off)
         else:
             step = ShapeCorrection.translated_slice(sl, x, gap)

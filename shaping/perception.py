@@ -173,8 +173,9 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
 class CameraPerception(LeafSystem):
     """The object's point cloud in the world frame from the RGB-D frames.
     The object's hue is found on the first frame (at initialisation) and
-    kept in the state; an empty cloud (object out of view, occluded) is an
-    empty (0, 3) array, not an error.
+    kept in the state (if the object is not in view then, each frame looks
+    for it until it is); an empty cloud (object out of view, occluded) is
+    an empty (0, 3) array, not an error.
 
     .. pydrake_system::
 
@@ -205,14 +206,20 @@ class CameraPerception(LeafSystem):
 
     def _first_frame(self, context, state):
         rgb, depth = self._images(context)
-        _, hue = object_cloud(rgb, depth, self.info, self.X_WC, None, self.params)
+        try:
+            _, hue = object_cloud(rgb, depth, self.info, self.X_WC, None, self.params)
+        except PerceptionError:  # the object is not in view yet: try again on a later frame
+            return
         state.get_mutable_abstract_state(self._hue).set_value(hue)
 
     def _cloud(self, context, output):
         t0 = time.perf_counter()
         hue = context.get_abstract_state(self._hue).get_value()
         rgb, depth = self._images(context)
-        cloud, _ = object_cloud(rgb, depth, self.info, self.X_WC, hue if hue.center >= 0 else None, self.params)
+        try:
+            cloud, _ = object_cloud(rgb, depth, self.info, self.X_WC, hue if hue.center >= 0 else None, self.params)
+        except PerceptionError:  # nothing of the object's colour between the grippers
+            cloud = np.zeros((0, 3))
         output.set_value(cloud)
         self.process_ms.append(1e3 * (time.perf_counter() - t0))
 

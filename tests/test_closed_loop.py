@@ -33,6 +33,12 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     assert min(r["step_fraction"][1:]) > 0.8
     for stage in ("estimator", "servo", "diffik_tick", "iteration"):
         assert r["timing_ms"][stage]["median"] > 0
+    # the camera was in the loop: a fitness and a vision status every iteration
+    assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
+    assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
+    assert set(r["vision_status"]) <= {"aligned", "corrected", "icp_rejected"}
+    for stage in ("SIM", "IMPROC", "CORREC", "CTRL"):
+        assert r["stages_s"][stage] > 0
 
 
 def test_an_unreachable_target_stops_before_moving():
@@ -54,6 +60,16 @@ def test_the_stress_limit_stops_the_loop_before_crossing_it():
     assert r["iterations"] > 0 and r["final_estimated_error_m"] < r["estimated_error_m"][0]
     assert r["max_von_mises_pa"] <= 3.0e5
     assert r["min_joint_limit_margin_rad"] > 0
+
+
+def test_without_a_cloud_the_loop_runs_on_the_model_and_says_so():
+    """The camera looks away from the object: every iteration has no cloud,
+    the servo goes on with the model's prediction, and the report says so."""
+    sc = load_scenario(scenario_text=SMALL_BEND[:-1] + ", camera: {look_at: [0.6, 1.5, 1.5]}}")
+    r = run_shaping(sc)
+    assert r["success"]
+    assert r["iterations_without_cloud"] == r["iterations"] + 1
+    assert set(r["vision_status"]) == {"no_cloud"} and r["total_corrections"] == 0
 
 
 def test_a_scenario_without_target_is_refused():
