@@ -51,6 +51,18 @@ def _polar(F, R, tol, max_iterations):
 
 
 @nb.njit(**_OPTS)
+def _scatter_nodal(P, grads, V, tets, e, out):
+    """out[3 node + i] += V (P grad N_a)_i for the four nodes a of element e."""
+    for a in range(4):
+        node = tets[e, a]
+        for i in range(3):
+            s = 0.0
+            for j in range(3):
+                s += P[i, j] * grads[e, a, j]
+            out[3 * node + i] += V * s
+
+
+@nb.njit(**_OPTS)
 def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, forces):
     """For each element: F = Ds Dm^-1, R (polar), S = sym(R^T F),
     sigma = C : (S - I), (tr S I - S)^-1; and the assembled elastic
@@ -124,14 +136,7 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
                 for k in range(3):
                     s += Rk[i, k] * sigma[e, k, j]
                 P[i, j] = s
-        V = vol[e]
-        for a in range(4):
-            node = tets[e, a]
-            for i in range(3):
-                s = 0.0
-                for j in range(3):
-                    s += P[i, j] * grads[e, a, j]
-                forces[3 * node + i] += V * s
+        _scatter_nodal(P, grads, vol[e], tets, e, forces)
     return bad
 
 
@@ -149,6 +154,7 @@ def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exac
     Om = np.empty((3, 3))
     dS = np.empty((3, 3))
     T = np.empty((3, 3))
+    dP = np.empty((3, 3))
     for e in range(m):
         a0 = tets[e, 0]
         for i in range(3):
@@ -188,14 +194,10 @@ def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exac
                 for k in range(3):
                     s += Om[i, k] * sigma[e, k, j]
                 T[i, j] = s + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
-        V = vol[e]
-        for a in range(4):
-            node = tets[e, a]
-            for i in range(3):
-                s = 0.0
-                for j in range(3):
-                    p = 0.0
-                    for k in range(3):
-                        p += R[e, i, k] * T[k, j]
-                    s += p * grads[e, a, j]
-                out[3 * node + i] += V * s
+        for i in range(3):
+            for j in range(3):
+                p = 0.0
+                for k in range(3):
+                    p += R[e, i, k] * T[k, j]
+                dP[i, j] = p
+        _scatter_nodal(dP, grads, vol[e], tets, e, out)

@@ -27,6 +27,7 @@ from shaping.icp import STATUS, IcpCorrection, IcpParams
 from shaping.perception import CameraPerception, PerceptionParams
 from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
 from shaping.servo import PcaServo, ServoState, initial_window
+from shaping.run import advance_recorded
 from shaping.station import DeformableMeshcatVisualizer, MakeStation, Station
 
 
@@ -211,14 +212,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
 
     simulator.set_monitor(monitor)
     simulator.Initialize()
-    if meshcat is not None:
-        meshcat.StartRecording(set_visualizations_while_recording=True)
-    t0 = time.perf_counter()
-    simulator.AdvanceTo(max_sim_time)
-    wall = time.perf_counter() - t0
-    if meshcat is not None:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
+    wall = advance_recorded(simulator, meshcat, max_sim_time)
     state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
     log = state.log
     stop = state.stop_reason or "sim_time_limit"

@@ -66,6 +66,20 @@ def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, l
     return diagram, station, st, logs, traj
 
 
+def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: float) -> float:
+    """Simulates to t_final, recording to Meshcat when there is one (the
+    replay stays in the page); returns the wall time [s]."""
+    if meshcat is not None:
+        meshcat.StartRecording(set_visualizations_while_recording=True)
+    t0 = time.perf_counter()
+    simulator.AdvanceTo(t_final)
+    wall = time.perf_counter() - t0
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    return wall
+
+
 def grasp_tracking_error(station: Station, q_meas: np.ndarray, truth: np.ndarray) -> float:
     """Max distance [m] between the held plant vertices and where a rigid
     grasp would put them, given the measured arm joints (one time sample)."""
@@ -101,14 +115,7 @@ def run_scripted(
     simulator.set_target_realtime_rate(realtime_rate)
     context = simulator.get_mutable_context()
     simulator.Initialize()
-    if meshcat is not None:
-        meshcat.StartRecording(set_visualizations_while_recording=True)
-    t0 = time.perf_counter()
-    simulator.AdvanceTo(duration)
-    wall = time.perf_counter() - t0
-    if meshcat is not None:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
+    wall = advance_recorded(simulator, meshcat, duration)
 
     st_ctx = st.GetMyContextFromRoot(context)
     report = {
