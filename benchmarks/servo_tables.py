@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""The paper's Tables 2 and 3 on our simulated station (no camera: the servo
-reads the FEM estimate, as in the paper's simulated experiments).
+"""The paper's Tables 2 and 3 on our simulated station (no camera,
+`vision: {enabled: false}`: the servo reads the FEM estimate, as in the
+paper's simulated experiments).
 
 Table 2: success of the shaping loop for D (number of samples) in
 {13, 15, 25, 40} on three targets in the spirit of Fig. 15 (1: translate
@@ -56,7 +57,7 @@ def table2(samples, seeds, max_iterations):
         for tid, target in TARGETS.items():
             runs = []
             for seed in range(seeds):
-                sc = load_scenario(scenario_text=f"{{random_seed: {seed}, target: {target}, "
+                sc = load_scenario(scenario_text=f"{{random_seed: {seed}, target: {target}, vision: {{enabled: false}}, "
                                                  f"controller: {{num_samples: {D}, max_iterations: {max_iterations}}}}}")
                 t0 = time.perf_counter()
                 r = run_shaping(sc, f"D{D}_target{tid}_seed{seed}")
