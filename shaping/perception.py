@@ -128,9 +128,14 @@ def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: i
 
 
 def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: PerceptionParams) -> np.ndarray:
-    v = hsv[:, :, 2]
-    return (region & (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth) & (hsv[:, :, 1] >= p.min_saturation)
-            & (v >= hue.value_lo) & (v <= hue.value_hi))
+    """The region's pixels of the object's colour (tested on the region only)."""
+    v_idx, u_idx = np.nonzero(region)
+    px = hsv[v_idx, u_idx]
+    keep = ((hue_distance(px[:, 0], hue.center) <= hue.halfwidth) & (px[:, 1] >= p.min_saturation)
+            & (px[:, 2] >= hue.value_lo) & (px[:, 2] <= hue.value_hi))
+    out = np.zeros(region.shape, bool)
+    out[v_idx[keep], u_idx[keep]] = True
+    return out
 
 
 def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo) -> np.ndarray:
@@ -144,15 +149,13 @@ def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo) -> np.nd
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One point (the mean) per occupied voxel."""
+    """One point (the mean) per occupied voxel (Open3D)."""
     if voxel <= 0 or len(points) == 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv, points)
-    return out / counts[:, None]
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(pc.voxel_down_sample(voxel).points)
 
 
 def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: RigidTransform,
