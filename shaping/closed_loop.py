@@ -123,6 +123,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
             builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), icp.GetInputPort(f"X_WE_{s}"))
         builder.Connect(icp.GetOutputPort("X_MC"), servo.GetInputPort("X_MC"))
         builder.Connect(icp.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
+        builder.Connect(icp.GetOutputPort("memory"), servo.GetInputPort("shape_memory"))
+        builder.Connect(servo.GetOutputPort("shape_memory"), icp.GetInputPort("memory"))
         shape_port = icp.GetOutputPort("corrected_positions")
     builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(estimator.GetOutputPort("von_mises_node"), servo.GetInputPort("von_mises_node"))

@@ -30,9 +30,12 @@ a point is something else of the object's colour. A correction the FEM
 cannot solve (no equilibrium) ends the loop with the last good shape
 (status `correction_failed`).
 
-Corrections are recomputed at every iteration from the model's fresh
-prediction (nothing accumulates between iterations), so a correction that
-was right once cannot drag the model later. An empty or tiny cloud leaves
+Corrections found at one iteration are kept for the next as offsets from
+the model's uncorrected prediction (`CorrectionMemory`): they are tried
+first, and dropped when the cloud agrees better without them (or when they
+pin more than 30 % of the nodes). Recomputing them from scratch every
+iteration made the corrected mesh jump between iterations and the servo
+stall. An empty or tiny cloud leaves
 the prediction as it is (status `no_cloud`); an ICP that moves the cloud
 more than `max_translation` / `max_rotation_deg` is a jump, not an
 alignment, and is rejected: the transform is the identity, and the model
@@ -58,7 +61,7 @@ from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.mesh import ObjectMesh
 
-STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed")
+STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +80,32 @@ class IcpParams:
     use_transform: bool = False  # correct against the ICP-aligned cloud (the paper) or the cloud as seen
     outlier_distance: float = 0.05  # cloud points farther than this from the model are not the object [m]
     max_gap: float = 0.02  # a single correction moves its nodes at most this far [m]
+    keep_corrections: bool = True  # carry corrections to the next iteration (CorrectionMemory)
+    max_memory_fraction: float = 0.3  # a memory pinning more of the nodes than this is dropped
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrectionMemory:
+    """Corrections kept from one iteration to the next, relative to the
+    model's uncorrected prediction: node offsets (k, 3) and the grippers'
+    holding offsets (2, 3). What the camera taught the model about a
+    systematic mismatch (a sag, a grasp off its place) stays, and the
+    corrected mesh moves smoothly from one iteration to the next."""
+
+    nodes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    offsets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    holding_offsets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((2, 3)))
+
+    @property
+    def empty(self) -> bool:
+        return len(self.nodes) == 0 and not np.any(self.holding_offsets)
+
+    def correction(self, x_pred: np.ndarray) -> ShapeCorrection:
+        return ShapeCorrection(self.nodes, x_pred[self.nodes] + self.offsets, self.holding_offsets)
+
+    @staticmethod
+    def of(corr: ShapeCorrection, x_pred: np.ndarray) -> "CorrectionMemory":
+        return CorrectionMemory(corr.nodes, corr.positions - x_pred[corr.nodes], corr.holding_offsets)
 
 
 @dataclasses.dataclass
@@ -89,6 +118,8 @@ class IcpResult:
     status: str
     correction: ShapeCorrection
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
+    memory: CorrectionMemory = dataclasses.field(default_factory=CorrectionMemory)
+    memory_used: bool = False  # the last iteration's corrections were kept
 
 
 class SurfaceSampler:
@@ -185,8 +216,11 @@ Predictor = Callable[[dict, ShapeCorrection], np.ndarray]  # (X_WE, correction) 
 
 
 def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, holding: dict,
-                  sampler: SurfaceSampler, predict: Predictor, p: IcpParams) -> IcpResult:
-    """The ICP alignment and correction loop (see the module doc)."""
+                  sampler: SurfaceSampler, predict: Predictor, p: IcpParams,
+                  memory: CorrectionMemory | None = None) -> IcpResult:
+    """The ICP alignment and correction loop (see the module doc). `memory`:
+    the corrections kept from the last iteration, tried first and dropped
+    if the cloud agrees better without them."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none)
@@ -204,6 +238,16 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
         fit = fitness(cloud, pts, T, p.fitness_distance)
     first = fit
     x, corr, n_corr, failed = x_pred, none, 0, False
+    used = False
+    if memory is not None and not memory.empty and len(memory.nodes) <= p.max_memory_fraction * len(x_pred):
+        try:
+            x_m = predict(X_WE, memory.correction(x_pred))
+            pts_m, nrm_m = sampler.points_normals(mesh.visual_positions(x_m))
+            fit_m = fitness(cloud, pts_m, T, p.fitness_distance)
+            if fit_m >= fit:  # the kept corrections still agree with what the camera sees
+                x, corr, fit, pts, nrm, used = x_m, memory.correction(x_pred), fit_m, pts_m, nrm_m, True
+        except FemError:
+            pass
     axis = X_WE["left"].translation() - X_WE["right"].translation()
     while fit < p.fitness_threshold and n_corr < p.max_corrections:
         aligned = cloud @ T[:3, :3].T + T[:3, 3]
@@ -241,13 +285,17 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
         X_MC = RigidTransform(_rotation(T), T[:3, 3])
     if failed:
         status = "correction_failed"
+    elif used and n_corr == 0:
+        status = "kept"
     elif rejected and p.use_transform and n_corr == 0:
         status = "icp_rejected"
     elif n_corr == 0:
         status = "aligned"
     else:
         status = "corrected" if fit >= p.fitness_threshold else "max_corrections"
-    return IcpResult(x if n_corr else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform)
+    changed = n_corr > 0 or used
+    return IcpResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
+                     CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -268,13 +316,18 @@ class IcpCorrection(LeafSystem):
         - X_WE_left
         - X_WE_right
         - point_cloud_W
+        - memory (optional)
         output_ports:
         - corrected_positions
         - X_MC
+        - memory
         - quality
 
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
-    quality is [fitness, corrections, status index in STATUS].
+    quality is [fitness, corrections, status index in STATUS]. `memory` out
+    is what to keep for the next iteration; the servo holds it in its state
+    and feeds it back to `memory` in (a system's outputs cannot write its
+    own state, and the correction runs inside the servo's measurement).
     """
 
     def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams()):
@@ -286,6 +339,7 @@ class IcpCorrection(LeafSystem):
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
+        self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(CorrectionMemory()))
         blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned", ShapeCorrection())
         self._result = self.DeclareCacheEntry(
             "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
@@ -295,6 +349,9 @@ class IcpCorrection(LeafSystem):
                                      prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort("X_MC", lambda: AbstractValue.Make(RigidTransform()),
                                        lambda c, o: o.set_value(self._get(c).X_MC),
+                                       prerequisites_of_calc={self._result.ticket()})
+        self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(CorrectionMemory()),
+                                       lambda c, o: o.set_value(self._get(c).memory),
                                        prerequisites_of_calc={self._result.ticket()})
         self.DeclareVectorOutputPort(
             "quality", 3, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
@@ -312,10 +369,12 @@ class IcpCorrection(LeafSystem):
         x = self._x.Eval(context).reshape(-1, 3)  # (upstream work: the FEM solve, the image processing)
         X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
         cloud = np.asarray(self._pc.Eval(context))
+        memory = self._mem.Eval(context) if (self._mem.HasValue(context) and self.params.keep_corrections) else None
         t0 = time.perf_counter()
         if not np.isfinite(x).all():  # no model shape: nothing to correct
             value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud",
                                       ShapeCorrection()))
             return
-        value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler, self._predict, self.params))
+        value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler, self._predict, self.params,
+                                      memory))
         self.correct_ms.append(1e3 * (time.perf_counter() - t0))

@@ -246,6 +246,7 @@ class ServoState:
     step_start: dict | None = None
     t_phase: float = 0.0
     stop_reason: str = ""
+    shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
 
 
@@ -267,16 +268,20 @@ class PcaServo(LeafSystem):
         - motion_status
         - X_MC (optional)
         - shape_quality (optional)
+        - shape_memory (optional)
         output_ports:
         - X_WE_goal_left
         - X_WE_goal_right
+        - shape_memory
         - servo_state
 
     `shape` is the estimated or camera-corrected tet mesh (3n). With the
     camera, X_MC is the ICP transform from the cloud to the model; with
     error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
     ||m* - m~||, see VisionConfig); shape_quality ([fitness,
-    corrections, status index], from IcpCorrection) is logged. The goals
+    corrections, status index], from IcpCorrection) is logged, and
+    shape_memory (what the shape source wants back at the next
+    measurement) is kept in the state and sent out again. The goals
     start at the initial poses, and on a stop they are the poses measured
     then, so the arms hold. `servo_state` carries the iteration,
     the stop reason and the log (a ServoState).
@@ -304,6 +309,7 @@ class PcaServo(LeafSystem):
         self._status = self.DeclareVectorInputPort("motion_status", 1)
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
         self._quality = self.DeclareVectorInputPort("shape_quality", 3)
+        self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -314,6 +320,10 @@ class PcaServo(LeafSystem):
                 f"X_WE_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
                 lambda c, o, s=s: o.set_value(c.get_abstract_state(self._state).get_value().goal[s]),
                 prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+        self.DeclareAbstractOutputPort(
+            "shape_memory", lambda: AbstractValue.Make(object()),
+            lambda c, o: o.set_value(c.get_abstract_state(self._state).get_value().shape_memory),
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)})
         self.DeclareAbstractOutputPort(
             "servo_state", lambda: AbstractValue.Make(init),
             lambda c, o: o.set_value(c.get_abstract_state(self._state).get_value()),
@@ -343,6 +353,8 @@ class PcaServo(LeafSystem):
             X = self._measured_poses(context)
             X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
             quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(3, np.nan)
+            if self._memory_in.HasValue(context):
+                st.shape_memory = self._memory_in.Eval(context)
             t1 = _time.perf_counter()
             self._iterate(st, m, vm, X, t, X_MC, quality)
             st.log.estimator_ms.append(1e3 * (t1 - t0))

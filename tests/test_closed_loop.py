@@ -36,7 +36,7 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the camera was in the loop: a fitness and a vision status every iteration
     assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
     assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
-    assert set(r["vision_status"]) <= {"aligned", "corrected", "icp_rejected"}
+    assert set(r["vision_status"]) <= {"aligned", "corrected", "kept", "icp_rejected"}
     for stage in ("SIM", "IMPROC", "CORREC", "CTRL"):
         assert r["stages_s"][stage] > 0
 

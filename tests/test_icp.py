@@ -154,3 +154,20 @@ def test_the_system_outputs(model):
     assert q[0] > 0.95 and q[1] == 0
     np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel())
     assert np.linalg.norm(sys.GetOutputPort("X_MC").Eval(ctx).translation()) < 0.003
+
+
+def test_kept_corrections_are_tried_first_and_dropped_when_wrong(model):
+    st, est, X0, sampler = model
+    x0, truth = _sagged(st, est, X0)
+    cloud = _seen_cloud(st, sampler, truth)
+    first = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+    assert first.corrections >= 1 and not first.memory.empty
+    # next iteration, same scene: the memory alone explains the cloud
+    again = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams(),
+                          memory=first.memory)
+    assert again.memory_used and again.corrections == 0 and again.status == "kept"
+    np.testing.assert_allclose(again.corrected, first.corrected, atol=1e-4)
+    # the sag is gone (the cloud now shows the straight model): the memory is dropped
+    straight = correct_shape(x0, _seen_cloud(st, sampler, x0), X0, st.model_mesh, est.holding, sampler,
+                             _predict(est), IcpParams(), memory=first.memory)
+    assert not straight.memory_used and straight.corrected is x0
