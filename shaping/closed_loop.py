@@ -18,16 +18,17 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
+from pydrake.systems.primitives import ConstantVectorSource
 
 from shaping.config import Scenario
 from shaping.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.estimator import FemShapeEstimator, GripperPoses
 from shaping.fem import FemError
+from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
 from shaping.icp import STATUS, IcpCorrection, IcpParams
 from shaping.perception import CameraPerception, PerceptionParams
-from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
+from shaping.run import advance_recorded, rgb_array, save_png
 from shaping.servo import PcaServo, ServoState, initial_window
-from shaping.run import advance_recorded
 from shaping.station import DeformableMeshcatVisualizer, MakeStation, Station
 
 
@@ -133,8 +134,6 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         mesh = station.model_mesh
         target_vis = builder.AddSystem(DeformableMeshcatVisualizer(
             meshcat, "/shaping/target", mesh, rgba=(0.9, 0.1, 0.1, 1.0), publish_period=1.0, wireframe=True))
-        from pydrake.systems.primitives import ConstantVectorSource
-
         src = builder.AddSystem(ConstantVectorSource(m_star.ravel()))
         builder.Connect(src.get_output_port(), target_vis.get_input_port(0))
         est_vis = builder.AddSystem(DeformableMeshcatVisualizer(
@@ -269,8 +268,6 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     if s.estimator.last_error:
         report["estimator_error"] = s.estimator.last_error
     if camera_png is not None:
-        from shaping.run import rgb_array, save_png
-
         rgb = rgb_array(s.station_system.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
         est = s.estimator.GetOutputPort("tet_positions").Eval(s.estimator.GetMyContextFromRoot(root)).reshape(-1, 3)
         info, X_WC = s.station.camera_info, s.station.X_WC

@@ -33,9 +33,9 @@ from pydrake.multibody.inverse_kinematics import (
 )
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
-from shaping.grasp import SIDES, forward_kinematics, grasp_frame
+from shaping.grasp import SIDES, grasp_frame
 
 MOVING, REACHED, STUCK, FAULT = 0, 1, 2, 3
 STATUS_NAMES = {MOVING: "moving", REACHED: "reached", STUCK: "stuck", FAULT: "fault"}

@@ -45,7 +45,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from shaping import _fem_kernels as _k
-from shaping.mesh import MeshError, tet_signed_volumes, validate_tet_mesh
+from shaping.mesh import tet_signed_volumes, validate_tet_mesh
 
 
 class FemError(RuntimeError):

@@ -26,7 +26,6 @@ tet nodes and the (finer) visual nodes alike, so both describe the same solid.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import os

@@ -14,7 +14,9 @@ differences and the angle-axis of R_i R_{i-1}^T (eq. 7).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import time
 from typing import Callable
 
 import numpy as np
@@ -330,9 +332,6 @@ class PcaServo(LeafSystem):
             prerequisites_of_calc={self.abstract_state_ticket(self._state)})
 
     def _update(self, context, state):
-        import copy
-        import time as _time
-
         st: ServoState = copy.copy(context.get_abstract_state(self._state).get_value())
         t = context.get_time()
         REACHED, STUCK, FAULT = self._codes
@@ -347,7 +346,7 @@ class PcaServo(LeafSystem):
         if st.phase == "settling" and t - st.t_phase >= self.cfg.settle_time - 1e-9:
             st.phase = "measure"
         if st.phase == "measure":
-            t0 = _time.perf_counter()
+            t0 = time.perf_counter()
             m = self._shape.Eval(context)
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
@@ -355,11 +354,11 @@ class PcaServo(LeafSystem):
             quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(3, np.nan)
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
-            t1 = _time.perf_counter()
+            t1 = time.perf_counter()
             self._iterate(st, m, vm, X, t, X_MC, quality)
             st.log.estimator_ms.append(1e3 * (t1 - t0))
-            st.log.servo_ms.append(1e3 * (_time.perf_counter() - t1))
-            st.log.wall_s.append(_time.perf_counter())
+            st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
+            st.log.wall_s.append(time.perf_counter())
         state.get_mutable_abstract_state(self._state).set_value(st)
 
     def _measured_poses(self, context) -> dict:

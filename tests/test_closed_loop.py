@@ -2,7 +2,6 @@
 FEM estimate -> PCA servo -> dual-arm QP -> plant, scored on the plant's
 ground truth."""
 
-import numpy as np
 import pytest
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping

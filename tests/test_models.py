@@ -4,12 +4,11 @@ import os
 
 import numpy as np
 import pytest
-from pydrake.multibody.plant import MultibodyPlant
 
 from shaping import objects
 from shaping.config import GraspConfig, StationConfig
-from shaping.grasp import (SIDES, UnreachableError, compute_grasp, forward_kinematics, load_arms,
-                           make_arms_plant, object_pose, solve_ik)
+from shaping.grasp import (SIDES, UnreachableError, compute_grasp, forward_kinematics, make_arms_plant,
+                           object_pose, solve_ik)
 
 DIRECTIVES = StationConfig().directives_file
 
