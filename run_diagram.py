@@ -78,7 +78,7 @@ def main(argv=None) -> int:
         return 1
     if scenario.target is not None:
         keys = ("scenario", "object", "success", "stop_reason", "iterations", "final_estimated_error_m",
-                "final_true_error_m", "final_true_rms_m", "sim_time_s", "wall_time_s")
+                "final_true_error_m", "final_true_rms_m", "max_von_mises_pa", "sim_time_s", "wall_time_s")
         summary = {k: report[k] for k in keys}
         summary["iteration_ms_median"] = report["timing_ms"]["iteration"]["median"]
     else:

@@ -61,3 +61,26 @@ noodle_out_of_plane:
   target:
     left: {translation: [0.0, 0.0, 0.04], rpy_deg: [0.0, 0.0, 15.0]}
     right: {translation: [0.0, 0.0, -0.04], rpy_deg: [0.0, 0.0, 15.0]}
+
+# Stress monitoring (the paper's Fig. 21-22): a PLA test piece with PLA's
+# known material in the model, bent toward a shape that would take it to
+# about 85 MPa; the servo stops before a step the model says would pass
+# the 50 MPa limit (stop reason stress_limit). PLA is stiff: small steps,
+# and samples that barely stretch it. The thin piece covers little of the
+# image, so the depth gate is tightened to keep the table out of the
+# colour clustering.
+pla_bend_stress_limit:
+  object: {kind: pla_test_piece}
+  plant_material: {youngs_modulus: 3.12e9, poissons_ratio: 0.36, mass_density: 1240.0, mass_damping: 5.0, stiffness_damping: 0.001}
+  estimator_material: {youngs_modulus: 3.12e9, poissons_ratio: 0.36, mass_density: 1240.0}
+  target:
+    left: {translation: [0.0, -0.0012, 0.0], rpy_deg: [20.0, 0.0, 0.0]}
+    right: {translation: [0.0, 0.0012, 0.0], rpy_deg: [-20.0, 0.0, 0.0]}
+  controller:
+    von_mises_limit: 5.0e7
+    max_step_translation: 0.002
+    max_step_rotation_deg: 0.5
+    sample_translation: 0.002
+    sample_rotation_deg: 2.0
+    sample_max_stretch: 0.001
+  vision: {depth_margin: 0.1}
