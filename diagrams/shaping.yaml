@@ -83,4 +83,3 @@ pla_bend_stress_limit:
     sample_translation: 0.002
     sample_rotation_deg: 2.0
     sample_max_stretch: 0.001
-  vision: {depth_margin: 0.1}

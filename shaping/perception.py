@@ -10,7 +10,9 @@ work):
    their pixels, so the object between them), not the grippers themselves,
    and not deeper than the nearest gripper pixel plus a margin (0.5 m);
 3. on the first frame, k-means on the hue of what is left gives the
-   object's dominant colour; every frame is then segmented by that hue;
+   object's dominant colour (the cluster with the most pixels near the
+   3D line between the grippers: the object is held there); every frame is then
+   segmented by that hue and its brightness band;
 4. back-projection with the intrinsics, then the camera pose X_WC.
 
 `CameraPerception` is the LeafSystem; `DepthNoise` degrades a depth image
@@ -38,6 +40,7 @@ class PerceptionParams:
     depth_margin: float = 0.5  # drop pixels deeper than the nearest gripper pixel + this [m]
     gripper_dilation_px: int = 3  # grow the gripper mask before removing it (its edges)
     hue_clusters: int = 3
+    object_radius: float = 0.04  # the colour is judged on pixels this close to the line between the grippers [m]
     min_hue_halfwidth: float = 8.0
     min_saturation: int = 50  # pixels greyer than this are never the object (arms, table shadows)
     voxel_size: float = 0.003  # the cloud is downsampled on this grid [m] (0: not)
@@ -102,9 +105,14 @@ def hue_distance(h: np.ndarray, center: float) -> np.ndarray:
     return np.minimum(d, 180.0 - d)
 
 
-def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: int = 0) -> ObjectHue:
+def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: int = 0,
+                 near: np.ndarray | None = None) -> ObjectHue:
     """k-means on the hue (embedded on the unit circle, as hue wraps) of the
-    saturated pixels in mask; the largest cluster is the object's colour."""
+    saturated pixels in mask; the object's colour is the cluster with the
+    most pixels, counting only those flagged in `near` when given (pixels
+    close to the line between the grippers: the object is held there,
+    while a surface behind it, a table under a thin piece, can fill more
+    of the image)."""
     sel = mask & (hsv[:, :, 1] >= p.min_saturation)
     h = hsv[:, :, 0][sel]
     if h.size < p.min_points:
@@ -116,7 +124,10 @@ def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: i
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     _, labels, centers = cv2.kmeans(data, k, None, crit, 3, cv2.KMEANS_PP_CENTERS)
     labels = labels.ravel()
-    best = np.bincount(labels, minlength=k).argmax()
+    weight = None if near is None else near[sel].astype(float)
+    if weight is not None and weight.sum() < p.min_points:
+        weight = None  # too little near the grippers' line to judge by: count everything
+    best = np.bincount(labels, weights=weight, minlength=k).argmax()
     c = centers[best]
     center = (np.degrees(np.arctan2(c[1], c[0])) % 360.0) / 2.0
     spread = hue_distance(h[labels == best], center)
@@ -125,6 +136,33 @@ def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: i
     pad = max(20.0, 0.5 * (hi - lo))
     return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())), float(lo - pad),
                      float(hi + pad))
+
+
+def near_gripper_line(grip: np.ndarray, depth: np.ndarray, region: np.ndarray, info: CameraInfo,
+                      p: PerceptionParams) -> np.ndarray | None:
+    """Region pixels whose 3D point (camera frame) lies within object_radius
+    of the segment joining the two largest gripper blobs' 3D centres; None
+    when two grippers are not seen."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grip.astype(np.uint8), connectivity=8)
+    if n < 3:
+        return None
+    big = 1 + np.argsort(stats[1:, cv2.CC_STAT_AREA])[::-1][:2]
+    valid = np.isfinite(depth) & (depth > 0)
+    ends = []
+    for lab in big:
+        m = (labels == lab) & valid
+        if m.sum() < 10:
+            return None
+        ends.append(np.median(back_project(depth, m, info), axis=0))
+    a, b = ends
+    pts = back_project(depth, region, info)
+    ab = b - a
+    t = np.clip((pts - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)
+    out = np.zeros(region.shape, bool)
+    v, u = np.nonzero(region)
+    out[v[dist <= p.object_radius], u[dist <= p.object_radius]] = True
+    return out
 
 
 def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: PerceptionParams) -> np.ndarray:
@@ -165,9 +203,10 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
     if depth.shape != rgb.shape[:2]:
         raise PerceptionError(f"colour {rgb.shape[:2]} and depth {depth.shape} images differ in size")
     hsv = hsv_of(rgb)
-    region = between_grippers(gripper_mask(hsv, p), depth, p)
+    grip = gripper_mask(hsv, p)
+    region = between_grippers(grip, depth, p)
     if hue is None:
-        hue = dominant_hue(hsv, region, p)
+        hue = dominant_hue(hsv, region, p, near=near_gripper_line(grip, depth, region, info, p))
     pts_C = back_project(depth, object_mask(hsv, region, hue, p), info)
     pts_W = pts_C @ X_WC.rotation().matrix().T + X_WC.translation()
     return voxel_downsample(pts_W, p.voxel_size), hue

@@ -1,5 +1,7 @@
 """CameraPerception: rendered frames and a synthetic image with a known answer."""
 
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -20,6 +22,8 @@ from shaping.perception import (
     object_cloud,
 )
 from shaping.run import depth_array, rgb_array
+
+DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
 
 
 @pytest.fixture(scope="module")
@@ -126,3 +130,21 @@ def test_depth_noise_is_d435_like_and_repeatable():
     ctx2 = sys.CreateDefaultContext()
     sys.get_input_port(0).FixValue(ctx2, img)
     np.testing.assert_array_equal(a, np.array(sys.get_output_port(0).Eval(ctx2).data))
+
+
+def test_a_thin_object_wins_over_the_table_behind_it():
+    """The PLA piece covers fewer pixels between the grippers than the brown
+    table under it; the colour is judged near the line between the grippers."""
+    from shaping.config import load_scenario
+    from shaping.station import MakeStation
+
+    st = MakeStation(load_scenario(DIAGRAMS / "station.yaml", "pla_hold"))
+    ctx = st.diagram.CreateDefaultContext()
+    for i, s in enumerate(SIDES):
+        st.GetInputPort(f"iiwa_{s}.position").FixValue(ctx, st.q_grasp[7 * i:7 * i + 7])
+    rgb = rgb_array(st.GetOutputPort("camera.rgb_image").Eval(ctx))
+    depth = depth_array(st.GetOutputPort("camera.depth_image").Eval(ctx))
+    cloud, hue = object_cloud(rgb, depth, st.camera_info, st.X_WC, None)
+    assert 125 < hue.center < 150  # the PLA's purple, not the table's brown (about 14)
+    d = _surface_distance(st.plant_mesh.nodes, st.plant_mesh.tets, cloud)
+    assert len(cloud) > 30 and np.percentile(d, 95) < 0.004
