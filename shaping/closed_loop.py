@@ -250,7 +250,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "vision_status": [STATUS[k] if k >= 0 else "none" for k in log.vision_status],
         "iterations_without_cloud": sum(1 for k in log.vision_status if k >= 0 and STATUS[k] == "no_cloud"),
         "timing_ms": {
-            "estimator": _stats(log.estimator_ms),
+            "shape": _stats(log.shape_ms),  # the servo reading its shape: FEM, and with the camera, cloud and ICP
             "servo": _stats(log.servo_ms),
             "diffik_tick": _stats(1e3 * np.asarray(s.diffik.solve_times_s)),
             "iteration": _stats(iter_wall),

@@ -233,7 +233,7 @@ class ServoLog:
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
-    estimator_ms: list = dataclasses.field(default_factory=list)
+    shape_ms: list = dataclasses.field(default_factory=list)  # reading the shape input (all upstream work)
     servo_ms: list = dataclasses.field(default_factory=list)
     wall_s: list = dataclasses.field(default_factory=list)
 
@@ -356,7 +356,7 @@ class PcaServo(LeafSystem):
                 st.shape_memory = self._memory_in.Eval(context)
             t1 = time.perf_counter()
             self._iterate(st, m, vm, X, t, X_MC, quality)
-            st.log.estimator_ms.append(1e3 * (t1 - t0))
+            st.log.shape_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
             st.log.wall_s.append(time.perf_counter())
         state.get_mutable_abstract_state(self._state).set_value(st)

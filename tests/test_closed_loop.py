@@ -30,7 +30,7 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the errors fell steadily and every step was made by the arms
     assert all(b < a + 1e-3 for a, b in zip(r["estimated_error_m"], r["estimated_error_m"][1:]))
     assert min(r["step_fraction"][1:]) > 0.8
-    for stage in ("estimator", "servo", "diffik_tick", "iteration"):
+    for stage in ("shape", "servo", "diffik_tick", "iteration"):
         assert r["timing_ms"][stage]["median"] > 0
     # the camera was in the loop: a fitness and a vision status every iteration
     assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
