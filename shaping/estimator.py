@@ -73,7 +73,9 @@ class ShapeCorrection:
 
 class GripperPoses(LeafSystem):
     """Grasp-frame poses of both grippers from measured joint positions,
-    through the arms' kinematic plant.
+    through the arms' kinematic plant. Non-finite joint measurements give
+    poses with a NaN position (a fault the servo stops on), not an error
+    deep in the kinematics.
 
     .. pydrake_system::
 
@@ -100,7 +102,12 @@ class GripperPoses(LeafSystem):
     def _poses(self, context) -> dict:
         q = np.concatenate([p.Eval(context) for p in self._q])
         if not np.isfinite(q).all():
-            raise ValueError("measured joint positions contain NaN or inf")
+            # A sensor fault: poses with a NaN position, which the estimator
+            # turns into a NaN shape and the servo into a `fault` stop (the
+            # QP then holds the arms where they were commanded).
+            bad = RigidTransform()
+            bad.set_translation(np.full(3, np.nan))
+            return {s: bad for s in SIDES}
         return forward_kinematics(self._plant, self._ctx, q)
 
 

@@ -27,8 +27,18 @@ def test_gripper_poses_from_measured_joints(default_station):
         X = sys.GetOutputPort(f"X_WE_{side}").Eval(ctx)
         np.testing.assert_allclose(X.translation(), st.grasp.X_WG[side].translation(), atol=1e-5)
     sys.GetInputPort("iiwa_left.position_measured").FixValue(ctx, np.full(7, np.nan))
-    with pytest.raises(ValueError, match="NaN"):
-        sys.GetOutputPort("X_WE_left").Eval(ctx)
+    assert np.isnan(sys.GetOutputPort("X_WE_left").Eval(ctx).translation()).all()
+
+
+def test_a_nan_pose_gives_a_nan_shape_not_a_crash(estimator):
+    st, est = estimator
+    ctx = est.CreateDefaultContext()
+    bad = RigidTransform()
+    bad.set_translation([np.nan, 0.0, 0.0])
+    est.GetInputPort("X_WE_left").FixValue(ctx, bad)
+    est.GetInputPort("X_WE_right").FixValue(ctx, st.grasp.X_WG["right"])
+    assert np.isnan(est.GetOutputPort("tet_positions").Eval(ctx)).all()
+    assert "finite" in est.last_error
 
 
 def test_estimator_rest_and_displaced(estimator):
