@@ -44,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime_rate", type=float, default=None,
                     help="target real-time rate (default 1 with Meshcat, else as fast as possible)")
     ap.add_argument("--keep_open", action="store_true", help="keep Meshcat serving until Ctrl-C")
+    ap.add_argument("--pick_target", action="store_true",
+                    help="choose the target with Meshcat sliders (stress-coloured preview), then shape it")
     args = ap.parse_args(argv)
 
     from shaping.config import ScenarioError, load_scenario
@@ -65,6 +67,11 @@ def main(argv=None) -> int:
         meshcat = make_meshcat()
         print(f"Meshcat: {meshcat.web_url()}", flush=True)
     rate = args.realtime_rate if args.realtime_rate is not None else (1.0 if meshcat else 0.0)
+    if args.pick_target:
+        if meshcat is None:
+            print("error: --pick_target needs Meshcat (drop --no-meshcat)", file=sys.stderr)
+            return 2
+        scenario = pick_target(scenario, meshcat)
     png = Path(args.camera_png) if args.camera_png else None
     try:
         if scenario.target is not None:
@@ -99,6 +106,26 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def pick_target(scenario, meshcat):
+    """Sliders in Meshcat for both grippers' displacements, with the model's
+    predicted shape coloured by stress; returns the scenario with that target."""
+    import dataclasses
+
+    from shaping.estimator import FemShapeEstimator
+    from shaping.station import MakeStation
+    from shaping.target_picker import BUTTON, TargetPicker
+
+    station = MakeStation(scenario)
+    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material)
+    picker = TargetPicker(meshcat, estimator, station.grasp, scenario.controller.von_mises_limit)
+    print(f"Move the sliders in Meshcat ({meshcat.web_url()}), then press '{BUTTON}'.", flush=True)
+    target = picker.wait()
+    print(f"target: {target}", flush=True)
+    picker.close()
+    return dataclasses.replace(scenario, target=target,
+                               scripted_motion=dataclasses.replace(scenario.scripted_motion, keyframes=[]))
 
 
 if __name__ == "__main__":

@@ -132,6 +132,13 @@ class ObjectMesh:
             raise MeshError(f"expected node positions of shape {self.nodes.shape}, got {q.shape}")
         return np.einsum("sk,skj->sj", self.bary_weights, q[self.tets[self.bary_tet]])
 
+    def visual_values(self, node_values: np.ndarray) -> np.ndarray:
+        """A scalar field on the tet nodes (n,) carried to the visual vertices."""
+        v = np.asarray(node_values, float)
+        if v.shape != (self.num_nodes,):
+            raise MeshError(f"expected {self.num_nodes} node values, got shape {v.shape}")
+        return np.einsum("sk,sk->s", self.bary_weights, v[self.tets[self.bary_tet]])
+
     def volumes(self, node_positions: np.ndarray | None = None) -> np.ndarray:
         q = self.nodes if node_positions is None else node_positions
         return tet_signed_volumes(q, self.tets)

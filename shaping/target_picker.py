@@ -1,0 +1,113 @@
+"""Choosing a target in Meshcat (paper: Target Selection): sliders move each
+gripper from its grasp pose, the controller's FEM model shows the shape it
+predicts there, coloured by von Mises stress, and a button hands the
+displacements to the shaping loop as the scenario's `target`.
+
+    python run_diagram.py --pick_target
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from pydrake.geometry import Meshcat
+
+from shaping.config import GripperDisplacement, TargetConfig
+from shaping.estimator import FemShapeEstimator
+from shaping.fem import FemError
+from shaping.grasp import SIDES, Grasp, displaced_pose
+
+AXES = (("x", "translation", 0), ("y", "translation", 1), ("z", "translation", 2),
+        ("roll", "rpy_deg", 0), ("pitch", "rpy_deg", 1), ("yaw", "rpy_deg", 2))
+BUTTON = "Shape it"
+
+
+def slider_name(side: str, axis: str) -> str:
+    return f"{side} {axis} [{'cm' if axis in 'xyz' else 'deg'}]"
+
+
+def stress_colors(values: np.ndarray, vmax: float) -> np.ndarray:
+    """RGB (3, n) in [0, 1]: blue at zero stress, through green, to red at vmax."""
+    t = np.clip(np.asarray(values, float) / max(vmax, 1e-12), 0.0, 1.0)
+    r = np.clip(2 * t - 1, 0, 1)
+    g = 1 - np.abs(2 * t - 1)
+    b = np.clip(1 - 2 * t, 0, 1)
+    return np.vstack([r, g, b])
+
+
+class TargetPicker:
+    """Sliders for both grippers' displacements (cm, degrees; world frame,
+    rotations about the grasp point), a stress-coloured preview of the
+    model's shape there, and a button that accepts it. The colour scale
+    tops out at `von_mises_limit` when one is set, so red means 'at the
+    limit'."""
+
+    def __init__(self, meshcat: Meshcat, estimator: FemShapeEstimator, grasp: Grasp,
+                 von_mises_limit: float | None = None, max_translation_cm: float = 8.0, max_rotation_deg: float = 45.0,
+                 path: str = "/target_picker"):
+        self.meshcat, self.estimator, self.grasp = meshcat, estimator, grasp
+        self.limit = von_mises_limit
+        self.path = path
+        for side in SIDES:
+            for axis, _, _ in AXES:
+                span = max_translation_cm if axis in "xyz" else max_rotation_deg
+                meshcat.AddSlider(slider_name(side, axis), -span, span, 0.1 if axis in "xyz" else 0.5, 0.0)
+        meshcat.AddButton(BUTTON)
+        self._clicks = meshcat.GetButtonClicks(BUTTON)
+        self.message = ""
+
+    def target(self) -> TargetConfig:
+        """The displacements the sliders say now."""
+        d = {}
+        for side in SIDES:
+            g = GripperDisplacement()
+            for axis, field, i in AXES:
+                v = self.meshcat.GetSliderValue(slider_name(side, axis))
+                getattr(g, field)[i] = v / 100.0 if axis in "xyz" else v
+            d[side] = g
+        return TargetConfig(left=d["left"], right=d["right"])
+
+    def preview(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Solves and draws the model's shape at the sliders' poses; returns
+        (nodes (n, 3), von Mises per node) or None when the model has no
+        equilibrium there (the message says why)."""
+        t = self.target()
+        X = {s: displaced_pose(self.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
+        try:
+            x, vm = self.estimator.predict(X)
+        except FemError as e:
+            self.message = f"no equilibrium for these displacements: {e}"
+            return None
+        mesh = self.estimator.mesh
+        vmax = self.limit if self.limit else max(float(vm.max()), 1.0)
+        self.message = f"max von Mises {vm.max() / 1e3:.0f} kPa" + (
+            f" ({100 * vm.max() / self.limit:.0f} % of the limit)" if self.limit else "")
+        self.meshcat.SetTriangleColorMesh(self.path, mesh.visual_positions(x).T, mesh.visual_tris.T.astype(np.int32),
+                                          stress_colors(mesh.visual_values(vm), vmax))
+        return x, vm
+
+    def accepted(self) -> bool:
+        return self.meshcat.GetButtonClicks(BUTTON) > self._clicks
+
+    def wait(self, poll_s: float = 0.1, timeout_s: float | None = None) -> TargetConfig | None:
+        """Previews whenever a slider moves, until the button is pressed
+        (returns the target) or the timeout passes (returns None)."""
+        start, last = time.monotonic(), None
+        while timeout_s is None or time.monotonic() - start < timeout_s:
+            t = self.target()
+            key = repr(t)
+            if key != last:
+                self.preview()
+                last = key
+            if self.accepted():
+                return t
+            time.sleep(poll_s)
+        return None
+
+    def close(self) -> None:
+        for side in SIDES:
+            for axis, _, _ in AXES:
+                self.meshcat.DeleteSlider(slider_name(side, axis))
+        self.meshcat.DeleteButton(BUTTON)
+        self.meshcat.Delete(self.path)
