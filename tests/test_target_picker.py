@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from pydrake.geometry import Meshcat, MeshcatParams
 
-from shaping.config import GripperDisplacement, Scenario
+from shaping.config import Scenario
 from shaping.estimator import FemShapeEstimator
 from shaping.grasp import SIDES, displaced_pose
 from shaping.target_picker import TargetPicker, slider_name, stress_colors
