@@ -51,6 +51,29 @@ def _polar(F, R, tol, max_iterations):
 
 
 @nb.njit(**_OPTS)
+def _element_gradient(x, tets, Dm_inv, e, out):
+    """out = Ds Dm^-1 of element e for node positions (or a variation) x (n, 3)."""
+    a0 = tets[e, 0]
+    for i in range(3):
+        d1 = x[tets[e, 1], i] - x[a0, i]
+        d2 = x[tets[e, 2], i] - x[a0, i]
+        d3 = x[tets[e, 3], i] - x[a0, i]
+        for j in range(3):
+            out[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
+
+
+@nb.njit(**_OPTS)
+def _mul(A, B, out, transpose_a):
+    """out = A B, or A^T B when transpose_a (3x3)."""
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += (A[k, i] if transpose_a else A[i, k]) * B[k, j]
+            out[i, j] = s
+
+
+@nb.njit(**_OPTS)
 def _scatter_nodal(P, grads, V, tets, e, out):
     """out[3 node + i] += V (P grad N_a)_i for the four nodes a of element e."""
     for a in range(4):
@@ -75,13 +98,7 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
     P = np.empty((3, 3))
     bad = 0
     for e in range(m):
-        a0 = tets[e, 0]
-        for i in range(3):
-            d1 = x[tets[e, 1], i] - x[a0, i]
-            d2 = x[tets[e, 2], i] - x[a0, i]
-            d3 = x[tets[e, 3], i] - x[a0, i]
-            for j in range(3):
-                F[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
+        _element_gradient(x, tets, Dm_inv, e, F)
         if not _polar(F, Rk, 1e-12, 30):
             bad += 1
             for i in range(3):
@@ -90,12 +107,7 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
         for i in range(3):
             for j in range(3):
                 R[e, i, j] = Rk[i, j]
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += Rk[k, i] * F[k, j]
-                S[e, i, j] = s
+        _mul(Rk, F, S[e], True)
         for i in range(3):
             for j in range(i + 1, 3):
                 v = 0.5 * (S[e, i, j] + S[e, j, i])
@@ -130,12 +142,7 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
             for i in range(3):
                 for j in range(3):
                     Ainv[e, i, j] = 0.0
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += Rk[i, k] * sigma[e, k, j]
-                P[i, j] = s
+        _mul(Rk, sigma[e], P, False)
         _scatter_nodal(P, grads, vol[e], tets, e, forces)
     return bad
 
@@ -155,20 +162,12 @@ def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exac
     dS = np.empty((3, 3))
     T = np.empty((3, 3))
     dP = np.empty((3, 3))
+    v3 = v.reshape((v.size // 3, 3))
+    OmS = np.empty((3, 3))
+    OmSig = np.empty((3, 3))
     for e in range(m):
-        a0 = tets[e, 0]
-        for i in range(3):
-            d1 = v[3 * tets[e, 1] + i] - v[3 * a0 + i]
-            d2 = v[3 * tets[e, 2] + i] - v[3 * a0 + i]
-            d3 = v[3 * tets[e, 3] + i] - v[3 * a0 + i]
-            for j in range(3):
-                dF[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += R[e, k, i] * dF[k, j]
-                Y[i, j] = s
+        _element_gradient(v3, tets, Dm_inv, e, dF)
+        _mul(R[e], dF, Y, True)
         w0 = Y[2, 1] - Y[1, 2]
         w1 = Y[0, 2] - Y[2, 0]
         w2 = Y[1, 0] - Y[0, 1]
@@ -180,24 +179,15 @@ def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exac
         Om[0, 0], Om[0, 1], Om[0, 2] = 0.0, -o2, o1
         Om[1, 0], Om[1, 1], Om[1, 2] = o2, 0.0, -o0
         Om[2, 0], Om[2, 1], Om[2, 2] = -o1, o0, 0.0
+        _mul(Om, S[e], OmS, False)
+        _mul(Om, sigma[e], OmSig, False)
         for i in range(3):
             for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += Om[i, k] * S[e, k, j]
-                dS[i, j] = Y[i, j] - s
+                dS[i, j] = Y[i, j] - OmS[i, j]
         tr = dS[0, 0] + dS[1, 1] + dS[2, 2]
         for i in range(3):
             for j in range(3):
                 sym = 0.5 * (dS[i, j] + dS[j, i])
-                s = 0.0
-                for k in range(3):
-                    s += Om[i, k] * sigma[e, k, j]
-                T[i, j] = s + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
-        for i in range(3):
-            for j in range(3):
-                p = 0.0
-                for k in range(3):
-                    p += R[e, i, k] * T[k, j]
-                dP[i, j] = p
+                T[i, j] = OmSig[i, j] + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
+        _mul(R[e], T, dP, False)
         _scatter_nodal(dP, grads, vol[e], tets, e, out)
