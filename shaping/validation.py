@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import GeometryInstance, Mesh, ProximityProperties
 from pydrake.common.eigen_geometry import AngleAxis
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.fem import MaterialModel
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, PrismaticJoint, SpatialInertia
@@ -62,10 +62,14 @@ def blended_start(mesh_W: ObjectMesh, grasp: Grasp, X_WE: dict) -> np.ndarray:
     rel = {s: X_WE[s] @ grasp.X_WG[s].inverse() for s in SIDES}
     R_l = rel["left"].rotation()
     aa = AngleAxis((R_l.inverse() @ rel["right"].rotation()).matrix())
-    x = np.empty_like(mesh_W.nodes)
-    for i, (p, wi) in enumerate(zip(mesh_W.nodes, w)):
-        R = R_l @ RotationMatrix(AngleAxis(wi * aa.angle(), aa.axis()))
-        x[i] = R.multiply(p) + (1 - wi) * rel["left"].translation() + wi * rel["right"].translation()
+    # R_l exp(w theta [k]x) p for every node at once (Rodrigues' formula)
+    k, theta = np.asarray(aa.axis()), aa.angle()
+    p = mesh_W.nodes
+    kxp = np.cross(k, p)
+    ang = (w * theta)[:, None]
+    q = p * np.cos(ang) + kxp * np.sin(ang) + np.outer(p @ k, k) * (1 - np.cos(ang))
+    x = (q @ R_l.matrix().T + (1 - w)[:, None] * rel["left"].translation()
+         + w[:, None] * rel["right"].translation())
     held = holding_nodes(grasp, mesh_W.nodes)
     x[np.concatenate([held[s] for s in SIDES])] = holding_targets(grasp, mesh_W.nodes, held, X_WE)
     return x
