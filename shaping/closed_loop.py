@@ -248,6 +248,8 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "corrections": log.corrections,
         "total_corrections": int(np.sum(log.corrections)),
         "vision_status": [STATUS[k] if k >= 0 else "none" for k in log.vision_status],
+        "icp_translation_m": log.icp_translation_m,
+        "icp_rotation_deg": log.icp_rotation_deg,
         "iterations_without_cloud": sum(1 for k in log.vision_status if k >= 0 and STATUS[k] == "no_cloud"),
         "timing_ms": {
             "shape": _stats(log.shape_ms),  # the servo reading its shape: FEM, and with the camera, cloud and ICP

@@ -17,7 +17,8 @@ meets a gripper's holding nodes, that gripper's holding nodes move instead
 (Fig. 19). This repeats until the fitness passes or `max_corrections`.
 
 By default (`use_transform` false) the ICP transform is computed and
-reported but not applied: the camera is calibrated and the grippers are
+reported (the report's `icp_translation_m` / `icp_rotation_deg`: a camera
+that has moved shows there) but not applied: the camera is calibrated and the grippers are
 measured, so the fitness and the corrections compare the model with the
 cloud where the camera put it. An ICP alignment can hide a deformation as
 a rigid motion (a 1.5 cm error at one end became a 2.3 cm slide along the

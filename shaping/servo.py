@@ -233,6 +233,10 @@ class ServoLog:
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
+    # the ICP transform's size: with a calibrated camera it stays at a few mm
+    # and a fraction of a degree; a growing one says the camera has moved
+    icp_translation_m: list = dataclasses.field(default_factory=list)
+    icp_rotation_deg: list = dataclasses.field(default_factory=list)
     shape_ms: list = dataclasses.field(default_factory=list)  # reading the shape input (all upstream work)
     servo_ms: list = dataclasses.field(default_factory=list)
     wall_s: list = dataclasses.field(default_factory=list)
@@ -394,6 +398,9 @@ class PcaServo(LeafSystem):
         st.log.icp_fitness.append(float(q[0]))
         st.log.corrections.append(int(q[1]) if np.isfinite(q[1]) else 0)
         st.log.vision_status.append(int(q[2]) if np.isfinite(q[2]) else -1)
+        st.log.icp_translation_m.append(float(np.linalg.norm(X_MC.translation())) if X_MC is not None else np.nan)
+        st.log.icp_rotation_deg.append(float(np.degrees(X_MC.rotation().ToAngleAxis().angle()))
+                                       if X_MC is not None else np.nan)
         st.log.time_s.append(t)
         st.log.estimated_error_m.append(e)
         st.log.max_von_mises_pa.append(float(vm.max()))

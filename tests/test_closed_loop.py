@@ -36,6 +36,8 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
     assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
     assert set(r["vision_status"]) <= {"aligned", "corrected", "kept", "icp_rejected"}
+    # the calibrated sim camera: the ICP transform stays small every iteration
+    assert max(r["icp_translation_m"]) < 0.01 and max(r["icp_rotation_deg"]) < 2.0
     for stage in ("SIM", "IMPROC", "CORREC", "CTRL"):
         assert r["stages_s"][stage] > 0
 
