@@ -138,7 +138,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(src.get_output_port(), target_vis.get_input_port(0))
         est_vis = builder.AddSystem(DeformableMeshcatVisualizer(
             meshcat, "/shaping/estimate", mesh, rgba=(0.1, 0.3, 0.9, 1.0), publish_period=0.2, wireframe=True))
-        builder.Connect(shape_port, est_vis.get_input_port(0))
+        # the servo's last measurement: drawing it does not run the camera, ICP or FEM again
+        builder.Connect(servo.GetOutputPort("last_shape"), est_vis.get_input_port(0))
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
                         discarded, target_check, perception, icp)

@@ -278,6 +278,7 @@ class PcaServo(LeafSystem):
         output_ports:
         - X_WE_goal_left
         - X_WE_goal_right
+        - last_shape
         - shape_memory
         - servo_state
 
@@ -289,7 +290,9 @@ class PcaServo(LeafSystem):
     shape_memory (what the shape source wants back at the next
     measurement) is kept in the state and sent out again. The goals
     start at the initial poses, and on a stop they are the poses measured
-    then, so the arms hold. `servo_state` carries the iteration,
+    then, so the arms hold. `last_shape` is the newest shape in the data
+    window (what the servo last measured: for drawing, without pulling the
+    camera and the FEM again). `servo_state` carries the iteration,
     the stop reason and the log (a ServoState).
     """
 
@@ -326,6 +329,9 @@ class PcaServo(LeafSystem):
                 f"X_WE_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
                 lambda c, o, s=s: o.set_value(c.get_abstract_state(self._state).get_value().goal[s]),
                 prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+        self.DeclareVectorOutputPort(
+            "last_shape", n3, lambda c, o: o.SetFromVector(c.get_abstract_state(self._state).get_value().window.M[:, -1]),
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)})
         self.DeclareAbstractOutputPort(
             "shape_memory", lambda: AbstractValue.Make(object()),
             lambda c, o: o.set_value(c.get_abstract_state(self._state).get_value().shape_memory),

@@ -190,6 +190,8 @@ def test_servo_system_steps_toward_the_target_and_stops_converged():
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         if st.phase == "stopped":
             break
+        if st.iteration > 1:  # the window's newest shape is the one just measured
+            np.testing.assert_allclose(servo.GetOutputPort("last_shape").Eval(ctx), np.ravel(m))
         X = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}  # the arms make the step exactly
         errors.append(st.log.estimated_error_m[-1])
         _fix(servo, ctx, m, vm, X, MOVING)
