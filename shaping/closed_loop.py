@@ -25,7 +25,9 @@ from shaping.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.estimator import FemShapeEstimator, GripperPoses
 from shaping.fem import FemError
 from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
-from shaping.icp import STATUS, IcpCorrection, IcpParams
+from shaping.cloud_fit import FitParams
+from shaping.icp import STATUS, IcpCorrection, IcpParams, SurfaceSampler
+from shaping.observation import ObservedShapeError, TargetView, default_threshold
 from shaping.perception import CameraPerception, PerceptionParams
 from shaping.run import advance_recorded, rgb_array, save_png
 from shaping.servo import PcaServo, ServoState, initial_window
@@ -47,6 +49,7 @@ class ShapingSetup:
     target_check: str  # "" or the reason the target was refused
     perception: CameraPerception | None = None
     icp: IcpCorrection | None = None
+    observed_error_threshold: float | None = None  # [m], None with the camera off
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -60,7 +63,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     cfg = scenario.controller
     station = MakeStation(scenario, meshcat)
     margin = np.radians(scenario.station.ik_joint_margin_deg)
-    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material)
+    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material,
+                                  gravity=scenario.estimator.gravity)
     X0 = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), station.q_grasp)
 
     # Target selection: the model's shape at the target gripper poses, refused
@@ -91,8 +95,21 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     st = builder.AddSystem(station.diagram)
     poses = builder.AddSystem(GripperPoses(station.arms_plant))
     builder.AddSystem(estimator)
+    v = scenario.vision
+    mesh = station.model_mesh
+    sampler = SurfaceSampler(mesh, IcpParams().surface_spacing)
+    view = None
+    obs_threshold = np.inf
+    if v.enabled:
+        holding = np.concatenate([estimator.holding[s] for s in SIDES])
+        view = TargetView(mesh, m_star, station.X_WC, holding, *sampler.points_normals(mesh.visual_positions(m_star)),
+                          image_size=(scenario.camera.width, scenario.camera.height), intrinsics=station.camera_info)
+        obs_threshold = cfg.observed_error_threshold or default_threshold(
+            cfg.error_threshold, mesh.num_nodes, v.expected_depth_noise_at_1m, view.depth, view.params.neighbours)
     servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check,
-                                       error_in_cloud_frame=scenario.vision.use_icp_transform))
+                                       error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets,
+                                       observe=v.enabled, observed_threshold=obs_threshold,
+                                       min_coverage=v.min_coverage, max_blind=v.max_blind_iterations))
     limits = DiffIkLimits.from_plant(station.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
     diffik = builder.AddSystem(DualArmDiffIk(station.arms_plant, limits, period=cfg.diffik_period,
@@ -106,15 +123,25 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(diffik.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
     shape_port = estimator.GetOutputPort("tet_positions")
     perception = icp = None
-    if scenario.vision.enabled:
-        v = scenario.vision
+    vm_port = estimator.GetOutputPort("von_mises_element")
+    if v.enabled:
         perception = builder.AddSystem(CameraPerception(station.camera_info, station.X_WC,
                                                         PerceptionParams(depth_margin=v.depth_margin)))
+        noise = v.expected_depth_noise_at_1m * view.depth ** 2
         icp = builder.AddSystem(IcpCorrection(
-            station.model_mesh, estimator.holding, lambda X, c: estimator.predict(X, c)[0],
+            mesh, estimator.holding, lambda X, c, x0=None: estimator.predict(X, c, x0=x0)[0],
             IcpParams(fitness_threshold=v.fitness_threshold, fitness_distance=v.fitness_distance,
                       max_corrections=v.max_corrections, method=v.icp_method, max_translation=v.max_icp_translation,
-                      max_rotation_deg=v.max_icp_rotation_deg, use_transform=v.use_icp_transform)))
+                      max_rotation_deg=v.max_icp_rotation_deg, use_transform=v.use_icp_transform,
+                      correction=v.correction,
+                      fit=FitParams(stations=v.fit_stations, point_noise=max(noise, 5e-4),
+                                    identify_material=v.identify_material)),
+            fem_for=estimator.fem_for, nu_reference=scenario.estimator_material.poissons_ratio,
+            stress=lambda x, c: estimator.fem_for(c).stress(x)[0]))
+        observed = builder.AddSystem(ObservedShapeError(view))
+        builder.Connect(perception.GetOutputPort("point_cloud_W"), observed.GetInputPort("point_cloud_W"))
+        builder.Connect(observed.GetOutputPort("observed_error"), servo.GetInputPort("observed_error"))
+        vm_port = icp.GetOutputPort("von_mises_element")
         cam = scenario.camera.name
         builder.Connect(st.GetOutputPort(f"{cam}.rgb_image"), perception.GetInputPort("rgb_image"))
         builder.Connect(st.GetOutputPort(f"{cam}.depth_image"), perception.GetInputPort("depth_image"))
@@ -128,7 +155,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(servo.GetOutputPort("shape_memory"), icp.GetInputPort("memory"))
         shape_port = icp.GetOutputPort("corrected_positions")
     builder.Connect(shape_port, servo.GetInputPort("shape"))
-    builder.Connect(estimator.GetOutputPort("von_mises_node"), servo.GetInputPort("von_mises_node"))
+    builder.Connect(vm_port, servo.GetInputPort("von_mises"))
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
     if meshcat is not None:
         mesh = station.model_mesh
@@ -142,7 +169,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(servo.GetOutputPort("last_shape"), est_vis.get_input_port(0))
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
-                        discarded, target_check, perception, icp)
+                        discarded, target_check, perception, icp, obs_threshold if v.enabled else None)
 
 
 def _stats(values) -> dict:
@@ -218,21 +245,33 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
     log = state.log
     stop = state.stop_reason or "sim_time_limit"
+    final_true = true_err[-1] if true_err else None
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     report = {
         "scenario": scenario_name,
         "object": scenario.object.kind,
         "model_nodes": s.station.model_mesh.num_nodes,
         "plant_nodes": s.station.plant_mesh.num_nodes,
+        # success is a claim about the object: the model AND the camera say it is there
         "success": stop == "converged",
+        # simulation only, for comparison: the plant's ground truth meets the threshold
+        "true_success": final_true is not None and final_true <= cfg.error_threshold,
         "stop_reason": stop,
         "iterations": state.iteration,
         "error_threshold_m": cfg.error_threshold,
+        "observed_error_threshold_m": s.observed_error_threshold,
         "estimated_error_m": log.estimated_error_m,
+        "observed_error_m": log.observed_error_m,
+        "observed_coverage": log.observed_coverage,
+        "final_observed_error_m": log.observed_error_m[-1] if log.observed_error_m else None,
+        "iterations_blind": int(sum(log.blind)),
+        "nu_estimate": log.nu_estimate,
+        "fit_residual_m": log.fit_residual_m,
+        "correction": scenario.vision.correction if s.icp is not None else None,
         "true_error_m": true_err,
         "true_rms_m": true_rms,
         "final_estimated_error_m": log.estimated_error_m[-1] if log.estimated_error_m else None,
-        "final_true_error_m": true_err[-1] if true_err else None,
+        "final_true_error_m": final_true,
         "final_true_rms_m": true_rms[-1] if true_rms else None,
         "max_von_mises_pa": max(log.max_von_mises_pa) if log.max_von_mises_pa else None,
         "target_max_von_mises_pa": s.target_max_von_mises_pa,

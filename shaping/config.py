@@ -183,6 +183,10 @@ class ControllerConfig:
 
     num_samples: int = 17
     num_features: int = 12
+    # The camera's cloud against the target's visible surface (shaping.observation)
+    # must be under this [m] for `converged`; unset: derived from error_threshold,
+    # the model's node count and the camera's noise model (observation.default_threshold).
+    observed_error_threshold: Optional[float] = None
     gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
     interpolation_steps: int = 5
     error_threshold: float = 0.05
@@ -228,6 +232,26 @@ class VisionConfig:
     # on a flat sponge T carries a 1-2 mm bias (sliding along the faces,
     # partial view) that at 579 nodes is an error floor of ~0.05-0.07 m.
     use_icp_transform: bool = False
+    # The correction: "least_squares" fits the model's visible surface to the
+    # whole cloud through the FEM (loads, grasp offsets, nu; shaping.cloud_fit),
+    # "paper" the paper's farthest-point slices (eq. 11-12).
+    correction: str = "least_squares"
+    identify_material: bool = True  # the least-squares fit also estimates nu (and E with gravity)
+    fit_stations: int = 5  # axial stations of its load basis
+    # The camera's depth noise as its data sheet gives it (std at 1 m, growing
+    # as z^2): the controller's own knowledge, for the fit and the observed
+    # error's default threshold (D435: about 0.0026).
+    expected_depth_noise_at_1m: float = 0.0026
+    min_coverage: float = 0.5  # of the target's visible surface that the cloud must cover to converge
+    max_blind_iterations: int = 10  # in a row without a cloud: stop (no_observation)
+
+
+@dataclasses.dataclass
+class EstimatorConfig:
+    """The controller's FEM model: `gravity` loads it with its own weight
+    (estimator_material.mass_density); then the fit can also identify E."""
+
+    gravity: bool = False
 
 
 @dataclasses.dataclass
@@ -243,6 +267,7 @@ class Scenario:
         )
     )
     estimator_material: MaterialConfig = dataclasses.field(default_factory=MaterialConfig)
+    estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     grasp: GraspConfig = dataclasses.field(default_factory=GraspConfig)
     camera: CameraSettings = dataclasses.field(default_factory=CameraSettings)
     station: StationConfig = dataclasses.field(default_factory=StationConfig)
@@ -430,6 +455,16 @@ def validate_scenario(s: Scenario) -> None:
             raise ScenarioError(f"vision.{name} must be positive, got {getattr(v, name)}")
     if v.max_corrections < 0:
         raise ScenarioError("vision.max_corrections must be >= 0")
+    if v.correction not in ("least_squares", "paper"):
+        raise ScenarioError(f"vision.correction must be least_squares or paper, got '{v.correction}'")
+    if not 2 <= v.fit_stations <= 20:
+        raise ScenarioError(f"vision.fit_stations must be in [2, 20], got {v.fit_stations}")
+    if not 0 <= v.expected_depth_noise_at_1m < 0.1:
+        raise ScenarioError(f"vision.expected_depth_noise_at_1m must be in [0, 0.1) m, got {v.expected_depth_noise_at_1m}")
+    if not 0 <= v.min_coverage <= 1:
+        raise ScenarioError(f"vision.min_coverage must be in [0, 1], got {v.min_coverage}")
+    if v.max_blind_iterations < 1:
+        raise ScenarioError(f"vision.max_blind_iterations must be at least 1, got {v.max_blind_iterations}")
     if v.icp_method not in ("point_to_plane", "point_to_point"):
         raise ScenarioError(f"vision.icp_method must be point_to_plane or point_to_point, got '{v.icp_method}'")
     if c.depth_noise_std_at_1m < 0 or not 0 <= c.depth_dropout < 1:
@@ -463,5 +498,7 @@ def validate_controller(c: "ControllerConfig") -> None:
         raise ScenarioError("controller.joint_velocity_fraction must be in (0, 1]")
     if c.settle_time < 0:
         raise ScenarioError("controller.settle_time must be >= 0")
+    if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:
+        raise ScenarioError(f"controller.observed_error_threshold must be in (0, 1) m, got {c.observed_error_threshold}")
     if c.von_mises_limit is not None and not c.von_mises_limit > 0:
         raise ScenarioError("controller.von_mises_limit must be positive when set")

@@ -35,6 +35,12 @@ class ShapeCorrection:
     nodes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     holding_offsets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((2, 3)))
+    # The whole-cloud fit's parts (shaping.cloud_fit): extra nodal loads
+    # (n, 3) [N] or none, and the material the model is solved with (NaN:
+    # the estimator's own).
+    loads: np.ndarray | None = None
+    poissons_ratio: float = float("nan")
+    youngs_modulus: float = float("nan")
 
     def __post_init__(self):
         nodes = np.asarray(self.nodes, np.int64).ravel()
@@ -46,6 +52,16 @@ class ShapeCorrection:
             raise ValueError(f"holding_offsets must be (2, 3) (left, right), got {off.shape}")
         if not (np.isfinite(pos).all() and np.isfinite(off).all()):
             raise ValueError("correction positions and offsets must be finite")
+        if self.loads is not None:
+            loads = np.asarray(self.loads, float)
+            if loads.ndim != 2 or loads.shape[1] != 3 or not np.isfinite(loads).all():
+                raise ValueError(f"correction loads must be a finite (n, 3) array, got {loads.shape}")
+            object.__setattr__(self, "loads", loads)
+        for name in ("poissons_ratio", "youngs_modulus"):
+            v = float(getattr(self, name))
+            if np.isinf(v):
+                raise ValueError(f"correction {name} must be finite or NaN (none)")
+            object.__setattr__(self, name, v)
         object.__setattr__(self, "nodes", nodes)
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "holding_offsets", off)
@@ -59,16 +75,23 @@ class ShapeCorrection:
     def combined(self, later: "ShapeCorrection") -> "ShapeCorrection":
         """This correction and a later one (which wins on shared nodes)."""
         keep = ~np.isin(self.nodes, later.nodes)
+        loads = self.loads if later.loads is None else (later.loads if self.loads is None else self.loads + later.loads)
+        pick = lambda a, b: b if np.isfinite(b) else a  # noqa: E731
         return ShapeCorrection(np.concatenate([self.nodes[keep], later.nodes]),
                                np.vstack([self.positions[keep], later.positions]),
-                               self.holding_offsets + later.holding_offsets)
+                               self.holding_offsets + later.holding_offsets, loads,
+                               pick(self.poissons_ratio, later.poissons_ratio),
+                               pick(self.youngs_modulus, later.youngs_modulus))
 
     @property
     def empty(self) -> bool:
-        return len(self.nodes) == 0 and not self.holding_offsets.any()
+        return (len(self.nodes) == 0 and not self.holding_offsets.any() and (self.loads is None or not self.loads.any())
+                and not np.isfinite(self.poissons_ratio) and not np.isfinite(self.youngs_modulus))
 
     def key(self) -> bytes:
-        return self.nodes.tobytes() + self.positions.tobytes() + self.holding_offsets.tobytes()
+        return (self.nodes.tobytes() + self.positions.tobytes() + self.holding_offsets.tobytes()
+                + (b"" if self.loads is None else self.loads.tobytes())
+                + np.array([self.poissons_ratio, self.youngs_modulus]).tobytes())
 
 
 class GripperPoses(LeafSystem):
@@ -136,8 +159,13 @@ class FemShapeEstimator(LeafSystem):
         super().__init__()
         self.mesh = mesh
         self.grasp = grasp
+        self.material = material
+        self.gravity = gravity
         self.fem = CorotatedFem(mesh.nodes, mesh.tets, material.youngs_modulus, material.poissons_ratio,
                                 material.mass_density, gravity=[0, 0, -9.81] if gravity else None)
+        # FEM models of other materials (a correction's identified one), by
+        # material: a cache of what does not change, each with its own LUs
+        self._fems = {(material.youngs_modulus, material.poissons_ratio): self.fem}
         self.holding = holding_nodes(grasp, mesh.nodes)
         for s in SIDES:
             if len(self.holding[s]) == 0:
@@ -167,7 +195,8 @@ class FemShapeEstimator(LeafSystem):
             nodes, pos = self.dirichlet(X, corr)
             t0 = time.perf_counter()
             try:
-                x, _ = self.fem.solve(nodes, pos, x0=self._last)
+                fem = self.fem_for(corr)
+                x, _ = fem.solve(nodes, pos, x0=self._last, loads=corr.loads)
             except FemError as e:
                 # No shape for these poses (e.g. a buckling load): say so with
                 # NaN outputs, which the servo treats as a fault and stops on;
@@ -178,20 +207,40 @@ class FemShapeEstimator(LeafSystem):
                 self._memo = (key, nan)
                 return nan
             self._last = x
-            vm_e, vm_n = self.fem.stress(x)
+            vm_e, vm_n = fem.stress(x)
             self._memo = (key, (x, vm_e, vm_n))
             self.solve_ms.append(1e3 * (time.perf_counter() - t0))
         return self._memo[1]
 
     def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,
-                warm: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """The model's shape (n, 3) and nodal von Mises stress (n,) at gripper
-        poses X_WE, without touching the system's own warm start: for
+                warm: bool = True, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The model's shape (n, 3) and element von Mises stress (m,) at gripper
+        poses X_WE (the stress limit is judged on the element peak: the
+        node average runs 15-19 % lower), without touching the system's own warm start: for
         initial samples, target selection and look-ahead checks. warm=False
-        solves from rest. Raises FemError when there is no equilibrium."""
-        nodes, pos = self.dirichlet(X_WE, correction or ShapeCorrection())
-        x, _ = self.fem.solve(nodes, pos, x0=self._last if warm else None)
-        return x, self.fem.stress(x)[1]
+        solves from rest; x0 starts from a given shape (a correction's
+        re-solve starts from the shape it corrects). Raises FemError when
+        there is no equilibrium."""
+        c = correction or ShapeCorrection()
+        nodes, pos = self.dirichlet(X_WE, c)
+        fem = self.fem_for(c)
+        start = x0 if x0 is not None else (self._last if warm else None)
+        x, _ = fem.solve(nodes, pos, x0=start, loads=c.loads)
+        return x, fem.stress(x)[0]
+
+    def fem_for(self, correction: ShapeCorrection) -> CorotatedFem:
+        """The FEM model with the correction's material (the estimator's own
+        where the correction names none); built once per material."""
+        E = correction.youngs_modulus if np.isfinite(correction.youngs_modulus) else self.material.youngs_modulus
+        nu = correction.poissons_ratio if np.isfinite(correction.poissons_ratio) else self.material.poissons_ratio
+        fem = self._fems.get((E, nu))
+        if fem is None:
+            if len(self._fems) > 8:
+                self._fems.pop(next(k for k in self._fems if self._fems[k] is not self.fem))
+            fem = CorotatedFem(self.mesh.nodes, self.mesh.tets, E, nu, self.material.mass_density,
+                               gravity=[0, 0, -9.81] if self.gravity else None)
+            self._fems[(E, nu)] = fem
+        return fem
 
     def dirichlet(self, X_WE: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:
         """All prescribed nodes and their positions: the held nodes with

@@ -108,6 +108,9 @@ class CorotatedFem:
         self.tets = tets
         self.n = len(nodes)
         self.lam, self.mu = lame(youngs_modulus, poissons_ratio)
+        self._nu = float(poissons_ratio)
+        self.youngs_modulus, self.poissons_ratio, self.mass_density = youngs_modulus, poissons_ratio, mass_density
+        self.gravity = None if gravity is None else np.asarray(gravity, float)
         Dm = np.stack([nodes[tets[:, k]] - nodes[tets[:, 0]] for k in (1, 2, 3)], axis=2)
         self.Dm_inv = np.linalg.inv(Dm)
         self.vol = tet_signed_volumes(nodes, tets)
@@ -192,10 +195,13 @@ class CorotatedFem:
         return out
 
     def solve(self, fixed_nodes: np.ndarray, fixed_positions: np.ndarray, x0: np.ndarray | None = None,
-              xtol: float = 1e-5, max_iterations: int = 60, cg_tol: float = 1e-3) -> tuple[np.ndarray, SolveInfo]:
+              xtol: float = 1e-5, max_iterations: int = 60, cg_tol: float = 1e-3,
+              loads: np.ndarray | None = None) -> tuple[np.ndarray, SolveInfo]:
         """Static equilibrium with `fixed_nodes` (k,) placed at `fixed_positions`
-        (k, 3). Starts from x0 (the last solution: warm start) or the rest
-        shape. Returns the node positions (n, 3) and solve statistics.
+        (k, 3), under gravity (if the model has it) and the extra nodal
+        `loads` (n, 3) [N], world frame. Starts from x0 (the last solution:
+        warm start) or the rest shape. Returns the node positions (n, 3) and
+        solve statistics.
 
         The inner solves are preconditioned by the LU of the warped tangent
         at an earlier solution (kept between calls and refreshed when it
@@ -213,6 +219,12 @@ class CorotatedFem:
             raise FemError("a node is fixed twice")
         if not np.isfinite(fixed_positions).all():
             raise FemError("fixed positions must be finite")
+        f_ext = self.f_ext
+        if loads is not None:
+            loads = np.asarray(loads, float)
+            if loads.shape != self.X.shape or not np.isfinite(loads).all():
+                raise FemError(f"loads must be a finite {self.X.shape} array")
+            f_ext = f_ext + loads.ravel()
         order = np.argsort(fixed_nodes)
         fixed_nodes, fixed_positions = fixed_nodes[order], fixed_positions[order]
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
@@ -249,13 +261,13 @@ class CorotatedFem:
         last = None  # (x, |r|) before the last exact step
         for it in range(1, max_iterations + 1):
             state, forces = self._element_state(xf)
-            r = forces - self.f_ext
+            r = forces - f_ext
             rF = r[free]
             rn = float(np.linalg.norm(rF))
             if last is not None and rn > last[1]:  # the exact step went uphill: retreat and warp
                 xf[:] = last[0]
                 state, forces = self._element_state(xf)
-                r = forces - self.f_ext
+                r = forces - f_ext
                 rF = r[free]
                 rn = last[1]
                 exact, prev_step = False, np.inf
@@ -282,7 +294,7 @@ class CorotatedFem:
                 raise FemError("the FEM solve produced non-finite positions (inverted elements?)")
             if predictor:  # judge it against the plain jump
                 xf += jump
-                last = (xf.copy(), float(np.linalg.norm((self._element_state(xf)[1] - self.f_ext)[free])))
+                last = (xf.copy(), float(np.linalg.norm((self._element_state(xf)[1] - f_ext)[free])))
             elif exact:
                 last = (xf.copy(), rn)
             xf[free] += delta
@@ -306,6 +318,75 @@ class CorotatedFem:
             raise FemError("the solution inverts elements: the prescribed displacement is too large for the mesh")
         res = float(np.abs(rF).max()) if nf else 0.0
         return x, SolveInfo(it, cg_total, step, res)
+
+    # -- sensitivities (for fitting the model to what the camera sees) --------
+    def sensitivities(self, x: np.ndarray, fixed_nodes: np.ndarray, load_basis: np.ndarray,
+                      prescribed: np.ndarray | None = None, material: bool = False) -> np.ndarray:
+        """How the equilibrium x (n, 3) moves, to first order, per unit of
+        each parameter: columns (3n, P) for
+
+        * each column of `load_basis` (3n, P_l): extra nodal loads [N],
+          dx = H^-1 b on the free nodes;
+        * each column of `prescribed` (3n, P_d): a motion of fixed nodes
+          (zero on the free ones), dx = d - H_ff^-1 (H d)_free;
+        * with `material`, d/d nu and d/d ln E: the elastic force is
+          lambda f_lambda(x) + mu f_mu(x) (the corotated stress is linear in
+          the Lame parameters), so dx = -H^-1 (f_lambda dlambda + f_mu dmu).
+
+        H is the exact tangent at x, applied matrix-free. All columns are
+        solved at once with the warped-tangent LU of the last solve (or a new
+        one at x), then refined four times against the exact tangent: a fit
+        needs directions, not digits."""
+        x = np.asarray(x, float)
+        fixed_nodes = np.sort(np.asarray(fixed_nodes, np.int64).ravel())
+        fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
+        free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
+        state, _ = self._element_state(x.ravel())
+        pre = getattr(self, "_pre", None)
+        lu = pre[1] if pre is not None and pre[0] == fixed_dofs.tobytes() else self._tangent_lu(state[0], free)
+        hv = np.empty(3 * self.n)
+        cols = []
+        rhs = []
+        B = np.zeros((3 * self.n, 0)) if load_basis is None else np.asarray(load_basis, float)
+        for j in range(B.shape[1]):
+            rhs.append(B[free, j])
+        D = np.zeros((3 * self.n, 0)) if prescribed is None else np.asarray(prescribed, float)
+        for j in range(D.shape[1]):
+            rhs.append(-self._hessian_vector(state, D[:, j].copy(), hv, True)[free].copy())
+        if material:
+            E = 2 * self.mu * (1 + self._nu)
+            f_lam = self._force_per_lame(x, 1.0, 0.0)
+            f_mu = self._force_per_lame(x, 0.0, 1.0)
+            nu = self._nu
+            dlam_dnu = E * (1 + 2 * nu * nu) / ((1 + nu) ** 2 * (1 - 2 * nu) ** 2)
+            dmu_dnu = -E / (2 * (1 + nu) ** 2)
+            rhs.append(-(dlam_dnu * f_lam + dmu_dnu * f_mu)[free])
+            rhs.append(-(self.lam * f_lam + self.mu * f_mu)[free])  # d/d ln E: both scale with E
+        if not rhs:
+            return np.zeros((3 * self.n, 0))
+        R = np.column_stack(rhs)
+        sol = np.atleast_2d(lu.solve(R).T).T
+        full = np.zeros(3 * self.n)
+        for _ in range(4):  # iterative refinement against the exact tangent
+            res = np.empty_like(R)
+            for j in range(R.shape[1]):
+                full[free] = sol[:, j]
+                res[:, j] = R[:, j] - self._hessian_vector(state, full, hv, True)[free]
+            sol += np.atleast_2d(lu.solve(res).T).T
+        out = np.zeros((3 * self.n, R.shape[1]))
+        out[free] = sol
+        for j in range(D.shape[1]):
+            out[fixed_dofs, B.shape[1] + j] = D[fixed_dofs, j]
+        return out
+
+    def _force_per_lame(self, x: np.ndarray, lam: float, mu: float) -> np.ndarray:
+        """The elastic force field (3n) at x for Lame parameters (lam, mu)."""
+        m = len(self.tets)
+        R, S, sig, Ainv = (np.empty((m, 3, 3)) for _ in range(4))
+        forces = np.empty(3 * self.n)
+        _k.element_state(np.ascontiguousarray(np.asarray(x, float)).reshape(-1, 3), self.tets, self.Dm_inv, self.vol,
+                         self.grads, lam, mu, R, S, sig, Ainv, forces)
+        return forces
 
     # -- stress ---------------------------------------------------------------
     def stress(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -57,12 +57,14 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
+from shaping.cloud_fit import CloudFit, FitParams, FitState
 from shaping.estimator import ShapeCorrection
 from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.mesh import ObjectMesh
 
-STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept")
+STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept", "fitted")
+CORRECTIONS = ("least_squares", "paper")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,8 @@ class IcpParams:
     max_gap: float = 0.02  # a single correction moves its nodes at most this far [m]
     keep_corrections: bool = True  # carry corrections to the next iteration (CorrectionMemory)
     max_memory_fraction: float = 0.3  # a memory pinning more of the nodes than this is dropped
+    correction: str = "least_squares"  # the whole-cloud fit (shaping.cloud_fit), or "paper" (eq. 11-12)
+    fit: FitParams = FitParams()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,8 +123,10 @@ class IcpResult:
     status: str
     correction: ShapeCorrection
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
-    memory: CorrectionMemory = dataclasses.field(default_factory=CorrectionMemory)
+    memory: object = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
     memory_used: bool = False  # the last iteration's corrections were kept
+    nu_estimate: float = float("nan")  # the whole-cloud fit's Poisson ratio
+    residual_rms: float = float("nan")  # the fit's smoothed cloud residual after correcting [m]
 
 
 class SurfaceSampler:
@@ -213,7 +219,7 @@ def _is_jump(T: np.ndarray, p: IcpParams) -> bool:
     return bool(np.linalg.norm(T[:3, 3]) > p.max_translation or angle > p.max_rotation_deg)
 
 
-Predictor = Callable[[dict, ShapeCorrection], np.ndarray]  # (X_WE, correction) -> tet positions (n, 3)
+Predictor = Callable[..., np.ndarray]  # (X_WE, correction[, x0]) -> tet positions (n, 3)
 
 
 def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, holding: dict,
@@ -299,6 +305,45 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
                      CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used)
 
 
+def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
+              fitter: CloudFit, predict, fem_for, p: IcpParams, state: FitState | None = None) -> IcpResult:
+    """The default correction: the whole-cloud least-squares fit through the
+    FEM (``shaping.cloud_fit``), started from the last iteration's fit
+    (`state`); ICP runs for its report only (X_MC: a moved camera shows
+    there)."""
+    none = ShapeCorrection()
+    if cloud is None or len(cloud) < p.min_points:
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
+    pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
+    d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(pts)))
+    cloud = cloud[d <= p.outlier_distance]
+    if len(cloud) < p.min_points:
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
+    T, _, _ = robust_align(cloud, pts, nrm, p)
+    X_MC = RigidTransform(_rotation(T), T[:3, 3])
+    first = fitness(cloud, pts, np.eye(4), p.fitness_distance)
+    state = state or FitState.initial(p.fit.stations, fitter.nu_reference)
+    used = False
+    x = x_pred
+    corr = state.correction()
+    if not corr.empty:
+        try:
+            x = predict(X_WE, corr, x_pred)
+            used = True
+        except FemError:
+            state = FitState.initial(p.fit.stations, fitter.nu_reference)
+    try:
+        res = fitter.fit(x, cloud, X_WE, state, fem_for, predict)
+    except FemError:
+        return IcpResult(x, X_MC, first, first, 0, "correction_failed", state.correction(), memory=state,
+                         memory_used=used, nu_estimate=state.nu_estimate)
+    x = res.x
+    fit_after = fitness(cloud, sampler.points_normals(mesh.visual_positions(x))[0], np.eye(4), p.fitness_distance)
+    status = "fitted" if res.accepted else ("kept" if used else "aligned")
+    return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
+                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms)
+
+
 def _rotation(T: np.ndarray) -> RotationMatrix:
     U, _, Vt = np.linalg.svd(T[:3, :3])  # re-orthonormalise what ICP returned
     return RotationMatrix(U @ Vt)
@@ -331,16 +376,24 @@ class IcpCorrection(LeafSystem):
     own state, and the correction runs inside the servo's measurement).
     """
 
-    def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams()):
+    def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams(),
+                 fem_for=None, nu_reference: float = 0.3, stress=None):
         super().__init__()
+        if params.correction not in CORRECTIONS:
+            raise ValueError(f"unknown correction '{params.correction}' ({' or '.join(CORRECTIONS)})")
+        if params.correction == "least_squares" and fem_for is None:
+            raise ValueError("the least-squares correction needs the estimator's fem_for")
         self.mesh, self.holding, self.params = mesh, holding, params
         self._predict = predict
+        self._fem_for = fem_for
+        self._stress = stress  # (x, correction) -> element von Mises, or None
         self.sampler = SurfaceSampler(mesh, params.surface_spacing)
+        self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
         n = mesh.num_nodes
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
-        self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(CorrectionMemory()))
+        self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(object()))
         blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned", ShapeCorrection())
         self._result = self.DeclareCacheEntry(
             "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
@@ -351,17 +404,28 @@ class IcpCorrection(LeafSystem):
         self.DeclareAbstractOutputPort("X_MC", lambda: AbstractValue.Make(RigidTransform()),
                                        lambda c, o: o.set_value(self._get(c).X_MC),
                                        prerequisites_of_calc={self._result.ticket()})
-        self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(CorrectionMemory()),
+        self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(object()),
                                        lambda c, o: o.set_value(self._get(c).memory),
                                        prerequisites_of_calc={self._result.ticket()})
         self.DeclareVectorOutputPort(
-            "quality", 3, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
+            "quality", 5, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
+            prerequisites_of_calc={self._result.ticket()})
+        self.DeclareVectorOutputPort(
+            "von_mises_element", mesh.num_tets, lambda c, o: o.SetFromVector(self._von_mises(c)),
             prerequisites_of_calc={self._result.ticket()})
         self.correct_ms: list[float] = []  # instrumentation: time per correction pass
 
     @staticmethod
     def _quality(r: IcpResult) -> np.ndarray:
-        return np.array([r.fitness, r.corrections, STATUS.index(r.status)], float)
+        return np.array([r.fitness, r.corrections, STATUS.index(r.status), r.nu_estimate, r.residual_rms], float)
+
+    def _von_mises(self, context) -> np.ndarray:
+        """Element von Mises stress of the corrected model (the stress limit
+        is checked on its peak)."""
+        r = self._get(context)
+        if self._stress is None or not np.isfinite(r.corrected).all():
+            return np.full(self.mesh.num_tets, np.nan)
+        return self._stress(r.corrected, r.correction)
 
     def _get(self, context) -> IcpResult:
         return self._result.Eval(context)
@@ -376,6 +440,13 @@ class IcpCorrection(LeafSystem):
             value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud",
                                       ShapeCorrection()))
             return
-        value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler, self._predict, self.params,
-                                      memory))
+        if self.params.correction == "least_squares":
+            state = memory if isinstance(memory, FitState) else None
+            predict = lambda X_WE, c, x0: self._predict(X_WE, c, x0)  # noqa: E731
+            value.set_value(fit_shape(x, cloud, X, self.mesh, self.sampler, self.fitter, predict, self._fem_for,
+                                      self.params, state))
+        else:
+            mem = memory if isinstance(memory, CorrectionMemory) else None
+            value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
+                                          lambda X_WE, c: self._predict(X_WE, c, None), self.params, mem))
         self.correct_ms.append(1e3 * (time.perf_counter() - t0))

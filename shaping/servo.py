@@ -217,8 +217,11 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
 
 # -- the system ------------------------------------------------------------------
 
-STOP_REASONS = ("converged", "max_iterations", "stress_limit", "infeasible_step", "stalled", "target_unreachable",
-                "fault")
+STOP_REASONS = ("converged", "model_converged", "no_observation", "max_iterations", "stress_limit", "infeasible_step",
+                "stalled", "target_unreachable", "fault", "interrupted", "sim_time_limit")
+# `converged`: the model's e AND the observed error (camera vs target) are under their thresholds: the only
+# success. `model_converged`: e is under its threshold with the camera off: nothing says the object is there.
+# `no_observation`: vision.max_blind_iterations iterations in a row saw no cloud.
 
 
 @dataclasses.dataclass
@@ -230,6 +233,11 @@ class ServoLog:
     max_von_mises_pa: list = dataclasses.field(default_factory=list)
     step_fraction: list = dataclasses.field(default_factory=list)  # of the last commanded step, achieved
     explained_variance: list = dataclasses.field(default_factory=list)  # CP(k) of the window
+    observed_error_m: list = dataclasses.field(default_factory=list)  # cloud vs target (NaN: nothing seen)
+    observed_coverage: list = dataclasses.field(default_factory=list)
+    nu_estimate: list = dataclasses.field(default_factory=list)  # the whole-cloud fit's Poisson ratio (NaN: none)
+    fit_residual_m: list = dataclasses.field(default_factory=list)  # the fit's smoothed cloud residual
+    blind: list = dataclasses.field(default_factory=list)  # the camera saw nothing this iteration
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
@@ -252,6 +260,7 @@ class ServoState:
     step_start: dict | None = None
     t_phase: float = 0.0
     stop_reason: str = ""
+    blind_run: int = 0  # iterations in a row without an observation
     shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
 
@@ -268,13 +277,14 @@ class PcaServo(LeafSystem):
         name: PcaServo
         input_ports:
         - shape
-        - von_mises_node
+        - von_mises
         - X_WE_left
         - X_WE_right
         - motion_status
         - X_MC (optional)
         - shape_quality (optional)
         - shape_memory (optional)
+        - observed_error (optional)
         output_ports:
         - X_WE_goal_left
         - X_WE_goal_right
@@ -282,7 +292,15 @@ class PcaServo(LeafSystem):
         - shape_memory
         - servo_state
 
-    `shape` is the estimated or camera-corrected tet mesh (3n). With the
+    `shape` is the estimated or camera-corrected tet mesh (3n);
+    `von_mises` its element stresses (the limit is checked on their peak).
+    `observed_error` ([rms, coverage, points], ObservedShapeError) is the
+    camera's cloud against the target: with `observe`, the run converges
+    only when e < error_threshold AND rms <= observed_threshold with
+    coverage >= min_coverage; an iteration without a cloud cannot converge,
+    and `max_blind` of them in a row stop it (`no_observation`). Without
+    `observe` (camera off) e under the threshold stops it as
+    `model_converged`, never `converged`. With the
     camera, X_MC is the ICP transform from the cloud to the model; with
     error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
     ||m* - m~||, see VisionConfig); shape_quality ([fitness,
@@ -297,8 +315,11 @@ class PcaServo(LeafSystem):
     """
 
     def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
-                 predict: Predictor | None = None, stop_reason: str = "", error_in_cloud_frame: bool = False):
+                 predict: Predictor | None = None, stop_reason: str = "", error_in_cloud_frame: bool = False,
+                 num_stress_values: int | None = None, observe: bool = False, observed_threshold: float = np.inf,
+                 min_coverage: float = 0.5, max_blind: int = 10):
         super().__init__()
+        self._observe, self._obs_thr, self._min_cov, self._max_blind = observe, observed_threshold, min_coverage, max_blind
         from shaping.diffik import FAULT, REACHED, STUCK
 
         self._codes = (REACHED, STUCK, FAULT)
@@ -313,11 +334,12 @@ class PcaServo(LeafSystem):
         if stop_reason and stop_reason not in STOP_REASONS:
             raise ValueError(f"unknown stop reason '{stop_reason}'")
         self._shape = self.DeclareVectorInputPort("shape", n3)
-        self._vm = self.DeclareVectorInputPort("von_mises_node", n3 // 3)
+        self._vm = self.DeclareVectorInputPort("von_mises", num_stress_values or n3 // 3)
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._status = self.DeclareVectorInputPort("motion_status", 1)
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
-        self._quality = self.DeclareVectorInputPort("shape_quality", 3)
+        self._quality = self.DeclareVectorInputPort("shape_quality", 5)
+        self._observed = self.DeclareVectorInputPort("observed_error", 3)
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
@@ -361,11 +383,12 @@ class PcaServo(LeafSystem):
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
             X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
-            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(3, np.nan)
+            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(5, np.nan)
+            observed = self._observed.Eval(context).copy() if self._observed.HasValue(context) else None
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
             t1 = time.perf_counter()
-            self._iterate(st, m, vm, X, t, X_MC, quality)
+            self._iterate(st, m, vm, X, t, X_MC, quality, observed)
             st.log.shape_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
             st.log.wall_s.append(time.perf_counter())
@@ -381,7 +404,8 @@ class PcaServo(LeafSystem):
         st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
 
     def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
-                 X_MC: RigidTransform | None = None, quality: np.ndarray | None = None) -> None:
+                 X_MC: RigidTransform | None = None, quality: np.ndarray | None = None,
+                 observed: np.ndarray | None = None) -> None:
         cfg = self.cfg
         st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
         st.log = copy_log(st.log)
@@ -400,7 +424,15 @@ class PcaServo(LeafSystem):
             X_CM = X_MC.inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
         e = shape_error(m_seen, self.m_star)
-        q = np.full(3, np.nan) if quality is None else quality
+        q = np.full(5, np.nan) if quality is None else quality
+        obs = np.array([np.nan, 0.0, 0.0]) if observed is None else observed
+        seen = bool(np.isfinite(obs[0]))
+        st.blind_run = 0 if seen else st.blind_run + 1
+        st.log.observed_error_m.append(float(obs[0]))
+        st.log.observed_coverage.append(float(obs[1]))
+        st.log.blind.append(self._observe and not seen)
+        st.log.nu_estimate.append(float(q[3]))
+        st.log.fit_residual_m.append(float(q[4]))
         st.log.icp_fitness.append(float(q[0]))
         st.log.corrections.append(int(q[1]) if np.isfinite(q[1]) else 0)
         st.log.vision_status.append(int(q[2]) if np.isfinite(q[2]) else -1)
@@ -414,8 +446,14 @@ class PcaServo(LeafSystem):
         limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
         p, L_inv = st.window.model(cfg.num_features)
         st.log.explained_variance.append(float(p.cumulative()[min(cfg.num_features, len(p.explained)) - 1]))
+        observed_ok = seen and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
         if e < cfg.error_threshold:
-            return self._stop(st, "converged", X)
+            if not self._observe:
+                return self._stop(st, "model_converged", X)
+            if observed_ok:
+                return self._stop(st, "converged", X)
+        if self._observe and st.blind_run >= self._max_blind:
+            return self._stop(st, "no_observation", X)
         if vm.max() > limit:
             return self._stop(st, "stress_limit", X)
         c = st.commanded_step
@@ -425,7 +463,9 @@ class PcaServo(LeafSystem):
             # ones drown in the arms' compliance under the object's load)
             return self._stop(st, "infeasible_step", X)
         w = cfg.stall_iterations
-        errs = st.log.estimated_error_m
+        # progress: the worse of the model's and the observed error, each over its threshold
+        errs = [max(ei / cfg.error_threshold, (oi / self._obs_thr) if (self._observe and np.isfinite(oi)) else 0.0)
+                for ei, oi in zip(st.log.estimated_error_m, st.log.observed_error_m)]
         if w and len(errs) > w and min(errs[-w:]) > 0.98 * min(errs[:-w]):
             return self._stop(st, "stalled", X)
         if st.iteration >= cfg.max_iterations:

@@ -71,18 +71,21 @@ class TargetPicker:
     def preview(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Solves and draws the model's shape at the sliders' poses; returns
         (nodes (n, 3), von Mises per node) or None when the model has no
-        equilibrium there (the message says why)."""
+        equilibrium there (the message says why). The message gives the
+        element peak, which is what the stress limit is checked on."""
         t = self.target()
         X = {s: displaced_pose(self.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
         try:
-            x, vm = self.estimator.predict(X)
+            x, vm_element = self.estimator.predict(X)
         except FemError as e:
             self.message = f"no equilibrium for these displacements: {e}"
             return None
+        vm = self.estimator.fem.stress(x)[1]  # per node, for the colours
+        peak = float(vm_element.max())
         mesh = self.estimator.mesh
         vmax = self.limit if self.limit else max(float(vm.max()), 1.0)
-        self.message = f"max von Mises {vm.max() / 1e3:.0f} kPa" + (
-            f" ({100 * vm.max() / self.limit:.0f} % of the limit)" if self.limit else "")
+        self.message = f"max von Mises {peak / 1e3:.0f} kPa" + (
+            f" ({100 * peak / self.limit:.0f} % of the limit)" if self.limit else "")
         self.meshcat.SetTriangleColorMesh(self.path, mesh.visual_positions(x).T, mesh.visual_tris.T.astype(np.int32),
                                           stress_colors(mesh.visual_values(vm), vmax))
         return x, vm

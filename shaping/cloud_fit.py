@@ -1,0 +1,329 @@
+"""Whole-cloud correction of the FEM model (beyond the paper; DESIGN
+"shape correction"): the model's visible surface is fitted to the camera's
+cloud by regularised Gauss-Newton *through the FEM*, so the occluded part
+of the object follows the seen part the way an elastic body does.
+
+The paper's correction (eq. 11-12, ``shaping.icp``) moves one slice toward
+the single farthest cloud point, and only when the ICP fitness at 5 mm
+falls under a threshold: a 2-3 mm RMS mismatch over the whole object (a
+softer material, a different nu, a sag) never fires it. Here every cloud
+point counts, and the fit fires whenever the residual is larger than the
+depth noise explains.
+
+Parameters (all small, all physical):
+
+* smooth external loads along the object: at `stations` axial stations
+  (hat functions of the nodes' rest coordinate along the grippers' axis),
+  a body-force density in each world direction and a twisting couple about
+  the axis. They stand for what the model lacks: gravity and its sag, a
+  different stiffness distribution, a pre-curved object;
+* each gripper's holding offset across the object's axis (the grasp sits
+  off where the model thinks: the paper's Fig. 19);
+* the Poisson ratio nu (and, when the model has gravity, ln E: only then
+  is E observable from shapes). This is the online material
+  identification: the corotated stress is linear in the Lame parameters, so
+  d x / d nu costs one more right-hand side.
+
+Residuals are point-to-plane distances from each cloud point to its
+nearest sample of the model's visual surface (``SurfaceSampler``), with
+Huber weights; the Jacobian is the surface samples' barycentric map times
+the FEM's sensitivities (``CorotatedFem.sensitivities``). A prior keeps
+unobservable parameters (loads on the hidden side) small. The step is
+checked with the nonlinear FEM solve and kept only if it lowers the
+robust cost.
+
+Why written here: Open3D's ICP is rigid (and its non-rigid colour-map
+optimisation knows no elasticity); no library fits an FEM model's loads and
+material to a point cloud.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from shaping.estimator import ShapeCorrection
+from shaping.fem import CorotatedFem, FemError
+from shaping.grasp import SIDES
+from shaping.mesh import ObjectMesh
+
+
+@dataclasses.dataclass(frozen=True)
+class FitParams:
+    stations: int = 5  # axial stations of the load basis
+    point_noise: float = 0.0017  # expected std of a cloud point along the normal [m] (the camera's, at its depth)
+    neighbours: int = 16  # residuals averaged over this many neighbours to judge a mismatch against noise
+    fire_ratio: float = 1.5  # fit when the smoothed residual RMS exceeds this times the noise it should have
+    prior_displacement: float = 0.01  # a priori RMS node displacement of the load correction [m]
+    prior_offset: float = 0.01  # a priori holding offset [m]
+    prior_nu: float = 0.1  # a priori std of nu around the configured value
+    prior_log_e: float = 1.0  # a priori std of ln E (with gravity only)
+    identify_material: bool = True
+    material_switch: float = 0.025  # the model's nu is changed (refactorised) when the estimate moves this far
+    nu_bounds: tuple = (0.0, 0.49)
+    huber: float = 2.0  # Huber threshold in noise units
+    iterations: int = 2  # Gauss-Newton passes (alternating material+offsets, then loads)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitState:
+    """What the fit keeps between iterations: the load coefficients (in the
+    basis of ``load_basis``) and their nodal loads, the holding offsets, and
+    the material (the running estimate and the one the model is solved
+    with)."""
+
+    theta: np.ndarray  # (4 * stations,) load coefficients
+    loads: np.ndarray | None  # (n, 3) [N]
+    holding_offsets: np.ndarray  # (2, 3) [m]
+    nu_estimate: float
+    nu_model: float
+    log_e_estimate: float = float("nan")
+
+    def correction(self) -> ShapeCorrection:
+        return ShapeCorrection(holding_offsets=self.holding_offsets, loads=self.loads, poissons_ratio=self.nu_model)
+
+    @staticmethod
+    def initial(stations: int, nu: float) -> "FitState":
+        return FitState(np.zeros(4 * stations), None, np.zeros((2, 3)), nu, nu)
+
+
+@dataclasses.dataclass
+class FitResult:
+    x: np.ndarray  # (n, 3) corrected tet node positions
+    state: FitState
+    fired: bool
+    residual_rms: float  # smoothed point-to-plane residual after the fit [m]
+    residual_rms_before: float
+    accepted: bool
+
+
+def surface_map(mesh: ObjectMesh, tri_of: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
+    """The (samples x tet nodes) matrix that takes tet node positions to the
+    surface samples: each sample's triangle weights times its three visual
+    vertices' barycentric weights (12 entries a row)."""
+    tri = mesh.visual_tris[tri_of]  # (k, 3) visual vertices
+    rows = np.repeat(np.arange(len(tri_of)), 12)
+    cols = mesh.tets[mesh.bary_tet[tri]].reshape(len(tri_of), 12)  # (k, 3 vertices, 4 nodes)
+    vals = (w[:, :, None] * mesh.bary_weights[tri]).reshape(len(tri_of), 12)
+    return sp.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(tri_of), mesh.num_nodes))
+
+
+def axial_coordinate(rest_nodes: np.ndarray, holding: dict) -> np.ndarray:
+    """Each node's rest coordinate along the line from the right holding
+    nodes' centroid (0) to the left ones' (1), clipped to [0, 1]."""
+    c_r, c_l = rest_nodes[holding["right"]].mean(axis=0), rest_nodes[holding["left"]].mean(axis=0)
+    a = c_l - c_r
+    return np.clip((rest_nodes - c_r) @ a / (a @ a), 0.0, 1.0)
+
+
+def load_basis(x: np.ndarray, s: np.ndarray, node_volume: np.ndarray, stations: int, axis: np.ndarray) -> np.ndarray:
+    """(3n, 4 * stations): at each station a hat function of s times the
+    node's volume (a body force density of 1 N/m^3), in world x, y, z, and a
+    twisting couple about `axis` through the station's centroid."""
+    n = len(x)
+    knots = np.linspace(0.0, 1.0, stations)
+    h = 1.0 / max(stations - 1, 1)
+    phi = np.clip(1.0 - np.abs(s[:, None] - knots[None, :]) / h, 0.0, None)  # (n, S)
+    a = axis / np.linalg.norm(axis)
+    B = np.zeros((n, 3, 4 * stations))
+    for j in range(stations):
+        wj = phi[:, j] * node_volume
+        for d in range(3):
+            B[:, d, 4 * j + d] = wj
+        if wj.sum() > 0:
+            c = (wj[:, None] * x).sum(axis=0) / wj.sum()
+            arm = x - c
+            arm -= (arm @ a)[:, None] * a  # radial part
+            B[:, :, 4 * j + 3] = wj[:, None] * np.cross(a, arm) / max(np.sqrt((wj * (arm ** 2).sum(1)).sum() / wj.sum()), 1e-6)
+    return B.reshape(3 * n, 4 * stations)
+
+
+def _p(nu: float) -> float:
+    """nu / (1 - nu), the Poisson ratio's parameter in the fit."""
+    return nu / (1.0 - nu)
+
+
+def smoothed_rms(cloud: np.ndarray, r: np.ndarray, k: int, tree: cKDTree | None = None) -> float:
+    """RMS of the residuals averaged over each point's k nearest neighbours:
+    the depth noise falls by about sqrt(k), a smooth shape error stays."""
+    if len(cloud) == 0:
+        return float("nan")
+    k = min(k, len(cloud))
+    tree = tree or cKDTree(cloud)
+    _, idx = tree.query(cloud, k=k)
+    idx = np.asarray(idx).reshape(len(cloud), k)
+    return float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
+
+
+class CloudFit:
+    """The fit for one model mesh (see the module doc)."""
+
+    def __init__(self, mesh: ObjectMesh, holding: dict, sampler, nu_reference: float,
+                 params: FitParams = FitParams()):
+        self.mesh, self.holding, self.sampler, self.params = mesh, holding, sampler, params
+        self.nu_reference = float(nu_reference)  # the configured nu: the prior on nu is centred there
+        self.S = surface_map(mesh, sampler.tri_of, sampler.w)
+        self.s = axial_coordinate(mesh.nodes, holding)
+        self.fixed = np.sort(np.concatenate([holding[side] for side in SIDES]))
+
+    def residuals(self, x: np.ndarray, cloud: np.ndarray):
+        """Point-to-plane residuals of the cloud against the surface at x,
+        and each point's sample index and normal."""
+        pts, nrm = self.sampler.points_normals(self.mesh.visual_positions(x))
+        _, k = cKDTree(pts).query(cloud)
+        r = np.einsum("ij,ij->i", nrm[k], cloud - pts[k])
+        return r, k, nrm[k]
+
+    def fit(self, x: np.ndarray, cloud: np.ndarray, X_WE: dict, state: FitState,
+            fem_for: Callable[[ShapeCorrection], CorotatedFem],
+            predict: Callable[[dict, ShapeCorrection, np.ndarray], np.ndarray], force: bool = False) -> FitResult:
+        """One fit at the measured poses X_WE, starting from x (the model's
+        prediction with `state`'s correction applied); `fem_for` gives the
+        FEM model a correction is solved with, `predict(X_WE, correction,
+        x0)` re-solves with a new correction starting from x0."""
+        p = self.params
+        tree = cKDTree(cloud)
+        r, k, nrm = self.residuals(x, cloud)
+        before = smoothed_rms(cloud, r, p.neighbours, tree)
+        noise_floor = p.point_noise / np.sqrt(p.neighbours)
+        if not force and before <= p.fire_ratio * noise_floor:
+            return FitResult(x, state, False, before, before, False)
+        n = self.mesh.num_nodes
+        axis = X_WE["left"].translation() - X_WE["right"].translation()
+        a = axis / np.linalg.norm(axis)
+        # two directions across the axis, for the holding offsets
+        u = np.cross(a, [0.0, 0.0, 1.0])
+        if np.linalg.norm(u) < 1e-6:
+            u = np.cross(a, [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(a, u)
+        best_x, best_state, best_cost = x, state, self._cost(r, p)
+        cur_x, cur_state = x, state
+        nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
+        accepted = False
+        for it in range(p.iterations):
+            # Staged: the material (a global, physical parameter) and the grasp
+            # offsets first, with the loads frozen; then the loads, for what
+            # the material cannot explain, with the material frozen. Fitted
+            # jointly, smooth loads on the seen faces absorb a nu mismatch and
+            # leave the hidden side wrong.
+            material_stage = p.identify_material and it % 2 == 0
+            if not material_stage and it > 0:
+                r_cur, _, _ = self.residuals(cur_x, cloud)
+                if smoothed_rms(cloud, r_cur, p.neighbours, tree) <= p.fire_ratio * noise_floor:
+                    break  # the material explains what the camera sees: no loads needed
+            fem = fem_for(cur_state.correction())
+            B = load_basis(cur_x, self.s, fem._node_vol / 4.0, p.stations, a)
+            D = np.zeros((3 * n, 4))
+            for i, side in enumerate(SIDES):
+                for j, dirn in enumerate((u, v)):
+                    col = np.zeros((n, 3))
+                    col[self.holding[side]] = dirn * 1e-3  # 1 mm
+                    D[:, 2 * i + j] = col.ravel()
+            material = p.identify_material
+            G = fem.sensitivities(cur_x, self.fixed, B, D, material=material)
+            nl = B.shape[1]
+            if material and fem.gravity is None:
+                G = G[:, :-1]  # E is not observable without gravity: shapes under prescribed motion ignore it
+            # scale load columns to 1 mm RMS of node motion, so the prior is in metres
+            scale = np.ones(G.shape[1])
+            rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))
+            scale[:nl] = np.where(rms_cols > 0, 1e-3 / np.maximum(rms_cols, 1e-300), 0.0)
+            if material:
+                # nu as p = nu / (1 - nu), in steps of 0.01: the shape responds
+                # nearly linearly to p (to nu it saturates toward 0.5, and a
+                # linear step in nu overshoots)
+                G[:, nl + 4] *= (1.0 - nu_at_x) ** 2
+                scale[nl + 4] = 0.01
+            Gs = G * scale
+            r, k, nrm = self.residuals(cur_x, cloud)
+            Sk = self.S[k]
+            Gn = Gs.reshape(n, 3, -1)
+            J = -sum(nrm[:, d, None] * (Sk @ Gn[:, d, :]) for d in range(3))
+            sigma = max(p.point_noise, 1e-6)
+            w = self._huber_weights(r, sigma, p)
+            A = (J * w[:, None]).T @ J / sigma ** 2
+            b = -(J * w[:, None]).T @ r / sigma ** 2
+            P = Gs.shape[1]
+            prior = np.zeros(P)
+            prior[:nl] = (1e-3 / p.prior_displacement) ** 2  # a 1 mm column against the prior RMS
+            prior[nl:nl + 4] = (1e-3 / p.prior_offset) ** 2
+            theta_cur = np.zeros(P)
+            theta_cur[:nl] = cur_state.theta / np.where(scale[:nl] > 0, scale[:nl], 1.0)
+            off = cur_state.holding_offsets
+            theta_cur[nl:nl + 4] = [off[0] @ u / 1e-3, off[0] @ v / 1e-3, off[1] @ u / 1e-3, off[1] @ v / 1e-3]
+            if material:
+                prior[nl + 4] = (0.01 * (1.0 - self.nu_reference) ** 2 / p.prior_nu) ** 2
+                theta_cur[nl + 4] = (_p(nu_at_x) - _p(self.nu_reference)) / 0.01
+            A += np.diag(prior)
+            b -= prior * theta_cur
+            frozen = np.zeros(P, bool)
+            if material_stage:
+                frozen[:nl] = True
+            elif material:
+                frozen[nl + 4:] = True
+            A[frozen, :] = 0.0
+            A[:, frozen] = 0.0
+            A[frozen, frozen] = 1.0
+            b[frozen] = 0.0
+            try:
+                dtheta = np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                break
+            improved = False
+            for t in (1.0, 0.5, 0.25):  # halving line search on the nonlinear model
+                cand = self._candidate(cur_state, t * dtheta, scale, B, nl, u, v, material, nu_at_x, n)
+                try:
+                    x_new = predict(X_WE, cand.correction(), cur_x)
+                except (FemError, ValueError):
+                    continue
+                if material and cand.nu_estimate != cand.nu_model:
+                    # the estimate moved less than a refactorisation is worth: apply it
+                    # to first order (G's column is d x / d p at cur_x)
+                    dp = _p(cand.nu_estimate) - _p(cand.nu_model)
+                    x_new = x_new + (G[:, nl + 4] * dp).reshape(n, 3)
+                r_new, _, _ = self.residuals(x_new, cloud)
+                cost = self._cost(r_new, p)
+                if cost < best_cost:
+                    best_x, best_state, best_cost, accepted, improved = x_new, cand, cost, True, True
+                    cur_x, cur_state, nu_at_x = x_new, cand, cand.nu_estimate
+                    break
+            if not improved:
+                break
+        r_best, _, _ = self.residuals(best_x, cloud)
+        return FitResult(best_x, best_state, True, smoothed_rms(cloud, r_best, p.neighbours, tree), before, accepted)
+
+
+    def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,
+                   u: np.ndarray, v: np.ndarray, material: bool, nu_at_x: float, n: int) -> FitState:
+        """The fit state after a (scaled) step dtheta from `state`."""
+        p = self.params
+        step = dtheta[:nl] * scale[:nl]
+        loads = (state.loads if state.loads is not None else np.zeros((n, 3))) + (B @ step).reshape(n, 3)
+        offsets = state.holding_offsets.copy()
+        for i in range(2):
+            offsets[i] += 1e-3 * (dtheta[nl + 2 * i] * u + dtheta[nl + 2 * i + 1] * v)
+        nu_est, nu_model = state.nu_estimate, state.nu_model
+        if material:
+            lo, hi = p.nu_bounds
+            q = _p(nu_at_x) + 0.01 * dtheta[nl + 4]
+            nu_est = float(np.clip(q / (1.0 + q), lo, hi))
+            if abs(nu_est - nu_model) >= p.material_switch:
+                nu_model = round(nu_est / 0.005) * 0.005
+        return FitState(state.theta + step, loads, offsets, nu_est, nu_model)
+
+    @staticmethod
+    def _huber_weights(r: np.ndarray, sigma: float, p: FitParams) -> np.ndarray:
+        t = p.huber * sigma
+        a = np.abs(r)
+        return np.where(a <= t, 1.0, t / np.maximum(a, 1e-300))
+
+    @staticmethod
+    def _cost(r: np.ndarray, p: FitParams) -> float:
+        t = p.huber * p.point_noise
+        a = np.abs(r)
+        return float(np.sum(np.where(a <= t, 0.5 * a ** 2, t * (a - 0.5 * t))))

@@ -1,0 +1,154 @@
+"""The observed error: how far the object the camera sees is from the
+target shape (beyond the paper; DESIGN "observed error").
+
+The paper stops on e = ||m* - m~|| (eq. 28), an error of the corrected
+*model*; when the model cannot take the real object's shape, e meets the
+threshold while the object does not. This compares the camera's cloud with
+the target's visual surface m* as the calibrated camera sees it, like with
+like:
+
+* each cloud point's signed distance to the target surface (Open3D's
+  ray-casting scene, exact to the triangles), averaged over its
+  `neighbours` nearest cloud points, so that the depth noise falls by about
+  sqrt(k) while a shape error, smooth over centimetres, stays; the RMS of
+  those is `rms_m`;
+* `coverage`: the fraction of the target's visible surface samples (facing
+  the camera, not hidden by the target itself, not under the jaws) that
+  have a cloud point within `coverage_distance`. An object elsewhere, or a
+  view that shows only a sliver of it, has a low coverage.
+
+No cloud (occlusion, dropout, the object out of view): the error is NaN and
+nothing can be claimed.
+
+`default_threshold` derives the threshold from the task's own threshold and
+the camera's noise model (see its doc).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import open3d as o3d
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+from scipy.spatial import cKDTree
+
+from shaping.mesh import ObjectMesh
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservedErrorParams:
+    neighbours: int = 16
+    coverage_distance: float = 0.01  # [m]
+    min_points: int = 50
+    visibility_tolerance: float = 0.002  # a sample hidden behind the target's own surface by more is not visible [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservedError:
+    rms_m: float  # NaN: no observation
+    coverage: float
+    points: int
+
+    @property
+    def seen(self) -> bool:
+        return bool(np.isfinite(self.rms_m))
+
+    def as_vector(self) -> np.ndarray:
+        return np.array([self.rms_m, self.coverage, self.points], float)
+
+    @staticmethod
+    def none(points: int = 0) -> "ObservedError":
+        return ObservedError(float("nan"), 0.0, points)
+
+
+def default_threshold(error_threshold: float, num_nodes: int, noise_at_1m: float, depth: float,
+                      neighbours: int) -> float:
+    """The observed-error threshold that matches the model's threshold:
+    e (eq. 28) is a norm over all 3n coordinates, so e < e_max means a
+    per-node RMS distance of e_max / sqrt(n) (2.1 mm at 0.05 m and 579
+    nodes); a perfect shape still shows the smoothed depth noise,
+    sigma(z) / sqrt(k) with sigma(z) = noise_at_1m z^2. The two add in
+    quadrature."""
+    tol = error_threshold / np.sqrt(num_nodes)
+    noise = noise_at_1m * depth ** 2 / np.sqrt(max(neighbours, 1))
+    return float(np.hypot(tol, noise))
+
+
+class TargetView:
+    """The target's surface as the camera sees it (built once: the target
+    does not change): a ray-casting scene of its triangles, and its visible
+    surface samples."""
+
+    def __init__(self, mesh: ObjectMesh, target_tet_positions: np.ndarray, X_WC: RigidTransform,
+                 hidden_nodes: np.ndarray, sample_points: np.ndarray, sample_normals: np.ndarray,
+                 image_size: tuple[int, int] | None = None, intrinsics=None,
+                 params: ObservedErrorParams = ObservedErrorParams()):
+        self.params = params
+        m_star = np.asarray(target_tet_positions, float).reshape(-1, 3)
+        verts = mesh.visual_positions(m_star).astype(np.float32)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(mesh.visual_tris.astype(np.uint32)))
+        eye = X_WC.translation()
+        to = sample_points - eye
+        dist = np.linalg.norm(to, axis=1)
+        facing = np.einsum("ij,ij->i", sample_normals, -to) > 0
+        rays = np.hstack([np.tile(eye, (len(to), 1)), to / dist[:, None]]).astype(np.float32)
+        hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        unoccluded = hit >= dist - params.visibility_tolerance
+        # under the jaws: samples nearest to a held tet node
+        _, nearest = cKDTree(m_star).query(sample_points)
+        free = ~np.isin(nearest, hidden_nodes)
+        inside = np.ones(len(to), bool)
+        if image_size is not None and intrinsics is not None:
+            p_C = (sample_points - eye) @ X_WC.rotation().matrix()  # rows: points in the camera frame
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = intrinsics.focal_x() * p_C[:, 0] / p_C[:, 2] + intrinsics.center_x()
+                v = intrinsics.focal_y() * p_C[:, 1] / p_C[:, 2] + intrinsics.center_y()
+            w, h = image_size
+            inside = (p_C[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        self.visible = sample_points[facing & unoccluded & free & inside]
+        self.depth = float(np.median(dist)) if len(dist) else 1.0
+
+    def error(self, cloud_W: np.ndarray) -> ObservedError:
+        p = self.params
+        cloud = np.asarray(cloud_W, float).reshape(-1, 3)
+        if len(cloud) < p.min_points:
+            return ObservedError.none(len(cloud))
+        ans = self.scene.compute_closest_points(o3d.core.Tensor(cloud.astype(np.float32)))
+        closest = ans["points"].numpy().astype(float)
+        normals = ans["primitive_normals"].numpy().astype(float)
+        r = np.einsum("ij,ij->i", normals, cloud - closest)
+        tree = cKDTree(cloud)
+        k = min(p.neighbours, len(cloud))
+        _, idx = tree.query(cloud, k=k)
+        rms = float(np.sqrt(np.mean(r[np.asarray(idx).reshape(len(cloud), k)].mean(axis=1) ** 2)))
+        if len(self.visible):
+            d, _ = tree.query(self.visible, distance_upper_bound=p.coverage_distance)
+            coverage = float(np.mean(np.isfinite(d)))
+        else:
+            coverage = 0.0
+        return ObservedError(rms, coverage, len(cloud))
+
+
+class ObservedShapeError(LeafSystem):
+    """The observed error of the camera's cloud against the target (see
+    the module doc): [rms_m (NaN when nothing is seen), coverage, points].
+
+    .. pydrake_system::
+
+        name: ObservedShapeError
+        input_ports:
+        - point_cloud_W
+        output_ports:
+        - observed_error
+    """
+
+    def __init__(self, view: TargetView):
+        super().__init__()
+        self.view = view
+        self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
+        self.DeclareVectorOutputPort("observed_error", 3,
+                                     lambda c, o: o.SetFromVector(self.view.error(self._pc.Eval(c)).as_vector()))
