@@ -30,14 +30,38 @@ DEFAULT_FILE = HERE / "diagrams" / "shaping.yaml"
 DEFAULT_NAME = "sponge_bend_z"
 
 
+EXIT_SUCCESS, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NOT_REACHED = 0, 1, 2, 3
+
+
+def _positive_seconds(text: str) -> float:
+    v = float(text)
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive, finite number of seconds, got {text}")
+    return v
+
+
+def _check_writable(path: Path) -> None:
+    """Fails now, not after the run, if the report cannot be written there."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    existed = path.exists()
+    with open(path, "a"):
+        pass
+    if not existed:
+        path.unlink()
+
+
 def main(argv=None) -> int:
+    """Exit status: 0 the object reached the target (success) or the user
+    interrupted the run; 3 the run ended without success (any other stop
+    reason); 2 bad input (scenario, flags, an unwritable report path); 1 an
+    internal error."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario_file", default=None, help=f"scenario YAML (default {DEFAULT_FILE.relative_to(HERE)})")
     ap.add_argument("--scenario_name", default=None, help=f"scenario in the file (default {DEFAULT_NAME})")
     ap.add_argument("--scenario_text", default="{}", help="YAML overlay applied on top of the scenario")
     ap.add_argument("--meshcat", dest="meshcat", action="store_true", default=True, help="show in Meshcat (default)")
     ap.add_argument("--no-meshcat", dest="meshcat", action="store_false")
-    ap.add_argument("--duration", type=float, default=None,
+    ap.add_argument("--duration", type=_positive_seconds, default=None,
                     help="sim seconds (scripted: default the scenario's; shaping: a cap, default generous)")
     ap.add_argument("--report", default=None, help="write a JSON report here")
     ap.add_argument("--camera_png", default="out/camera.png", help="save the camera's last frame here ('' for none)")
@@ -61,7 +85,13 @@ def main(argv=None) -> int:
         scenario = load_scenario(scenario_file, scenario_name, args.scenario_text)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    if args.report:
+        try:
+            _check_writable(Path(args.report))
+        except OSError as e:
+            print(f"error: cannot write the report to {args.report}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     meshcat = None
     if args.meshcat:
         meshcat = make_meshcat()
@@ -78,21 +108,28 @@ def main(argv=None) -> int:
             report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png)
         else:
             report = run_scripted(scenario, scenario_name or "", meshcat, args.duration, png, rate)
+    except KeyboardInterrupt:  # before the loop ran (building): nothing to report
+        print("interrupted", file=sys.stderr)
+        return EXIT_SUCCESS
     except Exception as e:  # a clear one-line error for users; the trace with -X dev
         if sys.flags.dev_mode:
             raise
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
+        return EXIT_ERROR
     if scenario.target is not None:
-        keys = ("scenario", "object", "success", "stop_reason", "iterations", "final_estimated_error_m",
-                "final_true_error_m", "final_true_rms_m", "max_von_mises_pa", "sim_time_s", "wall_time_s")
+        keys = ("scenario", "object", "success", "true_success", "stop_reason", "stop_detail", "iterations",
+                "iterations_blind", "final_estimated_error_m", "final_observed_error_m",
+                "observed_error_threshold_m", "final_true_error_m", "final_true_rms_m", "max_von_mises_pa",
+                "sim_time_s", "wall_time_s")
         summary = {k: report[k] for k in keys}
         summary["iteration_ms_median"] = report["timing_ms"]["iteration"]["median"]
     else:
         summary = {k: report[k] for k in ("scenario", "object", "sim_time_s", "wall_time_s", "realtime_factor",
                                           "arm_tracking_error_max_rad", "grasp_tracking_error_max_m",
                                           "object_max_displacement_m")}
-    print(json.dumps(summary, indent=1))
+    from shaping.run import strict_json
+
+    print(json.dumps(strict_json(summary), indent=1))
     if "camera_png" in report:
         print(f"camera frame: {report['camera_png']}")
     if args.report:
@@ -105,7 +142,9 @@ def main(argv=None) -> int:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
-    return 0
+    if scenario.target is not None and not report["success"] and report["stop_reason"] != "interrupted":
+        return EXIT_NOT_REACHED
+    return EXIT_SUCCESS
 
 
 def pick_target(scenario, meshcat):

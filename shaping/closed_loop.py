@@ -50,6 +50,7 @@ class ShapingSetup:
     perception: CameraPerception | None = None
     icp: IcpCorrection | None = None
     observed_error_threshold: float | None = None  # [m], None with the camera off
+    target_detail: str = ""  # why the target was refused: which arm cannot reach it, or the FEM's failure
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -72,11 +73,11 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     # stress limit is not refused: the servo goes toward it and stops before
     # a step that would cross the limit (the paper's Fig. 22).
     X_target = target_poses(station, scenario)
-    target_check = ""
+    target_check, target_detail = "", ""
     try:
         solve_ik(station.arms_plant, X_target, q_guess=station.q_grasp, joint_margin=margin)
-    except UnreachableError:
-        target_check = "target_unreachable"
+    except UnreachableError as e:
+        target_check, target_detail = "target_unreachable", str(e)
     if target_check:
         # The servo starts stopped and never uses a target shape; the model's
         # shape at poses the arms cannot reach is not computed.
@@ -85,8 +86,11 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         try:
             m_star, vm_star = estimator.predict(X_target, warm=False)
         except FemError as e:
-            raise ValueError(f"the target gripper poses give the model no equilibrium shape ({e}); "
-                             "choose a target that does not buckle or crush the object") from e
+            # refused before moving, with a stop reason and a report
+            target_check = "target_unreachable"
+            target_detail = (f"the target gripper poses give the model no equilibrium shape ({e}); "
+                             "choose a target that does not buckle or crush the object")
+            m_star, vm_star = station.model_mesh.nodes.copy(), np.zeros(station.model_mesh.num_tets)
 
     rng = np.random.default_rng(scenario.random_seed)
     window, discarded = initial_window(estimator.predict, X0, cfg, rng)
@@ -169,7 +173,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(servo.GetOutputPort("last_shape"), est_vis.get_input_port(0))
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
-                        discarded, target_check, perception, icp, obs_threshold if v.enabled else None)
+                        discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail)
 
 
 def _stats(values) -> dict:
@@ -220,7 +224,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     servo_ctx = s.servo.GetMyContextFromRoot(root)
     st_ctx = s.station_system.GetMyContextFromRoot(root)
     m_star = s.target_mesh.ravel()
-    true_err, true_rms = [], []
+    true_err, true_rms, model_err = [], [], []
     plant = s.station.plant
     plant_ctx = plant.GetMyContextFromRoot(root)
     q_lo, q_hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
@@ -234,6 +238,8 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
             gt = s.station_system.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx)
             d = s.station.truth_at_model_nodes(gt).ravel() - m_star
             true_err.append(float(np.linalg.norm(d)))
+            # how far the controller's (corrected) model is from the object: what the correction is for
+            model_err.append(float(np.linalg.norm(s.station.truth_at_model_nodes(gt).ravel() - state.window.M[:, -1])))
             true_rms.append(float(np.sqrt(np.mean(np.sum(d.reshape(-1, 3) ** 2, axis=1)))))
         if state.phase == "stopped":
             return EventStatus.ReachedTermination(s.servo, state.stop_reason)
@@ -241,10 +247,17 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
 
     simulator.set_monitor(monitor)
     simulator.Initialize()
-    wall = advance_recorded(simulator, meshcat, max_sim_time)
+    interrupted = False
+    t_run = time.perf_counter()
+    try:
+        wall = advance_recorded(simulator, meshcat, max_sim_time)
+    except KeyboardInterrupt:
+        # Ctrl-C: the simulation stops where it is (on hardware the arms hold
+        # their last command) and the report of what ran is kept
+        interrupted, wall = True, time.perf_counter() - t_run
     state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
     log = state.log
-    stop = state.stop_reason or "sim_time_limit"
+    stop = "interrupted" if interrupted else (state.stop_reason or "sim_time_limit")
     final_true = true_err[-1] if true_err else None
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     report = {
@@ -257,6 +270,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         # simulation only, for comparison: the plant's ground truth meets the threshold
         "true_success": final_true is not None and final_true <= cfg.error_threshold,
         "stop_reason": stop,
+        "stop_detail": s.target_detail or (s.estimator.last_error if stop == "fault" else ""),
         "iterations": state.iteration,
         "error_threshold_m": cfg.error_threshold,
         "observed_error_threshold_m": s.observed_error_threshold,
@@ -270,6 +284,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "correction": scenario.vision.correction if s.icp is not None else None,
         "true_error_m": true_err,
         "true_rms_m": true_rms,
+        "model_vs_truth_m": model_err,
         "final_estimated_error_m": log.estimated_error_m[-1] if log.estimated_error_m else None,
         "final_true_error_m": final_true,
         "final_true_rms_m": true_rms[-1] if true_rms else None,

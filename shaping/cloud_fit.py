@@ -8,7 +8,8 @@ the single farthest cloud point, and only when the ICP fitness at 5 mm
 falls under a threshold: a 2-3 mm RMS mismatch over the whole object (a
 softer material, a different nu, a sag) never fires it. Here every cloud
 point counts, and the fit fires whenever the residual is larger than the
-depth noise explains.
+depth noise explains (the noise measured on the cloud itself:
+``systematic_residual``).
 
 Parameters (all small, all physical):
 
@@ -57,14 +58,14 @@ class FitParams:
     stations: int = 5  # axial stations of the load basis
     point_noise: float = 0.0017  # expected std of a cloud point along the normal [m] (the camera's, at its depth)
     neighbours: int = 16  # residuals averaged over this many neighbours to judge a mismatch against noise
-    fire_ratio: float = 1.5  # fit when the smoothed residual RMS exceeds this times the noise it should have
-    prior_displacement: float = 0.01  # a priori RMS node displacement of the load correction [m]
+    fire_level: float = 2.5e-4  # fit when the systematic (noise-free) residual RMS exceeds this [m]
+    prior_displacement: float = 0.01  # a priori size of the load correction's node displacements [m]
     prior_offset: float = 0.01  # a priori holding offset [m]
     prior_nu: float = 0.1  # a priori std of nu around the configured value
     prior_log_e: float = 1.0  # a priori std of ln E (with gravity only)
     identify_material: bool = True
     material_switch: float = 0.025  # the model's nu is changed (refactorised) when the estimate moves this far
-    nu_bounds: tuple = (0.0, 0.49)
+    nu_bounds: tuple = (0.0, 0.475)  # P1 tets lock toward 0.5
     huber: float = 2.0  # Huber threshold in noise units
     iterations: int = 2  # Gauss-Newton passes (alternating material+offsets, then loads)
 
@@ -150,13 +151,26 @@ def _p(nu: float) -> float:
 def smoothed_rms(cloud: np.ndarray, r: np.ndarray, k: int, tree: cKDTree | None = None) -> float:
     """RMS of the residuals averaged over each point's k nearest neighbours:
     the depth noise falls by about sqrt(k), a smooth shape error stays."""
+    return systematic_residual(cloud, r, k, tree)[0]
+
+
+def systematic_residual(cloud: np.ndarray, r: np.ndarray, k: int,
+                        tree: cKDTree | None = None) -> tuple[float, float, float]:
+    """(smoothed RMS, systematic RMS, noise std) of residuals r at the cloud
+    points. Averaging over k neighbours keeps a smooth error s and divides
+    white noise by sqrt(k): raw^2 = s^2 + sigma^2, smoothed^2 = s^2 +
+    sigma^2 / k, so the noise is measured from the data itself (the camera
+    at hand, not its data sheet) and s = sqrt(smoothed^2 - sigma^2 / k)."""
     if len(cloud) == 0:
-        return float("nan")
+        return float("nan"), float("nan"), float("nan")
     k = min(k, len(cloud))
     tree = tree or cKDTree(cloud)
     _, idx = tree.query(cloud, k=k)
     idx = np.asarray(idx).reshape(len(cloud), k)
-    return float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
+    sm2 = float(np.mean(r[idx].mean(axis=1) ** 2))
+    raw2 = float(np.mean(r ** 2))
+    sigma2 = max(raw2 - sm2, 0.0) / (1.0 - 1.0 / k) if k > 1 else 0.0
+    return float(np.sqrt(sm2)), float(np.sqrt(max(sm2 - sigma2 / k, 0.0))), float(np.sqrt(sigma2))
 
 
 class CloudFit:
@@ -188,9 +202,8 @@ class CloudFit:
         p = self.params
         tree = cKDTree(cloud)
         r, k, nrm = self.residuals(x, cloud)
-        before = smoothed_rms(cloud, r, p.neighbours, tree)
-        noise_floor = p.point_noise / np.sqrt(p.neighbours)
-        if not force and before <= p.fire_ratio * noise_floor:
+        before, systematic, _ = systematic_residual(cloud, r, p.neighbours, tree)
+        if not force and systematic <= p.fire_level:
             return FitResult(x, state, False, before, before, False)
         n = self.mesh.num_nodes
         axis = X_WE["left"].translation() - X_WE["right"].translation()
@@ -214,7 +227,7 @@ class CloudFit:
             material_stage = p.identify_material and it % 2 == 0
             if not material_stage and it > 0:
                 r_cur, _, _ = self.residuals(cur_x, cloud)
-                if smoothed_rms(cloud, r_cur, p.neighbours, tree) <= p.fire_ratio * noise_floor:
+                if systematic_residual(cloud, r_cur, p.neighbours, tree)[1] <= p.fire_level:
                     break  # the material explains what the camera sees: no loads needed
             fem = fem_for(cur_state.correction())
             B = load_basis(cur_x, self.s, fem._node_vol / 4.0, p.stations, a)
@@ -249,18 +262,22 @@ class CloudFit:
             A = (J * w[:, None]).T @ J / sigma ** 2
             b = -(J * w[:, None]).T @ r / sigma ** 2
             P = Gs.shape[1]
-            prior = np.zeros(P)
-            prior[:nl] = (1e-3 / p.prior_displacement) ** 2  # a 1 mm column against the prior RMS
-            prior[nl:nl + 4] = (1e-3 / p.prior_offset) ** 2
+            # The prior on the loads is on the displacement field they make,
+            # summed over all nodes (hidden ones too): a pattern that moves the
+            # unseen side a lot but the seen side little is costly, as it should be.
+            Prior = np.zeros((P, P))
+            Gl = Gs[:, :nl]
+            Prior[:nl, :nl] = Gl.T @ Gl / p.prior_displacement ** 2
+            Prior[nl:nl + 4, nl:nl + 4] = np.eye(4) * (1e-3 / p.prior_offset) ** 2
             theta_cur = np.zeros(P)
             theta_cur[:nl] = cur_state.theta / np.where(scale[:nl] > 0, scale[:nl], 1.0)
             off = cur_state.holding_offsets
             theta_cur[nl:nl + 4] = [off[0] @ u / 1e-3, off[0] @ v / 1e-3, off[1] @ u / 1e-3, off[1] @ v / 1e-3]
             if material:
-                prior[nl + 4] = (0.01 * (1.0 - self.nu_reference) ** 2 / p.prior_nu) ** 2
+                Prior[nl + 4, nl + 4] = (0.01 * (1.0 - self.nu_reference) ** 2 / p.prior_nu) ** 2
                 theta_cur[nl + 4] = (_p(nu_at_x) - _p(self.nu_reference)) / 0.01
-            A += np.diag(prior)
-            b -= prior * theta_cur
+            A += Prior
+            b -= Prior @ theta_cur
             frozen = np.zeros(P, bool)
             if material_stage:
                 frozen[:nl] = True

@@ -187,6 +187,11 @@ class ControllerConfig:
     # must be under this [m] for `converged`; unset: derived from error_threshold,
     # the model's node count and the camera's noise model (observation.default_threshold).
     observed_error_threshold: Optional[float] = None
+    # The model's e estimates the object's error only to within the model's
+    # own mismatch (measured: 0.015-0.02 m of corrected model against ground
+    # truth at 579 nodes, report key model_vs_truth_m), so a run converges at
+    # e < (1 - convergence_margin) * error_threshold.
+    convergence_margin: float = 0.2
     gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
     interpolation_steps: int = 5
     error_threshold: float = 0.05
@@ -320,7 +325,82 @@ def _check_keys(raw, schema, path: str) -> None:
                 f"unknown scenario key '{where}'; valid keys{' under ' + path if path else ''}: "
                 + ", ".join(names)
             )
+        _check_type(value, hints[key], where)
         _check_keys(value, _schema_of(hints[key]), where)
+
+
+def _leaf_type(tp):
+    """(base type, is a list) of a scalar or list-of-scalars field, else None."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _leaf_type(args[0]) if len(args) == 1 else None
+    if origin in (list, List):
+        inner = _leaf_type(typing.get_args(tp)[0])
+        return (inner[0], True) if inner and not inner[1] else None
+    if tp in (float, int, bool, str):
+        return (tp, False)
+    return None
+
+
+def _check_type(value, tp, where: str) -> None:
+    """A wrong type is an error that names its key (Drake's typed loader
+    would say only what it expected)."""
+    leaf = _leaf_type(tp)
+    if leaf is None or value is None:
+        return
+    base, is_list = leaf
+    values = value if is_list else [value]
+    if is_list and not isinstance(value, list):
+        raise ScenarioError(f"{where} must be a list of {base.__name__}, got {value!r}")
+    for v in values:
+        ok = {float: (isinstance(v, (int, float)) and not isinstance(v, bool)) or _is_number_text(v),
+              int: isinstance(v, int) and not isinstance(v, bool),
+              bool: isinstance(v, bool),
+              str: isinstance(v, str)}[base]
+        if not ok:
+            raise ScenarioError(f"{where} must be {'a list of ' if is_list else ''}{base.__name__}, got {value!r}")
+
+
+def _is_number_text(v) -> bool:
+    """PyYAML (YAML 1.1) reads 1.0e5 as text; Drake's loader reads it as a number."""
+    if not isinstance(v, str):
+        return False
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False
+
+
+def _check_finite(obj, path: str = "") -> None:
+    """Every number anywhere in the scenario is finite (NaN and inf are
+    refused by name, before they reach a solver)."""
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            _check_finite(getattr(obj, f.name), f"{path}.{f.name}" if path else f.name)
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _check_finite(v, f"{path}[{i}]")
+    elif isinstance(obj, float) and not math.isfinite(obj):
+        raise ScenarioError(f"{path} must be a finite number, got {obj}")
+
+
+def _read_yaml(path: Path):
+    """The file's YAML, with errors that name the file, the line and the problem."""
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = path.read_bytes()[:e.start].count(b"\n") + 1
+        raise ScenarioError(f"{path}: line {line}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
+        raise ScenarioError(f"{path}: {where}: malformed YAML: {e.problem or e.context}") from None
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{path}: malformed YAML: {e}") from None
 
 
 def load_scenario(
@@ -334,9 +414,11 @@ def load_scenario(
     scenario = Scenario()
     if scenario_file is not None:
         path = Path(scenario_file)
+        if path.is_dir():
+            raise ScenarioError(f"scenario file '{path}' is a directory, not a YAML file")
         if not path.is_file():
             raise ScenarioError(f"scenario file '{path}' does not exist")
-        raw = yaml.safe_load(path.read_text()) or {}
+        raw = _read_yaml(path) or {}
         if not isinstance(raw, dict):
             raise ScenarioError(f"{path}: a scenario file maps scenario names to scenarios")
         if scenario_name is None:
@@ -360,6 +442,10 @@ def load_scenario(
         raise ScenarioError("--scenario_name needs --scenario_file")
     try:
         overlay = yaml.safe_load(scenario_text) if scenario_text else None
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark
+        raise ScenarioError(f"--scenario_text: column {mark.column + 1 if mark else '?'}: malformed YAML: "
+                            f"{e.problem}") from None
     except yaml.YAMLError as e:
         raise ScenarioError(f"--scenario_text is not valid YAML: {e}") from e
     if overlay:
@@ -381,6 +467,7 @@ def _vec(value, n: int, name: str) -> np.ndarray:
 
 def validate_scenario(s: Scenario) -> None:
     """Range checks that yaml typing cannot express; errors name the key."""
+    _check_finite(s)
     try:
         objects.resolve_size(s.object.kind, s.object.size())
     except ValueError as e:
@@ -401,14 +488,17 @@ def validate_scenario(s: Scenario) -> None:
             raise ScenarioError(f"{name}.element_size must be positive, got {m.element_size}")
     for name in ("plant_material", "estimator_material"):
         m: MaterialConfig = getattr(s, name)
-        if not m.youngs_modulus > 0:
-            raise ScenarioError(f"{name}.youngs_modulus must be positive, got {m.youngs_modulus}")
+        if not 0 < m.youngs_modulus <= 1e12:
+            raise ScenarioError(f"{name}.youngs_modulus must be in (0, 1e12] Pa, got {m.youngs_modulus}")
         if not -1.0 < m.poissons_ratio < 0.5:
             raise ScenarioError(f"{name}.poissons_ratio must be in (-1, 0.5), got {m.poissons_ratio}")
-        if not m.mass_density > 0:
-            raise ScenarioError(f"{name}.mass_density must be positive, got {m.mass_density}")
+        if not 0 < m.mass_density <= 1e5:
+            raise ScenarioError(f"{name}.mass_density must be in (0, 1e5] kg/m^3, got {m.mass_density}")
         if m.mass_damping < 0 or m.stiffness_damping < 0:
             raise ScenarioError(f"{name}: damping coefficients must be >= 0")
+    if not 0 <= s.station.ik_joint_margin_deg <= 30:
+        raise ScenarioError(f"station.ik_joint_margin_deg must be in [0, 30] (a scenario cannot widen the robot's "
+                            f"hard joint limits), got {s.station.ik_joint_margin_deg}")
     if not s.grasp.depth > 0 or s.grasp.margin < 0:
         raise ScenarioError("grasp.depth must be positive and grasp.margin >= 0")
     c = s.camera
@@ -494,10 +584,18 @@ def validate_controller(c: "ControllerConfig") -> None:
     for name in positive:
         if not getattr(c, name) > 0:
             raise ScenarioError(f"controller.{name} must be positive, got {getattr(c, name)}")
+    spans = (("sample_translation", 0.1, "m"), ("sample_rotation_deg", 45.0, "deg"), ("sample_max_stretch", 0.05, "m"),
+             ("max_step_translation", 0.05, "m"), ("max_step_rotation_deg", 15.0, "deg"), ("max_gripper_speed", 0.5, "m/s"),
+             ("joint_acceleration_limit", 10.0, "rad/s^2"), ("motion_timeout", 60.0, "s"), ("diffik_period", 0.1, "s"))
+    for name, hi, unit in spans:  # beyond these an initial sample or a step is no longer a small motion
+        if getattr(c, name) > hi:
+            raise ScenarioError(f"controller.{name} must be at most {hi} {unit}, got {getattr(c, name)}")
     if not 0 < c.joint_velocity_fraction <= 1:
         raise ScenarioError("controller.joint_velocity_fraction must be in (0, 1]")
     if c.settle_time < 0:
         raise ScenarioError("controller.settle_time must be >= 0")
+    if not 0 <= c.convergence_margin < 1:
+        raise ScenarioError(f"controller.convergence_margin must be in [0, 1), got {c.convergence_margin}")
     if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:
         raise ScenarioError(f"controller.observed_error_threshold must be in (0, 1) m, got {c.observed_error_threshold}")
     if c.von_mises_limit is not None and not c.von_mises_limit > 0:

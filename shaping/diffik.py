@@ -38,6 +38,9 @@ from pydrake.systems.framework import LeafSystem
 from shaping.grasp import SIDES, grasp_frame
 
 MOVING, REACHED, STUCK, FAULT = 0, 1, 2, 3
+# The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
+# no scenario may ask the QP for more.
+HARD_ACCELERATION = 10.0
 STATUS_NAMES = {MOVING: "moving", REACHED: "reached", STUCK: "stuck", FAULT: "fault"}
 
 
@@ -53,10 +56,14 @@ class DiffIkLimits:
     @staticmethod
     def from_plant(plant: MultibodyPlant, velocity_fraction: float, acceleration: float,
                    position_margin: float) -> "DiffIkLimits":
-        return DiffIkLimits(plant.GetPositionLowerLimits() + position_margin,
-                            plant.GetPositionUpperLimits() - position_margin,
-                            velocity_fraction * plant.GetVelocityUpperLimits(),
-                            np.full(plant.num_velocities(), float(acceleration)))
+        """The QP's limits, always inside the robot's hard ones: a negative
+        margin, a velocity fraction over 1 or an acceleration over
+        HARD_ACCELERATION cannot widen them."""
+        margin = max(float(position_margin), 0.0)
+        return DiffIkLimits(plant.GetPositionLowerLimits() + margin,
+                            plant.GetPositionUpperLimits() - margin,
+                            min(max(float(velocity_fraction), 0.0), 1.0) * plant.GetVelocityUpperLimits(),
+                            np.full(plant.num_velocities(), min(float(acceleration), HARD_ACCELERATION)))
 
 
 def pose_error(X_cur: dict, X_goal: dict) -> np.ndarray:
@@ -133,6 +140,9 @@ class DualArmDiffIk(LeafSystem):
         p.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
         p.set_joint_centering_gain(centering_gain * np.eye(nq))
         self._params = p
+        # the hard limits themselves: the last clip before a command leaves
+        self._hard = (arms_plant.GetPositionLowerLimits(), arms_plant.GetPositionUpperLimits(),
+                      arms_plant.GetVelocityUpperLimits())
         self._q_nominal = None if q_nominal is None else np.asarray(q_nominal, float).copy()
         self._goals = [self.DeclareAbstractInputPort(f"X_WE_goal_{s}", AbstractValue.Make(RigidTransform()))
                        for s in SIDES]
@@ -167,6 +177,11 @@ class DualArmDiffIk(LeafSystem):
         v_next, status, stuck = self.step(q, v, goal, int(x[2 * nq + 1]))
         self.solve_times_s.append(time.perf_counter() - t0)
         q_next = np.clip(q + v_next * self.period, self.limits.q_lower, self.limits.q_upper)
+        lo, hi, vmax = self._hard
+        q_next = np.clip(q_next, lo, hi)
+        if not np.isfinite(q_next).all():  # never command NaN: hold
+            q_next, v_next, status = q, np.zeros_like(v), FAULT
+        v_next = np.clip(v_next, -vmax, vmax)
         x[:nq], x[nq:2 * nq], x[2 * nq], x[2 * nq + 1] = q_next, v_next, status, stuck
         state.get_mutable_vector(self._state).SetFromVector(x)
 

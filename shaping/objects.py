@@ -287,7 +287,10 @@ def make_object_mesh(
     path = cache_dir() / f"{kind}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
     if use_cache and path.is_file():
         try:
-            return ObjectMesh.load_npz(path)
+            cached = ObjectMesh.load_npz(path)
+            if _matches(cached, kind, s, target_nodes):
+                return cached
+            path.unlink(missing_ok=True)  # a valid mesh, but not the one asked for: rebuilt
         except Exception:  # a corrupt cache entry is rebuilt, never trusted
             path.unlink(missing_ok=True)
 
@@ -307,6 +310,21 @@ def make_object_mesh(
         mesh.save_npz(tmp)
         os.replace(tmp, path)
     return mesh
+
+
+def _matches(mesh: ObjectMesh, kind: str, s: dict[str, float], target_nodes: int | None) -> bool:
+    """A cached mesh is what was asked for: its kind, its node count (within
+    the 5 % the search meets) and its length along the object's axis (y)."""
+    if mesh.kind != kind:
+        return False
+    if target_nodes is not None and abs(mesh.num_nodes - target_nodes) > 0.06 * target_nodes + 1:
+        return False
+    length = s.get("length")
+    if length:
+        lo, hi = mesh.extent()
+        if abs((hi[1] - lo[1]) - length) > 0.02 * length:
+            return False
+    return True
 
 
 def _search_size(kind: str, s: dict[str, float], target: int):

@@ -183,7 +183,7 @@ Predictor = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # X_WE -> (nodes (n
 
 
 def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.random.Generator,
-                   max_draws: int | None = None) -> tuple[DataWindow, int]:
+                   max_draws: int | None = None, max_seconds: float = 60.0) -> tuple[DataWindow, int]:
     """The initial data (eq. 6-8): D random poses around X0 then X0 itself,
     their predicted shapes; samples over the von Mises limit are discarded
     and redrawn. Returns the window and how many samples were discarded."""
@@ -191,7 +191,11 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
     limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
     max_draws = max_draws or 20 * D
     shapes, poses, discarded = [], [], 0
+    t_start = time.perf_counter()
     while len(poses) < D:
+        if time.perf_counter() - t_start > max_seconds:
+            raise ValueError(f"drawing the {D} initial samples took over {max_seconds:.0f} s ({len(poses)} kept, "
+                             f"{discarded} discarded); reduce controller.sample_translation/sample_rotation_deg")
         if discarded + len(poses) >= max_draws:
             raise ValueError(f"{discarded} of {discarded + len(poses)} initial samples exceed the von Mises "
                              f"limit {limit:.3g} Pa or have no equilibrium; reduce "
@@ -447,7 +451,7 @@ class PcaServo(LeafSystem):
         p, L_inv = st.window.model(cfg.num_features)
         st.log.explained_variance.append(float(p.cumulative()[min(cfg.num_features, len(p.explained)) - 1]))
         observed_ok = seen and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
-        if e < cfg.error_threshold:
+        if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
             if not self._observe:
                 return self._stop(st, "model_converged", X)
             if observed_ok:

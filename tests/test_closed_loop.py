@@ -19,7 +19,12 @@ def bend_report():
 def test_the_loop_converges_on_the_true_shape(bend_report):
     r = bend_report
     assert r["success"] and r["stop_reason"] == "converged", r["stop_reason"]
-    assert r["final_estimated_error_m"] < 0.05
+    assert r["final_estimated_error_m"] < 0.05 * 0.8  # the convergence margin
+    # success is a claim about the object: the camera saw it within the
+    # observed threshold, and ground truth agrees
+    assert r["final_observed_error_m"] <= r["observed_error_threshold_m"]
+    assert r["true_success"] and r["final_true_error_m"] <= 0.05
+    assert r["iterations_blind"] == 0
     assert r["iterations"] <= 30
     # The plant (its own mesh, material E = 1e5, nu = 0.4, gravity) really took the shape:
     # its error fell to under a third (the rest is the model's mismatch, which
@@ -35,7 +40,7 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the camera was in the loop: a fitness and a vision status every iteration
     assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
     assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
-    assert set(r["vision_status"]) <= {"aligned", "corrected", "kept", "icp_rejected"}
+    assert set(r["vision_status"]) <= {"aligned", "corrected", "kept", "icp_rejected", "fitted"}
     # the calibrated sim camera: the ICP transform stays small every iteration
     assert max(r["icp_translation_m"]) < 0.01 and max(r["icp_rotation_deg"]) < 2.0
     for stage in ("SIM", "IMPROC", "CORREC", "CTRL"):
@@ -63,14 +68,24 @@ def test_the_stress_limit_stops_the_loop_before_crossing_it():
     assert r["min_joint_limit_margin_rad"] > 0
 
 
-def test_without_a_cloud_the_loop_runs_on_the_model_and_says_so():
+def test_a_blind_camera_never_succeeds():
     """The camera looks away from the object: every iteration has no cloud,
-    the servo goes on with the model's prediction, and the report says so."""
-    sc = load_scenario(scenario_text=SMALL_BEND[:-1] + ", camera: {look_at: [0.6, 1.5, 1.5]}}")
+    the servo goes on with the model's prediction but cannot converge, and
+    stops with no_observation after vision.max_blind_iterations."""
+    sc = load_scenario(scenario_text=SMALL_BEND[:-1] + ", camera: {look_at: [0.6, 1.5, 1.5]}, "
+                                                       "vision: {max_blind_iterations: 6}}")
     r = run_shaping(sc)
-    assert r["success"]
-    assert r["iterations_without_cloud"] == r["iterations"] + 1
+    assert not r["success"] and r["stop_reason"] == "no_observation"
+    assert r["iterations_without_cloud"] == r["iterations"] + 1 == r["iterations_blind"] == 6
     assert set(r["vision_status"]) == {"no_cloud"} and r["total_corrections"] == 0
+    assert all(v is None or v != v for v in r["observed_error_m"])
+
+
+def test_with_the_camera_off_the_model_converges_but_nothing_succeeds():
+    sc = load_scenario(scenario_text=SMALL_BEND[:-1] + ", vision: {enabled: false}}")
+    r = run_shaping(sc)
+    assert r["stop_reason"] == "model_converged" and not r["success"]
+    assert r["final_estimated_error_m"] < 0.04
 
 
 def test_a_scenario_without_target_is_refused():

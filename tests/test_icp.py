@@ -144,7 +144,8 @@ def test_a_jumping_icp_is_rejected(model):
 def test_the_system_outputs(model):
     st, est, X0, sampler = model
     x0, _ = est.predict(X0)
-    sys = IcpCorrection(st.model_mesh, est.holding, _predict(est))
+    sys = IcpCorrection(st.model_mesh, est.holding, lambda X, c, x0=None: est.predict(X, c, x0=x0)[0],
+                        fem_for=est.fem_for, nu_reference=0.3, stress=lambda x, c: est.fem_for(c).stress(x)[0])
     ctx = sys.CreateDefaultContext()
     sys.GetInputPort("tet_positions").FixValue(ctx, x0.ravel())
     for s in SIDES:
@@ -152,7 +153,9 @@ def test_the_system_outputs(model):
     sys.GetInputPort("point_cloud_W").FixValue(ctx, _seen_cloud(st, sampler, x0))
     q = sys.GetOutputPort("quality").Eval(ctx)
     assert q[0] > 0.95 and q[1] == 0
-    np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel())
+    np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel(), atol=1e-4)
+    vm = sys.GetOutputPort("von_mises_element").Eval(ctx)
+    assert vm.shape == (st.model_mesh.num_tets,) and np.isfinite(vm).all()
     assert np.linalg.norm(sys.GetOutputPort("X_MC").Eval(ctx).translation()) < 0.003
 
 

@@ -154,15 +154,15 @@ def test_initial_window_discards_overstressed_samples():
                        np.random.default_rng(0))
 
 
-def _servo(cfg, predict, target_dr):
+def _servo(cfg, predict, target_dr, **kw):
     window, _ = initial_window(predict, X0, cfg, np.random.default_rng(0))
     m_star = predict(apply_pose_step(X0, target_dr))[0]
-    return PcaServo(m_star, window, cfg, predict=predict), m_star
+    return PcaServo(m_star, window, cfg, predict=predict, **kw), m_star
 
 
 def _fix(servo, ctx, m, vm, X, status):
     servo.GetInputPort("shape").FixValue(ctx, np.ravel(m))
-    servo.GetInputPort("von_mises_node").FixValue(ctx, vm)
+    servo.GetInputPort("von_mises").FixValue(ctx, vm)
     for s in SIDES:
         servo.GetInputPort(f"X_WE_{s}").FixValue(ctx, X[s])
     servo.GetInputPort("motion_status").FixValue(ctx, [status])
@@ -173,19 +173,70 @@ def _tick(servo, ctx):
     servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
 
 
+def _run_servo(observed=None, max_blind=10, iterations=40):
+    """Drives a servo over the fake model; `observed(i)` gives the observed
+    error vector fed at measurement i (None: the camera is off)."""
+    from shaping.diffik import MOVING, REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    predict = _fake_predictor()
+    target_dr = np.r_[0.01, 0, 0, 0, 0, 0.02, 0, -0.01, 0, 0, 0, 0]
+    servo, m_star = _servo(cfg, predict, target_dr, observe=observed is not None, observed_threshold=0.002,
+                           min_coverage=0.5, max_blind=max_blind)
+    ctx = servo.CreateDefaultContext()
+    X = X0
+    errors = []
+    for i in range(iterations):
+        m, vm = predict(X)
+        _fix(servo, ctx, m, vm, X, REACHED)
+        if observed is not None:
+            servo.GetInputPort("observed_error").FixValue(ctx, observed(i))
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        if st.phase == "stopped":
+            break
+        X = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}
+        errors.append(st.log.estimated_error_m[-1])
+        _fix(servo, ctx, m, vm, X, MOVING)
+        _tick(servo, ctx)
+    return st, errors
+
+
+def test_success_needs_the_camera_to_see_the_object_at_the_target():
+    # the camera agrees (observed error under its threshold, good coverage): converged
+    st, _ = _run_servo(lambda i: [0.001, 0.9, 500])
+    assert st.stop_reason == "converged" and st.log.estimated_error_m[-1] < 0.8e-3
+    # the camera sees the object off the target: the model converges, the run does not
+    st, _ = _run_servo(lambda i: [0.01, 0.9, 500], iterations=60)
+    assert st.stop_reason != "converged" and min(st.log.estimated_error_m) < 0.8e-3
+    # too little of the target's visible surface is covered: not converged either
+    st, _ = _run_servo(lambda i: [0.001, 0.2, 500], iterations=60)
+    assert st.stop_reason != "converged"
+    # blind: no cloud at all, never converged; stopped after max_blind in a row
+    st, _ = _run_servo(lambda i: [np.nan, 0.0, 0], max_blind=5)
+    assert st.stop_reason == "no_observation" and len(st.log.estimated_error_m) == 5 and all(st.log.blind)
+    # a blind spell shorter than max_blind does not stop it, and it converges once it sees again
+    st, _ = _run_servo(lambda i: [np.nan, 0.0, 0] if 2 <= i < 6 else [0.001, 0.9, 500], max_blind=5)
+    assert st.stop_reason == "converged" and sum(st.log.blind) == 4
+    # the camera off: the model's convergence is reported as such, never as success
+    st, _ = _run_servo(None)
+    assert st.stop_reason == "model_converged"
+
+
 def test_servo_system_steps_toward_the_target_and_stops_converged():
     from shaping.diffik import MOVING, REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     predict = _fake_predictor()
     target_dr = np.r_[0.01, 0, 0, 0, 0, 0.02, 0, -0.01, 0, 0, 0, 0]
-    servo, m_star = _servo(cfg, predict, target_dr)
+    servo, m_star = _servo(cfg, predict, target_dr, observe=True, observed_threshold=0.002)
     ctx = servo.CreateDefaultContext()
     X = X0
     errors = []
     for _ in range(40):
         m, vm = predict(X)
         _fix(servo, ctx, m, vm, X, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
         _tick(servo, ctx)
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         if st.phase == "stopped":
@@ -196,7 +247,7 @@ def test_servo_system_steps_toward_the_target_and_stops_converged():
         errors.append(st.log.estimated_error_m[-1])
         _fix(servo, ctx, m, vm, X, MOVING)
     assert st.stop_reason == "converged"
-    assert st.log.estimated_error_m[-1] < 1e-3
+    assert st.log.estimated_error_m[-1] < 0.8e-3  # under the threshold with the convergence margin
     assert errors[-1] < 0.1 * errors[0]
 
 

@@ -1,0 +1,132 @@
+"""The observed error (camera cloud vs the target's visible surface) and
+the whole-cloud least-squares fit through the FEM, on synthetic clouds with
+known answers."""
+
+import numpy as np
+import pytest
+
+from shaping.cloud_fit import CloudFit, FitParams, FitState, systematic_residual
+from shaping.config import MaterialConfig, Scenario
+from shaping.estimator import FemShapeEstimator, ShapeCorrection
+from shaping.grasp import SIDES, forward_kinematics
+from shaping.icp import SurfaceSampler
+from shaping.observation import TargetView, default_threshold
+from shaping.servo import apply_pose_step
+
+COMPRESS = np.r_[0, -0.02, 0, np.radians(15), 0, 0, 0, 0.02, 0, -np.radians(15), 0, 0]
+
+
+@pytest.fixture(scope="module")
+def cell(default_station):
+    st = default_station
+    est = FemShapeEstimator(st.model_mesh, st.grasp, Scenario().estimator_material)
+    X0 = forward_kinematics(st.arms_plant, st.arms_plant.CreateDefaultContext(), st.q_grasp)
+    sampler = SurfaceSampler(st.model_mesh, 0.004)
+    return st, est, X0, sampler
+
+
+def _seen(st, sampler, x, noise=0.0, seed=0):
+    pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x))
+    facing = np.einsum("ij,ij->i", nrm, st.X_WC.translation() - pts) > 0
+    rng = np.random.default_rng(seed)
+    return pts[facing] + noise * rng.standard_normal((facing.sum(), 3))
+
+
+def _view(st, est, sampler, x):
+    held = np.concatenate([est.holding[s] for s in SIDES])
+    return TargetView(st.model_mesh, x, st.X_WC, held, *sampler.points_normals(st.model_mesh.visual_positions(x)),
+                      image_size=(640, 480), intrinsics=st.camera_info)
+
+
+def test_the_observed_error_measures_a_known_offset_through_noise(cell):
+    st, est, X0, sampler = cell
+    x, _ = est.predict(X0)
+    view = _view(st, est, sampler, x)
+    at_target = view.error(_seen(st, sampler, x, noise=0.0017))
+    assert at_target.rms_m < 0.0006 and at_target.coverage > 0.9  # the noise, averaged down
+    # the whole object 4 mm off along the camera's line of sight
+    ray = st.X_WC.rotation().matrix()[:, 2]
+    off = view.error(_seen(st, sampler, x, noise=0.0017) + 0.004 * ray)
+    assert 0.0025 < off.rms_m < 0.0045
+    # 3 cm off: the cloud no longer covers the target's surface
+    assert view.error(_seen(st, sampler, x) + [0, 0, 0.03]).coverage < 0.3
+
+
+def test_no_cloud_is_no_observation(cell):
+    st, est, X0, sampler = cell
+    x, _ = est.predict(X0)
+    e = _view(st, est, sampler, x).error(np.zeros((0, 3)))
+    assert not e.seen and np.isnan(e.rms_m) and e.points == 0
+
+
+def test_the_default_threshold_joins_the_task_threshold_and_the_noise():
+    t = default_threshold(0.05, 579, 0.0026, 0.8, 16)
+    assert 0.05 / np.sqrt(579) < t < 0.05 / np.sqrt(579) + 0.0026 * 0.64 / 4 + 1e-12
+    assert default_threshold(0.05, 579, 0.0, 0.8, 16) == pytest.approx(0.05 / np.sqrt(579))
+
+
+def test_the_residual_split_measures_the_noise_on_the_data():
+    rng = np.random.default_rng(1)
+    g = np.stack(np.meshgrid(np.linspace(0, 0.2, 60), np.linspace(0, 0.1, 30)), -1).reshape(-1, 2)
+    cloud = np.column_stack([g, np.zeros(len(g))])
+    smooth = 0.002 * np.sin(cloud[:, 0] * 20)
+    _, systematic, sigma = systematic_residual(cloud, smooth + 0.0015 * rng.standard_normal(len(g)), 16)
+    assert sigma == pytest.approx(0.0015, rel=0.15)
+    assert systematic == pytest.approx(np.sqrt(np.mean(smooth ** 2)), rel=0.15)
+
+
+def test_the_fem_sensitivities_match_finite_differences(cell):
+    st, est, X0, _ = cell
+    X = apply_pose_step(X0, COMPRESS)
+    x, _ = est.predict(X)
+    n = len(x)
+    held = np.concatenate([est.holding[s] for s in SIDES])
+    free = np.setdiff1d(np.arange(n), held)
+    B = np.zeros((3 * n, 1))
+    B[3 * free + 2, 0] = 0.02
+    G = est.fem.sensitivities(x, held, B, None, material=True)
+    for col, corr in ((0, ShapeCorrection(loads=B[:, 0].reshape(n, 3))), (1, ShapeCorrection(poissons_ratio=0.301))):
+        dx = (est.predict(X, corr, x0=x)[0] - x).ravel()
+        lin = G[:, col] * (1.0 if col == 0 else 0.001)
+        # loads to 2 %, nu to 15 %: the solves are refined LU solves, directions for a fit
+        assert np.linalg.norm(dx - lin) < (0.02 if col == 0 else 0.15) * np.linalg.norm(dx)
+
+
+def test_the_fit_identifies_nu_and_brings_the_model_to_the_object(cell):
+    """The object is the same sponge with nu = 0.45 (the model says 0.3),
+    compressed and bent; from a noisy view of its camera side the fit finds
+    nu within 0.05 and the whole model (hidden side included) closer."""
+    st, est, X0, sampler = cell
+    X = apply_pose_step(X0, COMPRESS)
+    truth = FemShapeEstimator(st.model_mesh, st.grasp, MaterialConfig(poissons_ratio=0.45)).predict(X)[0]
+    cloud = _seen(st, sampler, truth, noise=0.0017)
+    fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.0017))
+    state = FitState.initial(5, 0.3)
+    x = est.predict(X)[0]
+    before = np.linalg.norm(x - truth)
+    for _ in range(3):
+        r = fit.fit(x, cloud, X, state, est.fem_for, lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0])
+        x, state = r.x, r.state
+    assert abs(state.nu_estimate - 0.45) < 0.05
+    assert np.linalg.norm(x - truth) < 0.6 * before
+
+
+def test_the_fit_finds_a_grasp_offset_and_leaves_a_matching_model_alone(cell):
+    st, est, X0, sampler = cell
+    x0, _ = est.predict(X0)
+    fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.001, identify_material=False))
+    pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    # the cloud agrees: nothing fires
+    r = fit.fit(x0, _seen(st, sampler, x0, noise=0.001), X0, FitState.initial(5, 0.3), est.fem_for, pred)
+    assert not r.fired and r.x is x0
+    # the right grasp 6 mm low in the real cell
+    off = np.zeros((2, 3))
+    off[1, 2] = -0.006
+    truth = est.predict(X0, ShapeCorrection(holding_offsets=off))[0]
+    cloud = _seen(st, sampler, truth, noise=0.001)
+    x, state = x0, FitState.initial(5, 0.3)
+    for _ in range(3):
+        r = fit.fit(x, cloud, X0, state, est.fem_for, pred)
+        x, state = r.x, r.state
+    assert r.accepted or not r.fired
+    assert np.linalg.norm(x - truth) < 0.4 * np.linalg.norm(x0 - truth)
