@@ -71,3 +71,32 @@ def test_missing_scenario_and_file_are_clear(tmp_path):
 def test_bad_values_are_refused_by_name(overlay, message):
     with pytest.raises(ScenarioError, match=message):
         load_scenario(scenario_text=overlay)
+
+
+@pytest.mark.parametrize("overlay, key", [
+    ("{plant_material: {mass_density: .inf}}", "plant_material.mass_density"),
+    ("{plant_material: {mass_damping: .nan}}", "plant_material.mass_damping"),
+    ("{estimator_material: {youngs_modulus: .inf}}", "estimator_material.youngs_modulus"),
+    ("{camera: {depth_noise_std_at_1m: .nan}}", "camera.depth_noise_std_at_1m"),
+    ("{controller: {max_step_translation: .inf}}", "controller.max_step_translation"),
+    ("{station: {ik_joint_margin_deg: -30}}", "station.ik_joint_margin_deg"),
+    ("{controller: {sample_rotation_deg: 170}}", "controller.sample_rotation_deg"),
+    ("{controller: {num_samples: many}}", "controller.num_samples"),
+    ("{camera: {position: [1, 2, x]}}", "camera.position"),
+])
+def test_bad_values_are_refused_by_name(overlay, key):
+    with pytest.raises(ScenarioError, match=key.replace(".", r"\.")):
+        load_scenario(scenario_text=overlay)
+
+
+def test_malformed_files_name_the_file_and_the_line(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("a:\n  object: {kind: sponge\n  target: x\n")
+    with pytest.raises(ScenarioError, match=r"bad\.yaml: line \d+, column \d+: malformed YAML"):
+        load_scenario(p, "a")
+    q = tmp_path / "latin1.yaml"
+    q.write_bytes(b"a:\n  object: {kind: sponge}\n# caf\xe9\n")
+    with pytest.raises(ScenarioError, match=r"latin1\.yaml: line 3: not UTF-8"):
+        load_scenario(q, "a")
+    with pytest.raises(ScenarioError, match="is a directory"):
+        load_scenario(tmp_path, "a")

@@ -55,3 +55,37 @@ def test_cli_names_a_bad_mesh(tmp_path):
     r = _run("--no-meshcat", "--scenario_text", f"{{object: {{kind: file, mesh_file: '{bad}'}}}}")
     assert r.returncode == 1
     assert "MeshError" in r.stderr and "bad.vtk" in r.stderr
+
+
+def test_exit_status_and_report_path_are_checked_first(tmp_path):
+    # an unwritable report path fails before the run, naming it
+    r = _run("--no-meshcat", "--report", "/proc/no/such/r.json", "--camera_png", "")
+    assert r.returncode == 2 and "cannot write the report" in r.stderr
+    # a bad duration is refused by argparse
+    r = _run("--no-meshcat", "--duration", "nan")
+    assert r.returncode == 2 and "duration" in r.stderr
+    # a run that ends without success exits 3, with a strict-JSON report and the reason
+    report = tmp_path / "r.json"
+    r = _run("--no-meshcat", "--scenario_text", "{model_mesh: {target_nodes: 135}, vision: {enabled: false}}",
+             "--report", str(report), "--camera_png", "")
+    assert r.returncode == 3, r.stderr
+    data = json.loads(report.read_text(), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    assert data["stop_reason"] == "model_converged" and not data["success"]
+
+
+def test_ctrl_c_holds_and_keeps_the_report(tmp_path):
+    import signal
+    import time
+
+    report = tmp_path / "r.json"
+    p = subprocess.Popen([sys.executable, str(ROOT / "run_diagram.py"), "--no-meshcat", "--report", str(report),
+                          "--camera_png", "", "--realtime_rate", "0.2"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(12.0)  # built (a few seconds), then running at a fifth of real time: mid-run
+    assert p.poll() is None
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err
+    data = json.loads(report.read_text())
+    assert data["stop_reason"] == "interrupted" and not data["success"]
