@@ -10,8 +10,12 @@ Unknown Material Parameters, Tables 4 and 5, Fig. 20).
    (render + cloud), CORREC (ICP and corrections), CTRL (the rest of an
    iteration: servo, QP, the arms' motion and settling, in wall time of the
    simulation).
-2. The ICP-threshold study (Fig. 20): thresholds 0.6, 0.8, 0.9 on
-   --threshold_task: corrections, final estimated and true error.
+   Each task runs three ways: camera off, the paper's correction (eq.
+   11-12) and the default whole-cloud least-squares fit; with the observed
+   error, the true success and the false successes (success claimed while
+   ground truth says no).
+2. The ICP-threshold study (Fig. 20) with the paper's correction (the
+   least-squares fit has no fitness gate): thresholds on --threshold_task.
 
     python benchmarks/vision_tasks.py [--tasks NAME ...] [--thresholds 0.6 0.8 0.9]
 
@@ -41,10 +45,17 @@ def run(name, overlay="{}"):
 
     t0 = time.perf_counter()
     r = run_shaping(load_scenario(TASKS, name, overlay), name)
-    return {"task": name, "success": r["success"], "stop_reason": r["stop_reason"], "iterations": r["iterations"],
+    fit = [f for f in r["icp_fitness"] if f is not None and np.isfinite(f)]
+    return {"task": name, "success": r["success"], "true_success": r["true_success"],
+            "stop_reason": r["stop_reason"], "iterations": r["iterations"],
             "final_estimated_error_m": r["final_estimated_error_m"], "final_true_error_m": r["final_true_error_m"],
+            "final_observed_error_m": r["final_observed_error_m"],
+            "observed_error_threshold_m": r["observed_error_threshold_m"],
+            "final_nu_estimate": r["nu_estimate"][-1] if r["nu_estimate"] else None,
+            "final_model_vs_truth_m": r["model_vs_truth_m"][-1] if r["model_vs_truth_m"] else None,
             "final_true_rms_m": r["final_true_rms_m"], "initial_true_error_m": r["true_error_m"][0],
-            "total_corrections": r["total_corrections"], "min_icp_fitness": float(np.nanmin(r["icp_fitness"])),
+            "total_corrections": r["total_corrections"], "min_icp_fitness": float(min(fit)) if fit else None,
+            "correct_ms_median": r["stages_s"]["CORREC"] * 1e3,
             "stages_s": r["stages_s"], "iteration_ms_median": r["timing_ms"]["iteration"]["median"],
             "wall_time_s": time.perf_counter() - t0, "sim_time_s": r["sim_time_s"]}
 
@@ -59,33 +70,50 @@ def main() -> None:
     out = {"benchmark": "vision_tasks", "date": time.strftime("%Y-%m-%d"),
            "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
            "paper_table5_s": PAPER_TABLE5}
+    modes = {"off": "{vision: {enabled: false}}", "paper": "{vision: {correction: paper}}",
+             "least_squares": "{vision: {correction: least_squares}}"}
     rows = []
     for name in names:
-        rows.append(run(name))
-        r = rows[-1]
-        print(f"  {name}: {r['stop_reason']} it={r['iterations']} true={r['final_true_error_m']:.3f} m "
-              f"({r['wall_time_s']:.0f} s)", flush=True)
+        for mode, overlay in modes.items():
+            r = run(name, overlay)
+            r["mode"] = mode
+            rows.append(r)
+            print(f"  {name} [{mode}]: {r['stop_reason']} it={r['iterations']} true={r['final_true_error_m']:.3f} m "
+                  f"({r['wall_time_s']:.0f} s)", flush=True)
     out["tasks"] = rows
-    print("\nTable 4 tasks with vision (plant E = 1e5 Pa, nu = 0.45; model E = 2.5e6, nu = 0.3)")
-    print(f"{'task':42s} {'success':>7} {'stop':>15} {'it':>4} {'est e m':>8} {'true e0 m':>9} {'true e m':>8} "
-          f"{'rms mm':>6} {'corr':>5} {'min fit':>7}")
+
+    def f(v, w=7, d=3):
+        return f"{v:{w}.{d}f}" if isinstance(v, (int, float)) and v == v else f"{'-':>{w}}"
+
+    print("\nTable 4 tasks (plant E = 1e5 Pa, nu = 0.45; model E = 2.5e6, nu = 0.3; depth noise on):"
+          " camera off / paper correction / least-squares correction")
+    print(f"{'task':40s} {'mode':>13} {'success':>7} {'true ok':>7} {'stop':>15} {'it':>4} {'est e':>7} "
+          f"{'obs mm':>7} {'true e':>7} {'corr':>5} {'nu':>6} {'CORREC ms':>9}")
     for r in rows:
-        print(f"{r['task']:42s} {str(r['success']):>7} {r['stop_reason']:>15} {r['iterations']:4d} "
-              f"{r['final_estimated_error_m']:8.3f} {r['initial_true_error_m']:9.3f} {r['final_true_error_m']:8.3f} "
-              f"{1e3 * r['final_true_rms_m']:6.1f} {r['total_corrections']:5d} {r['min_icp_fitness']:7.2f}")
-    print("\nTable 5: median time per iteration and stage [s]")
+        obs = r["final_observed_error_m"]
+        print(f"{r['task']:40s} {r['mode']:>13} {str(r['success']):>7} {str(r['true_success']):>7} "
+              f"{r['stop_reason']:>15} {r['iterations']:4d} {f(r['final_estimated_error_m'])} "
+              f"{f(obs * 1e3 if obs is not None else None, 7, 2)} {f(r['final_true_error_m'])} "
+              f"{r['total_corrections']:5d} {f(r['final_nu_estimate'], 6, 3)} {f(r['correct_ms_median'], 9, 1)}")
+    for mode in modes:
+        sel = [r for r in rows if r["mode"] == mode]
+        print(f"{mode}: true e <= 0.05 m in {sum(r['true_success'] for r in sel)}/{len(sel)}, "
+              f"success claimed in {sum(r['success'] for r in sel)}, false successes "
+              f"{sum(r['success'] and not r['true_success'] for r in sel)}")
+    rows_cam = [r for r in rows if r["mode"] == "least_squares"]
+    print("\nTable 5: median time per iteration and stage [s] (least-squares mode)")
     print(f"{'task':42s} {'SIM':>7} {'IMPROC':>7} {'CORREC':>7} {'CTRL':>7} {'total':>7}")
-    for r in rows:
+    for r in rows_cam:
         st = r["stages_s"]
         print(f"{r['task']:42s} " + " ".join(f"{st[k]:7.3f}" for k in PAPER_TABLE5) + f" {r['iteration_ms_median'] / 1e3:7.3f}")
-    avg = {k: float(np.mean([r["stages_s"][k] for r in rows])) for k in PAPER_TABLE5}
+    avg = {k: float(np.mean([r["stages_s"][k] for r in rows_cam])) for k in PAPER_TABLE5}
     out["average_stages_s"] = avg
     print(f"{'average (ours)':42s} " + " ".join(f"{avg[k]:7.3f}" for k in PAPER_TABLE5))
     print(f"{'paper (Table 5)':42s} " + " ".join(f"{PAPER_TABLE5[k]:7.3f}" for k in PAPER_TABLE5))
     if args.thresholds:
         study = []
         for thr in args.thresholds:
-            r = run(args.threshold_task, f"{{vision: {{fitness_threshold: {thr}}}}}")
+            r = run(args.threshold_task, f"{{vision: {{correction: paper, fitness_threshold: {thr}}}}}")
             r["threshold"] = thr
             study.append(r)
         out["threshold_study"] = {"task": args.threshold_task, "rows": study}
@@ -95,7 +123,9 @@ def main() -> None:
             print(f"{r['threshold']:9.2f} {str(r['success']):>7} {r['stop_reason']:>15} {r['iterations']:4d} "
                   f"{r['total_corrections']:11d} {r['final_estimated_error_m']:8.3f} {r['final_true_error_m']:8.3f}")
     path = ROOT / "benchmarks" / "results" / "vision_tasks.json"
-    path.write_text(json.dumps(out, indent=2) + "\n")
+    from shaping.run import strict_json
+
+    path.write_text(json.dumps(strict_json(out), indent=2) + "\n")
     print(f"wrote {path.relative_to(ROOT)}")
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from pydrake.systems.framework import DiagramBuilder  # noqa: F401  (kept for users building their own)
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
 from shaping.config import ScenarioError, load_scenario

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import sys
 import time
 from typing import Callable
 
@@ -191,8 +192,12 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
     limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
     max_draws = max_draws or 20 * D
     shapes, poses, discarded = [], [], 0
-    t_start = time.perf_counter()
+    t_start = t_said = time.perf_counter()
     while len(poses) < D:
+        if time.perf_counter() - t_said > 2.0:  # a slow draw says how far it is
+            t_said = time.perf_counter()
+            print(f"initial samples: {len(poses)}/{D} kept, {discarded} discarded "
+                  f"({t_said - t_start:.0f} s)", file=sys.stderr, flush=True)
         if time.perf_counter() - t_start > max_seconds:
             raise ValueError(f"drawing the {D} initial samples took over {max_seconds:.0f} s ({len(poses)} kept, "
                              f"{discarded} discarded); reduce controller.sample_translation/sample_rotation_deg")

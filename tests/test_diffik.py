@@ -101,3 +101,14 @@ def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms
     q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
     assert np.isfinite(q).all()
     np.testing.assert_allclose(q, q0, atol=1e-9)
+
+
+def test_no_setting_widens_the_hard_limits():
+    from shaping.diffik import HARD_ACCELERATION, DiffIkLimits
+    from shaping.grasp import make_arms_plant
+
+    plant = make_arms_plant("package://shaping_models/two_iiwa_green_grippers.dmd.yaml")
+    lim = DiffIkLimits.from_plant(plant, velocity_fraction=3.0, acceleration=100.0, position_margin=-0.5)
+    assert (lim.q_lower >= plant.GetPositionLowerLimits()).all()
+    assert (lim.q_upper <= plant.GetPositionUpperLimits()).all()
+    assert (lim.v_max <= plant.GetVelocityUpperLimits()).all() and (lim.a_max <= HARD_ACCELERATION).all()

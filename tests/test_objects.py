@@ -120,3 +120,18 @@ def test_malformed_and_inverted_mesh_files_are_refused(tmp_path):
         read_vtk(tmp_path / "missing.vtk")
     with pytest.raises(MeshError, match="repeats a node"):
         ObjectMesh.from_arrays(nodes, np.array([[0, 1, 1, 3]]))
+
+
+def test_a_cached_mesh_that_is_not_the_one_asked_for_is_rebuilt(tmp_path, monkeypatch):
+    """A valid mesh stored under another key (a 135-node mesh where 579 were
+    asked) is not used: the cache checks what it loads."""
+    import shutil
+
+    monkeypatch.setenv("SHAPING_CACHE_DIR", str(tmp_path))
+    small = objects.make_object_mesh("sponge", target_nodes=135)
+    big = objects.make_object_mesh("sponge", target_nodes=579)
+    files = sorted((tmp_path / "meshes").glob("sponge-*.npz"), key=lambda p: p.stat().st_mtime)
+    assert len(files) == 2
+    shutil.copy(files[0], files[1])  # the 579-node entry now holds the 135-node mesh
+    again = objects.make_object_mesh("sponge", target_nodes=579)
+    assert abs(again.num_nodes - 579) <= 0.05 * 579 and again.num_nodes == big.num_nodes != small.num_nodes
