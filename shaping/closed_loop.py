@@ -143,7 +143,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
             fem_for=estimator.fem_for, nu_reference=scenario.estimator_material.poissons_ratio,
             stress=lambda x, c: estimator.fem_for(c).stress(x)[0]))
         observed = builder.AddSystem(ObservedShapeError(view))
-        builder.Connect(perception.GetOutputPort("point_cloud_W"), observed.GetInputPort("point_cloud_W"))
+        builder.Connect(icp.GetOutputPort("object_cloud_W"), observed.GetInputPort("point_cloud_W"))
         builder.Connect(observed.GetOutputPort("observed_error"), servo.GetInputPort("observed_error"))
         vm_port = icp.GetOutputPort("von_mises_element")
         cam = scenario.camera.name

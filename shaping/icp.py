@@ -125,6 +125,7 @@ class IcpResult:
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
     memory: object = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
     memory_used: bool = False  # the last iteration's corrections were kept
+    cloud: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # the object's points used
     nu_estimate: float = float("nan")  # the whole-cloud fit's Poisson ratio
     residual_rms: float = float("nan")  # the fit's smoothed cloud residual after correcting [m]
 
@@ -302,7 +303,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
         status = "corrected" if fit >= p.fitness_threshold else "max_corrections"
     changed = n_corr > 0 or used
     return IcpResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
-                     CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used)
+                     CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used, cloud=cloud)
 
 
 def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
@@ -322,6 +323,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     T, _, _ = robust_align(cloud, pts, nrm, p)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
     first = fitness(cloud, pts, np.eye(4), p.fitness_distance)
+    kept = cloud
     state = state or FitState.initial(p.fit.stations, fitter.nu_reference)
     used = False
     x = x_pred
@@ -336,12 +338,12 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
         res = fitter.fit(x, cloud, X_WE, state, fem_for, predict)
     except FemError:
         return IcpResult(x, X_MC, first, first, 0, "correction_failed", state.correction(), memory=state,
-                         memory_used=used, nu_estimate=state.nu_estimate)
+                         memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
     x = res.x
     fit_after = fitness(cloud, sampler.points_normals(mesh.visual_positions(x))[0], np.eye(4), p.fitness_distance)
     status = "fitted" if res.accepted else ("kept" if used else "aligned")
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
-                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms)
+                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -368,7 +370,13 @@ class IcpCorrection(LeafSystem):
         - X_MC
         - memory
         - quality
+        - object_cloud_W
+        - von_mises_element
 
+    `object_cloud_W` is the cloud without the points farther than
+    `outlier_distance` from the model (something else of the object's
+    colour: a table under a noodle), what the correction and the observed
+    error both judge; `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
     quality is [fitness, corrections, status index in STATUS]. `memory` out
     is what to keep for the next iteration; the servo holds it in its state
@@ -410,6 +418,9 @@ class IcpCorrection(LeafSystem):
         self.DeclareVectorOutputPort(
             "quality", 5, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
             prerequisites_of_calc={self._result.ticket()})
+        self.DeclareAbstractOutputPort("object_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))),
+                                       lambda c, o: o.set_value(self._get(c).cloud),
+                                       prerequisites_of_calc={self._result.ticket()})
         self.DeclareVectorOutputPort(
             "von_mises_element", mesh.num_tets, lambda c, o: o.SetFromVector(self._von_mises(c)),
             prerequisites_of_calc={self._result.ticket()})
