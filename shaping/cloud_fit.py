@@ -67,6 +67,7 @@ class FitParams:
     material_switch: float = 0.025  # the model's nu is changed (refactorised) when the estimate moves this far
     nu_bounds: tuple = (0.0, 0.475)  # P1 tets lock toward 0.5
     huber: float = 2.0  # Huber threshold in noise units
+    max_points: int = 1500  # the fit uses at most this many cloud points (a fixed random subset)
     iterations: int = 2  # Gauss-Newton passes (alternating material+offsets, then loads)
 
 
@@ -83,6 +84,7 @@ class FitState:
     nu_estimate: float
     nu_model: float
     log_e_estimate: float = float("nan")
+    x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
 
     def correction(self) -> ShapeCorrection:
         return ShapeCorrection(holding_offsets=self.holding_offsets, loads=self.loads, poissons_ratio=self.nu_model)
@@ -154,8 +156,15 @@ def smoothed_rms(cloud: np.ndarray, r: np.ndarray, k: int, tree: cKDTree | None 
     return systematic_residual(cloud, r, k, tree)[0]
 
 
+def neighbours(cloud: np.ndarray, k: int) -> np.ndarray:
+    """(m, k) indices of each cloud point's k nearest cloud points (itself included)."""
+    k = min(k, len(cloud))
+    _, idx = cKDTree(cloud).query(cloud, k=k)
+    return np.asarray(idx).reshape(len(cloud), k)
+
+
 def systematic_residual(cloud: np.ndarray, r: np.ndarray, k: int,
-                        tree: cKDTree | None = None) -> tuple[float, float, float]:
+                        tree: cKDTree | None = None, idx: np.ndarray | None = None) -> tuple[float, float, float]:
     """(smoothed RMS, systematic RMS, noise std) of residuals r at the cloud
     points. Averaging over k neighbours keeps a smooth error s and divides
     white noise by sqrt(k): raw^2 = s^2 + sigma^2, smoothed^2 = s^2 +
@@ -163,10 +172,12 @@ def systematic_residual(cloud: np.ndarray, r: np.ndarray, k: int,
     at hand, not its data sheet) and s = sqrt(smoothed^2 - sigma^2 / k)."""
     if len(cloud) == 0:
         return float("nan"), float("nan"), float("nan")
-    k = min(k, len(cloud))
-    tree = tree or cKDTree(cloud)
-    _, idx = tree.query(cloud, k=k)
-    idx = np.asarray(idx).reshape(len(cloud), k)
+    if idx is None:
+        k = min(k, len(cloud))
+        tree = tree or cKDTree(cloud)
+        _, idx = tree.query(cloud, k=k)
+        idx = np.asarray(idx).reshape(len(cloud), k)
+    k = idx.shape[1]
     sm2 = float(np.mean(r[idx].mean(axis=1) ** 2))
     raw2 = float(np.mean(r ** 2))
     sigma2 = max(raw2 - sm2, 0.0) / (1.0 - 1.0 / k) if k > 1 else 0.0
@@ -200,9 +211,11 @@ class CloudFit:
         FEM model a correction is solved with, `predict(X_WE, correction,
         x0)` re-solves with a new correction starting from x0."""
         p = self.params
-        tree = cKDTree(cloud)
+        if len(cloud) > p.max_points:  # a fixed subset: the same points every pass of this fit
+            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        nb = neighbours(cloud, p.neighbours)
         r, k, nrm = self.residuals(x, cloud)
-        before, systematic, _ = systematic_residual(cloud, r, p.neighbours, tree)
+        before, systematic, _ = systematic_residual(cloud, r, p.neighbours, idx=nb)
         if not force and systematic <= p.fire_level:
             return FitResult(x, state, False, before, before, False)
         n = self.mesh.num_nodes
@@ -227,7 +240,7 @@ class CloudFit:
             material_stage = p.identify_material and it % 2 == 0
             if not material_stage and it > 0:
                 r_cur, _, _ = self.residuals(cur_x, cloud)
-                if systematic_residual(cloud, r_cur, p.neighbours, tree)[1] <= p.fire_level:
+                if systematic_residual(cloud, r_cur, p.neighbours, idx=nb)[1] <= p.fire_level:
                     break  # the material explains what the camera sees: no loads needed
             fem = fem_for(cur_state.correction())
             B = load_basis(cur_x, self.s, fem._node_vol / 4.0, p.stations, a)
@@ -292,17 +305,20 @@ class CloudFit:
             except np.linalg.LinAlgError:
                 break
             improved = False
-            for t in (1.0, 0.5, 0.25):  # halving line search on the nonlinear model
+            for t in (1.0, 0.5, 0.25):  # halving line search
                 cand = self._candidate(cur_state, t * dtheta, scale, B, nl, u, v, material, nu_at_x, n)
-                try:
-                    x_new = predict(X_WE, cand.correction(), cur_x)
-                except (FemError, ValueError):
-                    continue
-                if material and cand.nu_estimate != cand.nu_model:
-                    # the estimate moved less than a refactorisation is worth: apply it
-                    # to first order (G's column is d x / d p at cur_x)
-                    dp = _p(cand.nu_estimate) - _p(cand.nu_model)
-                    x_new = x_new + (G[:, nl + 4] * dp).reshape(n, 3)
+                if material and cand.nu_model != cur_state.nu_model:
+                    # the model's nu is switched (a refactorisation): re-solve it
+                    try:
+                        x_new = predict(X_WE, cand.correction(), cur_x)
+                    except (FemError, ValueError):
+                        continue
+                    if cand.nu_estimate != cand.nu_model:  # the rest of the estimate, to first order
+                        x_new = x_new + (G[:, nl + 4] * (_p(cand.nu_estimate) - _p(cand.nu_model))).reshape(n, 3)
+                else:
+                    # to first order through the sensitivities (the next iteration's solve
+                    # with the kept correction is the nonlinear one)
+                    x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
                 r_new, _, _ = self.residuals(x_new, cloud)
                 cost = self._cost(r_new, p)
                 if cost < best_cost:
@@ -312,7 +328,9 @@ class CloudFit:
             if not improved:
                 break
         r_best, _, _ = self.residuals(best_x, cloud)
-        return FitResult(best_x, best_state, True, smoothed_rms(cloud, r_best, p.neighbours, tree), before, accepted)
+        best_state = dataclasses.replace(best_state, x_last=best_x)
+        return FitResult(best_x, best_state, True, systematic_residual(cloud, r_best, p.neighbours, idx=nb)[0], before,
+                         accepted)
 
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,
@@ -331,7 +349,7 @@ class CloudFit:
             nu_est = float(np.clip(q / (1.0 + q), lo, hi))
             if abs(nu_est - nu_model) >= p.material_switch:
                 nu_model = round(nu_est / 0.005) * 0.005
-        return FitState(state.theta + step, loads, offsets, nu_est, nu_model)
+        return FitState(state.theta + step, loads, offsets, nu_est, nu_model, x_last=state.x_last)
 
     @staticmethod
     def _huber_weights(r: np.ndarray, sigma: float, p: FitParams) -> np.ndarray:

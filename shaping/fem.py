@@ -321,7 +321,8 @@ class CorotatedFem:
 
     # -- sensitivities (for fitting the model to what the camera sees) --------
     def sensitivities(self, x: np.ndarray, fixed_nodes: np.ndarray, load_basis: np.ndarray,
-                      prescribed: np.ndarray | None = None, material: bool = False) -> np.ndarray:
+                      prescribed: np.ndarray | None = None, material: bool = False,
+                      refinements: int = 1) -> np.ndarray:
         """How the equilibrium x (n, 3) moves, to first order, per unit of
         each parameter: columns (3n, P) for
 
@@ -335,15 +336,23 @@ class CorotatedFem:
 
         H is the exact tangent at x, applied matrix-free. All columns are
         solved at once with the warped-tangent LU of the last solve (or a new
-        one at x), then refined four times against the exact tangent: a fit
-        needs directions, not digits."""
+        one at x), then refined `refinements` times against the exact
+        tangent: a fit needs directions, not digits (its steps are checked
+        on the nonlinear solve)."""
         x = np.asarray(x, float)
         fixed_nodes = np.sort(np.asarray(fixed_nodes, np.int64).ravel())
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
         free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
         state, _ = self._element_state(x.ravel())
-        pre = getattr(self, "_pre", None)
-        lu = pre[1] if pre is not None and pre[0] == fixed_dofs.tobytes() else self._tangent_lu(state[0], free)
+        key = fixed_dofs.tobytes()
+        # the warped-tangent LU is kept while the shape stays within 5 mm of
+        # where it was factorised (the refinement takes up the difference)
+        cached = getattr(self, "_sens_lu", None)
+        if cached is not None and cached[0] == key and np.abs(cached[1] - x).max() < 5e-3:
+            lu = cached[2]
+        else:
+            lu = self._tangent_lu(state[0], free)
+            self._sens_lu = (key, x.copy(), lu)
         hv = np.empty(3 * self.n)
         cols = []
         rhs = []
@@ -367,7 +376,7 @@ class CorotatedFem:
         R = np.column_stack(rhs)
         sol = np.atleast_2d(lu.solve(R).T).T
         full = np.zeros(3 * self.n)
-        for _ in range(4):  # iterative refinement against the exact tangent
+        for _ in range(refinements):  # iterative refinement against the exact tangent
             res = np.empty_like(R)
             for j in range(R.shape[1]):
                 full[free] = sol[:, j]

@@ -330,7 +330,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     corr = state.correction()
     if not corr.empty:
         try:
-            x = predict(X_WE, corr, x_pred)
+            # from the last corrected shape: only the grippers' step is new
+            x = predict(X_WE, corr, state.x_last if state.x_last is not None else x_pred)
             used = True
         except FemError:
             state = FitState.initial(p.fit.stations, fitter.nu_reference)

@@ -84,7 +84,7 @@ def test_the_fem_sensitivities_match_finite_differences(cell):
     free = np.setdiff1d(np.arange(n), held)
     B = np.zeros((3 * n, 1))
     B[3 * free + 2, 0] = 0.02
-    G = est.fem.sensitivities(x, held, B, None, material=True)
+    G = est.fem.sensitivities(x, held, B, None, material=True, refinements=4)
     for col, corr in ((0, ShapeCorrection(loads=B[:, 0].reshape(n, 3))), (1, ShapeCorrection(poissons_ratio=0.301))):
         dx = (est.predict(X, corr, x0=x)[0] - x).ravel()
         lin = G[:, col] * (1.0 if col == 0 else 0.001)
