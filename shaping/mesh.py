@@ -236,6 +236,21 @@ def write_vtk(path: Path, nodes: np.ndarray, tets: np.ndarray) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> None:
+    """A triangle surface as a Wavefront OBJ with one normal per face (flat
+    shading: averaged vertex normals would round a box's edges in the
+    render): the embedded render mesh Drake drives with a deformable body."""
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    lines = ["# shaping visual surface"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in fn]
+    lines += [f"f {a}//{k} {b}//{k} {c}//{k}" for k, (a, b, c) in enumerate(t + 1, start=1)]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
 def read_vtk(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Reads a legacy ASCII VTK tet mesh and validates it."""
     path = Path(path)

@@ -90,7 +90,7 @@ from shaping.grasp import (
     resolve_url,
     solve_ik,
 )
-from shaping.mesh import ObjectMesh, boundary_triangles, write_vtk
+from shaping.mesh import ObjectMesh, boundary_triangles, write_obj, write_vtk
 
 DEFAULT_KP = np.array([100.0] * 7)
 
@@ -107,6 +107,22 @@ def build_object_mesh(scenario: Scenario, mesh_cfg: MeshConfig) -> ObjectMesh:
         visual_refinement=mesh_cfg.visual_refinement,
         mesh_file=o.mesh_file,
     )
+
+
+def embedded_surface(mesh: ObjectMesh, inset: float = 1e-4) -> np.ndarray:
+    """The visual vertices moved, where they lie outside the tet mesh (a
+    fine curved or textured surface around coarse tets), into the tet they
+    are mapped to: barycentric weights clamped at zero and pulled a little
+    toward the tet's centre. Drake drives an embedded render mesh only from
+    inside its tets."""
+    w = np.clip(mesh.bary_weights, 0.0, None)
+    w /= w.sum(axis=1, keepdims=True)
+    w = (1.0 - inset) * w + inset / 4.0
+    inside = (mesh.bary_weights >= 0).all(axis=1)
+    out = np.einsum("sk,skj->sj", w, mesh.nodes[mesh.tets[mesh.bary_tet]])
+    out[inside] = np.einsum("sk,skj->sj", (1.0 - inset) * mesh.bary_weights[inside] + inset / 4.0,
+                            mesh.nodes[mesh.tets[mesh.bary_tet[inside]]])
+    return out
 
 
 def deformable_config(m: MaterialConfig) -> DeformableBodyConfig:
@@ -310,6 +326,12 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     instance.set_illustration_properties(illus)
     percep = PerceptionProperties()
     percep.AddProperty("phong", "diffuse", Rgba(*rgba))
+    # The camera sees the object's fine visual surface (a foam's egg-crate
+    # face), embedded in and driven by the coarse tet mesh that the plant
+    # simulates; without it the coarse tet surface is rendered flat.
+    obj_path = mesh_dir / "object_visual.obj"
+    write_obj(obj_path, embedded_surface(plant_mesh_O), plant_mesh_O.visual_tris)
+    percep.AddProperty("deformable", "embedded_mesh", str(obj_path))
     instance.set_perception_properties(percep)
     dm = plant.mutable_deformable_model()
     body_id = dm.RegisterDeformableBody(instance, deformable_config(scenario.plant_material), 1.0)

@@ -149,3 +149,51 @@ def test_unreachable_or_too_fast_motion_is_refused_before_moving():
         Keyframe(time=0.05, left=GripperDisplacement(rpy_deg=[40, 0, 0]))]))
     with pytest.raises(MotionError, match="rad/s.*space the keyframes"):
         build_scripted_diagram(fast)
+
+
+def test_the_camera_sees_the_fine_visual_surface():
+    """The plant renders the object's embedded visual mesh (a convoluted
+    foam's egg-crate face), not its coarse tet surface: the rendered depth
+    over the foam's top matches a ray cast of the fine surface, and not one
+    of the tet mesh's boundary."""
+    import numpy as np
+    import open3d as o3d
+    from pydrake.systems.analysis import Simulator
+
+    from shaping.config import load_scenario
+    from shaping.mesh import barycentric_coordinates, boundary_triangles
+    from shaping.run import depth_array
+    from shaping.station import MakeStation, build_object_mesh, embedded_surface
+
+    sc = load_scenario(scenario_text="{object: {kind: convoluted_foam}, plant_mesh: {target_nodes: 135}, "
+                                     "camera: {position: [0.6, 0.0, 1.1], look_at: [0.6, 0.0, 0.35]}, "
+                                     "station: {gravity: false}}")
+    st = MakeStation(sc)
+    sim = Simulator(st.diagram)
+    sim.Initialize()
+    d = depth_array(st.GetOutputPort("camera.depth_image").Eval(sim.get_context()))
+    h, w = d.shape
+    v, u = np.mgrid[h // 2 - 20:h // 2 + 20, w // 2 - 60:w // 2 + 60]
+    info, X_WC = st.camera_info, st.X_WC
+    dirs_C = np.column_stack([(u.ravel() - info.center_x()) / info.focal_x(),
+                              (v.ravel() - info.center_y()) / info.focal_y(), np.ones(u.size)])
+    dirs_W = dirs_C @ X_WC.rotation().matrix().T
+
+    def cast(verts, tris):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
+        rays = np.hstack([np.tile(X_WC.translation(), (len(dirs_W), 1)), dirs_W]).astype(np.float32)
+        return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # = z, as dirs_C has z = 1
+
+    pm = st.plant_mesh
+    fine = cast(embedded_surface(pm), pm.visual_tris)  # the visual surface, inside the tets
+    coarse = cast(pm.nodes, boundary_triangles(pm.tets, pm.nodes))
+    seen = d[v, u].ravel()
+    assert np.isfinite(seen).all() and np.isfinite(fine).all()
+    err_fine = np.sqrt(np.mean((seen - fine) ** 2))
+    err_coarse = np.sqrt(np.mean((seen - coarse) ** 2))
+    assert err_fine < 0.0005 and err_coarse > 3 * err_fine, (err_fine, err_coarse)
+    # the embedded surface lies inside the plant's tets (Drake's requirement)
+    pm_O = build_object_mesh(sc, sc.plant_mesh)
+    _, wts = barycentric_coordinates(pm_O.nodes, pm_O.tets, embedded_surface(pm_O))
+    assert wts.min() > -1e-9
