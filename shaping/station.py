@@ -90,7 +90,7 @@ from shaping.grasp import (
     resolve_url,
     solve_ik,
 )
-from shaping.mesh import ObjectMesh, boundary_triangles, write_obj, write_vtk
+from shaping.mesh import ObjectMesh, boundary_triangles, tet_signed_volumes, write_obj, write_vtk
 
 DEFAULT_KP = np.array([100.0] * 7)
 
@@ -109,20 +109,84 @@ def build_object_mesh(scenario: Scenario, mesh_cfg: MeshConfig) -> ObjectMesh:
     )
 
 
-def embedded_surface(mesh: ObjectMesh, inset: float = 1e-4) -> np.ndarray:
-    """The visual vertices moved, where they lie outside the tet mesh (a
-    fine curved or textured surface around coarse tets), into the tet they
-    are mapped to: barycentric weights clamped at zero and pulled a little
-    toward the tet's centre. Drake drives an embedded render mesh only from
-    inside its tets."""
-    w = np.clip(mesh.bary_weights, 0.0, None)
+def _boundary_scene(nodes: np.ndarray, tris: np.ndarray):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(nodes.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
+    return scene
+
+
+def enclose_visual_surface(mesh: ObjectMesh, max_push: float = 0.002, max_push_fraction: float = 0.03,
+                           tolerance: float = 5e-5, passes: int = 6) -> ObjectMesh:
+    """The plant's tet mesh with its boundary nodes pushed out along their
+    normals, where needed and by at most `max_push` (and
+    `max_push_fraction` of the object's smallest extent: a rope or a thin
+    piece must not grow by much), so that the visual vertices lie inside it: Drake renders a deformable body's embedded
+    visual mesh only from inside its tets, and a fine curved surface (a
+    noodle's circle around a coarse polygon) sticks out of a coarse mesh by
+    a few mm. A pass that would invert a tet is not taken. What still sticks
+    out (a foam's egg-crate crests, which a coarse mesh cannot carry) is
+    left to `embedded_surface`."""
+    import open3d as o3d
+
+    nodes = mesh.nodes.copy()
+    tris = boundary_triangles(mesh.tets, nodes)
+    on_boundary = np.unique(tris)
+    total = np.zeros(len(nodes))
+    lo, hi = mesh.extent()
+    max_push = min(max_push, max_push_fraction * float(np.min(hi - lo)))
+    q = o3d.core.Tensor(mesh.visual_nodes.astype(np.float32))
+    for _ in range(passes):
+        scene = _boundary_scene(nodes, tris)
+        sd = scene.compute_signed_distance(q).numpy().astype(float)  # > 0 outside
+        out = sd > tolerance
+        if not out.any():
+            break
+        prim = scene.compute_closest_points(q)["primitive_ids"].numpy()
+        fn = np.cross(nodes[tris[:, 1]] - nodes[tris[:, 0]], nodes[tris[:, 2]] - nodes[tris[:, 0]])
+        vn = np.zeros_like(nodes)
+        for k in range(3):
+            np.add.at(vn, tris[:, k], fn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        push = np.zeros(len(nodes))
+        for v in np.flatnonzero(out):
+            for a in tris[prim[v]]:
+                push[a] = max(push[a], sd[v] + tolerance)
+        push = np.minimum(push, max_push - total)
+        if not push.any():
+            break
+        trial = nodes.copy()
+        trial[on_boundary] += push[on_boundary, None] * vn[on_boundary]
+        if (tet_signed_volumes(trial, mesh.tets) <= 0).any():
+            break
+        nodes, total = trial, total + push
+    return ObjectMesh.from_arrays(nodes, mesh.tets, mesh.visual_nodes, mesh.visual_tris, kind=mesh.kind)
+
+
+def embedded_surface(mesh: ObjectMesh, inset: float = 1e-3) -> np.ndarray:
+    """The visual vertices as the plant can render them: those outside the
+    tet mesh (what `enclose_visual_surface` left: a foam's crests) moved to
+    the closest point of its boundary, then every vertex put strictly inside
+    its tet (barycentric weights clamped and blended by `inset` toward the
+    tet's centre: a few hundredths of a mm)."""
+    import open3d as o3d
+
+    from shaping.mesh import barycentric_coordinates
+
+    tris = boundary_triangles(mesh.tets, mesh.nodes)
+    scene = _boundary_scene(mesh.nodes, tris)
+    pts = mesh.visual_nodes.copy()
+    sd = scene.compute_signed_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy().astype(float)
+    far = sd > 0
+    if far.any():
+        ans = scene.compute_closest_points(o3d.core.Tensor(pts[far].astype(np.float32)))
+        pts[far] = ans["points"].numpy().astype(float)
+    tet, w = barycentric_coordinates(mesh.nodes, mesh.tets, pts)
+    w = np.clip(w, 0.0, None)
     w /= w.sum(axis=1, keepdims=True)
     w = (1.0 - inset) * w + inset / 4.0
-    inside = (mesh.bary_weights >= 0).all(axis=1)
-    out = np.einsum("sk,skj->sj", w, mesh.nodes[mesh.tets[mesh.bary_tet]])
-    out[inside] = np.einsum("sk,skj->sj", (1.0 - inset) * mesh.bary_weights[inside] + inset / 4.0,
-                            mesh.nodes[mesh.tets[mesh.bary_tet[inside]]])
-    return out
+    return np.einsum("sk,skj->sj", w, mesh.nodes[mesh.tets[tet]])
 
 
 def deformable_config(m: MaterialConfig) -> DeformableBodyConfig:
@@ -288,7 +352,8 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     """Builds the simulated station diagram for a scenario (see module doc)."""
     st = scenario.station
     X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
-    plant_mesh_O = build_object_mesh(scenario, scenario.plant_mesh)
+    # the simulated object encloses its visual surface, which its camera renders
+    plant_mesh_O = enclose_visual_surface(build_object_mesh(scenario, scenario.plant_mesh))
     model_mesh_O = build_object_mesh(scenario, scenario.model_mesh)
     R, p = X_WO.rotation().matrix(), X_WO.translation()
     plant_mesh = plant_mesh_O.transformed(R, p)
