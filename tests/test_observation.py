@@ -130,3 +130,24 @@ def test_the_fit_finds_a_grasp_offset_and_leaves_a_matching_model_alone(cell):
         x, state = r.x, r.state
     assert r.accepted or not r.fired
     assert np.linalg.norm(x - truth) < 0.4 * np.linalg.norm(x0 - truth)
+
+
+def test_the_fit_recovers_a_known_slice_displacement(cell):
+    """The object's middle slice sits 8 mm lower than the model says (as a
+    sag would put it): fitted through the FEM, the model's whole mesh, the
+    hidden underside included, comes most of the way to it."""
+    st, est, X0, sampler = cell
+    x0, _ = est.predict(X0)
+    nodes = st.model_mesh.nodes
+    mid = np.flatnonzero(np.abs(nodes[:, 1] - nodes[:, 1].mean()) < 0.01)
+    truth, _ = est.predict(X0, ShapeCorrection.translated_slice(mid, x0, [0, 0, -0.008]))
+    cloud = _seen(st, sampler, truth, noise=0.0017)
+    fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.0017))
+    pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    x, state = x0, FitState.initial(5, 0.3)
+    for _ in range(3):
+        r = fit.fit(x, cloud, X0, state, est.fem_for, pred)
+        x, state = r.x, r.state
+    assert np.linalg.norm(x - truth) < 0.4 * np.linalg.norm(x0 - truth)
+    sag = (x - x0)[mid, 2]
+    assert -0.010 < sag.mean() < -0.005  # the slice came down by about the 8 mm
