@@ -141,7 +141,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
                       fit=FitParams(stations=v.fit_stations, point_noise=max(noise, 5e-4),
                                     identify_material=v.identify_material)),
             fem_for=estimator.fem_for, nu_reference=scenario.estimator_material.poissons_ratio,
-            stress=lambda x, c: estimator.fem_for(c).stress(x)[0]))
+            stress=lambda x, c: estimator.fem_for(c).stress(x)[0],
+            prediction_corrected=v.correction == "least_squares"))
         observed = builder.AddSystem(ObservedShapeError(view))
         builder.Connect(icp.GetOutputPort("object_cloud_W"), observed.GetInputPort("point_cloud_W"))
         builder.Connect(observed.GetOutputPort("observed_error"), servo.GetInputPort("observed_error"))
@@ -157,6 +158,11 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(icp.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
         builder.Connect(icp.GetOutputPort("memory"), servo.GetInputPort("shape_memory"))
         builder.Connect(servo.GetOutputPort("shape_memory"), icp.GetInputPort("memory"))
+        if v.correction == "least_squares":
+            # the estimator solves the corrected model itself (one solve an iteration, warm from the last
+            # corrected shape); the fit starts from there
+            builder.Connect(servo.GetOutputPort("shape_memory"), estimator.GetInputPort("correction"))
+            builder.Connect(estimator.GetOutputPort("correction_applied"), icp.GetInputPort("correction_applied"))
         shape_port = icp.GetOutputPort("corrected_positions")
     builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(vm_port, servo.GetInputPort("von_mises"))

@@ -59,6 +59,10 @@ class FitParams:
     point_noise: float = 0.0017  # expected std of a cloud point along the normal [m] (the camera's, at its depth)
     neighbours: int = 16  # residuals averaged over this many neighbours to judge a mismatch against noise
     fire_level: float = 2.5e-4  # fit when the systematic (noise-free) residual RMS exceeds this [m]
+    # A fit that leaves more systematic residual than this [m] does not explain
+    # what the camera sees (a surface texture the model lacks, an object that
+    # is not the model's): its parameters are not trusted
+    max_unexplained: float = 8e-4
     prior_displacement: float = 0.01  # a priori size of the load correction's node displacements [m]
     prior_offset: float = 0.01  # a priori holding offset [m]
     prior_nu: float = 0.1  # a priori std of nu around the configured value
@@ -102,6 +106,7 @@ class FitResult:
     residual_rms: float  # smoothed point-to-plane residual after the fit [m]
     residual_rms_before: float
     accepted: bool
+    explained: bool = True  # the fit's systematic residual is under max_unexplained
 
 
 def surface_map(mesh: ObjectMesh, tri_of: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
@@ -251,14 +256,22 @@ class CloudFit:
                     col[self.holding[side]] = dirn * 1e-3  # 1 mm
                     D[:, 2 * i + j] = col.ravel()
             material = p.identify_material
-            G = fem.sensitivities(cur_x, self.fixed, B, D, material=material)
+            # only the columns this pass frees (the frozen ones stay zero)
             nl = B.shape[1]
+            if material_stage:
+                Gd = fem.sensitivities(cur_x, self.fixed, None, D, material=True)
+                G = np.hstack([np.zeros((3 * n, nl)), Gd])
+            else:
+                Gd = fem.sensitivities(cur_x, self.fixed, B, D, material=False)
+                G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material else Gd
             if material and fem.gravity is None:
                 G = G[:, :-1]  # E is not observable without gravity: shapes under prescribed motion ignore it
             # scale load columns to 1 mm RMS of node motion, so the prior is in metres
+            # (in the material pass the loads are frozen: their scale is unused)
             scale = np.ones(G.shape[1])
-            rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))
-            scale[:nl] = np.where(rms_cols > 0, 1e-3 / np.maximum(rms_cols, 1e-300), 0.0)
+            if not material_stage:
+                rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))
+                scale[:nl] = np.where(rms_cols > 0, 1e-3 / np.maximum(rms_cols, 1e-300), 0.0)
             if material:
                 # nu as p = nu / (1 - nu), in steps of 0.01: the shape responds
                 # nearly linearly to p (to nu it saturates toward 0.5, and a
@@ -328,9 +341,10 @@ class CloudFit:
             if not improved:
                 break
         r_best, _, _ = self.residuals(best_x, cloud)
+        smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
-        return FitResult(best_x, best_state, True, systematic_residual(cloud, r_best, p.neighbours, idx=nb)[0], before,
-                         accepted)
+        return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
+                         explained=systematic_after <= p.max_unexplained)
 
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,

@@ -94,6 +94,16 @@ class ShapeCorrection:
                 + np.array([self.poissons_ratio, self.youngs_modulus]).tobytes())
 
 
+def as_correction(value) -> "ShapeCorrection":
+    """A ShapeCorrection from what a correction port carries (a
+    ShapeCorrection, an object with .correction(), or None)."""
+    if isinstance(value, ShapeCorrection):
+        return value
+    if value is not None and hasattr(value, "correction"):
+        return value.correction()
+    return ShapeCorrection()
+
+
 class GripperPoses(LeafSystem):
     """Grasp-frame poses of both grippers from measured joint positions,
     through the arms' kinematic plant. Non-finite joint measurements give
@@ -153,6 +163,7 @@ class FemShapeEstimator(LeafSystem):
         - visual_positions
         - von_mises_node
         - von_mises_element
+        - correction_applied
     """
 
     def __init__(self, mesh: ObjectMesh, grasp: Grasp, material: MaterialConfig, gravity: bool = False):
@@ -175,13 +186,19 @@ class FemShapeEstimator(LeafSystem):
         self._fixed = np.concatenate([self.holding[s] for s in SIDES])
         self._inputs = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform()))
                         for s in SIDES]
-        self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(ShapeCorrection()))
+        # a ShapeCorrection, or what the camera correction keeps between
+        # iterations (a FitState: anything with .correction()), so that the
+        # estimator solves the corrected model directly
+        self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(object()))
         n, v, m = mesh.num_nodes, len(mesh.visual_nodes), mesh.num_tets
         self.DeclareVectorOutputPort("tet_positions", 3 * n, lambda c, o: o.SetFromVector(self._solve(c)[0].ravel()))
         self.DeclareVectorOutputPort(
             "visual_positions", 3 * v, lambda c, o: o.SetFromVector(self.mesh.visual_positions(self._solve(c)[0]).ravel()))
         self.DeclareVectorOutputPort("von_mises_node", n, lambda c, o: o.SetFromVector(self._solve(c)[2]))
         self.DeclareVectorOutputPort("von_mises_element", m, lambda c, o: o.SetFromVector(self._solve(c)[1]))
+        # 1 when the correction input was solved with, 0 when it had to be dropped
+        self.DeclareVectorOutputPort("correction_applied", 1,
+                                     lambda c, o: o.SetAtIndex(0, 1.0 if self._solve(c)[3] else 0.0))
         self._memo = (None, None)
         self._last = mesh.nodes.copy()  # warm start for the next solve
         self.last_error = ""
@@ -189,28 +206,43 @@ class FemShapeEstimator(LeafSystem):
 
     def _solve(self, context):
         X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
-        corr = self._correction.Eval(context) if self._correction.HasValue(context) else ShapeCorrection()
+        corr = as_correction(self._correction.Eval(context)) if self._correction.HasValue(context) \
+            else ShapeCorrection()
         key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes() + corr.key()
         if self._memo[0] != key:
-            nodes, pos = self.dirichlet(X, corr)
             t0 = time.perf_counter()
+            applied = True
             try:
-                fem = self.fem_for(corr)
-                x, _ = fem.solve(nodes, pos, x0=self._last, loads=corr.loads)
+                x, fem = self._solve_with(X, corr)
             except FemError as e:
-                # No shape for these poses (e.g. a buckling load): say so with
-                # NaN outputs, which the servo treats as a fault and stops on;
-                # the warm start stays at the last good shape.
-                self.last_error = str(e)
-                nan = (np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
-                       np.full(self.mesh.num_nodes, np.nan))
-                self._memo = (key, nan)
-                return nan
+                try:
+                    if corr.empty:
+                        raise
+                    # the model has no equilibrium with this correction: the
+                    # prediction without it (correction_applied says so)
+                    x, fem = self._solve_with(X, ShapeCorrection())
+                    applied = False
+                    self.last_error = f"the correction was dropped: {e}"
+                except FemError as e2:
+                    # No shape for these poses (e.g. a buckling load): say so with
+                    # NaN outputs, which the servo treats as a fault and stops on;
+                    # the warm start stays at the last good shape.
+                    self.last_error = str(e2)
+                    nan = (np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
+                           np.full(self.mesh.num_nodes, np.nan), False)
+                    self._memo = (key, nan)
+                    return nan
             self._last = x
             vm_e, vm_n = fem.stress(x)
-            self._memo = (key, (x, vm_e, vm_n))
+            self._memo = (key, (x, vm_e, vm_n, applied))
             self.solve_ms.append(1e3 * (time.perf_counter() - t0))
         return self._memo[1]
+
+    def _solve_with(self, X: dict, corr: ShapeCorrection):
+        nodes, pos = self.dirichlet(X, corr)
+        fem = self.fem_for(corr)
+        x, _ = fem.solve(nodes, pos, x0=self._last, loads=corr.loads)
+        return x, fem
 
     def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,
                 warm: bool = True, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

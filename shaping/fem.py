@@ -345,10 +345,15 @@ class CorotatedFem:
         free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
         state, _ = self._element_state(x.ravel())
         key = fixed_dofs.tobytes()
-        # the warped-tangent LU is kept while the shape stays within 5 mm of
-        # where it was factorised (the refinement takes up the difference)
+        # a warped-tangent LU already at hand: the solves' own (kept while it
+        # preconditions well), or the last one made here while the shape stays
+        # within 2 cm of where it was factorised; the refinement takes up the
+        # difference
         cached = getattr(self, "_sens_lu", None)
-        if cached is not None and cached[0] == key and np.abs(cached[1] - x).max() < 5e-3:
+        pre = getattr(self, "_pre", None)
+        if pre is not None and pre[0] == key:
+            lu = pre[1]
+        elif cached is not None and cached[0] == key and np.abs(cached[1] - x).max() < 2e-2:
             lu = cached[2]
         else:
             lu = self._tangent_lu(state[0], free)

@@ -63,7 +63,8 @@ from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.mesh import ObjectMesh
 
-STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept", "fitted")
+STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept", "fitted",
+          "fit_rejected")
 CORRECTIONS = ("least_squares", "paper")
 
 
@@ -307,11 +308,13 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
 
 
 def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
-              fitter: CloudFit, predict, fem_for, p: IcpParams, state: FitState | None = None) -> IcpResult:
+              fitter: CloudFit, predict, fem_for, p: IcpParams, state: FitState | None = None,
+              prediction_corrected: bool = False) -> IcpResult:
     """The default correction: the whole-cloud least-squares fit through the
     FEM (``shaping.cloud_fit``), started from the last iteration's fit
     (`state`); ICP runs for its report only (X_MC: a moved camera shows
-    there)."""
+    there). With `prediction_corrected`, x_pred was solved with `state`'s
+    correction already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
@@ -328,7 +331,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     used = False
     x = x_pred
     corr = state.correction()
-    if not corr.empty:
+    if prediction_corrected:
+        used = not corr.empty
+    elif not corr.empty:
         try:
             # from the last corrected shape: only the grippers' step is new
             x = predict(X_WE, corr, state.x_last if state.x_last is not None else x_pred)
@@ -340,6 +345,13 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     except FemError:
         return IcpResult(x, X_MC, first, first, 0, "correction_failed", state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
+    if not res.explained:
+        # the model cannot explain what the camera sees: its corrections are not
+        # trusted; the loop goes on with the plain model (and the observed error)
+        fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
+        return IcpResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, "fit_rejected",
+                         ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
+                         residual_rms=res.residual_rms_before, cloud=kept)
     x = res.x
     fit_after = fitness(cloud, sampler.points_normals(mesh.visual_positions(x))[0], np.eye(4), p.fitness_distance)
     status = "fitted" if res.accepted else ("kept" if used else "aligned")
@@ -366,6 +378,7 @@ class IcpCorrection(LeafSystem):
         - X_WE_right
         - point_cloud_W
         - memory (optional)
+        - correction_applied (optional)
         output_ports:
         - corrected_positions
         - X_MC
@@ -386,7 +399,7 @@ class IcpCorrection(LeafSystem):
     """
 
     def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams(),
-                 fem_for=None, nu_reference: float = 0.3, stress=None):
+                 fem_for=None, nu_reference: float = 0.3, stress=None, prediction_corrected: bool = False):
         super().__init__()
         if params.correction not in CORRECTIONS:
             raise ValueError(f"unknown correction '{params.correction}' ({' or '.join(CORRECTIONS)})")
@@ -396,6 +409,8 @@ class IcpCorrection(LeafSystem):
         self._predict = predict
         self._fem_for = fem_for
         self._stress = stress  # (x, correction) -> element von Mises, or None
+        # the estimator solves with the kept correction (its correction port reads the memory)
+        self._prediction_corrected = prediction_corrected
         self.sampler = SurfaceSampler(mesh, params.surface_spacing)
         self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
         n = mesh.num_nodes
@@ -403,6 +418,9 @@ class IcpCorrection(LeafSystem):
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
         self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(object()))
+        # the estimator's correction_applied: with prediction_corrected, 0 means the kept
+        # correction could not be solved with and tet_positions is the plain prediction
+        self._applied = self.DeclareVectorInputPort("correction_applied", 1)
         blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned", ShapeCorrection())
         self._result = self.DeclareCacheEntry(
             "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
@@ -455,8 +473,12 @@ class IcpCorrection(LeafSystem):
         if self.params.correction == "least_squares":
             state = memory if isinstance(memory, FitState) else None
             predict = lambda X_WE, c, x0: self._predict(X_WE, c, x0)  # noqa: E731
+            corrected = self._prediction_corrected and state is not None
+            if corrected and self._applied.HasValue(context) and self._applied.Eval(context)[0] < 0.5:
+                state = None  # the estimator dropped it: start the fit afresh from the plain prediction
+                corrected = False
             value.set_value(fit_shape(x, cloud, X, self.mesh, self.sampler, self.fitter, predict, self._fem_for,
-                                      self.params, state))
+                                      self.params, state, corrected))
         else:
             mem = memory if isinstance(memory, CorrectionMemory) else None
             value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
