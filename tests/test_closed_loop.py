@@ -2,11 +2,14 @@
 FEM estimate -> PCA servo -> dual-arm QP -> plant, scored on the plant's
 ground truth."""
 
+from pathlib import Path
+
 import pytest
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
 from shaping.config import load_scenario
 
+ROOT = Path(__file__).resolve().parent.parent
 SMALL_BEND = ("{target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "
               "right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -10]}}, controller: {max_iterations: 30}}")
 
@@ -95,3 +98,26 @@ def test_a_scenario_without_target_is_refused():
 
 def test_arms_stay_within_joint_limits(bend_report):
     assert bend_report["min_joint_limit_margin_rad"] > 0.0
+
+
+def test_a_sponge_much_softer_than_the_model_reaches_the_target():
+    """Issue 9's case: the plant's sponge is E = 3e4 Pa, nu = 0.2 (the model
+    says 2.5e6, 0.3) under torsion. The run used to stop `converged` at a
+    true error of 0.063 m; now the object itself gets there."""
+    sc = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_torsion",
+                       "{plant_material: {youngs_modulus: 3.0e4, poissons_ratio: 0.2}}")
+    r = run_shaping(sc)
+    assert r["success"] and r["true_success"], (r["stop_reason"], r["final_true_error_m"])
+    assert r["final_true_error_m"] <= 0.05
+
+
+def test_the_poissons_ratio_is_identified_in_the_loop():
+    """Compression with the plant's nu = 0.45 against the model's 0.3
+    (diagrams/table4.yaml): the estimate moves from 0.3 to within 0.05 of
+    0.45 in the first iterations (and the model is re-solved with it)."""
+    sc = load_scenario(ROOT / "diagrams" / "table4.yaml", "sponge_2_compression_rotation",
+                       "{controller: {max_iterations: 8}}")
+    r = run_shaping(sc)
+    nu = [v for v in r["nu_estimate"] if v == v]
+    assert nu and abs(nu[-1] - 0.45) < 0.05, nu
+    assert not r["success"]  # eight iterations do not reach this target
