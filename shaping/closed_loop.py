@@ -285,9 +285,12 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "observed_coverage": log.observed_coverage,
         "final_observed_error_m": log.observed_error_m[-1] if log.observed_error_m else None,
         "iterations_blind": int(sum(log.blind)),
+        "model_explained": log.model_explained,
         "nu_estimate": log.nu_estimate,
         "fit_residual_m": log.fit_residual_m,
         "correction": scenario.vision.correction if s.icp is not None else None,
+        # the model re-built with an identified material (a new factorisation each): rare, and not in CORREC's median
+        "model_refactorisations": s.estimator.models_built,
         "true_error_m": true_err,
         "true_rms_m": true_rms,
         "model_vs_truth_m": model_err,

@@ -200,6 +200,17 @@ class CloudFit:
         self.s = axial_coordinate(mesh.nodes, holding)
         self.fixed = np.sort(np.concatenate([holding[side] for side in SIDES]))
 
+    def explains(self, x: np.ndarray, cloud: np.ndarray) -> tuple[bool, float]:
+        """Whether the shape x explains the cloud: its systematic residual
+        (noise taken out, ``systematic_residual``) under max_unexplained;
+        and that residual [m]."""
+        p = self.params
+        if len(cloud) > p.max_points:
+            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        r, _, _ = self.residuals(x, cloud)
+        sys_r = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))[1]
+        return bool(sys_r <= p.max_unexplained), sys_r
+
     def residuals(self, x: np.ndarray, cloud: np.ndarray):
         """Point-to-plane residuals of the cloud against the surface at x,
         and each point's sample index and normal."""
@@ -332,7 +343,9 @@ class CloudFit:
                     # to first order through the sensitivities (the next iteration's solve
                     # with the kept correction is the nonlinear one)
                     x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
-                r_new, _, _ = self.residuals(x_new, cloud)
+                # this pass's correspondences, the surface moved through its map (no new search)
+                p_new = self.S[k] @ x_new
+                r_new = np.einsum("ij,ij->i", nrm, cloud - p_new)
                 cost = self._cost(r_new, p)
                 if cost < best_cost:
                     best_x, best_state, best_cost, accepted, improved = x_new, cand, cost, True, True

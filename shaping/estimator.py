@@ -177,6 +177,7 @@ class FemShapeEstimator(LeafSystem):
         # FEM models of other materials (a correction's identified one), by
         # material: a cache of what does not change, each with its own LUs
         self._fems = {(material.youngs_modulus, material.poissons_ratio): self.fem}
+        self.models_built = 0  # instrumentation: models of another material (a refactorisation each)
         self.holding = holding_nodes(grasp, mesh.nodes)
         for s in SIDES:
             if len(self.holding[s]) == 0:
@@ -272,6 +273,7 @@ class FemShapeEstimator(LeafSystem):
             fem = CorotatedFem(self.mesh.nodes, self.mesh.tets, E, nu, self.material.mass_density,
                                gravity=[0, 0, -9.81] if self.gravity else None)
             self._fems[(E, nu)] = fem
+            self.models_built += 1
         return fem
 
     def dirichlet(self, X_WE: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:

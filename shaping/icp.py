@@ -53,6 +53,7 @@ from typing import Callable
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem, ValueProducer
@@ -87,6 +88,8 @@ class IcpParams:
     keep_corrections: bool = True  # carry corrections to the next iteration (CorrectionMemory)
     max_memory_fraction: float = 0.3  # a memory pinning more of the nodes than this is dropped
     correction: str = "least_squares"  # the whole-cloud fit (shaping.cloud_fit), or "paper" (eq. 11-12)
+    max_cloud_points: int = 3000  # the least-squares mode works on at most this many points (a fixed random subset)
+    report_icp_iterations: int = 15  # its ICP is for the report only (a moved camera shows in X_MC)
     fit: FitParams = FitParams()
 
 
@@ -129,6 +132,9 @@ class IcpResult:
     cloud: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # the object's points used
     nu_estimate: float = float("nan")  # the whole-cloud fit's Poisson ratio
     residual_rms: float = float("nan")  # the fit's smoothed cloud residual after correcting [m]
+    # the corrected model explains the cloud (systematic residual under the fit's
+    # max_unexplained): without that its e says nothing of the object
+    explained: bool = False
 
 
 class SurfaceSampler:
@@ -318,12 +324,14 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
+    if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
+        cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
-    d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(pts)))
-    cloud = cloud[d <= p.outlier_distance]
+    d, _ = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
+    cloud = cloud[np.isfinite(d)]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
-    T, _, _ = robust_align(cloud, pts, nrm, p)
+    T, _, _ = robust_align(cloud, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations))
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
     first = fitness(cloud, pts, np.eye(4), p.fitness_distance)
     kept = cloud
@@ -351,12 +359,13 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
         fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
         return IcpResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, "fit_rejected",
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
-                         residual_rms=res.residual_rms_before, cloud=kept)
+                         residual_rms=res.residual_rms_before, cloud=kept, explained=False)
     x = res.x
     fit_after = fitness(cloud, sampler.points_normals(mesh.visual_positions(x))[0], np.eye(4), p.fitness_distance)
     status = "fitted" if res.accepted else ("kept" if used else "aligned")
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
-                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept)
+                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
+                     explained=res.explained)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -392,7 +401,9 @@ class IcpCorrection(LeafSystem):
     colour: a table under a noodle), what the correction and the observed
     error both judge; `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
-    quality is [fitness, corrections, status index in STATUS]. `memory` out
+    quality is [fitness, corrections, status index in STATUS, nu estimate,
+    fit residual, explained (1: the corrected model explains the cloud to
+    within the fit's max_unexplained, whichever the correction)]. `memory` out
     is what to keep for the next iteration; the servo holds it in its state
     and feeds it back to `memory` in (a system's outputs cannot write its
     own state, and the correction runs inside the servo's measurement).
@@ -435,7 +446,7 @@ class IcpCorrection(LeafSystem):
                                        lambda c, o: o.set_value(self._get(c).memory),
                                        prerequisites_of_calc={self._result.ticket()})
         self.DeclareVectorOutputPort(
-            "quality", 5, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
+            "quality", 6, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
             prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort("object_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))),
                                        lambda c, o: o.set_value(self._get(c).cloud),
@@ -447,7 +458,8 @@ class IcpCorrection(LeafSystem):
 
     @staticmethod
     def _quality(r: IcpResult) -> np.ndarray:
-        return np.array([r.fitness, r.corrections, STATUS.index(r.status), r.nu_estimate, r.residual_rms], float)
+        return np.array([r.fitness, r.corrections, STATUS.index(r.status), r.nu_estimate, r.residual_rms,
+                         1.0 if r.explained else 0.0], float)
 
     def _von_mises(self, context) -> np.ndarray:
         """Element von Mises stress of the corrected model (the stress limit
@@ -481,6 +493,9 @@ class IcpCorrection(LeafSystem):
                                       self.params, state, corrected))
         else:
             mem = memory if isinstance(memory, CorrectionMemory) else None
-            value.set_value(correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
-                                          lambda X_WE, c: self._predict(X_WE, c, None), self.params, mem))
+            r = correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
+                              lambda X_WE, c: self._predict(X_WE, c, None), self.params, mem)
+            if len(r.cloud) >= self.params.min_points and np.isfinite(r.corrected).all():
+                r = dataclasses.replace(r, explained=self.fitter.explains(r.corrected, r.cloud)[0])
+            value.set_value(r)
         self.correct_ms.append(1e3 * (time.perf_counter() - t0))

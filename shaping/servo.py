@@ -247,6 +247,7 @@ class ServoLog:
     nu_estimate: list = dataclasses.field(default_factory=list)  # the whole-cloud fit's Poisson ratio (NaN: none)
     fit_residual_m: list = dataclasses.field(default_factory=list)  # the fit's smoothed cloud residual
     blind: list = dataclasses.field(default_factory=list)  # the camera saw nothing this iteration
+    model_explained: list = dataclasses.field(default_factory=list)  # the corrected model explains the cloud
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
@@ -305,8 +306,10 @@ class PcaServo(LeafSystem):
     `von_mises` its element stresses (the limit is checked on their peak).
     `observed_error` ([rms, coverage, points], ObservedShapeError) is the
     camera's cloud against the target: with `observe`, the run converges
-    only when e < error_threshold AND rms <= observed_threshold with
-    coverage >= min_coverage; an iteration without a cloud cannot converge,
+    only when e < (1 - convergence_margin) error_threshold AND rms <=
+    observed_threshold with coverage >= min_coverage AND the corrected model
+    explains the cloud (shape_quality's last entry: a model the camera
+    contradicts says nothing with its e); an iteration without a cloud cannot converge,
     and `max_blind` of them in a row stop it (`no_observation`). Without
     `observe` (camera off) e under the threshold stops it as
     `model_converged`, never `converged`. With the
@@ -347,7 +350,7 @@ class PcaServo(LeafSystem):
         self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._status = self.DeclareVectorInputPort("motion_status", 1)
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
-        self._quality = self.DeclareVectorInputPort("shape_quality", 5)
+        self._quality = self.DeclareVectorInputPort("shape_quality", 6)
         self._observed = self.DeclareVectorInputPort("observed_error", 3)
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
@@ -392,7 +395,7 @@ class PcaServo(LeafSystem):
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
             X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
-            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(5, np.nan)
+            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(6, np.nan)
             observed = self._observed.Eval(context).copy() if self._observed.HasValue(context) else None
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
@@ -433,7 +436,7 @@ class PcaServo(LeafSystem):
             X_CM = X_MC.inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
         e = shape_error(m_seen, self.m_star)
-        q = np.full(5, np.nan) if quality is None else quality
+        q = np.full(6, np.nan) if quality is None else quality
         obs = np.array([np.nan, 0.0, 0.0]) if observed is None else observed
         seen = bool(np.isfinite(obs[0]))
         st.blind_run = 0 if seen else st.blind_run + 1
@@ -455,7 +458,12 @@ class PcaServo(LeafSystem):
         limit = np.inf if cfg.von_mises_limit is None else cfg.von_mises_limit
         p, L_inv = st.window.model(cfg.num_features)
         st.log.explained_variance.append(float(p.cumulative()[min(cfg.num_features, len(p.explained)) - 1]))
-        observed_ok = seen and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
+        # the camera sees the object at the target, and the model that says e
+        # explains what the camera sees (without a shape source that judges
+        # it, the observation alone decides)
+        explained = bool(q[5] > 0.5) if np.isfinite(q[5]) else True
+        st.log.model_explained.append(explained)
+        observed_ok = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
         if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
             if not self._observe:
                 return self._stop(st, "model_converged", X)

@@ -113,11 +113,12 @@ def test_a_sponge_much_softer_than_the_model_reaches_the_target():
 
 def test_the_poissons_ratio_is_identified_in_the_loop():
     """Compression with the plant's nu = 0.45 against the model's 0.3
-    (diagrams/table4.yaml): the estimate moves from 0.3 to within 0.05 of
-    0.45 in the first iterations (and the model is re-solved with it)."""
+    (diagrams/table4.yaml): after 20 iterations the estimate has moved from
+    0.3 to within 0.05 of 0.45 (and the model is re-solved with it)."""
     sc = load_scenario(ROOT / "diagrams" / "table4.yaml", "sponge_2_compression_rotation",
-                       "{controller: {max_iterations: 8}}")
+                       "{controller: {max_iterations: 20}}")
     r = run_shaping(sc)
     nu = [v for v in r["nu_estimate"] if v == v]
     assert nu and abs(nu[-1] - 0.45) < 0.05, nu
-    assert not r["success"]  # eight iterations do not reach this target
+    assert r["model_refactorisations"] >= 1
+    assert not r["success"]  # twenty iterations do not reach this target

@@ -293,3 +293,24 @@ def test_servo_refuses_mismatched_sizes():
         PcaServo(np.zeros(9), window, ControllerConfig(num_samples=13))
     with pytest.raises(ValueError, match="stop reason"):
         PcaServo(np.zeros(60), window, ControllerConfig(num_samples=13), stop_reason="tired")
+
+
+def test_no_success_while_the_camera_contradicts_the_model():
+    """The observed error is under its threshold but the shape source says
+    its corrected model does not explain the cloud (a fit rejected): the
+    model's e is not evidence, so the run does not converge."""
+    from shaping.diffik import REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)  # already at the target: e = 0
+    for explained, expect in ((0.0, "measure"), (1.0, "stopped")):
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
+        servo.GetInputPort("shape_quality").FixValue(ctx, [1.0, 0, 7, 0.3, 0.0005, explained])
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        assert (st.phase == "stopped") == (expect == "stopped"), (explained, st.phase, st.stop_reason)
+    assert st.stop_reason == "converged" and st.log.model_explained == [False, True]
