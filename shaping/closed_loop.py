@@ -142,7 +142,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
                                     identify_material=v.identify_material)),
             fem_for=estimator.fem_for, nu_reference=scenario.estimator_material.poissons_ratio,
             stress=lambda x, c: estimator.fem_for(c).stress(x)[0],
-            prediction_corrected=v.correction == "least_squares"))
+            prediction_corrected=v.correction == "least_squares", sampler=sampler))
         observed = builder.AddSystem(ObservedShapeError(view))
         builder.Connect(icp.GetOutputPort("object_cloud_W"), observed.GetInputPort("point_cloud_W"))
         builder.Connect(observed.GetOutputPort("observed_error"), servo.GetInputPort("observed_error"))

@@ -20,10 +20,11 @@ Parameters (all small, all physical):
   different stiffness distribution, a pre-curved object;
 * each gripper's holding offset across the object's axis (the grasp sits
   off where the model thinks: the paper's Fig. 19);
-* the Poisson ratio nu (and, when the model has gravity, ln E: only then
-  is E observable from shapes). This is the online material
-  identification: the corotated stress is linear in the Lame parameters, so
-  d x / d nu costs one more right-hand side.
+* the Poisson ratio nu: the online material identification (the
+  corotated stress is linear in the Lame parameters, so d x / d nu costs
+  one more right-hand side). E is not fitted: under prescribed grippers the
+  shape does not depend on it, and with gravity in the model its effect is
+  what the loads already stand for.
 
 Residuals are point-to-plane distances from each cloud point to its
 nearest sample of the model's visual surface (``SurfaceSampler``), with
@@ -66,7 +67,6 @@ class FitParams:
     prior_displacement: float = 0.01  # a priori size of the load correction's node displacements [m]
     prior_offset: float = 0.01  # a priori holding offset [m]
     prior_nu: float = 0.1  # a priori std of nu around the configured value
-    prior_log_e: float = 1.0  # a priori std of ln E (with gravity only)
     identify_material: bool = True
     material_switch: float = 0.025  # the model's nu is changed (refactorised) when the estimate moves this far
     nu_bounds: tuple = (0.0, 0.475)  # P1 tets lock toward 0.5
@@ -78,16 +78,15 @@ class FitParams:
 @dataclasses.dataclass(frozen=True)
 class FitState:
     """What the fit keeps between iterations: the load coefficients (in the
-    basis of ``load_basis``) and their nodal loads, the holding offsets, and
-    the material (the running estimate and the one the model is solved
-    with)."""
+    basis of ``load_basis``) and their nodal loads, the holding offsets, the
+    Poisson ratio (the running estimate and the one the model is solved
+    with) and the last corrected shape (a re-solve's warm start)."""
 
     theta: np.ndarray  # (4 * stations,) load coefficients
     loads: np.ndarray | None  # (n, 3) [N]
     holding_offsets: np.ndarray  # (2, 3) [m]
     nu_estimate: float
     nu_model: float
-    log_e_estimate: float = float("nan")
     x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
 
     def correction(self) -> ShapeCorrection:
@@ -153,12 +152,6 @@ def load_basis(x: np.ndarray, s: np.ndarray, node_volume: np.ndarray, stations: 
 def _p(nu: float) -> float:
     """nu / (1 - nu), the Poisson ratio's parameter in the fit."""
     return nu / (1.0 - nu)
-
-
-def smoothed_rms(cloud: np.ndarray, r: np.ndarray, k: int, tree: cKDTree | None = None) -> float:
-    """RMS of the residuals averaged over each point's k nearest neighbours:
-    the depth noise falls by about sqrt(k), a smooth shape error stays."""
-    return systematic_residual(cloud, r, k, tree)[0]
 
 
 def neighbours(cloud: np.ndarray, k: int) -> np.ndarray:
@@ -275,8 +268,8 @@ class CloudFit:
             else:
                 Gd = fem.sensitivities(cur_x, self.fixed, B, D, material=False)
                 G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material else Gd
-            if material and fem.gravity is None:
-                G = G[:, :-1]  # E is not observable without gravity: shapes under prescribed motion ignore it
+            if material:
+                G = G[:, :-1]  # the d/d ln E column: E is not fitted (module doc)
             # scale load columns to 1 mm RMS of node motion, so the prior is in metres
             # (in the material pass the loads are frozen: their scale is unused)
             scale = np.ones(G.shape[1])

@@ -241,7 +241,7 @@ class VisionConfig:
     # whole cloud through the FEM (loads, grasp offsets, nu; shaping.cloud_fit),
     # "paper" the paper's farthest-point slices (eq. 11-12).
     correction: str = "least_squares"
-    identify_material: bool = True  # the least-squares fit also estimates nu (and E with gravity)
+    identify_material: bool = True  # the least-squares fit also estimates nu
     fit_stations: int = 5  # axial stations of its load basis
     # The camera's depth noise as its data sheet gives it (std at 1 m, growing
     # as z^2): the controller's own knowledge, for the fit and the observed
@@ -254,7 +254,7 @@ class VisionConfig:
 @dataclasses.dataclass
 class EstimatorConfig:
     """The controller's FEM model: `gravity` loads it with its own weight
-    (estimator_material.mass_density); then the fit can also identify E."""
+    (estimator_material.mass_density)."""
 
     gravity: bool = False
 

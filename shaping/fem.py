@@ -359,7 +359,6 @@ class CorotatedFem:
             lu = self._tangent_lu(state[0], free)
             self._sens_lu = (key, x.copy(), lu)
         hv = np.empty(3 * self.n)
-        cols = []
         rhs = []
         B = np.zeros((3 * self.n, 0)) if load_basis is None else np.asarray(load_basis, float)
         for j in range(B.shape[1]):

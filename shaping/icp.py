@@ -410,7 +410,8 @@ class IcpCorrection(LeafSystem):
     """
 
     def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams(),
-                 fem_for=None, nu_reference: float = 0.3, stress=None, prediction_corrected: bool = False):
+                 fem_for=None, nu_reference: float = 0.3, stress=None, prediction_corrected: bool = False,
+                 sampler: SurfaceSampler | None = None):
         super().__init__()
         if params.correction not in CORRECTIONS:
             raise ValueError(f"unknown correction '{params.correction}' ({' or '.join(CORRECTIONS)})")
@@ -422,7 +423,7 @@ class IcpCorrection(LeafSystem):
         self._stress = stress  # (x, correction) -> element von Mises, or None
         # the estimator solves with the kept correction (its correction port reads the memory)
         self._prediction_corrected = prediction_corrected
-        self.sampler = SurfaceSampler(mesh, params.surface_spacing)
+        self.sampler = sampler or SurfaceSampler(mesh, params.surface_spacing)
         self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
         n = mesh.num_nodes
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)

@@ -84,7 +84,7 @@ def test_bad_values_are_refused_by_name(overlay, message):
     ("{controller: {num_samples: many}}", "controller.num_samples"),
     ("{camera: {position: [1, 2, x]}}", "camera.position"),
 ])
-def test_bad_values_are_refused_by_name(overlay, key):
+def test_non_finite_out_of_range_and_mistyped_values_name_their_key(overlay, key):
     with pytest.raises(ScenarioError, match=key.replace(".", r"\.")):
         load_scenario(scenario_text=overlay)
 
