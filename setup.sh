@@ -23,5 +23,7 @@ command -v "$PY" >/dev/null 2>&1 || PY=python3
 "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 needed, found {sys.version}"'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
+# cv2 comes from opencv-contrib (skeleton thinning); the plain wheel ships the same cv2 files
+.venv/bin/python -m pip uninstall -q -y opencv-python-headless opencv-python >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -q -e ".[test]"
-.venv/bin/python -c "import pydrake.all, open3d, gmsh, cv2, shaping; print('shaping: environment ready')"
+.venv/bin/python -c "import pydrake.all, open3d, gmsh, cv2, shaping; cv2.ximgproc.thinning; print('shaping: environment ready')"
