@@ -5,6 +5,7 @@
     python run_diagram.py --scenario_name sponge_torsion --report out/report.json
     python run_diagram.py --scenario_file diagrams/station.yaml --scenario_name noodle_wave
     python run_diagram.py --scenario_text "{controller: {num_samples: 25}}" --no-meshcat
+    python run_diagram.py --scenario_name noodle_out_of_plane --reconstruct --no-meshcat   # the model from the camera
 
 A scenario with a `target` is shaped in closed loop: the controller reads
 the measured joints, predicts the object's shape with its FEM model, servos
@@ -68,6 +69,8 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime_rate", type=float, default=None,
                     help="target real-time rate (default 1 with Meshcat, else as fast as possible)")
     ap.add_argument("--keep_open", action="store_true", help="keep Meshcat serving until Ctrl-C")
+    ap.add_argument("--reconstruct", action="store_true",
+                    help="only measure the object's model on the camera's first frame and report it")
     ap.add_argument("--pick_target", action="store_true",
                     help="choose the target with Meshcat sliders (stress-coloured preview), then shape it")
     args = ap.parse_args(argv)
@@ -103,6 +106,10 @@ def main(argv=None) -> int:
             return 2
         scenario = pick_target(scenario, meshcat)
     png = Path(args.camera_png) if args.camera_png else None
+    from shaping.reconstruction import ReconstructionError
+
+    if args.reconstruct:
+        return reconstruct_only(scenario, scenario_name or "", meshcat, args.report)
     try:
         if scenario.target is not None:
             report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png)
@@ -111,6 +118,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # before the loop ran (building): nothing to report
         print("interrupted", file=sys.stderr)
         return EXIT_SUCCESS
+    except ReconstructionError as e:  # model_mesh.from_camera: no run starts with a wrong model
+        print(f"error: the object's model from the camera: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except Exception as e:  # a clear one-line error for users; the trace with -X dev
         if sys.flags.dev_mode:
             raise
@@ -144,6 +154,31 @@ def main(argv=None) -> int:
             pass
     if scenario.target is not None and not report["success"] and report["stop_reason"] != "interrupted":
         return EXIT_NOT_REACHED
+    return EXIT_SUCCESS
+
+
+def reconstruct_only(scenario, scenario_name: str, meshcat, report_path) -> int:
+    """--reconstruct: the object's model from the station's first frame;
+    prints and reports `reconstruction` (with the errors against the
+    scenario's object: simulation only)."""
+    from shaping.camera_model import reconstruct_at_station, reconstruction_report
+    from shaping.reconstruction import ReconstructionError
+    from shaping.run import strict_json, write_report
+    from shaping.station import MakeStation
+
+    t0 = time.perf_counter()
+    station = MakeStation(scenario, meshcat)
+    try:
+        rec = reconstruct_at_station(station, scenario)
+    except ReconstructionError as e:
+        print(f"error: the object's model from the camera: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    report = {"scenario": scenario_name, "object": scenario.object.kind,
+              "reconstruction": reconstruction_report(rec, scenario), "wall_time_s": time.perf_counter() - t0}
+    print(json.dumps(strict_json(report), indent=1))
+    if report_path:
+        write_report(Path(report_path), report)
+        print(f"report: {report_path}")
     return EXIT_SUCCESS
 
 

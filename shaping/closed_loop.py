@@ -51,6 +51,7 @@ class ShapingSetup:
     icp: IcpCorrection | None = None
     observed_error_threshold: float | None = None  # [m], None with the camera off
     target_detail: str = ""  # why the target was refused: which arm cannot reach it, or the FEM's failure
+    reconstruction: dict | None = None  # model_mesh.from_camera: what the camera measured (shaping.camera_model)
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -63,6 +64,11 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         raise ValueError("this scenario has no target: add target: {left: ..., right: ...} to shape the object")
     cfg = scenario.controller
     station = MakeStation(scenario, meshcat)
+    reconstruction = None
+    if scenario.model_mesh.from_camera:  # the controller's model measured on the first frame
+        from shaping.camera_model import apply_to_station, reconstruction_report
+
+        reconstruction = reconstruction_report(apply_to_station(station, scenario), scenario)
     margin = np.radians(scenario.station.ik_joint_margin_deg)
     estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material,
                                   gravity=scenario.estimator.gravity)
@@ -179,7 +185,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(servo.GetOutputPort("last_shape"), est_vis.get_input_port(0))
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
-                        discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail)
+                        discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail,
+                        reconstruction)
 
 
 def _stats(values) -> dict:
@@ -289,6 +296,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "nu_estimate": log.nu_estimate,
         "fit_residual_m": log.fit_residual_m,
         "correction": scenario.vision.correction if s.icp is not None else None,
+        "reconstruction": s.reconstruction,
         # the model re-built with an identified material (a new factorisation each): rare, and not in CORREC's median
         "model_refactorisations": s.estimator.models_built,
         "true_error_m": true_err,

@@ -44,11 +44,18 @@ class MaterialConfig:
 @dataclasses.dataclass
 class MeshConfig:
     """Mesh resolution: a target node count (met within 5 %) or an element
-    size [m]; the visual mesh is `visual_refinement` times finer."""
+    size [m]; the visual mesh is `visual_refinement` times finer.
+
+    `from_camera` (the controller's model only): the model's size is
+    measured on the camera's first frame (shaping.reconstruction: a rod's
+    radius and length, a block's width, thickness and length) instead of
+    taken from the object's catalogue entry; the simulated object stays
+    what `object` says."""
 
     target_nodes: Optional[int] = None
     element_size: Optional[float] = None
     visual_refinement: float = 2.0
+    from_camera: bool = False
 
 
 @dataclasses.dataclass
@@ -486,6 +493,17 @@ def validate_scenario(s: Scenario) -> None:
             raise ScenarioError(f"{name}.target_nodes must be in [20, 200000], got {m.target_nodes}")
         if m.element_size is not None and not m.element_size > 0:
             raise ScenarioError(f"{name}.element_size must be positive, got {m.element_size}")
+    if s.plant_mesh.from_camera:
+        raise ScenarioError("plant_mesh.from_camera: only the controller's model (model_mesh) can come from the "
+                            "camera; the simulated object is what `object` says")
+    if s.model_mesh.from_camera:
+        from shaping.reconstruction import expected_class
+
+        if any(s.model_offset.translation) or any(s.model_offset.rpy_deg):
+            raise ScenarioError("model_offset does not apply with model_mesh.from_camera: the camera places the model")
+        if expected_class(s.object.kind) is None:
+            raise ScenarioError(f"model_mesh.from_camera builds rods (foam_noodle, rope) and blocks (sponge, "
+                                f"thin_convoluted_foam, convoluted_foam), not a {s.object.kind}")
     for name in ("plant_material", "estimator_material"):
         m: MaterialConfig = getattr(s, name)
         if not 0 < m.youngs_modulus <= 1e12:

@@ -93,7 +93,7 @@ class ReconstructionParams:
     border_px: int = 1  # object pixels this close to the image border: cut by it
     central_fraction: float = 0.7  # the centreline's middle part that the radius is measured on
     min_section_px: float = 14.0  # sections narrower than this (pixels) are rods: the cloud cannot tell
-    max_width_variation: float = 0.25  # the silhouette's width along the object: std / mean above it is refused
+    max_width_variation: float = 0.15  # the silhouette's width along the object: std / mean above it is refused
     max_section_residual: float = 0.12  # the better section fit's RMS over the section size above it: refused
     particle_spacing: float = 0.08  # k_s: one rigid particle per this much rod length [m] (at least 3)
     depth_edge: float = 0.08  # a depth step over this between neighbouring pixels separates surfaces [m]
@@ -162,9 +162,11 @@ def object_pixels(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, p: Perce
     # cut the colour mask along depth edges, so that a surface of a similar hue behind or beside the
     # object (a brown table under an orange noodle) is a separate component
     ker = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), ker)
     lo = cv2.erode(np.where(valid, depth, 1e3).astype(np.float32), ker)
-    edge = hi - lo > r.depth_edge  # a pixel without depth there too: it would bridge the two surfaces
+    hi = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), ker)
+    # a pixel much deeper than a neighbour is background behind an edge (the nearer side is kept, so a
+    # rope a few pixels wide survives); a pixel without depth next to an edge could bridge the two: dropped
+    edge = (valid & (depth - lo > r.depth_edge)) | (~valid & (hi - lo > r.depth_edge))
     mask &= ~grown & ~edge
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=4)
     if n < 2 or stats[1:, cv2.CC_STAT_AREA].max() < r.min_pixels:
@@ -334,7 +336,9 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
     at_depth = valid & (np.abs(depth - zn) < np.maximum(3 * 0.5 * width_px * zn / info.focal_x(), 0.01))
     sil = corridor & (mask | at_depth)
     n = len(pts)
-    i0, i1 = int(n * (1 - r.central_fraction) / 2), int(n * (1 + r.central_fraction) / 2)
+    # the middle part: at least 1.5 widths from each end (the skeleton forks into the corners there)
+    trim = max(int(n * (1 - r.central_fraction) / 2), int(1.5 * width_px))
+    i0, i1 = trim, n - trim
     if i1 - i0 < 3:
         raise ReconstructionError("the object's centreline is too short in view to measure its radius")
     # the central length on a smoothed 2-D curve (a pixel staircase overstates it)
@@ -350,12 +354,18 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
         steps = np.linalg.norm(np.diff(curve, axis=0), axis=1)
         length = float(np.sum(steps * scale[cidx[:-1]]))
         rad = 0.5 * area / max(length, 1e-9)
-    # the width's variation along the object, in bins of about two widths
+    # the width's variation along the object (metres: perspective does not count), bins of about two widths
     nb = max(3, min(12, int((i1 - i0) / max(2 * width_px, 1))))
     edges = np.linspace(i0, i1, nb + 1).astype(int)
-    counts = np.array([np.sum(sel & (nearest >= a) & (nearest < b)) / max(b - a, 1)
-                       for a, b in zip(edges[:-1], edges[1:])], float)
-    variation = float(counts.std() / max(counts.mean(), 1e-9))
+    px_area = scale * (z + rad) / info.focal_y()  # a pixel's area at each centreline pixel's axis depth
+    widths = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        in_bin = sel & (nearest >= a) & (nearest < b)
+        steps = np.linalg.norm(np.diff(path_uv[a:b + 1], axis=0), axis=1) * scale[a:b]
+        if steps.sum() > 0:
+            widths.append(px_area[nearest[in_bin]].sum() / steps.sum())
+    widths = np.asarray(widths)
+    variation = float(widths.std() / max(widths.mean(), 1e-12)) if len(widths) >= 3 else 0.0
     return float(rad), variation
 
 
@@ -407,12 +417,14 @@ def rod_centreline(path_uv: np.ndarray, surface_depth: np.ndarray, radius: float
 
 
 def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: RigidTransform, X_WG: dict,
-                grasp_depth: float, expect: str | None = None,
+                grasp_depth: float, expect: str | None = None, wave: tuple | None = None,
                 params: ReconstructionParams = ReconstructionParams(),
                 perception: PerceptionParams = PerceptionParams()) -> Reconstruction:
     """The object's kind and size from one frame (module doc). `expect`
     ("rod", "block" or None) is what the scenario says the object is; the
-    camera contradicting it is an error."""
+    camera contradicting it is an error. `wave` is the (amplitude,
+    wavelength) of a block's egg-crate top face (the catalogue kind's; None
+    for a flat one)."""
     t0 = time.perf_counter()
     rgb = np.ascontiguousarray(rgb[:, :, :3])
     depth = np.asarray(depth, np.float32)
@@ -423,16 +435,11 @@ def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rigi
     z = _median_depth(depth, mask, path, params.depth_window_px)
     if np.isfinite(z).sum() < 3:
         raise ReconstructionError("the object's pixels have no depth")
-    radius, variation = rod_radius(mask, depth, path, z, info, params)
-    width_px = 2 * radius * info.focal_x() / np.nanmedian(z)
+    width_px = float(mask.sum()) / max(len(path), 1)  # the silhouette's mean width
     X_WO = object_frame(X_WG)
-    section = _section_fits(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth)
-    if variation > params.max_width_variation:
-        raise ReconstructionError(
-            f"the object's width varies by {100 * variation:.0f} % along it (at most "
-            f"{100 * params.max_width_variation:.0f} %): it is neither a rod nor a block")
+    section = _section_fits(mask, depth, info, X_WC, X_WO, path, z)
     if width_px < params.min_section_px or section is None:
-        kind = "rod"
+        kind = "rod"  # too thin for the cloud to tell a circle from a rectangle
     else:
         kind = "rod" if section["circle"] <= section["rectangle"] else "block"
         best = min(section["circle"], section["rectangle"])
@@ -445,16 +452,26 @@ def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rigi
         raise ReconstructionError(f"the scenario's object is a {expect}, but the camera sees a {kind} "
                                   f"(section fits {section}); check object.kind")
     if kind == "rod":
+        radius, variation = rod_radius(mask, depth, path, z, info, params)
+        _check_variation(variation, params)
         trim = 1.5 * radius * info.focal_x() / np.nanmedian(z)
         c = rod_centreline(path, z, radius, info, X_WC, X_WG, grasp_depth, params, trim, grippers)
         length = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
         out = Reconstruction("rod", length, radius=radius, X_WO=X_WO, centreline_W=c, width_variation=variation,
                              section_residual=section or {})
     else:
-        out = _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth)
-        out.width_variation, out.section_residual = variation, section
+        out = _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth, wave)
+        _check_variation(out.width_variation, params)
+        out.section_residual = section
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _check_variation(variation: float, params: ReconstructionParams) -> None:
+    if variation > params.max_width_variation:
+        raise ReconstructionError(
+            f"the object's width varies by {100 * variation:.0f} % along it (at most "
+            f"{100 * params.max_width_variation:.0f} %): it is neither a rod nor a block")
 
 
 # ---------------------------------------------------------------- blocks
@@ -477,12 +494,39 @@ def _middle_cloud_O(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth, margin=0.0
     return p_O[sel]
 
 
-def _section_fits(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth):
-    """Circle and rectangle RMS residuals of the middle cross-section, over
-    the section's size; None when too little is seen."""
-    p = _middle_cloud_O(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth)
-    if p is None or len(p) < 50:
+def _section_fits(mask, depth, info, X_WC, X_WO, path_uv, surface_depth):
+    """Circle and rectangle RMS residuals of the cross-section at the
+    middle of the centreline (a slab of the cloud normal to the local
+    tangent, so a bent rod is judged by its own section), over the
+    section's size; None when too little is seen."""
+    ok = np.flatnonzero(np.isfinite(surface_depth))
+    if len(ok) < 10:
         return None
+    pts_C = _rays(path_uv[ok], info) * surface_depth[ok, None]
+    mid = len(ok) // 2
+    span = max(3, len(ok) // 10)
+    a, b = pts_C[max(0, mid - span)], pts_C[min(len(ok) - 1, mid + span)]
+    T = b - a
+    if np.linalg.norm(T) < 1e-6:
+        return None
+    T /= np.linalg.norm(T)
+    P = pts_C[mid]
+    v, u = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
+    cloud = _rays(np.column_stack([u, v]).astype(float), info) * depth[v, u, None]
+    width = 2.0 * np.sqrt(mask.sum() / max(len(path_uv), 1)) * P[2] / info.focal_x()
+    slab = np.abs((cloud - P) @ T) < max(0.5 * width, 0.01)
+    near = np.linalg.norm(cloud - P, axis=1) < 3.0 * max(width, 0.01)
+    sel = cloud[slab & near]
+    if len(sel) < 50:
+        return None
+    # in-section axes: the jaws' x_O, made normal to the tangent (camera frame)
+    x_C = (X_WC.inverse().rotation() @ X_WO.rotation()).matrix()[:, 0]
+    e1 = x_C - (x_C @ T) * T
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.cross(T, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(T, e1)
+    p = np.column_stack([(sel - P) @ e1, np.zeros(len(sel)), (sel - P) @ e2])
     q = p[:, [0, 2]]
     # circle: Kasa's algebraic fit
     A = np.column_stack([2 * q, np.ones(len(q))])
@@ -498,7 +542,22 @@ def _section_fits(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth):
     return {"circle": rc / size, "rectangle": rb / size}
 
 
-def _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth) -> Reconstruction:
+def _face_offset(p: np.ndarray, axis: int, wave: tuple | None) -> float:
+    """A face's offset along its normal axis: its points' median, or for a
+    wavy face (wave = (amplitude, wavelength) of the catalogue's egg-crate,
+    z = offset + a sin(2 pi x / lambda) sin(2 pi y / lambda) in the object
+    frame) the offset of a least-squares fit of that pattern: the camera sees
+    the crests more than the troughs, so the plain mean sits high."""
+    if not wave or wave[0] <= 0:
+        return float(np.median(p[:, axis]))
+    lam = wave[1]
+    basis = np.sin(2 * np.pi * p[:, 0] / lam) * np.sin(2 * np.pi * p[:, 1] / lam)
+    A = np.column_stack([np.ones(len(p)), basis])
+    sol, *_ = np.linalg.lstsq(A, p[:, axis], rcond=None)
+    return float(sol[0])
+
+
+def _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth, wave: tuple | None = None) -> Reconstruction:
     import open3d as o3d
 
     p = _middle_cloud_O(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth)
@@ -524,28 +583,43 @@ def _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth) -> Reconstruction:
             face = (sign * comp > 0.5) & (np.abs(comp) >= np.abs(nrm[:, other]))
             # a face: enough points, on its own side of the axis (a few flipped normals are not a face)
             if face.sum() >= max(20, 0.05 * len(pts)) and sign * np.median(pts[face, axis]) > 0:
-                offsets[sign] = float(np.median(pts[face, axis]))
+                offsets[sign] = _face_offset(pts[face], axis, wave if axis == 2 else None)
+        # a textured top face (a foam's egg-crate, crest height `texture`): the jaws close on the crests, so
+        # the slab's centre is texture/2 below the grasp point, and the face's mean is at the slab's face
+        shift = -0.5 * wave[0] if (wave and axis == 2) else 0.0
         if len(offsets) == 2:
             dims[axis] = offsets[1] - offsets[-1]
         elif len(offsets) == 1:
-            dims[axis] = 2 * abs(next(iter(offsets.values())))
+            dims[axis] = 2 * abs(next(iter(offsets.values())) - shift)
         else:  # no face of this pair is seen: the cloud's extent
             dims[axis] = float(np.ptp(pts[:, axis]))
     length = float(np.linalg.norm(X_WG["left"].translation() - X_WG["right"].translation()) + grasp_depth)
-    return Reconstruction("block", length, width=dims[0], thickness=dims[2], X_WO=X_WO, obb_extent=obb_extent)
+    # the width's variation along the block: the cloud's x extent in slices along y (a dog-bone varies)
+    edges = np.linspace(pts[:, 1].min(), pts[:, 1].max(), 7)
+    widths = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        sl = pts[(pts[:, 1] >= a) & (pts[:, 1] < b), 0]
+        if len(sl) >= 20:
+            lo_, hi_ = np.percentile(sl, [2, 98])
+            widths.append(hi_ - lo_)
+    widths = np.asarray(widths)
+    variation = float(widths.std() / widths.mean()) if len(widths) >= 3 else 0.0
+    return Reconstruction("block", length, width=dims[0], thickness=dims[2], X_WO=X_WO, obb_extent=obb_extent,
+                          width_variation=variation)
 
 
 # ---------------------------------------------------------------- the model mesh
 
 
 def align_rod(mesh_O, rec: Reconstruction, youngs_modulus: float = 2.5e6, poissons_ratio: float = 0.3,
-              params: ReconstructionParams = ReconstructionParams()) -> tuple[np.ndarray, float]:
+              params: ReconstructionParams = ReconstructionParams()) -> tuple[np.ndarray, float, bool]:
     """The paper's alignment: the straight rod mesh (object frame, axis y,
     left end at +y) deformed onto the observed centreline by k_s rigid
     particles through the controller's FEM. Returns the aligned node
-    positions (world) and the RMS distance of the aligned axis to the
-    observed centreline [m]."""
-    from shaping.fem import CorotatedFem
+    positions (world), the RMS over the nodes of their distance from the
+    observed centreline less their distance from the rest axis [m], and whether the FEM converged (if not, the
+    nodes are where the particles' frames carry them, unrelaxed)."""
+    from shaping.fem import CorotatedFem, FemError
 
     c = rec.centreline_W
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
@@ -586,13 +660,17 @@ def align_rod(mesh_O, rec: Reconstruction, youngs_modulus: float = 2.5e6, poisso
         i = int(np.clip(np.searchsorted(s, arc), 0, len(c) - 1))
         x0[j] = c[i] + (mesh_O.nodes[j] - [0.0, yy, 0.0]) @ frames[i].T
     x0[fixed] = targets
-    x, _ = fem.solve(fixed, targets, x0=x0, max_iterations=100)
-    # axis of the aligned mesh per station vs the observed curve
+    try:
+        x, _ = fem.solve(fixed, targets, x0=x0, max_iterations=100, xtol=max(1e-5, 0.01 * float(rec.radius)))
+        converged = True
+    except FemError:
+        x, converged = x0, False
+    # each node's distance from the observed axis against its distance from the rest mesh's axis
     from scipy.spatial import cKDTree
 
-    axis_pts = np.array([x[np.abs(y - yy) <= half].mean(axis=0) for yy in np.linspace(y_max, y_min, 4 * k_s)])
-    d, _ = cKDTree(c).query(axis_pts)
-    return x, float(np.sqrt(np.mean(d ** 2)))
+    d, _ = cKDTree(c).query(x)
+    d = d - np.hypot(mesh_O.nodes[:, 0], mesh_O.nodes[:, 2])
+    return x, float(np.sqrt(np.mean(d ** 2))), converged
 
 
 def expected_class(kind: str) -> str | None:

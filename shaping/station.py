@@ -348,6 +348,16 @@ def camera_config(scenario: Scenario) -> CameraConfig:
     return cfg
 
 
+def pixel_centred_intrinsics(info: CameraInfo) -> CameraInfo:
+    """The intrinsics in the convention the controller uses (pixel (u, v)
+    has its centre at (u, v), as OpenCV's): Drake's VTK renderer puts pixel
+    u's centre at u + 0.5 from the principal point it is given (measured:
+    back-projected planes land 0.65 mm off at 0.8 m, half a pixel, until
+    shifted), so the sim camera's principal point is half a pixel less."""
+    return CameraInfo(info.width(), info.height(), info.focal_x(), info.focal_y(),
+                      info.center_x() - 0.5, info.center_y() - 0.5)
+
+
 def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Path | None = None) -> Station:
     """Builds the simulated station diagram for a scenario (see module doc)."""
     st = scenario.station
@@ -508,7 +518,7 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
         diagram=diagram, plant=plant, scene_graph=scene_graph, arms_plant=arms_plant,
         plant_mesh=plant_mesh, model_mesh=model_mesh, model_material_points=model_true.nodes, grasp=grasp,
         q_grasp=q_grasp, X_WC=X_WC,
-        camera_info=color_camera.core().intrinsics(), object_body_id=body_id, held_vertices=held,
+        camera_info=pixel_centred_intrinsics(color_camera.core().intrinsics()), object_body_id=body_id, held_vertices=held,
         meshcat=meshcat,
     )
     station._keepalive = controller_plants  # the drivers reference these plants

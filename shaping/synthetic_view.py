@@ -121,7 +121,7 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
            noise: DepthNoiseParams | None = DepthNoiseParams(), table: bool = True) -> View:
     """Renders the surface (world frame) with the grippers at X_WG from the
     scenario's camera (default: the default scenario's)."""
-    from shaping.station import camera_config, look_at
+    from shaping.station import camera_config, look_at, pixel_centred_intrinsics
 
     scenario = scenario or Scenario()
     builder = DiagramBuilder()
@@ -152,4 +152,4 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
     d = np.array(sensor.depth_image_32F_output_port().Eval(sctx).data, copy=True)[:, :, 0]
     if noise is not None:
         d = noisy_depth(d, noise, np.random.default_rng(noise.seed))
-    return View(np.ascontiguousarray(rgb), d, color.core().intrinsics(), X_WC, X_WG)
+    return View(np.ascontiguousarray(rgb), d, pixel_centred_intrinsics(color.core().intrinsics()), X_WC, X_WG)

@@ -1,0 +1,124 @@
+"""The controller's model from the camera (`model_mesh: {from_camera: true}`).
+
+The station's first frame and the measured joints (as a real cell gives
+them) go to `shaping.reconstruction`; its size becomes a catalogue mesh of
+the scenario's kind (a rod's gmsh cylinder, a block's gmsh box; a foam
+keeps its catalogue egg-crate), placed between the measured grasp frames,
+and held by holding boxes sized for the measured section. The simulated
+object is untouched. Scoring against the scenario's real size happens in
+`reconstruction_report` (simulation only, keys `*_error`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+from shaping import objects
+from shaping.config import Scenario
+from shaping.grasp import SIDES, Grasp, compute_grasp, forward_kinematics
+from shaping.mesh import ObjectMesh
+from shaping.reconstruction import (
+    Reconstruction,
+    ReconstructionError,
+    ReconstructionParams,
+    expected_class,
+    reconstruct,
+)
+from shaping.run import depth_array, rgb_array
+
+
+def first_frame(station, scenario: Scenario):
+    """The camera's first frame and both grasp frames from the measured
+    joints, at the station's initial state."""
+    ctx = station.diagram.CreateDefaultContext()
+    cam = scenario.camera.name
+    rgb = rgb_array(station.GetOutputPort(f"{cam}.rgb_image").Eval(ctx))
+    depth = depth_array(station.GetOutputPort(f"{cam}.depth_image").Eval(ctx))
+    q = np.concatenate([station.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
+    X_WG = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), q)
+    return rgb, depth, X_WG
+
+
+def _wave(scenario: Scenario):
+    s = objects.resolve_size(scenario.object.kind, scenario.object.size())
+    return (s["wave_amplitude"], s["wave_length"]) if "wave_amplitude" in s else None
+
+
+def reconstruct_at_station(station, scenario: Scenario) -> Reconstruction:
+    kind = scenario.object.kind
+    if expected_class(kind) is None:
+        raise ReconstructionError(f"the camera builds models of rods (foam_noodle, rope) and blocks (sponge, "
+                                  f"thin_convoluted_foam, convoluted_foam), not of a {kind}")
+    rgb, depth, X_WG = first_frame(station, scenario)
+    params = ReconstructionParams(depth_noise_at_1m=scenario.vision.expected_depth_noise_at_1m)
+    return reconstruct(rgb, depth, station.camera_info, station.X_WC, X_WG, scenario.grasp.depth,
+                       expect=expected_class(scenario.object.kind), wave=_wave(scenario), params=params)
+
+
+def model_size(rec: Reconstruction, scenario: Scenario) -> dict:
+    """Catalogue size parameters of the model: the measured ones, and a
+    foam's wave from its catalogue kind."""
+    size = dict(rec.size())
+    wave = _wave(scenario)
+    if wave is not None:
+        size["wave_amplitude"], size["wave_length"] = wave
+    return size
+
+
+def controller_model(rec: Reconstruction, scenario: Scenario, X_WG: dict) -> tuple[ObjectMesh, ObjectMesh, Grasp]:
+    """The model mesh in its own frame and in the world (at rest between
+    the measured grasp frames), and the controller's grasp (the measured
+    frames, holding boxes for the measured section)."""
+    cfg = scenario.model_mesh
+    mesh_O = objects.make_object_mesh(scenario.object.kind, model_size(rec, scenario), target_nodes=cfg.target_nodes,
+                                      element_size=cfg.element_size, visual_refinement=cfg.visual_refinement)
+    lo, hi = mesh_O.extent()
+    centre = 0.5 * (lo + hi)
+    # the grasp points sit at the section's centre (compute_grasp): put that centre on the grippers' line
+    X_WO = rec.X_WO @ RigidTransform([-centre[0], 0.0, -centre[2]])
+    boxes = compute_grasp(mesh_O, X_WO, scenario.grasp).box
+    mesh_W = mesh_O.transformed(X_WO.rotation().matrix(), X_WO.translation())
+    return mesh_O, mesh_W, Grasp(X_WG=dict(X_WG), box=boxes)
+
+
+def apply_to_station(station, scenario: Scenario) -> Reconstruction:
+    """Reconstructs the object on the station's first frame and gives the
+    controller that model: the station's model mesh and grasp are replaced;
+    sim-only scoring maps the model's nodes onto the real object by the
+    ratio of the real to the measured size."""
+    rec = reconstruct_at_station(station, scenario)
+    _, _, X_WG = first_frame(station, scenario)
+    mesh_O, mesh_W, grasp = controller_model(rec, scenario, X_WG)
+    station.model_mesh, station.grasp = mesh_W, grasp
+    # simulation scoring: the model's nodes as material points of the real object
+    true = objects.resolve_size(scenario.object.kind, scenario.object.size())
+    est = model_size(rec, scenario)
+    if rec.kind == "rod":
+        scale = np.array([true["radius"] / est["radius"], true["length"] / est["length"], true["radius"] / est["radius"]])
+    else:
+        scale = np.array([true["width"] / est["width"], true["length"] / est["length"],
+                          true["thickness"] / est["thickness"]])
+    from shaping.grasp import object_pose
+
+    X_WO_true = object_pose(scenario.object.position, scenario.object.rpy_deg)
+    pts_O = mesh_O.nodes * scale
+    station.model_material_points = pts_O @ X_WO_true.rotation().matrix().T + X_WO_true.translation()
+    station.__post_init__()
+    return rec
+
+
+def reconstruction_report(rec: Reconstruction, scenario: Scenario | None = None) -> dict:
+    """The report's `reconstruction`; with the scenario (simulation: its
+    object is the truth) the relative errors too."""
+    out = rec.report()
+    if scenario is None:
+        return out
+    true = objects.resolve_size(scenario.object.kind, scenario.object.size())
+    out["length_error"] = rec.length / true["length"] - 1.0
+    if rec.kind == "rod":
+        out["radius_error"] = rec.radius / true["radius"] - 1.0
+    else:
+        t = np.array([true["width"], true["length"], true["thickness"]])
+        out["size_error"] = (np.array([rec.width, rec.length, rec.thickness]) / t - 1.0).tolist()
+    return out
