@@ -90,6 +90,7 @@ class ReconstructionError(ValueError):
 class ReconstructionParams:
     depth_noise_at_1m: float = 0.0026  # the camera's depth noise model, std = this * z^2 [m]
     min_pixels: int = 150  # fewer object pixels: no object
+    min_near_pixels: int = 30  # the object's pixels within object_radius of the grippers' line
     border_px: int = 1  # object pixels this close to the image border: cut by it
     central_fraction: float = 0.7  # the centreline's middle part that the radius is measured on
     min_section_px: float = 14.0  # sections narrower than this (pixels) are rods: the cloud cannot tell
@@ -155,8 +156,12 @@ def object_pixels(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, p: Perce
         hue = dominant_hue(hsv, region, p, near=near_line)
     except ValueError as e:
         raise ReconstructionError(f"no object pixels between the grippers ({e})") from None
+    if p.gripper_hue[0] <= hue.center <= p.gripper_hue[1]:
+        # the grippers' own shadowed faces: nothing else of a colour is held between them
+        raise ReconstructionError("no object pixels between the grippers: the only colour there is the "
+                                  "grippers' green (is the object grey, or out of view?)")
     valid = np.isfinite(depth) & (depth > 0)
-    mask = object_mask(hsv, np.ones(depth.shape, bool), hue, p)
+    mask = object_mask(hsv, np.ones(depth.shape, bool), hue, p) & (hsv[:, :, 2] >= p.gripper_min_value)
     k = 2 * p.gripper_dilation_px + 1
     grown = cv2.dilate(grip.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
     # cut the colour mask along depth edges, so that a surface of a similar hue behind or beside the
@@ -174,13 +179,15 @@ def object_pixels(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, p: Perce
             f"no object pixels: the largest patch of the object's colour has "
             f"{0 if n < 2 else int(stats[1:, cv2.CC_STAT_AREA].max())} pixels (at least {r.min_pixels} needed)")
     # the object is the patch held between the grippers: most pixels near the grippers' line, else the largest
-    score = stats[:, cv2.CC_STAT_AREA].astype(float)
-    if near_line is not None and near_line.any():
-        near_count = np.bincount(labels[near_line], minlength=n).astype(float)
-        if near_count[1:].max() > 0:
-            score = near_count
+    if near_line is None:
+        raise ReconstructionError("the camera must see both grippers holding the object (fewer than two "
+                                  "gripper blobs in view)")
+    score = np.bincount(labels[near_line], minlength=n).astype(float)
     score[0] = -1
     big = int(np.argmax(score))
+    if score[big] < r.min_near_pixels:
+        raise ReconstructionError(f"no object pixels between the grippers: {int(max(score[big], 0))} pixels of one "
+                                  f"colour lie along the line between them (at least {r.min_near_pixels} needed)")
     if stats[big, cv2.CC_STAT_AREA] < r.min_pixels:
         raise ReconstructionError(f"no object pixels: the patch between the grippers has "
                                   f"{int(stats[big, cv2.CC_STAT_AREA])} pixels (at least {r.min_pixels} needed)")

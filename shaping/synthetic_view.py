@@ -104,7 +104,8 @@ def grasps_on_curve(c: np.ndarray, grasp_depth: float, x0=(1.0, 0.0, 0.0)) -> di
     out = {}
     for side, arc in (("left", 0.5 * grasp_depth), ("right", s[-1] - 0.5 * grasp_depth)):
         i = int(np.clip(np.searchsorted(s, arc), 0, len(c) - 1))
-        out[side] = RigidTransform(RotationMatrix(F[i]) @ R_OG[side], c[i])
+        p = np.array([np.interp(arc, s, c[:, k]) for k in range(3)])
+        out[side] = RigidTransform(RotationMatrix(F[i]) @ R_OG[side], p)
     return out
 
 
