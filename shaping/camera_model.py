@@ -71,6 +71,18 @@ def controller_model(rec: Reconstruction, scenario: Scenario, X_WG: dict) -> tup
     the measured grasp frames), and the controller's grasp (the measured
     frames, holding boxes for the measured section)."""
     cfg = scenario.model_mesh
+    if rec.kind == "rod":
+        # the model starts from its rest shape between the grippers: a rod held bent would start wrong
+        a, b = X_WG["left"].translation(), X_WG["right"].translation()
+        ab = (b - a) / np.linalg.norm(b - a)
+        rel = rec.centreline_W - a
+        off = np.linalg.norm(rel - np.outer(rel @ ab, ab), axis=1).max()
+        limit = max(2.0 * rec.radius, 0.01)
+        if off > limit:
+            raise ReconstructionError(
+                f"the rod is held bent ({100 * off:.1f} cm off the line between the grippers, at most "
+                f"{100 * limit:.1f} cm): the controller's model starts from the rest shape, so straighten it "
+                f"first (--reconstruct measures a bent rod)")
     mesh_O = objects.make_object_mesh(scenario.object.kind, model_size(rec, scenario), target_nodes=cfg.target_nodes,
                                       element_size=cfg.element_size, visual_refinement=cfg.visual_refinement)
     lo, hi = mesh_O.extent()

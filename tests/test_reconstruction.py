@@ -227,3 +227,23 @@ def test_sim_camera_back_projection_lands_on_the_rendered_surface():
     assert top.sum() > 1000 and front.sum() > 1000
     assert abs(np.median(p_W[top, 2]) - 0.375) < 1e-4
     assert abs(np.median(p_W[front, 0]) - 0.65) < 1e-4
+
+
+def test_a_rod_held_bent_is_refused_as_the_loop_s_model():
+    from shaping.camera_model import controller_model
+
+    view, _ = _rod_view(0.015, 0.5, bend_deg=70.0, towards=IMAGE_UP)
+    rec = _rec(view)
+    sc = load_scenario(None, None, "{object: {kind: foam_noodle, radius: 0.015, length: 0.5}}")
+    with pytest.raises(ReconstructionError, match="held bent"):
+        controller_model(rec, sc, view.X_WG)
+    straight, _ = _rod_view(0.015, 0.5)
+    rec = _rec(straight)
+    mesh_O, mesh_W, grasp = controller_model(rec, sc, straight.X_WG)
+    lo, hi = mesh_O.extent()
+    assert hi[1] - lo[1] == pytest.approx(rec.length, rel=0.01)
+    # the model's ends sit in the measured grippers: its holding boxes hold nodes on both sides
+    from shaping.grasp import holding_nodes
+
+    held = holding_nodes(grasp, mesh_W.nodes)
+    assert len(held["left"]) > 5 and len(held["right"]) > 5
