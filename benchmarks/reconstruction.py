@@ -93,7 +93,10 @@ def run_rod(case, seed):
         row.update(error=str(e))
         return row
     row.update(found=rec.kind, radius_m=rec.radius, length_m=rec.length, width_variation=rec.width_variation,
-               radius_error=rec.radius / case["radius"] - 1.0, length_error=rec.length / case["length"] - 1.0,
+               radius_error=rec.radius / case["radius"] - 1.0,
+               radius_error_distance_transform=(rec.radius_distance_transform / case["radius"] - 1.0
+                                                if rec.radius_distance_transform else None),
+               length_error=rec.length / case["length"] - 1.0,
                seconds=rec.seconds)
     if rec.kind == "rod":
         t0 = time.perf_counter()
@@ -195,6 +198,7 @@ def main():
         "blocks_failed": sum(1 for b in blocks if "size_error" not in b),
         "radius_error": _stats(r.get("radius_error") for r in general),
         "length_error": _stats(r.get("length_error") for r in general),
+        "radius_error_distance_transform": _stats(r.get("radius_error_distance_transform") for r in general),
         "radius_error_grid_aligned": _stats(r.get("radius_error") for r in aligned),
         "length_error_grid_aligned": _stats(r.get("length_error") for r in aligned),
         "block_size_error": _stats(e for b in blocks for e in b.get("size_error", [])),

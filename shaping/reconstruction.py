@@ -90,7 +90,8 @@ class ReconstructionError(ValueError):
 class ReconstructionParams:
     depth_noise_at_1m: float = 0.0026  # the camera's depth noise model, std = this * z^2 [m]
     min_pixels: int = 150  # fewer object pixels: no object
-    min_near_pixels: int = 30  # the object's pixels within object_radius of the grippers' line
+    min_near_pixels: int = 30  # the object's pixels near the jaws (or the grippers' line)
+    near_jaws: float = 0.12  # "near the jaws": within this of a grasp point [m]
     border_px: int = 1  # object pixels this close to the image border: cut by it
     central_fraction: float = 0.7  # the centreline's middle part that the radius is measured on
     min_section_px: float = 14.0  # sections narrower than this (pixels) are rods: the cloud cannot tell
@@ -119,6 +120,7 @@ class Reconstruction:
     obb_extent: np.ndarray | None = None  # Open3D's oriented box of the middle cloud (blocks)
     section_residual: dict = dataclasses.field(default_factory=dict)  # circle / rectangle RMS over section size
     width_variation: float = 0.0
+    radius_distance_transform: float | None = None  # eq. 14's inscribed circle, for comparison (rods)
     seconds: float = 0.0
 
     def size(self) -> dict:
@@ -140,8 +142,24 @@ class Reconstruction:
 # ---------------------------------------------------------------- pixels
 
 
+def near_jaws(depth: np.ndarray, info: CameraInfo, X_WC: RigidTransform, X_WG: dict, radius: float) -> np.ndarray:
+    """Pixels whose 3-D point lies within `radius` of either grasp point:
+    the object leaves both jaws, however it bends between them."""
+    valid = np.isfinite(depth) & (depth > 0)
+    v, u = np.nonzero(valid)
+    p_W = (_rays(np.column_stack([u, v]).astype(float), info) * depth[v, u, None]) @ X_WC.rotation().matrix().T \
+        + X_WC.translation()
+    close = np.zeros(len(u), bool)
+    for s in SIDES:
+        close |= np.linalg.norm(p_W - X_WG[s].translation(), axis=1) < radius
+    out = np.zeros(depth.shape, bool)
+    out[v[close], u[close]] = True
+    return out
+
+
 def object_pixels(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, p: PerceptionParams = PerceptionParams(),
-                  r: ReconstructionParams = ReconstructionParams()) -> tuple[np.ndarray, np.ndarray]:
+                  r: ReconstructionParams = ReconstructionParams(), X_WC: RigidTransform | None = None,
+                  X_WG: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The object's pixels (the largest connected component of its colour,
     anywhere in the image) and the grippers' pixels (dilated)."""
     if depth.shape != rgb.shape[:2]:
@@ -151,7 +169,10 @@ def object_pixels(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, p: Perce
     if grip.sum() < 20:
         raise ReconstructionError("no gripper in view: the camera must see both grippers holding the object")
     region = between_grippers(grip, depth, p)
-    near_line = near_gripper_line(grip, depth, region, info, p)
+    if X_WG is not None and X_WC is not None:  # the grasp frames are known: the object is what leaves the jaws
+        near_line = near_jaws(depth, info, X_WC, X_WG, r.near_jaws) & ~grip
+    else:
+        near_line = near_gripper_line(grip, depth, region, info, p)
     try:
         hue = dominant_hue(hsv, region, p, near=near_line)
     except ValueError as e:
@@ -320,8 +341,10 @@ def object_frame(X_WG: dict) -> RigidTransform:
 def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface_depth: np.ndarray,
                info: CameraInfo, r: ReconstructionParams) -> tuple[float, float]:
     """Radius [m] from the silhouette's area over the centreline's central
-    length (module doc, step 3), and the width's variation along it (std
-    over mean of the local widths)."""
+    length (module doc, step 3), the width's variation along it (std over
+    mean of the local widths), and the inscribed circle's radius (the
+    distance transform's median on the central centreline, eq. 14), which
+    is kept for comparison only."""
     h, w = mask.shape
     pts = np.round(path_uv).astype(np.int32)
     seeds = np.ones((h, w), np.uint8)
@@ -373,7 +396,12 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
             widths.append(px_area[nearest[in_bin]].sum() / steps.sum())
     widths = np.asarray(widths)
     variation = float(widths.std() / max(widths.mean(), 1e-12)) if len(widths) >= 3 else 0.0
-    return float(rad), variation
+    # for comparison only (benchmarks/reconstruction.py): the inscribed circle of eq. 14 along the centreline,
+    # the distance transform's median over the central pixels, in metres at the axis depth
+    dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    c_idx = np.arange(i0, i1)
+    r_dt = float(np.median(dt[pts[c_idx, 1], pts[c_idx, 0]] * scale[c_idx]))
+    return float(rad), variation, r_dt
 
 
 def rod_centreline(path_uv: np.ndarray, surface_depth: np.ndarray, radius: float, info: CameraInfo,
@@ -437,7 +465,7 @@ def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rigi
     depth = np.asarray(depth, np.float32)
     if not np.isfinite(grasp_depth) or grasp_depth < 0:
         raise ReconstructionError(f"grasp depth must be a non-negative number of metres, got {grasp_depth}")
-    mask, grippers = object_pixels(rgb, depth, info, perception, params)
+    mask, grippers = object_pixels(rgb, depth, info, perception, params, X_WC, X_WG)
     path = skeleton_path(mask)
     z = _median_depth(depth, mask, path, params.depth_window_px)
     if np.isfinite(z).sum() < 3:
@@ -459,13 +487,13 @@ def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rigi
         raise ReconstructionError(f"the scenario's object is a {expect}, but the camera sees a {kind} "
                                   f"(section fits {section}); check object.kind")
     if kind == "rod":
-        radius, variation = rod_radius(mask, depth, path, z, info, params)
+        radius, variation, r_dt = rod_radius(mask, depth, path, z, info, params)
         _check_variation(variation, params)
         trim = 1.5 * radius * info.focal_x() / np.nanmedian(z)
         c = rod_centreline(path, z, radius, info, X_WC, X_WG, grasp_depth, params, trim, grippers)
         length = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
         out = Reconstruction("rod", length, radius=radius, X_WO=X_WO, centreline_W=c, width_variation=variation,
-                             section_residual=section or {})
+                             section_residual=section or {}, radius_distance_transform=r_dt)
     else:
         out = _block(mask, depth, info, X_WC, X_WO, X_WG, grasp_depth, wave)
         _check_variation(out.width_variation, params)
