@@ -75,6 +75,9 @@ def main(argv=None) -> int:
                     help="choose the target with Meshcat sliders (stress-coloured preview), then shape it")
     args = ap.parse_args(argv)
 
+    from shaping import threads
+
+    threads.configure()  # single-threaded numerics: see shaping/threads.py
     from shaping.config import ScenarioError, load_scenario
     from shaping.closed_loop import run_shaping
     from shaping.run import make_meshcat, run_scripted, write_report
