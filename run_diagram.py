@@ -68,7 +68,13 @@ def main(argv=None) -> int:
     ap.add_argument("--camera_png", default="out/camera.png", help="save the camera's last frame here ('' for none)")
     ap.add_argument("--realtime_rate", type=float, default=None,
                     help="target real-time rate (default 1 with Meshcat, else as fast as possible)")
-    ap.add_argument("--keep_open", action="store_true", help="keep Meshcat serving until Ctrl-C")
+    ap.add_argument("--keep_open", dest="keep_open", action="store_true", default=None,
+                    help="keep Meshcat serving after the run until Ctrl-C (default: when run in a terminal)")
+    ap.add_argument("--no-keep_open", dest="keep_open", action="store_false")
+    ap.add_argument("--plots", default=None,
+                    help="PNG of the errors per iteration and stage timings (default: beside the report, else "
+                         "out/errors.png; '' for none)")
+    ap.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     ap.add_argument("--reconstruct", action="store_true",
                     help="only measure the object's model on the camera's first frame and report it")
     ap.add_argument("--pick_target", action="store_true",
@@ -115,7 +121,12 @@ def main(argv=None) -> int:
         return reconstruct_only(scenario, scenario_name or "", meshcat, args.report)
     try:
         if scenario.target is not None:
-            report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png)
+            if meshcat is not None:
+                from shaping.closed_loop import frame_meshcat_view
+
+                frame_meshcat_view(meshcat, scenario)
+            report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png,
+                                 progress=not args.quiet)
         else:
             report = run_scripted(scenario, scenario_name or "", meshcat, args.duration, png, rate)
     except KeyboardInterrupt:  # before the loop ran (building): nothing to report
@@ -148,8 +159,20 @@ def main(argv=None) -> int:
     if args.report:
         write_report(Path(args.report), report)
         print(f"report: {args.report}")
-    if meshcat is not None and args.keep_open:
-        print("Meshcat is serving; Ctrl-C to stop.", flush=True)
+    if scenario.target is not None:
+        plots = args.plots
+        if plots is None:
+            plots = str(Path(args.report).with_suffix(".png")) if args.report else "out/errors.png"
+        if plots:
+            from shaping.closed_loop import save_plots
+
+            print(f"plots: {save_plots(report, plots)}")
+    keep_open = args.keep_open
+    if keep_open is None:  # a newcomer at a terminal gets time to open the page; scripts and CI do not wait
+        keep_open = sys.stdin.isatty() and sys.stdout.isatty()
+    if meshcat is not None and keep_open:
+        print(f"Meshcat is serving the run's replay at {meshcat.web_url()} (use the page's animation "
+              "controls to play it again); Ctrl-C to stop.", flush=True)
         try:
             while True:
                 time.sleep(1.0)

@@ -220,11 +220,77 @@ def overlay(rgb: np.ndarray, layers) -> np.ndarray:
     return out
 
 
+def progress_line(log, i: int, true_error: float | None, sim_time: float) -> str:
+    """One iteration of a run as a line of text."""
+    parts = [f"iteration {i:3d}", f"e {log.estimated_error_m[i]:.4f} m"]
+    if i < len(log.observed_error_m) and log.observed_error_m[i] is not None and np.isfinite(log.observed_error_m[i]):
+        parts.append(f"observed {1e3 * log.observed_error_m[i]:.2f} mm")
+    if i < len(log.icp_fitness) and np.isfinite(log.icp_fitness[i]):
+        parts.append(f"fitness {log.icp_fitness[i]:.2f}")
+    if i < len(log.corrections):
+        parts.append(f"corrections {int(log.corrections[i])}")
+    if true_error is not None:
+        parts.append(f"(sim truth e {true_error:.4f} m)")
+    parts.append(f"t {sim_time:.1f} s")
+    return "  ".join(parts)
+
+
+def save_plots(report: dict, path) -> str:
+    """The errors per iteration (estimated, observed, true) and the stage
+    timings of a run, as one PNG; returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    est = report["estimated_error_m"]
+    ax.plot(range(len(est)), est, "o-", label="estimated e (model, eq. 28)")
+    if report.get("true_error_m"):
+        ax.plot(range(len(report["true_error_m"])), report["true_error_m"], "s--", label="true e (sim ground truth)")
+    ax.axhline(report["error_threshold_m"], color="k", lw=0.8, ls=":", label="threshold")
+    obs = [np.nan if v is None else v for v in report.get("observed_error_m") or []]
+    if obs and np.isfinite(obs).any():
+        ax2 = ax.twinx()
+        ax2.plot(range(len(obs)), 1e3 * np.asarray(obs, float), "^-", color="tab:green", label="observed (camera)")
+        ax2.set_ylabel("observed error [mm]", color="tab:green")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("shape error [m]")
+    ax.set_title(f"{report['scenario'] or report['object']}: {report['stop_reason']}")
+    handles = ax.get_legend_handles_labels()
+    if obs and np.isfinite(obs).any():
+        h2 = ax2.get_legend_handles_labels()
+        handles = (handles[0] + h2[0], handles[1] + h2[1])
+    ax.legend(*handles, loc="upper right", fontsize=8)
+    stages = {k: (v or 0.0) * 1e3 for k, v in report["stages_s"].items()}
+    bx.bar(list(stages), list(stages.values()), color=["tab:blue", "tab:orange", "tab:green", "tab:gray"])
+    bx.set_ylabel("median per iteration [ms]")
+    bx.set_title("stages (SIM: FEM, IMPROC: cloud, CORREC: fit, CTRL: rest)")
+    fig.tight_layout()
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return str(path)
+
+
+def frame_meshcat_view(meshcat: Meshcat, scenario: Scenario) -> None:
+    """Points Meshcat's camera at the object, from the front and above,
+    close enough that the object, both grippers, the target and the
+    estimate fill the view."""
+    centre = np.asarray(scenario.object.position, float)
+    meshcat.SetCameraPose(centre + np.array([0.5, -0.3, 0.28]), centre)
+
+
 def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | None = None,
                 max_sim_time: float | None = None, realtime_rate: float = 0.0,
-                setup: ShapingSetup | None = None, camera_png=None) -> dict:
+                setup: ShapingSetup | None = None, camera_png=None, progress: bool = False) -> dict:
     """Simulates the closed loop until the servo stops (or max_sim_time);
-    returns the report (JSON-able)."""
+    returns the report (JSON-able). `progress` prints one line per
+    iteration (iteration, e, observed error, ICP fitness, corrections, the
+    true error in simulation)."""
     t_build = time.perf_counter()
     s = setup or build_shaping_diagram(scenario, meshcat)
     build_s = time.perf_counter() - t_build
@@ -254,6 +320,8 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
             # how far the controller's (corrected) model is from the object: what the correction is for
             model_err.append(float(np.linalg.norm(s.station.truth_at_model_nodes(gt).ravel() - state.window.M[:, -1])))
             true_rms.append(float(np.sqrt(np.mean(np.sum(d.reshape(-1, 3) ** 2, axis=1)))))
+            if progress:
+                print(progress_line(state.log, len(true_err) - 1, true_err[-1], context.get_time()), flush=True)
         if state.phase == "stopped":
             return EventStatus.ReachedTermination(s.servo, state.stop_reason)
         return EventStatus.DidNothing()

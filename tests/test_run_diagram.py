@@ -29,6 +29,14 @@ def test_default_cli_shapes_the_sponge(tmp_path):
 
     img = cv2.imread(str(png))
     assert img is not None and img.shape == (480, 640, 3)
+    # one progress line per iteration, and the plots beside the report
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("iteration")]
+    assert len(lines) == data["iterations"] + 1
+    assert "e " in lines[-1] and "observed" in lines[-1] and "fitness" in lines[-1]
+    plots = cv2.imread(str(report.with_suffix(".png")))
+    assert plots is not None and plots.shape[1] > 600
+    # not a terminal: the run does not wait for Ctrl-C (it returned)
+    assert "Meshcat is serving" not in r.stdout
 
 
 def test_cli_plays_a_scripted_scenario(tmp_path):
