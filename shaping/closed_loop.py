@@ -52,6 +52,7 @@ class ShapingSetup:
     observed_error_threshold: float | None = None  # [m], None with the camera off
     target_detail: str = ""  # why the target was refused: which arm cannot reach it, or the FEM's failure
     reconstruction: dict | None = None  # model_mesh.from_camera: what the camera measured (shaping.camera_model)
+    observed: ObservedShapeError | None = None
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -132,7 +133,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(servo.GetOutputPort(f"X_WE_goal_{s}"), diffik.GetInputPort(f"X_WE_goal_{s}"))
         builder.Connect(diffik.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
     shape_port = estimator.GetOutputPort("tet_positions")
-    perception = icp = None
+    perception = icp = observed = None
     vm_port = estimator.GetOutputPort("von_mises_element")
     if v.enabled:
         perception = builder.AddSystem(CameraPerception(station.camera_info, station.X_WC,
@@ -186,7 +187,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
                         discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail,
-                        reconstruction)
+                        reconstruction, observed)
 
 
 def _stats(values) -> dict:

@@ -1,0 +1,237 @@
+"""The whole controller iteration against the camera's 33 ms (issue 12).
+
+A shaping task (default: diagrams/shaping.yaml sponge_bend_z, with D435-like
+depth noise) is simulated once and, at every measurement of the servo, the
+camera's colour and depth frames and both arms' measured joints are kept.
+Those frames are then replayed through the controller's own systems, built
+as the loop builds them (`build_shaping_diagram`), in the loop's order and
+with the loop's feedback (the correction's memory into the next frame's
+estimator and correction):
+
+| stage | what runs |
+|---|---|
+| perception | `CameraPerception`: segmentation, back-projection, voxel grid |
+| fem | `GripperPoses` + `FemShapeEstimator`: the corrected model at the measured poses |
+| correction | `IcpCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
+| servo | PCA of the window, L^-1, the pose step (`servo.control_step`) |
+| qp | one `DualArmDiffIk` tick toward the new goal |
+
+at models of about 135, 367, 579 and 1000 nodes. Rendering and the plant are
+not the controller's and are not timed. Each configuration runs with one
+busy process beside it (a robot PC is never idle) and with the thread
+counts of `shaping.threads` (`--threads 1`, the controller's setting) or
+the libraries' defaults (`--threads 0`).
+
+    python benchmarks/controller_rate.py                  # both thread settings, all sizes
+    python benchmarks/controller_rate.py --threads 1 --nodes 579
+
+Prints the table and writes benchmarks/results/controller_rate.json
+(`rows[].nodes`, `rows[].threads`, `rows[].total_ms_median`, `rows[].total_ms_p95`,
+`rows[].stages_ms_median`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+STAGES = ("perception", "fem", "correction", "servo", "qp")
+
+
+def _busy():
+    while True:
+        pass
+
+
+def _copy_image(img):
+    """A Drake image's own copy (the port's storage is overwritten in place)."""
+    import numpy as np
+
+    out = type(img)(img.width(), img.height())
+    np.array(out.mutable_data, copy=False)[:] = np.array(img.data, copy=False)
+    return out
+
+
+def record(scenario, max_frames: int):
+    """Simulates the task once; the frames and joints at each measurement."""
+    import numpy as np
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import EventStatus
+
+    from shaping.closed_loop import build_shaping_diagram
+    from shaping.grasp import SIDES
+
+    s = build_shaping_diagram(scenario)
+    sim = Simulator(s.diagram)
+    root = sim.get_mutable_context()
+    st_ctx = s.station_system.GetMyContextFromRoot(root)
+    servo_ctx = s.servo.GetMyContextFromRoot(root)
+    cam = scenario.camera.name
+    frames = []
+
+    def monitor(context):
+        state = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
+        if len(frames) < len(state.log.estimated_error_m) and len(frames) < max_frames:
+            rgb = s.station_system.GetOutputPort(f"{cam}.rgb_image").Eval(st_ctx)
+            depth = s.station_system.GetOutputPort(f"{cam}.depth_image").Eval(st_ctx)
+            q = [np.array(s.station_system.GetOutputPort(f"iiwa_{side}.position_measured").Eval(st_ctx))
+                 for side in SIDES]
+            frames.append((_copy_image(rgb), _copy_image(depth), q))
+        if state.phase == "stopped" or len(frames) >= max_frames:
+            return EventStatus.ReachedTermination(s.servo, "done")
+        return EventStatus.DidNothing()
+
+    sim.set_monitor(monitor)
+    sim.Initialize()
+    sim.AdvanceTo(60.0)
+    return frames
+
+
+def replay(scenario, frames, repeats: int = 1):
+    """Per-frame stage times [ms] of the controller's systems on the frames."""
+    import numpy as np
+
+    from shaping.closed_loop import build_shaping_diagram
+    from shaping.grasp import SIDES
+    from shaping.servo import apply_pose_step, bound_step, control_step
+
+    s = build_shaping_diagram(scenario)
+    cfg = scenario.controller
+    poses, est, icp, per, obs = None, s.estimator, s.icp, s.perception, s.observed
+    from shaping.estimator import GripperPoses
+
+    poses = GripperPoses(s.station.arms_plant)
+    c_per, c_pose, c_est, c_icp, c_obs = (x.CreateDefaultContext() for x in (per, poses, est, icp, obs))
+    window = s.servo.GetOutputPort("servo_state").Eval(s.servo.CreateDefaultContext()).window
+    gains = np.broadcast_to(np.asarray(cfg.gains, float), (cfg.num_features,))
+    times = {k: [] for k in STAGES}
+    memory = None
+    first = True
+    for _ in range(repeats):
+        for rgb, depth, q in frames:
+            t0 = time.perf_counter()
+            per.get_input_port(0).FixValue(c_per, rgb)
+            per.get_input_port(1).FixValue(c_per, depth)
+            if first:  # the object's hue, found on the first frame as in the loop
+                per.ExecuteInitializationEvents(c_per)
+                first = False
+            cloud = per.GetOutputPort("point_cloud_W").Eval(c_per)
+            t1 = time.perf_counter()
+            for side, qs in zip(SIDES, q):
+                poses.GetInputPort(f"iiwa_{side}.position_measured").FixValue(c_pose, qs)
+            X = {side: poses.GetOutputPort(f"X_WE_{side}").Eval(c_pose) for side in SIDES}
+            for side in SIDES:
+                est.GetInputPort(f"X_WE_{side}").FixValue(c_est, X[side])
+            if memory is not None and scenario.vision.correction == "least_squares":
+                est.GetInputPort("correction").FixValue(c_est, memory)
+            tet = est.GetOutputPort("tet_positions").Eval(c_est)
+            applied = est.GetOutputPort("correction_applied").Eval(c_est)
+            t2 = time.perf_counter()
+            icp.GetInputPort("tet_positions").FixValue(c_icp, tet)
+            for side in SIDES:
+                icp.GetInputPort(f"X_WE_{side}").FixValue(c_icp, X[side])
+            icp.GetInputPort("point_cloud_W").FixValue(c_icp, cloud)
+            if memory is not None:
+                icp.GetInputPort("memory").FixValue(c_icp, memory)
+            icp.GetInputPort("correction_applied").FixValue(c_icp, applied)
+            m = np.asarray(icp.GetOutputPort("corrected_positions").Eval(c_icp)).ravel()
+            icp.GetOutputPort("quality").Eval(c_icp)
+            icp.GetOutputPort("von_mises_element").Eval(c_icp)
+            memory = icp.GetOutputPort("memory").Eval(c_icp)
+            obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
+            obs.GetOutputPort("observed_error").Eval(c_obs)
+            t3 = time.perf_counter()
+            window.push(m, X)  # the loop slides the window on every measured shape
+            p, L_inv = window.model(cfg.num_features)
+            dr = control_step(m, s.target_mesh.ravel(), p, L_inv, gains, cfg.interpolation_steps)
+            dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
+            goal = apply_pose_step(X, dr)
+            t4 = time.perf_counter()
+            s.diffik.step(np.concatenate(q), np.zeros(14), goal, 0)
+            t5 = time.perf_counter()
+            for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
+                times[k].append(1e3 * (b - a))
+    return times, s.station.model_mesh.num_nodes
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--nodes", type=int, nargs="+", default=[135, 367, 579, 1000])
+    ap.add_argument("--threads", type=int, nargs="+", default=[0, 1],
+                    help="numeric threads (shaping.threads): 0 the libraries' defaults, 1 the controller's")
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--no-busy", action="store_true", help="no busy process beside the controller")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=str(HERE / "results" / "controller_rate.json"))
+    args = ap.parse_args()
+    if args.worker:  # one configuration in a fresh process (thread pools are per process)
+        return worker(args)
+    rows = []
+    busy = None if args.no_busy else multiprocessing.Process(target=_busy, daemon=True)
+    if busy:
+        busy.start()
+    try:
+        for threads in args.threads:
+            for n in args.nodes:
+                env = dict(os.environ, SHAPING_NUMERIC_THREADS=str(threads))
+                if threads > 0:
+                    env.update(OPENBLAS_NUM_THREADS=str(threads), OMP_NUM_THREADS=str(threads))
+                else:
+                    for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+                        env.pop(k, None)
+                out = subprocess.run([sys.executable, __file__, "--worker", "1", "--nodes", str(n),
+                                      "--frames", str(args.frames), "--repeats", str(args.repeats)],
+                                     capture_output=True, text=True, env=env, timeout=1200)
+                if out.returncode != 0:
+                    print(out.stderr[-3000:])
+                    raise SystemExit(f"worker failed at {n} nodes, threads {threads}")
+                row = json.loads(out.stdout.strip().splitlines()[-1])
+                row.update(threads=threads, busy_neighbour=busy is not None)
+                rows.append(row)
+                st = row["stages_ms_median"]
+                print(f"threads {threads}  nodes {row['nodes']:5d}  total {row['total_ms_median']:7.1f} ms "
+                      f"(p95 {row['total_ms_p95']:7.1f})  " + "  ".join(f"{k} {st[k]:6.1f}" for k in STAGES),
+                      flush=True)
+    finally:
+        if busy:
+            busy.terminate()
+    res = {"machine": f"{platform.node()} {os.cpu_count()} cores", "command": " ".join(sys.argv),
+           "task": "sponge_bend_z with depth noise 0.0026 z^2", "goal_ms": 33.0, "stretch_ms": 20.0, "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    print(f"wrote {args.out}")
+
+
+def worker(args):
+    import numpy as np
+
+    from shaping import threads
+    from shaping.config import load_scenario
+
+    threads.configure()
+    n = args.nodes[0]
+    text = ("{camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}, model_mesh: {target_nodes: %d}}" % n)
+    sc = load_scenario(HERE.parent / "diagrams" / "shaping.yaml", "sponge_bend_z", text)
+    frames = record(sc, args.frames)
+    times, nodes = replay(sc, frames, args.repeats)
+    total = np.sum([times[k] for k in STAGES], axis=0)
+    row = {"nodes": nodes, "frames": len(frames), "total_ms_median": float(np.median(total)),
+           "total_ms_p95": float(np.percentile(total, 95)),
+           "stages_ms_median": {k: float(np.median(v)) for k, v in times.items()},
+           "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in times.items()}}
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
