@@ -53,6 +53,7 @@ class ShapingSetup:
     target_detail: str = ""  # why the target was refused: which arm cannot reach it, or the FEM's failure
     reconstruction: dict | None = None  # model_mesh.from_camera: what the camera measured (shaping.camera_model)
     observed: ObservedShapeError | None = None
+    kinematic_bound_s: float | None = None  # the least time the arms need for the task (shaping.kinematic_bound)
 
 
 def target_poses(station: Station, scenario: Scenario) -> dict:
@@ -123,6 +124,14 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
                                        min_coverage=v.min_coverage, max_blind=v.max_blind_iterations))
     limits = DiffIkLimits.from_plant(station.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
+    bound = None
+    if not target_check:
+        from shaping.kinematic_bound import kinematic_bound
+
+        try:
+            bound = kinematic_bound(station.arms_plant, station.q_grasp, X_target, limits.v_max, limits.a_max, margin)
+        except UnreachableError:  # the straight path leaves the limits: the bound is not defined
+            bound = None
     diffik = builder.AddSystem(DualArmDiffIk(station.arms_plant, limits, period=cfg.diffik_period,
                                              max_speed=cfg.max_gripper_speed, q_nominal=station.q_grasp))
     for s in SIDES:
@@ -187,7 +196,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     diagram = builder.Build()
     return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
                         discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail,
-                        reconstruction, observed)
+                        reconstruction, observed, bound)
 
 
 def _stats(values) -> dict:
@@ -382,6 +391,9 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "step_fraction": log.step_fraction,
         "discarded_initial_samples": s.discarded_samples,
         "sim_time_s": float(root.get_time()),
+        # the least time the arms could take (straight to the target poses at the QP's joint limits, Toppra)
+        "kinematic_bound_s": s.kinematic_bound_s,
+        "task_time_ratio": float(root.get_time()) / s.kinematic_bound_s if s.kinematic_bound_s else None,
         "wall_time_s": wall,
         "build_time_s": build_s,
         "vision": s.icp is not None,
