@@ -366,6 +366,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "error_threshold_m": cfg.error_threshold,
         "observed_error_threshold_m": s.observed_error_threshold,
         "estimated_error_m": log.estimated_error_m,
+        "measured_at_s": log.time_s,  # sim time of each iteration's measurement
         "observed_error_m": log.observed_error_m,
         "observed_coverage": log.observed_coverage,
         "final_observed_error_m": log.observed_error_m[-1] if log.observed_error_m else None,

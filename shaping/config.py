@@ -200,7 +200,10 @@ class ControllerConfig:
     # e < (1 - convergence_margin) * error_threshold.
     convergence_margin: float = 0.2
     gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
-    interpolation_steps: int = 5
+    # n = 2 halves the feature error each iteration: against n = 5 (and a 0.1 s settle) on the shaping.yaml
+    # tasks, the median task time over the kinematic bound fell from 5.9 to 2.8 and the median true error
+    # from 0.045 to 0.042 m (benchmarks/task_time.py); the step bounds below still cap each step
+    interpolation_steps: int = 2
     error_threshold: float = 0.05
     max_iterations: int = 200
     stall_iterations: int = 20
@@ -213,7 +216,7 @@ class ControllerConfig:
     joint_velocity_fraction: float = 0.3
     joint_acceleration_limit: float = 5.0
     max_gripper_speed: float = 0.1
-    settle_time: float = 0.1
+    settle_time: float = 0.03
     diffik_period: float = 0.01
     motion_timeout: float = 3.0
 

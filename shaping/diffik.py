@@ -118,12 +118,15 @@ class DualArmDiffIk(LeafSystem):
 
     motion_status: 0 moving, 1 reached (within `position_tolerance` [m] and
     `angle_tolerance` [rad]), 2 stuck (the limits allow no progress), 3
-    fault (a non-finite goal; the arms hold).
+    fault (a non-finite goal; the arms hold). The tolerances (0.1 mm, 1
+    mrad) sit under what the arms hold under load (about 0.5 mm off their
+    commands); at 20 um the QP's joint-centering term and the acceleration
+    limit made the last ticks of a step creep for up to 0.7 s (measured).
     """
 
     def __init__(self, arms_plant: MultibodyPlant, limits: DiffIkLimits, period: float = 0.01,
-                 max_speed: float = 0.1, max_angular_speed: float = 0.5, position_tolerance: float = 2e-5,
-                 angle_tolerance: float = 2e-4, centering_gain: float = 1.0,
+                 max_speed: float = 0.1, max_angular_speed: float = 0.5, position_tolerance: float = 1e-4,
+                 angle_tolerance: float = 1e-3, centering_gain: float = 1.0,
                  q_nominal: np.ndarray | None = None):
         super().__init__()
         self._plant = arms_plant
