@@ -170,9 +170,11 @@ def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometr
 
 
 def icp_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: IcpParams,
-              init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+              init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float]:
     """Point-to-plane ICP of the cloud onto the model surface: the 4x4
-    transform cloud -> model and the fitness at `fitness_distance`."""
+    transform cloud -> model and the fitness at `fitness_distance` (NaN
+    unless `evaluate`: a caller that judges the fitness itself skips a
+    second nearest-neighbour pass)."""
     reg = o3d.pipelines.registration
     src, dst = _cloud(cloud), _cloud(surf_pts, surf_normals)
     init = np.eye(4) if init is None else init
@@ -185,19 +187,23 @@ def icp_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray,
         raise ValueError(f"unknown ICP method '{p.method}' (point_to_plane or point_to_point)")
     res = reg.registration_icp(src, dst, p.icp_distance, init, est,
                                reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations))
+    if not evaluate:
+        return np.asarray(res.transformation), float("nan")
     ev = reg.evaluate_registration(src, dst, p.fitness_distance, res.transformation)
     return np.asarray(res.transformation), float(ev.fitness)
 
 
 def robust_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: IcpParams,
-                 init: np.ndarray | None = None) -> tuple[np.ndarray, float, bool]:
+                 init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float, bool]:
     """ICP with the configured method; if that jumps, point-to-point; if that
-    jumps too, the identity (rejected). Returns (T, fitness at T, rejected)."""
-    T, fit = icp_align(cloud, surf_pts, surf_normals, p, init)
+    jumps too, the identity (rejected). Returns (T, fitness at T, rejected);
+    the fitness is NaN unless `evaluate`."""
+    T, fit = icp_align(cloud, surf_pts, surf_normals, p, init, evaluate)
     if _is_jump(T, p) and p.method != "point_to_point":
-        T, fit = icp_align(cloud, surf_pts, surf_normals, dataclasses.replace(p, method="point_to_point"), init)
+        T, fit = icp_align(cloud, surf_pts, surf_normals, dataclasses.replace(p, method="point_to_point"), init,
+                           evaluate)
     if _is_jump(T, p) or not np.isfinite(T).all():
-        return np.eye(4), fitness(cloud, surf_pts, np.eye(4), p.fitness_distance), True
+        return np.eye(4), (fitness(cloud, surf_pts, np.eye(4), p.fitness_distance) if evaluate else float("nan")), True
     return T, fit, False
 
 
@@ -328,12 +334,16 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     d, _ = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
-    cloud = cloud[np.isfinite(d)]
+    keep = np.isfinite(d)
+    cloud = cloud[keep]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
-    T, _, _ = robust_align(cloud, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations))
+    T, _, _ = robust_align(cloud, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations),
+                           evaluate=False)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
-    first = fitness(cloud, pts, np.eye(4), p.fitness_distance)
+    # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
+    # nearest-sample distances within fitness_distance
+    first = float(np.mean(d[keep] <= p.fitness_distance))
     kept = cloud
     state = state or FitState.initial(p.fit.stations, fitter.nu_reference)
     used = False
@@ -361,7 +371,12 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=kept, explained=False)
     x = res.x
-    fit_after = fitness(cloud, sampler.points_normals(mesh.visual_positions(x))[0], np.eye(4), p.fitness_distance)
+    if x is x_pred or np.array_equal(x, x_pred):
+        fit_after = first
+    else:
+        d_after, _ = cKDTree(sampler.points_normals(mesh.visual_positions(x))[0]).query(
+            cloud, distance_upper_bound=p.fitness_distance)
+        fit_after = float(np.mean(np.isfinite(d_after)))
     status = "fitted" if res.accepted else ("kept" if used else "aligned")
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,

@@ -44,6 +44,7 @@ class ObservedErrorParams:
     coverage_distance: float = 0.01  # [m]
     min_points: int = 50
     visibility_tolerance: float = 0.002  # a sample hidden behind the target's own surface by more is not visible [m]
+    max_evaluated: int = 1000  # the smoothed residual's RMS is taken at most at this many cloud points
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,8 +124,13 @@ class TargetView:
         r = np.einsum("ij,ij->i", normals, cloud - closest)
         tree = cKDTree(cloud)
         k = min(p.neighbours, len(cloud))
-        _, idx = tree.query(cloud, k=k)
-        rms = float(np.sqrt(np.mean(r[np.asarray(idx).reshape(len(cloud), k)].mean(axis=1) ** 2)))
+        # the smoothed residual at a fixed random subset of the points (their neighbours from the whole
+        # cloud): the RMS of a few hundred smoothed values is as good, the k-NN pass a third of the cost
+        at = np.arange(len(cloud))
+        if len(cloud) > p.max_evaluated:
+            at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
+        _, idx = tree.query(cloud[at], k=k)
+        rms = float(np.sqrt(np.mean(r[np.asarray(idx).reshape(len(at), k)].mean(axis=1) ** 2)))
         if len(self.visible):
             d, _ = tree.query(self.visible, distance_upper_bound=p.coverage_distance)
             coverage = float(np.mean(np.isfinite(d)))
