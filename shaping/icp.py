@@ -90,6 +90,7 @@ class IcpParams:
     correction: str = "least_squares"  # the whole-cloud fit (shaping.cloud_fit), or "paper" (eq. 11-12)
     max_cloud_points: int = 3000  # the least-squares mode works on at most this many points (a fixed random subset)
     report_icp_iterations: int = 15  # its ICP is for the report only (a moved camera shows in X_MC)
+    report_icp_points: int = 1000  # ... on at most this many of the points (a 6-dof transform needs few)
     fit: FitParams = FitParams()
 
 
@@ -338,7 +339,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     cloud = cloud[keep]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
-    T, _, _ = robust_align(cloud, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations),
+    few = cloud if len(cloud) <= p.report_icp_points else \
+        cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
+    T, _, _ = robust_align(few, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations),
                            evaluate=False)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same

@@ -44,7 +44,8 @@ class ObservedErrorParams:
     coverage_distance: float = 0.01  # [m]
     min_points: int = 50
     visibility_tolerance: float = 0.002  # a sample hidden behind the target's own surface by more is not visible [m]
-    max_evaluated: int = 1000  # the smoothed residual's RMS is taken at most at this many cloud points
+    max_points: int = 2000  # the error is judged on at most this many of the cloud's points
+    max_evaluated: int = 1000  # the smoothed residual's RMS is taken at most at this many of them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +119,9 @@ class TargetView:
         cloud = np.asarray(cloud_W, float).reshape(-1, 3)
         if len(cloud) < p.min_points:
             return ObservedError.none(len(cloud))
+        n_seen = len(cloud)
+        if len(cloud) > p.max_points:  # a fixed random subset: a 1 cm coverage and a 16-point mean need no more
+            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
         ans = self.scene.compute_closest_points(o3d.core.Tensor(cloud.astype(np.float32)))
         closest = ans["points"].numpy().astype(float)
         normals = ans["primitive_normals"].numpy().astype(float)
@@ -136,7 +140,7 @@ class TargetView:
             coverage = float(np.mean(np.isfinite(d)))
         else:
             coverage = 0.0
-        return ObservedError(rms, coverage, len(cloud))
+        return ObservedError(rms, coverage, n_seen)
 
 
 class ObservedShapeError(LeafSystem):
