@@ -332,9 +332,9 @@ class CorotatedFem:
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
                 raise FemError("the FEM solve produced non-finite positions (inverted elements?)")
-            if predictor:  # judge it against the plain jump
+            if predictor:  # judge it against the plain jump, whose residual is about r + H jump (linearised)
                 xf += jump
-                last = (xf.copy(), float(np.linalg.norm((self._element_state(xf)[1] - f_ext)[free])))
+                last = (xf.copy(), float(np.linalg.norm(rF)))
             elif exact:
                 last = (xf.copy(), rn)
             xf[free] += delta
