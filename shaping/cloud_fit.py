@@ -51,6 +51,7 @@ from scipy.spatial import cKDTree
 from shaping.estimator import ShapeCorrection
 from shaping.fem import CorotatedFem, FemError
 from shaping.grasp import SIDES
+from shaping.knn import knn
 from shaping.mesh import ObjectMesh
 
 
@@ -156,9 +157,7 @@ def _p(nu: float) -> float:
 
 def neighbours(cloud: np.ndarray, k: int) -> np.ndarray:
     """(m, k) indices of each cloud point's k nearest cloud points (itself included)."""
-    k = min(k, len(cloud))
-    _, idx = cKDTree(cloud).query(cloud, k=k)
-    return np.asarray(idx).reshape(len(cloud), k)
+    return knn(cloud, cloud, k)[0]
 
 
 def systematic_residual(cloud: np.ndarray, r: np.ndarray, k: int,
@@ -208,7 +207,7 @@ class CloudFit:
         """Point-to-plane residuals of the cloud against the surface at x,
         and each point's sample index and normal."""
         pts, nrm = self.sampler.points_normals(self.mesh.visual_positions(x))
-        _, k = cKDTree(pts).query(cloud)
+        k = knn(pts, cloud, 1)[0][:, 0]
         r = np.einsum("ij,ij->i", nrm[k], cloud - pts[k])
         return r, k, nrm[k]
 

@@ -35,6 +35,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from scipy.spatial import cKDTree
 
+from shaping.knn import knn
 from shaping.mesh import ObjectMesh
 
 
@@ -133,8 +134,8 @@ class TargetView:
         at = np.arange(len(cloud))
         if len(cloud) > p.max_evaluated:
             at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
-        _, idx = tree.query(cloud[at], k=k)
-        rms = float(np.sqrt(np.mean(r[np.asarray(idx).reshape(len(at), k)].mean(axis=1) ** 2)))
+        idx = knn(cloud, cloud[at], k)[0]
+        rms = float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
         if len(self.visible):
             d, _ = tree.query(self.visible, distance_upper_bound=p.coverage_distance)
             coverage = float(np.mean(np.isfinite(d)))
