@@ -84,15 +84,21 @@ def between_grippers(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams) -
     if len(xs) < 10:
         return np.zeros_like(grip)
     hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32))
-    region = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(region, hull, 1)
+    # everything below happens inside the hull's bounding box (a third of the image or less)
+    u0, v0, bw, bh = cv2.boundingRect(hull)
+    sl = (slice(v0, v0 + bh), slice(u0, u0 + bw))
+    region = np.zeros((bh, bw), np.uint8)
+    cv2.fillConvexPoly(region, hull - np.array([u0, v0], np.int32), 1)
     k = 2 * p.gripper_dilation_px + 1
-    grown = cv2.dilate(grip.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-    valid = np.isfinite(depth) & (depth > 0)
-    gd = depth[grip & valid]
+    grown = cv2.dilate(grip[sl].astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    d = depth[sl]
+    valid = np.isfinite(d) & (d > 0)
+    gd = d[grip[sl] & valid]
+    out = np.zeros_like(grip)
     if gd.size == 0:
-        return np.zeros_like(grip)
-    return (region > 0) & ~grown & valid & (depth <= gd.min() + p.depth_margin)
+        return out
+    out[sl] = (region > 0) & ~grown & valid & (d <= gd.min() + p.depth_margin)
+    return out
 
 
 def _hue_angle(h: np.ndarray) -> np.ndarray:
