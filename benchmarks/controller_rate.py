@@ -103,7 +103,8 @@ def replay(scenario, frames, repeats: int = 1):
 
     from shaping.closed_loop import build_shaping_diagram
     from shaping.grasp import SIDES
-    from shaping.servo import apply_pose_step, bound_step, control_step
+    from shaping.poses import apply_pose_step, bound_step
+    from shaping.servo import control_step
 
     s = build_shaping_diagram(scenario)
     cfg = scenario.controller
@@ -129,9 +130,9 @@ def replay(scenario, frames, repeats: int = 1):
             t1 = time.perf_counter()
             for side, qs in zip(SIDES, q):
                 poses.GetInputPort(f"iiwa_{side}.position_measured").FixValue(c_pose, qs)
-            X = {side: poses.GetOutputPort(f"X_WE_{side}").Eval(c_pose) for side in SIDES}
+            X = {side: poses.GetOutputPort(f"X_WG_{side}").Eval(c_pose) for side in SIDES}
             for side in SIDES:
-                est.GetInputPort(f"X_WE_{side}").FixValue(c_est, X[side])
+                est.GetInputPort(f"X_WG_{side}").FixValue(c_est, X[side])
             if memory is not None and scenario.vision.correction == "least_squares":
                 est.GetInputPort("correction").FixValue(c_est, memory)
             tet = est.GetOutputPort("tet_positions").Eval(c_est)
@@ -139,7 +140,7 @@ def replay(scenario, frames, repeats: int = 1):
             t2 = time.perf_counter()
             icp.GetInputPort("tet_positions").FixValue(c_icp, tet)
             for side in SIDES:
-                icp.GetInputPort(f"X_WE_{side}").FixValue(c_icp, X[side])
+                icp.GetInputPort(f"X_WG_{side}").FixValue(c_icp, X[side])
             icp.GetInputPort("point_cloud_W").FixValue(c_icp, cloud)
             if memory is not None:
                 icp.GetInputPort("memory").FixValue(c_icp, memory)

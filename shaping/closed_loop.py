@@ -137,9 +137,9 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     for s in SIDES:
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), poses.GetInputPort(f"iiwa_{s}.position_measured"))
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), diffik.GetInputPort(f"iiwa_{s}.position_measured"))
-        builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), estimator.GetInputPort(f"X_WE_{s}"))
-        builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), servo.GetInputPort(f"X_WE_{s}"))
-        builder.Connect(servo.GetOutputPort(f"X_WE_goal_{s}"), diffik.GetInputPort(f"X_WE_goal_{s}"))
+        builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), estimator.GetInputPort(f"X_WG_{s}"))
+        builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), servo.GetInputPort(f"X_WG_{s}"))
+        builder.Connect(servo.GetOutputPort(f"X_WG_goal_{s}"), diffik.GetInputPort(f"X_WG_goal_{s}"))
         builder.Connect(diffik.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
     shape_port = estimator.GetOutputPort("tet_positions")
     perception = icp = observed = None
@@ -169,7 +169,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         builder.Connect(perception.GetOutputPort("point_cloud_W"), icp.GetInputPort("point_cloud_W"))
         builder.Connect(estimator.GetOutputPort("tet_positions"), icp.GetInputPort("tet_positions"))
         for s in SIDES:
-            builder.Connect(poses.GetOutputPort(f"X_WE_{s}"), icp.GetInputPort(f"X_WE_{s}"))
+            builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), icp.GetInputPort(f"X_WG_{s}"))
         builder.Connect(icp.GetOutputPort("X_MC"), servo.GetInputPort("X_MC"))
         builder.Connect(icp.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
         builder.Connect(icp.GetOutputPort("memory"), servo.GetInputPort("shape_memory"))

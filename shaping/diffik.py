@@ -21,6 +21,7 @@ only to start from where the arms are.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import time
 
 import numpy as np
@@ -36,8 +37,19 @@ from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import LeafSystem
 
 from shaping.grasp import SIDES, grasp_frame
+from shaping.poses import pose_error
 
-MOVING, REACHED, STUCK, FAULT = 0, 1, 2, 3
+class MotionStatus(enum.IntEnum):
+    """The QP's report of the commanded motion (its `motion_status` port
+    carries the value as a number: Drake vector ports are numeric)."""
+
+    MOVING = 0
+    REACHED = 1
+    STUCK = 2
+    FAULT = 3
+
+
+MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, MotionStatus.STUCK, MotionStatus.FAULT)
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
 # no scenario may ask the QP for more.
 HARD_ACCELERATION = 10.0
@@ -64,17 +76,6 @@ class DiffIkLimits:
                             plant.GetPositionUpperLimits() - margin,
                             min(max(float(velocity_fraction), 0.0), 1.0) * plant.GetVelocityUpperLimits(),
                             np.full(plant.num_velocities(), min(float(acceleration), HARD_ACCELERATION)))
-
-
-def pose_error(X_cur: dict, X_goal: dict) -> np.ndarray:
-    """Stacked spatial error [w_l, v_l, w_r, v_r] (12), Drake's [angular; linear] order."""
-    from shaping.servo import rotation_vector
-
-    out = []
-    for s in SIDES:
-        out.append(rotation_vector(X_goal[s].rotation() @ X_cur[s].rotation().inverse()))
-        out.append(X_goal[s].translation() - X_cur[s].translation())
-    return np.concatenate(out)
 
 
 def stacked_jacobian(plant: MultibodyPlant, context) -> np.ndarray:
@@ -107,8 +108,8 @@ class DualArmDiffIk(LeafSystem):
 
         name: DualArmDiffIk
         input_ports:
-        - X_WE_goal_left
-        - X_WE_goal_right
+        - X_WG_goal_left
+        - X_WG_goal_right
         - iiwa_left.position_measured
         - iiwa_right.position_measured
         output_ports:
@@ -147,7 +148,7 @@ class DualArmDiffIk(LeafSystem):
         self._hard = (arms_plant.GetPositionLowerLimits(), arms_plant.GetPositionUpperLimits(),
                       arms_plant.GetVelocityUpperLimits())
         self._q_nominal = None if q_nominal is None else np.asarray(q_nominal, float).copy()
-        self._goals = [self.DeclareAbstractInputPort(f"X_WE_goal_{s}", AbstractValue.Make(RigidTransform()))
+        self._goals = [self.DeclareAbstractInputPort(f"X_WG_goal_{s}", AbstractValue.Make(RigidTransform()))
                        for s in SIDES]
         self._q_meas = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
         # state: q_cmd (14), v_cmd (14), status, stuck ticks

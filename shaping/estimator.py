@@ -117,8 +117,8 @@ class GripperPoses(LeafSystem):
         - iiwa_left.position_measured
         - iiwa_right.position_measured
         output_ports:
-        - X_WE_left
-        - X_WE_right
+        - X_WG_left
+        - X_WG_right
     """
 
     def __init__(self, arms_plant: MultibodyPlant):
@@ -128,7 +128,7 @@ class GripperPoses(LeafSystem):
         self._q = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
         for side in SIDES:
             self.DeclareAbstractOutputPort(
-                f"X_WE_{side}", lambda: AbstractValue.Make(RigidTransform()),
+                f"X_WG_{side}", lambda: AbstractValue.Make(RigidTransform()),
                 lambda context, out, side=side: out.set_value(self._poses(context)[side]),
             )
 
@@ -155,8 +155,8 @@ class FemShapeEstimator(LeafSystem):
 
         name: FemShapeEstimator
         input_ports:
-        - X_WE_left
-        - X_WE_right
+        - X_WG_left
+        - X_WG_right
         - correction (optional)
         output_ports:
         - tet_positions
@@ -185,7 +185,7 @@ class FemShapeEstimator(LeafSystem):
         if np.intersect1d(self.holding["left"], self.holding["right"]).size:
             raise ValueError("the holding boxes overlap")
         self._fixed = np.concatenate([self.holding[s] for s in SIDES])
-        self._inputs = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform()))
+        self._inputs = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform()))
                         for s in SIDES]
         # a ShapeCorrection, or what the camera correction keeps between
         # iterations (a FitState: anything with .correction()), so that the

@@ -24,8 +24,8 @@ from pydrake.solvers import Solve
 
 from shaping.config import GraspConfig, GripperDisplacement
 from shaping.mesh import ObjectMesh
+from shaping.poses import SIDES
 
-SIDES = ("left", "right")
 ARM = {"left": "iiwa_left", "right": "iiwa_right"}
 GRIPPER = {"left": "gripper_left", "right": "gripper_right"}
 NUM_ARM_JOINTS = 7

@@ -401,8 +401,8 @@ class IcpCorrection(LeafSystem):
         name: IcpCorrection
         input_ports:
         - tet_positions
-        - X_WE_left
-        - X_WE_right
+        - X_WG_left
+        - X_WG_right
         - point_cloud_W
         - memory (optional)
         - correction_applied (optional)
@@ -445,7 +445,7 @@ class IcpCorrection(LeafSystem):
         self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
         n = mesh.num_nodes
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
-        self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
+        self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
         self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(object()))
         # the estimator's correction_applied: with prediction_corrected, 0 means the kept

@@ -21,62 +21,15 @@ import time
 from typing import Callable
 
 import numpy as np
-from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from shaping.config import ControllerConfig
+from shaping.diffik import MotionStatus
 from shaping.fem import FemError
 from shaping.grasp import SIDES
-
-# -- poses --------------------------------------------------------------------
-
-
-def rotation_vector(R: RotationMatrix) -> np.ndarray:
-    aa = AngleAxis(R.matrix())
-    return aa.angle() * aa.axis()
-
-
-def rotation_from_vector(rho: np.ndarray) -> RotationMatrix:
-    rho = np.asarray(rho, float)
-    angle = float(np.linalg.norm(rho))
-    if angle < 1e-15:
-        return RotationMatrix()
-    return RotationMatrix(AngleAxis(angle, rho / angle))
-
-
-def pose_step(X_from: dict, X_to: dict) -> np.ndarray:
-    """delta_r (12) from poses X_from to X_to (eq. 7)."""
-    out = []
-    for s in SIDES:
-        out.append(X_to[s].translation() - X_from[s].translation())
-        out.append(rotation_vector(X_to[s].rotation() @ X_from[s].rotation().inverse()))
-    return np.concatenate(out)
-
-
-def apply_pose_step(X: dict, dr: np.ndarray) -> dict:
-    dr = np.asarray(dr, float)
-    out = {}
-    for i, s in enumerate(SIDES):
-        dp, rho = dr[6 * i:6 * i + 3], dr[6 * i + 3:6 * i + 6]
-        out[s] = RigidTransform(rotation_from_vector(rho) @ X[s].rotation(), X[s].translation() + dp)
-    return out
-
-
-def bound_step(dr: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:
-    """dr scaled down (direction kept) so that no gripper translates more
-    than max_translation [m] or rotates more than max_rotation [rad]."""
-    dr = np.asarray(dr, float)
-    t = max(np.linalg.norm(dr[0:3]), np.linalg.norm(dr[6:9]))
-    r = max(np.linalg.norm(dr[3:6]), np.linalg.norm(dr[9:12]))
-    scale = min(1.0, max_translation / t if t > 0 else np.inf, max_rotation / r if r > 0 else np.inf)
-    return dr * scale
-
-
-def gripper_distance(X: dict) -> float:
-    return float(np.linalg.norm(X["left"].translation() - X["right"].translation()))
-
+from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
 
 # -- features and the inverse interaction matrix -------------------------------
 
@@ -288,16 +241,16 @@ class PcaServo(LeafSystem):
         input_ports:
         - shape
         - von_mises
-        - X_WE_left
-        - X_WE_right
+        - X_WG_left
+        - X_WG_right
         - motion_status
         - X_MC (optional)
         - shape_quality (optional)
         - shape_memory (optional)
         - observed_error (optional)
         output_ports:
-        - X_WE_goal_left
-        - X_WE_goal_right
+        - X_WG_goal_left
+        - X_WG_goal_right
         - last_shape
         - shape_memory
         - servo_state
@@ -332,9 +285,7 @@ class PcaServo(LeafSystem):
                  min_coverage: float = 0.5, max_blind: int = 10):
         super().__init__()
         self._observe, self._obs_thr, self._min_cov, self._max_blind = observe, observed_threshold, min_coverage, max_blind
-        from shaping.diffik import FAULT, REACHED, STUCK
-
-        self._codes = (REACHED, STUCK, FAULT)
+        self._codes = (MotionStatus.REACHED, MotionStatus.STUCK, MotionStatus.FAULT)
         self.cfg = cfg
         self.m_star = np.ravel(target_shape).astype(float)
         self._predict = predict
@@ -347,7 +298,7 @@ class PcaServo(LeafSystem):
             raise ValueError(f"unknown stop reason '{stop_reason}'")
         self._shape = self.DeclareVectorInputPort("shape", n3)
         self._vm = self.DeclareVectorInputPort("von_mises", num_stress_values or n3 // 3)
-        self._X = [self.DeclareAbstractInputPort(f"X_WE_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
+        self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._status = self.DeclareVectorInputPort("motion_status", 1)
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
         self._quality = self.DeclareVectorInputPort("shape_quality", 6)
@@ -360,7 +311,7 @@ class PcaServo(LeafSystem):
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)  # one tick on demand (tests, stepping by hand)
         for s in SIDES:
             self.DeclareAbstractOutputPort(
-                f"X_WE_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
+                f"X_WG_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
                 lambda c, o, s=s: o.set_value(c.get_abstract_state(self._state).get_value().goal[s]),
                 prerequisites_of_calc={self.abstract_state_ticket(self._state)})
         self.DeclareVectorOutputPort(

@@ -8,7 +8,7 @@ from pydrake.systems.analysis import Simulator
 from shaping.config import Scenario
 from shaping.diffik import FAULT, REACHED, STUCK, DiffIkLimits, DualArmDiffIk
 from shaping.grasp import SIDES, forward_kinematics, make_arms_plant
-from shaping.servo import apply_pose_step, pose_step
+from shaping.poses import apply_pose_step, pose_step
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms
     X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
     for i, s in enumerate(SIDES):
         ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
-        ik.GetInputPort(f"X_WE_goal_{s}").FixValue(ctx, X0[s])
+        ik.GetInputPort(f"X_WG_goal_{s}").FixValue(ctx, X0[s])
     sim = Simulator(ik, ctx)
     sim.Initialize()
     sim.AdvanceTo(0.05)
@@ -95,7 +95,7 @@ def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms
     assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == REACHED
     bad = RigidTransform()
     bad.set_translation([np.nan, 0.0, 0.0])
-    ik.GetInputPort("X_WE_goal_left").FixValue(ctx, bad)
+    ik.GetInputPort("X_WG_goal_left").FixValue(ctx, bad)
     sim.AdvanceTo(0.1)
     assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == FAULT
     q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])

@@ -24,10 +24,10 @@ def test_gripper_poses_from_measured_joints(default_station):
     sys.GetInputPort("iiwa_left.position_measured").FixValue(ctx, st.q_grasp[:7])
     sys.GetInputPort("iiwa_right.position_measured").FixValue(ctx, st.q_grasp[7:])
     for side in SIDES:
-        X = sys.GetOutputPort(f"X_WE_{side}").Eval(ctx)
+        X = sys.GetOutputPort(f"X_WG_{side}").Eval(ctx)
         np.testing.assert_allclose(X.translation(), st.grasp.X_WG[side].translation(), atol=1e-5)
     sys.GetInputPort("iiwa_left.position_measured").FixValue(ctx, np.full(7, np.nan))
-    assert np.isnan(sys.GetOutputPort("X_WE_left").Eval(ctx).translation()).all()
+    assert np.isnan(sys.GetOutputPort("X_WG_left").Eval(ctx).translation()).all()
 
 
 def test_a_nan_pose_gives_a_nan_shape_not_a_crash(estimator):
@@ -35,8 +35,8 @@ def test_a_nan_pose_gives_a_nan_shape_not_a_crash(estimator):
     ctx = est.CreateDefaultContext()
     bad = RigidTransform()
     bad.set_translation([np.nan, 0.0, 0.0])
-    est.GetInputPort("X_WE_left").FixValue(ctx, bad)
-    est.GetInputPort("X_WE_right").FixValue(ctx, st.grasp.X_WG["right"])
+    est.GetInputPort("X_WG_left").FixValue(ctx, bad)
+    est.GetInputPort("X_WG_right").FixValue(ctx, st.grasp.X_WG["right"])
     assert np.isnan(est.GetOutputPort("tet_positions").Eval(ctx)).all()
     assert "finite" in est.last_error
 
@@ -45,14 +45,14 @@ def test_estimator_rest_and_displaced(estimator):
     st, est = estimator
     ctx = est.CreateDefaultContext()
     for side in SIDES:
-        est.GetInputPort(f"X_WE_{side}").FixValue(ctx, st.grasp.X_WG[side])
+        est.GetInputPort(f"X_WG_{side}").FixValue(ctx, st.grasp.X_WG[side])
     np.testing.assert_allclose(est.GetOutputPort("tet_positions").Eval(ctx).reshape(-1, 3), st.model_mesh.nodes,
                                atol=1e-9)
     assert est.GetOutputPort("von_mises_node").Eval(ctx).max() < 1.0
     Xr = st.grasp.X_WG["right"]
     X = RigidTransform(RollPitchYaw(0.0, np.pi / 10, 0.0).ToRotationMatrix() @ Xr.rotation(),
                        Xr.translation() + [0.0, 0.01, 0.0])
-    est.GetInputPort("X_WE_right").FixValue(ctx, X)
+    est.GetInputPort("X_WG_right").FixValue(ctx, X)
     x = est.GetOutputPort("tet_positions").Eval(ctx).reshape(-1, 3)
     H = est.holding["right"]
     rel = X @ Xr.inverse()
@@ -68,7 +68,7 @@ def test_correction_moves_its_nodes_and_the_rest_follows(estimator):
     st, est = estimator
     ctx = est.CreateDefaultContext()
     for side in SIDES:
-        est.GetInputPort(f"X_WE_{side}").FixValue(ctx, st.grasp.X_WG[side])
+        est.GetInputPort(f"X_WG_{side}").FixValue(ctx, st.grasp.X_WG[side])
     x0 = est.GetOutputPort("tet_positions").Eval(ctx).reshape(-1, 3).copy()
     nodes = st.model_mesh.nodes
     mid = np.flatnonzero(np.abs(nodes[:, 1] - nodes[:, 1].mean()) < 0.01)  # a slice across the middle

@@ -9,7 +9,7 @@ from shaping.config import Scenario
 from shaping.estimator import FemShapeEstimator, ShapeCorrection
 from shaping.grasp import SIDES, forward_kinematics
 from shaping.icp import IcpCorrection, IcpParams, SurfaceSampler, correct_shape, icp_align
-from shaping.servo import apply_pose_step
+from shaping.poses import apply_pose_step
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +149,7 @@ def test_the_system_outputs(model):
     ctx = sys.CreateDefaultContext()
     sys.GetInputPort("tet_positions").FixValue(ctx, x0.ravel())
     for s in SIDES:
-        sys.GetInputPort(f"X_WE_{s}").FixValue(ctx, X0[s])
+        sys.GetInputPort(f"X_WG_{s}").FixValue(ctx, X0[s])
     sys.GetInputPort("point_cloud_W").FixValue(ctx, _seen_cloud(st, sampler, x0))
     q = sys.GetOutputPort("quality").Eval(ctx)
     assert q[0] > 0.95 and q[1] == 0

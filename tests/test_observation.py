@@ -11,7 +11,7 @@ from shaping.estimator import FemShapeEstimator, ShapeCorrection
 from shaping.grasp import SIDES, forward_kinematics
 from shaping.icp import SurfaceSampler
 from shaping.observation import TargetView, default_threshold
-from shaping.servo import apply_pose_step
+from shaping.poses import apply_pose_step
 
 COMPRESS = np.r_[0, -0.02, 0, np.radians(15), 0, 0, 0, 0.02, 0, -np.radians(15), 0, 0]
 

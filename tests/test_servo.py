@@ -6,17 +6,14 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.config import ControllerConfig
 from shaping.grasp import SIDES
+from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
 from shaping.servo import (
     DataWindow,
     PcaServo,
-    apply_pose_step,
-    bound_step,
     control_step,
-    gripper_distance,
     initial_window,
     inverse_interaction,
     pca,
-    pose_step,
     sample_poses,
     shape_error,
 )
@@ -164,7 +161,7 @@ def _fix(servo, ctx, m, vm, X, status):
     servo.GetInputPort("shape").FixValue(ctx, np.ravel(m))
     servo.GetInputPort("von_mises").FixValue(ctx, vm)
     for s in SIDES:
-        servo.GetInputPort(f"X_WE_{s}").FixValue(ctx, X[s])
+        servo.GetInputPort(f"X_WG_{s}").FixValue(ctx, X[s])
     servo.GetInputPort("motion_status").FixValue(ctx, [status])
 
 
@@ -195,7 +192,7 @@ def _run_servo(observed=None, max_blind=10, iterations=40):
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         if st.phase == "stopped":
             break
-        X = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}
+        X = {s: servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx) for s in SIDES}
         errors.append(st.log.estimated_error_m[-1])
         _fix(servo, ctx, m, vm, X, MOVING)
         _tick(servo, ctx)
@@ -243,7 +240,7 @@ def test_servo_system_steps_toward_the_target_and_stops_converged():
             break
         if st.iteration > 1:  # the window's newest shape is the one just measured
             np.testing.assert_allclose(servo.GetOutputPort("last_shape").Eval(ctx), np.ravel(m))
-        X = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}  # the arms make the step exactly
+        X = {s: servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx) for s in SIDES}  # the arms make the step exactly
         errors.append(st.log.estimated_error_m[-1])
         _fix(servo, ctx, m, vm, X, MOVING)
     assert st.stop_reason == "converged"
@@ -266,7 +263,7 @@ def test_servo_stops_on_stress_fault_and_budget():
     st = servo.GetOutputPort("servo_state").Eval(ctx)
     assert st.stop_reason == "stress_limit" and st.iteration == 0
     for s in SIDES:  # stopped: the goal is where the arms are
-        assert servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx).IsExactlyEqualTo(X0[s])
+        assert servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx).IsExactlyEqualTo(X0[s])
     # fault: a NaN shape
     servo, _ = _servo(ControllerConfig(num_samples=13), predict, target_dr)
     ctx = servo.CreateDefaultContext()
@@ -278,7 +275,7 @@ def test_servo_stops_on_stress_fault_and_budget():
     ctx = servo.CreateDefaultContext()
     _fix(servo, ctx, m, vm, X0, REACHED)
     _tick(servo, ctx)
-    X1 = {s: servo.GetOutputPort(f"X_WE_goal_{s}").Eval(ctx) for s in SIDES}
+    X1 = {s: servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx) for s in SIDES}
     m1, vm1 = predict(X1)
     _fix(servo, ctx, m1, vm1, X1, REACHED)
     _tick(servo, ctx)
