@@ -147,8 +147,13 @@ def closed_loop():
     from shaping.closed_loop import run_shaping
     from shaping.config import load_scenario
 
+    import yaml
+
+    path = HERE.parent / "diagrams" / "shaping.yaml"
+    tasks = [k for k, v in yaml.safe_load(path.read_text()).items()
+             if isinstance(v, dict) and v.get("object", {}).get("kind") in ("sponge", "foam_noodle")]
     rows = []
-    for name in ("noodle_out_of_plane", "sponge_bend_z"):
+    for name in tasks:
         for from_camera in (False, True):
             sc = load_scenario(HERE.parent / "diagrams" / "shaping.yaml", name,
                                "{model_mesh: {from_camera: true}}" if from_camera else "{}")
@@ -156,7 +161,7 @@ def closed_loop():
             rows.append(dict(task=name, model="camera" if from_camera else "catalogue", success=r["success"],
                              true_success=r["true_success"], final_true_error_m=r["final_true_error_m"],
                              iterations=r["iterations"], reconstruction=r["reconstruction"]))
-            print(f"  {name:22s} {rows[-1]['model']:9s} success {r['success']!s:5s} true e "
+            print(f"  {name:28s} {rows[-1]['model']:9s} success {r['success']!s:5s} true e "
                   f"{r['final_true_error_m']:.4f} m, {r['iterations']} iterations", flush=True)
     return rows
 

@@ -65,6 +65,9 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="*", default=None)
     ap.add_argument("--thresholds", type=float, nargs="*", default=[0.6, 0.8, 0.9])
     ap.add_argument("--threshold_task", default="foam_noodle_2_out_of_plane_rotation")
+    ap.add_argument("--min_plant_nodes", type=int, default=None,
+                    help="run every task on a plant of at least this many vertices (see benchmarks/reachability.py)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "vision_tasks.json"))
     args = ap.parse_args()
     names = args.tasks or list(yaml.safe_load(TASKS.read_text()))
     out = {"benchmark": "vision_tasks", "date": time.strftime("%Y-%m-%d"),
@@ -75,6 +78,11 @@ def main() -> None:
     rows = []
     for name in names:
         for mode, overlay in modes.items():
+            if args.min_plant_nodes:
+                from shaping.config import load_scenario
+
+                n = max(args.min_plant_nodes, load_scenario(TASKS, name).plant_mesh.target_nodes or 0)
+                overlay = overlay[:-1] + ", plant_mesh: {target_nodes: %d}}" % n
             r = run(name, overlay)
             r["mode"] = mode
             rows.append(r)
@@ -122,11 +130,12 @@ def main() -> None:
         for r in study:
             print(f"{r['threshold']:9.2f} {str(r['success']):>7} {r['stop_reason']:>15} {r['iterations']:4d} "
                   f"{r['total_corrections']:11d} {r['final_estimated_error_m']:8.3f} {r['final_true_error_m']:8.3f}")
-    path = ROOT / "benchmarks" / "results" / "vision_tasks.json"
+    path = Path(args.out).resolve()
+    out["min_plant_nodes"] = args.min_plant_nodes
     from shaping.run import strict_json
 
     path.write_text(json.dumps(strict_json(out), indent=2) + "\n")
-    print(f"wrote {path.relative_to(ROOT)}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

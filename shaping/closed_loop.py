@@ -306,7 +306,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     build_s = time.perf_counter() - t_build
     cfg = scenario.controller
     if max_sim_time is None:  # generous: every iteration may use its whole motion timeout
-        max_sim_time = (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.settle_time + 2 * cfg.diffik_period)
+        max_sim_time = (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
     simulator = Simulator(s.diagram)
     simulator.set_target_realtime_rate(realtime_rate)
     root = simulator.get_mutable_context()

@@ -185,8 +185,11 @@ class ControllerConfig:
     improvement of the best error in `stall_iterations` (0: never).
     Motion: joints move at most `joint_velocity_fraction` of their rated
     speed, accelerate at most `joint_acceleration_limit` [rad/s^2], grippers
-    at most `max_gripper_speed` [m/s]; `settle_time` [s] is waited after a
-    step before the shape is measured; `diffik_period` [s] is the QP rate."""
+    at most `max_gripper_speed` [m/s]; after a step the shape is measured
+    once the measured grippers have settled: at least `settle_time` [s],
+    then until both move less than `settle_speed` [m/s] (rotations weighed
+    at 0.1 m per rad), at most `max_settle_time` [s]; `diffik_period` [s]
+    is the QP rate."""
 
     num_samples: int = 17
     num_features: int = 12
@@ -217,6 +220,11 @@ class ControllerConfig:
     joint_acceleration_limit: float = 5.0
     max_gripper_speed: float = 0.1
     settle_time: float = 0.03
+    # the arms lag their commands under the object's load: a fixed 0.03 s measured one step of sponge_stretch
+    # mid-swing (the grippers 1 mm from the goal, moving back); waiting for the measured grippers to come to
+    # rest costs only what it needs
+    settle_speed: float = 0.002
+    max_settle_time: float = 0.3
     diffik_period: float = 0.01
     motion_timeout: float = 3.0
 
@@ -615,6 +623,10 @@ def validate_controller(c: "ControllerConfig") -> None:
         raise ScenarioError("controller.joint_velocity_fraction must be in (0, 1]")
     if c.settle_time < 0:
         raise ScenarioError("controller.settle_time must be >= 0")
+    if not c.settle_speed > 0:
+        raise ScenarioError(f"controller.settle_speed must be positive, got {c.settle_speed}")
+    if not c.settle_time <= c.max_settle_time <= 5.0:
+        raise ScenarioError(f"controller.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
     if not 0 <= c.convergence_margin < 1:
         raise ScenarioError(f"controller.convergence_margin must be in [0, 1), got {c.convergence_margin}")
     if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:

@@ -225,6 +225,7 @@ class ServoState:
     stop_reason: str = ""
     blind_run: int = 0  # iterations in a row without an observation
     shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
+    settle_last: dict | None = None  # the measured grippers at the last tick while settling
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
 
 
@@ -337,9 +338,19 @@ class PcaServo(LeafSystem):
             if code == FAULT:
                 self._stop(st, "fault", self._measured_poses(context))
             elif code in (REACHED, STUCK) or t - st.t_phase > self.cfg.motion_timeout:
-                st.phase, st.t_phase = "settling", t
-        if st.phase == "settling" and t - st.t_phase >= self.cfg.settle_time - 1e-9:
-            st.phase = "measure"
+                st.phase, st.t_phase, st.settle_last = "settling", t, self._measured_poses(context)
+        if st.phase == "settling":
+            # measured once the grippers have come to rest (at least settle_time, at most max_settle_time)
+            X_now = self._measured_poses(context)
+            moved = np.inf
+            if st.settle_last is not None:
+                w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
+                moved = float(np.abs(w * pose_step(st.settle_last, X_now)).max()) / self.cfg.diffik_period
+            st.settle_last = X_now
+            waited = t - st.t_phase
+            if waited >= self.cfg.max_settle_time - 1e-9 or (
+                    waited >= self.cfg.settle_time - 1e-9 and moved <= self.cfg.settle_speed):
+                st.phase = "measure"
         if st.phase == "measure":
             t0 = time.perf_counter()
             m = self._shape.Eval(context)
@@ -374,13 +385,17 @@ class PcaServo(LeafSystem):
         st.log = copy_log(st.log)
         if not (np.isfinite(m).all() and np.isfinite(vm).all()):
             return self._stop(st, "fault", X)
-        fraction = np.nan
+        fraction = remaining = np.nan
         if st.commanded_step is not None:
             # how much of the commanded step the grippers made (rotations weighed
             # at 0.1 m per rad, so that both parts count)
             w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
             a, c = w * pose_step(st.step_start, X), w * st.commanded_step
             fraction = float(a @ c / max(c @ c, 1e-300))
+            # how much of the way to the goal is still to go: a step the arms could not make leaves it all;
+            # a small step after a large one can measure a negative `fraction` (the last step's overshoot
+            # settling back) although the arms are at the goal
+            remaining = float(np.linalg.norm(w * pose_step(X, st.goal)) / max(np.linalg.norm(c), 1e-300))
             st.window.push(m, X)
         m_seen = m
         if X_MC is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
@@ -425,7 +440,7 @@ class PcaServo(LeafSystem):
         if vm.max() > limit:
             return self._stop(st, "stress_limit", X)
         c = st.commanded_step
-        if (c is not None and fraction < 0.1
+        if (c is not None and fraction < 0.1 and remaining > 0.9
                 and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
             # the arms did not make a real step (over 1 mm or 0.2 deg; smaller
             # ones drown in the arms' compliance under the object's load)

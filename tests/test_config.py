@@ -100,3 +100,12 @@ def test_malformed_files_name_the_file_and_the_line(tmp_path):
         load_scenario(q, "a")
     with pytest.raises(ScenarioError, match="is a directory"):
         load_scenario(tmp_path, "a")
+
+
+def test_settle_keys_are_checked():
+    from shaping.config import ScenarioError, load_scenario
+
+    with pytest.raises(ScenarioError, match="settle_speed"):
+        load_scenario(None, None, "{controller: {settle_speed: 0.0}}")
+    with pytest.raises(ScenarioError, match="max_settle_time"):
+        load_scenario(None, None, "{controller: {settle_time: 0.2, max_settle_time: 0.1}}")

@@ -311,3 +311,55 @@ def test_no_success_while_the_camera_contradicts_the_model():
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         assert (st.phase == "stopped") == (expect == "stopped"), (explained, st.phase, st.stop_reason)
     assert st.stop_reason == "converged" and st.log.model_explained == [False, True]
+
+
+def test_the_shape_is_measured_once_the_grippers_have_come_to_rest():
+    """After a step the servo waits at least settle_time, then until the
+    measured grippers move slower than settle_speed (at most
+    max_settle_time): a gripper still swinging is not measured."""
+    from shaping.diffik import MOVING, REACHED
+
+    cfg = ControllerConfig(num_samples=15, settle_time=0.02, settle_speed=0.002, max_settle_time=0.2)
+    predict = _fake_predictor()
+    servo, _ = _servo(cfg, predict, np.r_[0.01, 0, 0, 0, 0, 0, 0, -0.01, 0, 0, 0, 0])
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)
+    _fix(servo, ctx, m, vm, X0, REACHED)
+    _tick(servo, ctx)  # the first measurement, then the first step is commanded
+    assert servo.GetOutputPort("servo_state").Eval(ctx).phase == "moving"
+    measured = len(servo.GetOutputPort("servo_state").Eval(ctx).log.estimated_error_m)
+
+    def tick_at(t, X, status):
+        ctx.SetTime(t)
+        _fix(servo, ctx, m, vm, X, status)
+        _tick(servo, ctx)
+        return servo.GetOutputPort("servo_state").Eval(ctx)
+
+    Xg = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+    tick_at(0.01, Xg, REACHED)  # reached: settling starts
+    # the grippers still swing by 0.1 mm per 10 ms tick (10 mm/s): past settle_time, not measured
+    t = 0.02
+    for k in range(5):
+        Xk = {s: RigidTransform(Xg[s].rotation(), Xg[s].translation() + [1e-4 * (k % 2), 0, 0]) for s in SIDES}
+        st = tick_at(t, Xk, REACHED)
+        assert st.phase == "settling" and len(st.log.estimated_error_m) == measured
+        t += 0.01
+    # at rest: measured within two ticks (the first compares with the last swing)
+    for j in range(2):
+        st = tick_at(t + 0.01 * j, Xg, REACHED)
+        if len(st.log.estimated_error_m) == measured + 1:
+            break
+    assert len(st.log.estimated_error_m) == measured + 1
+    assert st.phase == "moving"  # the next step
+    t += 0.01 * j
+    # never waits past max_settle_time, however the grippers move
+    Xg = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+    tick_at(t + 0.02, Xg, MOVING)
+    st = tick_at(t + 0.03, Xg, REACHED)
+    t0 = t + 0.03
+    for k in range(30):
+        Xk = {s: RigidTransform(Xg[s].rotation(), Xg[s].translation() + [1e-4 * (k % 2), 0, 0]) for s in SIDES}
+        st = tick_at(t0 + 0.01 * (k + 1), Xk, REACHED)
+        if len(st.log.estimated_error_m) == measured + 2:
+            break
+    assert len(st.log.estimated_error_m) == measured + 2 and 0.01 * (k + 1) <= 0.2 + 1e-9
