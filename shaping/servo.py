@@ -226,6 +226,7 @@ class ServoState:
     blind_run: int = 0  # iterations in a row without an observation
     shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
     settle_last: dict | None = None  # the measured grippers at the last tick while settling
+    motion_reached: bool = False  # the QP reported the last step made (not stuck, not timed out)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
 
 
@@ -338,6 +339,7 @@ class PcaServo(LeafSystem):
             if code == FAULT:
                 self._stop(st, "fault", self._measured_poses(context))
             elif code in (REACHED, STUCK) or t - st.t_phase > self.cfg.motion_timeout:
+                st.motion_reached = code == REACHED  # the QP made the whole step in command space
                 st.phase, st.t_phase, st.settle_last = "settling", t, self._measured_poses(context)
         if st.phase == "settling":
             # measured once the grippers have come to rest (at least settle_time, at most max_settle_time)
@@ -440,10 +442,12 @@ class PcaServo(LeafSystem):
         if vm.max() > limit:
             return self._stop(st, "stress_limit", X)
         c = st.commanded_step
-        if (c is not None and fraction < 0.1 and remaining > 0.9
+        if (c is not None and not st.motion_reached and fraction < 0.1 and remaining > 0.9
                 and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
-            # the arms did not make a real step (over 1 mm or 0.2 deg; smaller
-            # ones drown in the arms' compliance under the object's load)
+            # the QP could not make the step (stuck at its limits, or out of time) and the arms did not
+            # move (a real step: over 1 mm or 0.2 deg; smaller ones drown in the arms' compliance under
+            # the object's load). A step the QP made is never infeasible: the measured grippers lag it
+            # under load by up to a millimetre (a stretched sponge pulls them back)
             return self._stop(st, "infeasible_step", X)
         w = cfg.stall_iterations
         # progress: the worse of the model's and the observed error, each over its threshold

@@ -114,11 +114,16 @@ def test_a_sponge_much_softer_than_the_model_reaches_the_target():
 def test_the_poissons_ratio_is_identified_in_the_loop():
     """Compression with the plant's nu = 0.45 against the model's 0.3
     (diagrams/table4.yaml): after 20 iterations the estimate has moved from
-    0.3 to within 0.05 of 0.45 (and the model is re-solved with it)."""
+    0.3 to within 0.05 of 0.45, stays there, and the model is re-solved with
+    it. The plant has 400 vertices: at the default 135 its linear tets lock
+    at nu = 0.45 (benchmarks/reachability.py: the model-only loop's true
+    error 0.168 m there, 0.094 at 400, 0.031 for the continuum), so no
+    material explains it and the estimate wanders with the run's timing."""
     sc = load_scenario(ROOT / "diagrams" / "table4.yaml", "sponge_2_compression_rotation",
-                       "{controller: {max_iterations: 20}}")
+                       "{controller: {max_iterations: 20}, plant_mesh: {target_nodes: 400}}")
     r = run_shaping(sc)
     nu = [v for v in r["nu_estimate"] if v == v]
     assert nu and abs(nu[-1] - 0.45) < 0.05, nu
+    assert all(abs(v - 0.45) < 0.05 for v in nu[-8:]), nu  # it stays identified
     assert r["model_refactorisations"] >= 1
-    assert not r["success"]  # twenty iterations do not reach this target
+    assert not r["success"] or r["true_success"]  # no false success
