@@ -44,17 +44,16 @@ def main():
     from shaping import threads
 
     threads.configure()
-    import yaml
     from scipy.optimize import least_squares
 
     from shaping.closed_loop import run_shaping, target_poses
-    from shaping.config import load_scenario
+    from shaping.config import load_scenario, scenario_names
     from shaping.estimator import FemShapeEstimator
     from shaping.poses import apply_pose_step
     from shaping.station import MakeStation
 
     path = HERE.parent / "diagrams" / "table4.yaml"
-    tasks = args.tasks or [k for k in yaml.safe_load(path.read_text()) if isinstance(k, str)]
+    tasks = args.tasks or scenario_names(path)
     rows = []
     for name in tasks:
         sc = load_scenario(path, name)

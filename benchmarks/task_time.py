@@ -36,13 +36,12 @@ def main():
     from shaping import threads
 
     threads.configure()
-    import yaml
 
     from shaping.closed_loop import run_shaping
-    from shaping.config import load_scenario
+    from shaping.config import load_scenario, scenario_names
 
     path = HERE.parent / "diagrams" / "shaping.yaml"
-    tasks = args.tasks or [k for k in yaml.safe_load(path.read_text()) if isinstance(k, str)]
+    tasks = args.tasks or scenario_names(path)
     sets = []
     for overlay in args.config:
         rows = []

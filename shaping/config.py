@@ -421,6 +421,14 @@ def _read_yaml(path: Path):
         raise ScenarioError(f"{path}: malformed YAML: {e}") from None
 
 
+def scenario_names(scenario_file: str | Path) -> list[str]:
+    """The names of the scenarios in a scenario file, in file order."""
+    raw = _read_yaml(Path(scenario_file)) or {}
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{scenario_file}: a scenario file maps scenario names to scenarios")
+    return [k for k in raw if isinstance(k, str)]
+
+
 def load_scenario(
     scenario_file: str | Path | None = None,
     scenario_name: str | None = None,
