@@ -45,12 +45,14 @@ def _wave(scenario: Scenario):
     return (s["wave_amplitude"], s["wave_length"]) if "wave_amplitude" in s else None
 
 
-def reconstruct_at_station(station, scenario: Scenario) -> Reconstruction:
+def reconstruct_at_station(station, scenario: Scenario, frame=None) -> Reconstruction:
+    """The reconstruction of the station's first frame (`frame`, from
+    `first_frame`, when the caller has it already: rendering it costs)."""
     kind = scenario.object.kind
     if expected_class(kind) is None:
         raise ReconstructionError(f"the camera builds models of rods (foam_noodle, rope) and blocks (sponge, "
                                   f"thin_convoluted_foam, convoluted_foam), not of a {kind}")
-    rgb, depth, X_WG = first_frame(station, scenario)
+    rgb, depth, X_WG = frame if frame is not None else first_frame(station, scenario)
     params = ReconstructionParams(depth_noise_at_1m=scenario.vision.expected_depth_noise_at_1m)
     return reconstruct(rgb, depth, station.camera_info, station.X_WC, X_WG, scenario.grasp.depth,
                        expect=expected_class(scenario.object.kind), wave=_wave(scenario), params=params)
@@ -99,8 +101,9 @@ def apply_to_station(station, scenario: Scenario) -> Reconstruction:
     controller that model: the station's model mesh and grasp are replaced;
     sim-only scoring maps the model's nodes onto the real object by the
     ratio of the real to the measured size."""
-    rec = reconstruct_at_station(station, scenario)
-    _, _, X_WG = first_frame(station, scenario)
+    frame = first_frame(station, scenario)
+    rec = reconstruct_at_station(station, scenario, frame)
+    X_WG = frame[2]
     mesh_O, mesh_W, grasp = controller_model(rec, scenario, X_WG)
     station.model_mesh, station.grasp = mesh_W, grasp
     # simulation scoring: the model's nodes as material points of the real object
