@@ -75,6 +75,10 @@ def main(argv=None) -> int:
                     help="PNG of the errors per iteration and stage timings (default: beside the report, else "
                          "out/errors.png; '' for none)")
     ap.add_argument("--quiet", action="store_true", help="no progress line per iteration")
+    ap.add_argument("--hardware", action="store_true",
+                    help="drive the real cell over LCM (the scenario's hardware keys; see README: Running on your robot)")
+    ap.add_argument("--lcm_url", default=None, help="with --hardware: the LCM URL (default the scenario's, else "
+                                                    "Drake's default)")
     ap.add_argument("--reconstruct", action="store_true",
                     help="only measure the object's model on the camera's first frame and report it")
     ap.add_argument("--pick_target", action="store_true",
@@ -95,6 +99,18 @@ def main(argv=None) -> int:
         scenario_name = scenario_name or DEFAULT_NAME
     try:
         scenario = load_scenario(scenario_file, scenario_name, args.scenario_text)
+        if args.hardware or args.lcm_url is not None:
+            import dataclasses
+
+            if args.lcm_url is not None and not (args.hardware or scenario.hardware.enabled):
+                raise ScenarioError("--lcm_url needs --hardware (or hardware: true in the scenario)")
+            hw = dataclasses.replace(scenario.hardware, enabled=True)
+            if args.lcm_url is not None:
+                hw.lcm_url = args.lcm_url
+            scenario = dataclasses.replace(scenario, hardware=hw)
+            from shaping.config import validate_scenario
+
+            validate_scenario(scenario)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

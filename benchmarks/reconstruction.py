@@ -40,7 +40,7 @@ from pydrake.math import RigidTransform, RollPitchYaw  # noqa: E402
 from shaping import objects  # noqa: E402
 from shaping.config import GraspConfig, Scenario  # noqa: E402
 from shaping.grasp import compute_grasp  # noqa: E402
-from shaping.perception import DepthNoiseParams  # noqa: E402
+from shaping.sim_camera import DepthNoiseParams  # noqa: E402
 from shaping.reconstruction import ReconstructionError, align_rod, reconstruct  # noqa: E402
 from shaping.synthetic_view import arc_centreline, grasps_on_curve, render, tube_surface  # noqa: E402
 

@@ -11,10 +11,13 @@ object is untouched. Scoring against the scenario's real size happens in
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from pydrake.math import RigidTransform
 
 from shaping import objects
+from shaping.cell_model import CellModel
 from shaping.config import Scenario
 from shaping.grasp import SIDES, Grasp, compute_grasp, forward_kinematics
 from shaping.mesh import ObjectMesh
@@ -28,15 +31,15 @@ from shaping.reconstruction import (
 from shaping.run import depth_array, rgb_array
 
 
-def first_frame(station, scenario: Scenario):
+def first_frame(station, cell: CellModel, context=None):
     """The camera's first frame and both grasp frames from the measured
-    joints, at the station's initial state."""
-    ctx = station.diagram.CreateDefaultContext()
-    cam = scenario.camera.name
+    joints, at the station's initial state (or in `context`)."""
+    ctx = context if context is not None else station.CreateDefaultContext()
+    cam = cell.camera_name
     rgb = rgb_array(station.GetOutputPort(f"{cam}.rgb_image").Eval(ctx))
     depth = depth_array(station.GetOutputPort(f"{cam}.depth_image").Eval(ctx))
     q = np.concatenate([station.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
-    X_WG = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), q)
+    X_WG = forward_kinematics(cell.arms_plant, cell.arms_plant.CreateDefaultContext(), q)
     return rgb, depth, X_WG
 
 
@@ -45,16 +48,16 @@ def _wave(scenario: Scenario):
     return (s["wave_amplitude"], s["wave_length"]) if "wave_amplitude" in s else None
 
 
-def reconstruct_at_station(station, scenario: Scenario, frame=None) -> Reconstruction:
+def reconstruct_at_station(station, cell: CellModel, scenario: Scenario, frame=None) -> Reconstruction:
     """The reconstruction of the station's first frame (`frame`, from
     `first_frame`, when the caller has it already: rendering it costs)."""
     kind = scenario.object.kind
     if expected_class(kind) is None:
         raise ReconstructionError(f"the camera builds models of rods (foam_noodle, rope) and blocks (sponge, "
                                   f"thin_convoluted_foam, convoluted_foam), not of a {kind}")
-    rgb, depth, X_WG = frame if frame is not None else first_frame(station, scenario)
+    rgb, depth, X_WG = frame if frame is not None else first_frame(station, cell)
     params = ReconstructionParams(depth_noise_at_1m=scenario.vision.expected_depth_noise_at_1m)
-    return reconstruct(rgb, depth, station.camera_info, station.X_WC, X_WG, scenario.grasp.depth,
+    return reconstruct(rgb, depth, cell.camera_info, cell.X_WC, X_WG, scenario.grasp.depth,
                        expect=expected_class(scenario.object.kind), wave=_wave(scenario), params=params)
 
 
@@ -96,17 +99,14 @@ def controller_model(rec: Reconstruction, scenario: Scenario, X_WG: dict) -> tup
     return mesh_O, mesh_W, Grasp(X_WG=dict(X_WG), box=boxes)
 
 
-def apply_to_station(station, scenario: Scenario) -> Reconstruction:
-    """Reconstructs the object on the station's first frame and gives the
-    controller that model: the station's model mesh and grasp are replaced;
-    sim-only scoring maps the model's nodes onto the real object by the
-    ratio of the real to the measured size."""
-    frame = first_frame(station, scenario)
-    rec = reconstruct_at_station(station, scenario, frame)
-    X_WG = frame[2]
-    mesh_O, mesh_W, grasp = controller_model(rec, scenario, X_WG)
-    station.model_mesh, station.grasp = mesh_W, grasp
-    # simulation scoring: the model's nodes as material points of the real object
+def apply_to_cell(cell: CellModel, scenario: Scenario, frame) -> tuple[CellModel, Reconstruction, np.ndarray]:
+    """Reconstructs the object on the first frame (`first_frame`) and gives
+    the controller that model: the cell's model mesh and grasp are
+    replaced. Also returns, for simulation scoring only, the model's nodes
+    as points of the real object in its frame (scaled by the ratio of the
+    scenario's size to the measured one)."""
+    rec = reconstruct_at_station(None, cell, scenario, frame)
+    mesh_O, mesh_W, grasp = controller_model(rec, scenario, frame[2])
     true = objects.resolve_size(scenario.object.kind, scenario.object.size())
     est = model_size(rec, scenario)
     if rec.kind == "rod":
@@ -114,13 +114,8 @@ def apply_to_station(station, scenario: Scenario) -> Reconstruction:
     else:
         scale = np.array([true["width"] / est["width"], true["length"] / est["length"],
                           true["thickness"] / est["thickness"]])
-    from shaping.grasp import object_pose
-
-    X_WO_true = object_pose(scenario.object.position, scenario.object.rpy_deg)
-    pts_O = mesh_O.nodes * scale
-    station.model_material_points = pts_O @ X_WO_true.rotation().matrix().T + X_WO_true.translation()
-    station.__post_init__()
-    return rec
+    placement = dict(cell.placement, source=cell.placement.get("source", "") + "+camera_reconstruction")
+    return dataclasses.replace(cell, model_mesh=mesh_W, grasp=grasp, placement=placement), rec, mesh_O.nodes * scale
 
 
 def reconstruction_report(rec: Reconstruction, scenario: Scenario | None = None) -> dict:

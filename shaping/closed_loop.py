@@ -4,9 +4,12 @@ ICP correction) -> PCA servo -> dual-arm QP -> joint commands. With
 `vision.enabled: false` the servo reads the FEM estimate alone, as in the
 paper's simulated experiments.
 
-`build_shaping_diagram` wires it; `run_shaping` simulates until the servo
-stops and returns the report. Ground truth (the plant's deformable state)
-is read only here, for scoring, never by the controller's systems.
+`build_shaping_diagram` wires it around a station (simulated, or the real
+cell over LCM: `hardware`); `run_shaping` runs it until the servo stops and
+returns the report. The controller knows the cell only through its
+`CellModel`. Ground truth (the simulated plant's deformable state) is read
+only here, through `shaping.sim_scoring`, for scoring, never by the
+controller's systems; on hardware there is none.
 """
 
 from __future__ import annotations
@@ -24,21 +27,23 @@ from shaping.config import Scenario
 from shaping.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.estimator import FemShapeEstimator, GripperPoses
 from shaping.fem import FemError
-from shaping.grasp import SIDES, UnreachableError, displaced_pose, forward_kinematics, solve_ik
+from shaping.grasp import SIDES, UnreachableError, displaced_pose, solve_ik
 from shaping.cloud_fit import FitParams
 from shaping.icp import STATUS, IcpCorrection, IcpParams, SurfaceSampler
 from shaping.observation import ObservedShapeError, TargetView, default_threshold
 from shaping.perception import CameraPerception, PerceptionParams
 from shaping.run import advance_recorded, rgb_array, save_png
 from shaping.servo import PcaServo, ServoState, initial_window
-from shaping.station import DeformableMeshcatVisualizer, MakeStation, Station
+from shaping.cell_model import CellModel, MakeCellModel
+from shaping.station import MakeStation
+from shaping.visualization import DeformableMeshcatVisualizer
 
 
 @dataclasses.dataclass
 class ShapingSetup:
     diagram: object
-    station: Station
-    station_system: object
+    cell: CellModel  # what the controller knows of the cell
+    station_system: object  # the station diagram inside `diagram`
     estimator: FemShapeEstimator
     servo: PcaServo
     diffik: DualArmDiffIk
@@ -54,42 +59,91 @@ class ShapingSetup:
     reconstruction: dict | None = None  # model_mesh.from_camera: what the camera measured (shaping.camera_model)
     observed: ObservedShapeError | None = None
     kinematic_bound_s: float | None = None  # the least time the arms need for the task (shaping.kinematic_bound)
+    scoring: object = None  # shaping.sim_scoring.SimScoring in simulation, None on hardware
+    hardware: object = None  # shaping.hardware.HardwareLink on hardware (the LCM, the command gates)
 
 
-def target_poses(station: Station, scenario: Scenario) -> dict:
+def target_poses(cell: CellModel, scenario: Scenario) -> dict:
     t = scenario.target
-    return {s: displaced_pose(station.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
+    return {s: displaced_pose(cell.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
 
 
-def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) -> ShapingSetup:
+def _cell_and_scoring(scenario: Scenario, station, hardware_link):
+    """The controller's cell model (from the scenario in simulation, from
+    the first measurements on hardware; the camera's model when
+    `model_mesh.from_camera`), and the sim scoring where there is ground
+    truth. Returns (cell, scoring, reconstruction report)."""
+    from shaping.sim_scoring import SimScoring, has_ground_truth
+
+    frame = None
+    if hardware_link is not None:
+        first = hardware_link.first
+        cloud = None
+        if not scenario.model_mesh.from_camera:
+            from shaping.perception import PerceptionError, PerceptionParams, object_cloud
+
+            from shaping.cell_model import camera_intrinsics, camera_pose
+
+            try:
+                cloud, _ = object_cloud(first.rgb, first.depth, camera_intrinsics(scenario.camera),
+                                        camera_pose(scenario.camera), None,
+                                        PerceptionParams(depth_margin=scenario.vision.depth_margin))
+            except PerceptionError as e:
+                from shaping.cell_model import CellModelError
+
+                raise CellModelError(f"the first camera frame shows no object between the grippers ({e})") from e
+        cell = MakeCellModel(scenario, q_measured=first.q, cloud_W=cloud)
+        frame = (first.rgb, first.depth, cell.X_WG())
+    else:
+        cell = MakeCellModel(scenario)
+    scoring = SimScoring(scenario) if has_ground_truth(station) else None
+    reconstruction = None
+    if scenario.model_mesh.from_camera:  # the controller's model measured on the first frame
+        from shaping.camera_model import apply_to_cell, first_frame, reconstruction_report
+
+        frame = frame or first_frame(station, cell)
+        cell, rec, points_O = apply_to_cell(cell, scenario, frame)
+        if scoring is not None:
+            scoring = SimScoring(scenario, points_O)
+        reconstruction = reconstruction_report(rec, scenario if scoring is not None else None)
+    return cell, scoring, reconstruction
+
+
+def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
+                          hardware: bool | None = None) -> ShapingSetup:
+    """The closed loop around the station. `hardware` (default the
+    scenario's `hardware.enabled`): the real cell over LCM; this waits for
+    both arms' status and a camera frame (`hardware.connect_timeout_s`)."""
     if scenario.target is None:
         raise ValueError("this scenario has no target: add target: {left: ..., right: ...} to shape the object")
     cfg = scenario.controller
-    station = MakeStation(scenario, meshcat)
-    reconstruction = None
-    if scenario.model_mesh.from_camera:  # the controller's model measured on the first frame
-        from shaping.camera_model import apply_to_station, reconstruction_report
+    hardware = scenario.hardware.enabled if hardware is None else hardware
+    link = None
+    if hardware:
+        from shaping.hardware import HardwareLink
 
-        reconstruction = reconstruction_report(apply_to_station(station, scenario), scenario)
+        link = HardwareLink.connect(scenario)
+    station = MakeStation(scenario, meshcat, hardware=hardware, lcm=link.lcm if link else None)
+    cell, scoring, reconstruction = _cell_and_scoring(scenario, station, link)
     margin = np.radians(scenario.station.ik_joint_margin_deg)
-    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material,
+    estimator = FemShapeEstimator(cell.model_mesh, cell.grasp, scenario.estimator_material,
                                   gravity=scenario.estimator.gravity)
-    X0 = forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(), station.q_grasp)
+    X0 = cell.X_WG()
 
     # Target selection: the model's shape at the target gripper poses, refused
     # before anything moves if the arms cannot reach it. A target over the
     # stress limit is not refused: the servo goes toward it and stops before
     # a step that would cross the limit (the paper's Fig. 22).
-    X_target = target_poses(station, scenario)
+    X_target = target_poses(cell, scenario)
     target_check, target_detail = "", ""
     try:
-        solve_ik(station.arms_plant, X_target, q_guess=station.q_grasp, joint_margin=margin)
+        solve_ik(cell.arms_plant, X_target, q_guess=cell.q_grasp, joint_margin=margin)
     except UnreachableError as e:
         target_check, target_detail = "target_unreachable", str(e)
     if target_check:
         # The servo starts stopped and never uses a target shape; the model's
         # shape at poses the arms cannot reach is not computed.
-        m_star, vm_star = station.model_mesh.nodes.copy(), np.zeros(station.model_mesh.num_nodes)
+        m_star, vm_star = cell.model_mesh.nodes.copy(), np.zeros(cell.model_mesh.num_nodes)
     else:
         try:
             m_star, vm_star = estimator.predict(X_target, warm=False)
@@ -98,44 +152,46 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
             target_check = "target_unreachable"
             target_detail = (f"the target gripper poses give the model no equilibrium shape ({e}); "
                              "choose a target that does not buckle or crush the object")
-            m_star, vm_star = station.model_mesh.nodes.copy(), np.zeros(station.model_mesh.num_tets)
+            m_star, vm_star = cell.model_mesh.nodes.copy(), np.zeros(cell.model_mesh.num_tets)
 
     rng = np.random.default_rng(scenario.random_seed)
     window, discarded = initial_window(estimator.predict, X0, cfg, rng)
 
     builder = DiagramBuilder()
-    st = builder.AddSystem(station.diagram)
-    poses = builder.AddSystem(GripperPoses(station.arms_plant))
+    st = builder.AddSystem(station)
+    poses = builder.AddSystem(GripperPoses(cell.arms_plant))
     builder.AddSystem(estimator)
     v = scenario.vision
-    mesh = station.model_mesh
+    mesh = cell.model_mesh
     sampler = SurfaceSampler(mesh, IcpParams().surface_spacing)
     view = None
     obs_threshold = np.inf
     if v.enabled:
         holding = np.concatenate([estimator.holding[s] for s in SIDES])
-        view = TargetView(mesh, m_star, station.X_WC, holding, *sampler.points_normals(mesh.visual_positions(m_star)),
-                          image_size=(scenario.camera.width, scenario.camera.height), intrinsics=station.camera_info)
+        view = TargetView(mesh, m_star, cell.X_WC, holding, *sampler.points_normals(mesh.visual_positions(m_star)),
+                          image_size=(scenario.camera.width, scenario.camera.height), intrinsics=cell.camera_info)
         obs_threshold = cfg.observed_error_threshold or default_threshold(
             cfg.error_threshold, mesh.num_nodes, v.expected_depth_noise_at_1m, view.depth, view.params.neighbours)
     servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check,
                                        error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets,
                                        observe=v.enabled, observed_threshold=obs_threshold,
                                        min_coverage=v.min_coverage, max_blind=v.max_blind_iterations))
-    limits = DiffIkLimits.from_plant(station.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
+    limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
     bound = None
     if not target_check:
         from shaping.kinematic_bound import kinematic_bound
 
         try:
-            bound = kinematic_bound(station.arms_plant, station.q_grasp, X_target, limits.v_max, limits.a_max, margin)
+            bound = kinematic_bound(cell.arms_plant, cell.q_grasp, X_target, limits.v_max, limits.a_max, margin)
         except UnreachableError:  # the straight path leaves the limits: the bound is not defined
             bound = None
-    diffik = builder.AddSystem(DualArmDiffIk(station.arms_plant, limits, period=cfg.diffik_period,
-                                             max_speed=cfg.max_gripper_speed, q_nominal=station.q_grasp))
+    diffik = builder.AddSystem(DualArmDiffIk(cell.arms_plant, limits, period=cfg.diffik_period,
+                                             max_speed=cfg.max_gripper_speed, q_nominal=cell.q_grasp))
     for s in SIDES:
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), poses.GetInputPort(f"iiwa_{s}.position_measured"))
+        builder.Connect(st.GetOutputPort(f"iiwa_{s}.velocity_estimated"),
+                        poses.GetInputPort(f"iiwa_{s}.velocity_estimated"))
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), diffik.GetInputPort(f"iiwa_{s}.position_measured"))
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), estimator.GetInputPort(f"X_WG_{s}"))
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), servo.GetInputPort(f"X_WG_{s}"))
@@ -145,7 +201,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     perception = icp = observed = None
     vm_port = estimator.GetOutputPort("von_mises_element")
     if v.enabled:
-        perception = builder.AddSystem(CameraPerception(station.camera_info, station.X_WC,
+        perception = builder.AddSystem(CameraPerception(cell.camera_info, cell.X_WC,
                                                         PerceptionParams(depth_margin=v.depth_margin)))
         noise = v.expected_depth_noise_at_1m * view.depth ** 2
         icp = builder.AddSystem(IcpCorrection(
@@ -183,8 +239,9 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
     builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(vm_port, servo.GetInputPort("von_mises"))
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
+    builder.Connect(st.GetOutputPort("robot.fault"), servo.GetInputPort("robot_fault"))
+    builder.Connect(poses.GetOutputPort("gripper_speed"), servo.GetInputPort("gripper_speed"))
     if meshcat is not None:
-        mesh = station.model_mesh
         target_vis = builder.AddSystem(DeformableMeshcatVisualizer(
             meshcat, "/shaping/target", mesh, rgba=(0.9, 0.1, 0.1, 1.0), publish_period=1.0, wireframe=True))
         src = builder.AddSystem(ConstantVectorSource(m_star.ravel()))
@@ -194,9 +251,9 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None) ->
         # the servo's last measurement: drawing it does not run the camera, ICP or FEM again
         builder.Connect(servo.GetOutputPort("last_shape"), est_vis.get_input_port(0))
     diagram = builder.Build()
-    return ShapingSetup(diagram, station, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
+    return ShapingSetup(diagram, cell, st, estimator, servo, diffik, X_target, m_star, float(vm_star.max()),
                         discarded, target_check, perception, icp, obs_threshold if v.enabled else None, target_detail,
-                        reconstruction, observed, bound)
+                        reconstruction, observed, bound, scoring, link)
 
 
 def _stats(values) -> dict:
@@ -308,44 +365,56 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     if max_sim_time is None:  # generous: every iteration may use its whole motion timeout
         max_sim_time = (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
     simulator = Simulator(s.diagram)
-    simulator.set_target_realtime_rate(realtime_rate)
+    # the real cell runs in real time: the controller's clock is the wall clock
+    simulator.set_target_realtime_rate(1.0 if s.hardware is not None else realtime_rate)
     root = simulator.get_mutable_context()
     servo_ctx = s.servo.GetMyContextFromRoot(root)
     st_ctx = s.station_system.GetMyContextFromRoot(root)
     m_star = s.target_mesh.ravel()
     true_err, true_rms, model_err = [], [], []
-    plant = s.station.plant
-    plant_ctx = plant.GetMyContextFromRoot(root)
-    q_lo, q_hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    # the joints' distance to the robot's hard limits, from the measured joints (as on hardware)
+    q_lo, q_hi = s.cell.arms_plant.GetPositionLowerLimits(), s.cell.arms_plant.GetPositionUpperLimits()
+    q_ports = [s.station_system.GetOutputPort(f"iiwa_{side}.position_measured") for side in SIDES]
+    gt_port = s.station_system.GetOutputPort("object.sim_ground_truth_positions") if s.scoring else None
     margin = [np.inf]
 
     def monitor(context):
-        q = plant.GetPositions(plant_ctx)  # (arm joints only; the object is a deformable body)
+        q = np.concatenate([p.Eval(st_ctx) for p in q_ports])
         margin[0] = min(margin[0], float(np.min(np.minimum(q - q_lo, q_hi - q))))
         state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
-        while len(true_err) < len(state.log.estimated_error_m):  # a new measurement: score it on ground truth
-            gt = s.station_system.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx)
-            d = s.station.truth_at_model_nodes(gt).ravel() - m_star
-            true_err.append(float(np.linalg.norm(d)))
-            # how far the controller's (corrected) model is from the object: what the correction is for
-            model_err.append(float(np.linalg.norm(s.station.truth_at_model_nodes(gt).ravel() - state.window.M[:, -1])))
-            true_rms.append(float(np.sqrt(np.mean(np.sum(d.reshape(-1, 3) ** 2, axis=1)))))
+        while len(model_err) < len(state.log.estimated_error_m):  # a new measurement
+            truth = None
+            if gt_port is not None:  # simulation: score it on ground truth
+                gt = gt_port.Eval(st_ctx)
+                e, rms = s.scoring.true_error(gt, m_star)
+                true_err.append(e)
+                true_rms.append(rms)
+                # how far the controller's (corrected) model is from the object: what the correction is for
+                truth = s.scoring.truth_at_model_nodes(gt).ravel()
+                model_err.append(float(np.linalg.norm(truth - state.window.M[:, -1])))
+            else:
+                model_err.append(None)
             if progress:
-                print(progress_line(state.log, len(true_err) - 1, true_err[-1], context.get_time()), flush=True)
+                i = len(model_err) - 1
+                print(progress_line(state.log, i, true_err[i] if truth is not None else None, context.get_time()),
+                      flush=True)
         if state.phase == "stopped":
             return EventStatus.ReachedTermination(s.servo, state.stop_reason)
         return EventStatus.DidNothing()
 
     simulator.set_monitor(monitor)
-    simulator.Initialize()
     interrupted = False
     t_run = time.perf_counter()
     try:
+        simulator.Initialize()
         wall = advance_recorded(simulator, meshcat, max_sim_time)
     except KeyboardInterrupt:
-        # Ctrl-C: the simulation stops where it is (on hardware the arms hold
-        # their last command) and the report of what ran is kept
+        # Ctrl-C: the run stops where it is, the arms hold (on hardware the
+        # gates publish the measured joints, then nothing) and the report
+        # of what ran is kept
         interrupted, wall = True, time.perf_counter() - t_run
+    if s.hardware is not None:
+        s.hardware.hold(s.station_system, st_ctx)
     state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
     log = state.log
     stop = "interrupted" if interrupted else (state.stop_reason or "sim_time_limit")
@@ -354,14 +423,17 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     report = {
         "scenario": scenario_name,
         "object": scenario.object.kind,
-        "model_nodes": s.station.model_mesh.num_nodes,
-        "plant_nodes": s.station.plant_mesh.num_nodes,
+        "model_nodes": s.cell.model_mesh.num_nodes,
+        "plant_nodes": s.scoring.plant_mesh.num_nodes if s.scoring else None,
+        "hardware": s.hardware is not None,
+        "model_placement": s.cell.placement,
         # success is a claim about the object: the model AND the camera say it is there
         "success": stop == "converged",
         # simulation only, for comparison: the plant's ground truth meets the threshold
         "true_success": final_true is not None and final_true <= cfg.error_threshold,
         "stop_reason": stop,
-        "stop_detail": s.target_detail or (s.estimator.last_error if stop == "fault" else ""),
+        "stop_detail": s.target_detail or (s.estimator.last_error if stop == "fault" else "") or (
+            s.hardware.fault_detail(s.station_system) if s.hardware is not None else ""),
         "iterations": state.iteration,
         "error_threshold_m": cfg.error_threshold,
         "observed_error_threshold_m": s.observed_error_threshold,
@@ -426,7 +498,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     if camera_png is not None:
         rgb = rgb_array(s.station_system.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
         est = s.estimator.GetOutputPort("tet_positions").Eval(s.estimator.GetMyContextFromRoot(root)).reshape(-1, 3)
-        info, X_WC = s.station.camera_info, s.station.X_WC
+        info, X_WC = s.cell.camera_info, s.cell.X_WC
         save_png(camera_png, overlay(rgb, [(project_points(s.target_mesh, X_WC, info), (230, 30, 30)),
                                            (project_points(est, X_WC, info), (30, 80, 230))]))
         report["camera_png"] = str(camera_png)

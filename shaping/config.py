@@ -113,6 +113,13 @@ class CameraSettings:
     # and the fraction of pixels with no depth.
     depth_noise_std_at_1m: float = 0.0
     depth_dropout: float = 0.0
+    # Where the frames come from: "auto" (the simulated camera in simulation,
+    # LCM on hardware), "sim", "lcm" (Drake's lcmt_image_array on
+    # `lcm_channel`, colour + depth aligned to it) or "realsense" (a D435
+    # through pyrealsense2; `realsense_serial` picks one, "" the first).
+    source: str = "auto"
+    lcm_channel: str = "CAMERA_IMAGES"
+    realsense_serial: str = ""
 
 
 @dataclasses.dataclass
@@ -278,6 +285,33 @@ class EstimatorConfig:
 
 
 @dataclasses.dataclass
+class HardwareConfig:
+    """The station over LCM (`enabled`, or `run_diagram.py --hardware`):
+    each arm through Drake's IIWA messages as the FRI driver
+    (drake-iiwa-driver) speaks them, on the named channels; `lcm_url` ""
+    is Drake's default ($LCM_DEFAULT_URL, else udpm://239.255.76.67:7667).
+    The controller waits `connect_timeout_s` for both arms' status and the
+    first camera frame; no status for `status_timeout_s` stops it
+    (robot_status_timeout), no new frame for `camera_timeout_s` makes an
+    iteration `no_cloud`. A scenario may say `hardware: true` for
+    `hardware: {enabled: true}`."""
+
+    enabled: bool = False
+    lcm_url: str = ""
+    connect_timeout_s: float = 10.0
+    status_timeout_s: float = 0.05
+    camera_timeout_s: float = 0.2
+    left_command_channel: str = "IIWA_COMMAND_LEFT"
+    left_status_channel: str = "IIWA_STATUS_LEFT"
+    right_command_channel: str = "IIWA_COMMAND_RIGHT"
+    right_status_channel: str = "IIWA_STATUS_RIGHT"
+
+    def channels(self, side: str) -> tuple[str, str]:
+        """(command, status) channel of an arm."""
+        return getattr(self, f"{side}_command_channel"), getattr(self, f"{side}_status_channel")
+
+
+@dataclasses.dataclass
 class Scenario:
     random_seed: int = 0
     simulation_duration: float = 4.0
@@ -302,6 +336,7 @@ class Scenario:
     # (translation [m], rotation about the object's centre): the paper's
     # misaligned noodle. The camera correction has to find it.
     model_offset: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+    hardware: HardwareConfig = dataclasses.field(default_factory=HardwareConfig)
 
 
 # ----------------------------------------------------------------------------
@@ -457,6 +492,7 @@ def load_scenario(
             raise ScenarioError(
                 f"no scenario named '{scenario_name}' in {path}; it has: {', '.join(map(str, raw))}"
             )
+        raw[scenario_name] = _shorthands(raw[scenario_name])
         _check_keys(raw[scenario_name], Scenario, "")
         try:
             scenario = yaml_load_typed(
@@ -475,6 +511,7 @@ def load_scenario(
     except yaml.YAMLError as e:
         raise ScenarioError(f"--scenario_text is not valid YAML: {e}") from e
     if overlay:
+        overlay = _shorthands(overlay)
         _check_keys(overlay, Scenario, "")
         try:
             scenario = yaml_load_typed(schema=Scenario, data=yaml.safe_dump(overlay), defaults=scenario)
@@ -482,6 +519,13 @@ def load_scenario(
             raise ScenarioError(f"--scenario_text: {e}") from e
     validate_scenario(scenario)
     return scenario
+
+
+def _shorthands(raw):
+    """`hardware: true` / `false` for `hardware: {enabled: ...}`."""
+    if isinstance(raw, dict) and isinstance(raw.get("hardware"), bool):
+        raw = dict(raw, hardware={"enabled": raw["hardware"]})
+    return raw
 
 
 def _vec(value, n: int, name: str) -> np.ndarray:
@@ -598,6 +642,18 @@ def validate_scenario(s: Scenario) -> None:
         raise ScenarioError("camera.depth_noise_std_at_1m must be >= 0 and camera.depth_dropout in [0, 1)")
     _vec(s.model_offset.translation, 3, "model_offset.translation")
     _vec(s.model_offset.rpy_deg, 3, "model_offset.rpy_deg")
+    if c.source not in ("auto", "sim", "lcm", "realsense"):
+        raise ScenarioError(f"camera.source must be auto, sim, lcm or realsense, got '{c.source}'")
+    h = s.hardware
+    for name, hi in (("connect_timeout_s", 600.0), ("status_timeout_s", 1.0), ("camera_timeout_s", 10.0)):
+        if not 0 < getattr(h, name) <= hi:
+            raise ScenarioError(f"hardware.{name} must be in (0, {hi}] s, got {getattr(h, name)}")
+    for side in ("left", "right"):
+        for ch in h.channels(side):
+            if not ch or any(x.isspace() for x in ch):
+                raise ScenarioError(f"hardware {side} LCM channel names must be non-empty without spaces, got '{ch}'")
+    if h.enabled and c.source == "sim":
+        raise ScenarioError("camera.source sim needs the simulated station; on hardware use lcm or realsense")
 
 
 def validate_controller(c: "ControllerConfig") -> None:

@@ -116,9 +116,19 @@ class GripperPoses(LeafSystem):
         input_ports:
         - iiwa_left.position_measured
         - iiwa_right.position_measured
+        - iiwa_left.velocity_estimated (optional)
+        - iiwa_right.velocity_estimated (optional)
         output_ports:
         - X_WG_left
         - X_WG_right
+        - gripper_speed
+
+    `gripper_speed` (1): how fast the grippers move by the robot's own
+    velocity estimates, the largest component of |V_WG| over both grippers
+    with rotations weighed at 0.1 m per rad (the servo's settle measure);
+    NaN without velocity inputs. A robot whose status repeats (a driver
+    that stalls) still reports the velocity it had, where differences of
+    positions on the controller's clock would read rest.
     """
 
     def __init__(self, arms_plant: MultibodyPlant):
@@ -126,11 +136,33 @@ class GripperPoses(LeafSystem):
         self._plant = arms_plant
         self._ctx = arms_plant.CreateDefaultContext()
         self._q = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
+        self._v = [self.DeclareVectorInputPort(f"iiwa_{s}.velocity_estimated", 7) for s in SIDES]
         for side in SIDES:
             self.DeclareAbstractOutputPort(
                 f"X_WG_{side}", lambda: AbstractValue.Make(RigidTransform()),
                 lambda context, out, side=side: out.set_value(self._poses(context)[side]),
             )
+        self.DeclareVectorOutputPort("gripper_speed", 1, lambda c, o: o.SetAtIndex(0, self._speed(c)))
+
+    def _speed(self, context) -> float:
+        if not all(p.HasValue(context) for p in self._v):
+            return float("nan")
+        q = np.concatenate([p.Eval(context) for p in self._q])
+        v = np.concatenate([p.Eval(context) for p in self._v])
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
+            return float("nan")
+        from pydrake.multibody.tree import JacobianWrtVariable
+
+        from shaping.grasp import grasp_frame, set_arm_positions
+
+        set_arm_positions(self._plant, self._ctx, q)
+        w = np.r_[np.full(3, 0.1), np.ones(3)]  # Drake's [angular; linear]
+        worst = 0.0
+        for side in SIDES:
+            J = self._plant.CalcJacobianSpatialVelocity(self._ctx, JacobianWrtVariable.kV, grasp_frame(self._plant, side),
+                                                        np.zeros(3), self._plant.world_frame(), self._plant.world_frame())
+            worst = max(worst, float(np.abs(w * (J @ v)).max()))
+        return worst
 
     def _poses(self, context) -> dict:
         q = np.concatenate([p.Eval(context) for p in self._q])

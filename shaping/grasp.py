@@ -147,6 +147,31 @@ def compute_grasp(mesh_O: ObjectMesh, X_WO: RigidTransform, cfg: GraspConfig) ->
     return Grasp(X_WG=X_WG, box=box)
 
 
+@dataclasses.dataclass(frozen=True)
+class GraspPlan:
+    """Where a scenario's object was grasped: the object frame's pose X_WO,
+    both grasp frames and holding boxes, and the joint positions that put
+    the grippers there. The simulated world starts from it, and the
+    controller's cell model assumes it (in simulation; on hardware the
+    measured joints replace it)."""
+
+    X_WO: RigidTransform
+    grasp: Grasp
+    q_grasp: np.ndarray  # (14,)
+
+
+def plan_grasp(scenario, arms_plant: MultibodyPlant) -> GraspPlan:
+    """The scenario's grasp: the catalogue object at `object.position` /
+    `rpy_deg`, held `grasp.depth` from each end, reached by IK."""
+    from shaping.objects import scenario_mesh
+
+    X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
+    grasp = compute_grasp(scenario_mesh(scenario.object, scenario.model_mesh), X_WO, scenario.grasp)
+    q = solve_ik(arms_plant, grasp.X_WG, joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
+                 position_tolerance=1e-6, angle_tolerance=1e-5)
+    return GraspPlan(X_WO, grasp, q)
+
+
 def displaced_pose(X_WG0: RigidTransform, d: GripperDisplacement) -> RigidTransform:
     """The grasp pose moved by a world-frame translation and a rotation
     about the grasp point (roll-pitch-yaw in degrees, world axes)."""

@@ -312,6 +312,14 @@ def make_object_mesh(
     return mesh
 
 
+def scenario_mesh(obj, mesh_cfg) -> ObjectMesh:
+    """The catalogue mesh of a scenario's object (`ObjectConfig`) at a
+    resolution (`MeshConfig`), in the object's own frame."""
+    return make_object_mesh(obj.kind, obj.size(), target_nodes=mesh_cfg.target_nodes,
+                            element_size=mesh_cfg.element_size, visual_refinement=mesh_cfg.visual_refinement,
+                            mesh_file=obj.mesh_file)
+
+
 def _matches(mesh: ObjectMesh, kind: str, s: dict[str, float], target_nodes: int | None) -> bool:
     """A cached mesh is what was asked for: its kind, its node count (within
     the 5 % the search meets) and its length along the object's axis (y)."""

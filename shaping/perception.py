@@ -15,8 +15,8 @@ work):
    segmented by that hue and its brightness band;
 4. back-projection with the intrinsics, then the camera pose X_WC.
 
-`CameraPerception` is the LeafSystem; `DepthNoise` degrades a depth image
-the way a stereo depth camera does (noise growing as z^2, dropped pixels).
+`CameraPerception` is the LeafSystem. (The simulated camera's depth noise is the
+simulation's: `shaping.sim_camera`.)
 """
 
 from __future__ import annotations
@@ -206,8 +206,13 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
                  hue: ObjectHue | None, p: PerceptionParams = PerceptionParams()) -> tuple[np.ndarray, ObjectHue]:
     """The object's points in the world frame (k, 3), and the hue used (the
     one given, or found on this frame when None)."""
+    if rgb.size == 0 or depth.size == 0:
+        raise PerceptionError("the camera frame is empty (no image received yet)")
     if depth.shape != rgb.shape[:2]:
         raise PerceptionError(f"colour {rgb.shape[:2]} and depth {depth.shape} images differ in size")
+    if (info.width(), info.height()) != (depth.shape[1], depth.shape[0]):
+        raise PerceptionError(f"the frame is {depth.shape[1]}x{depth.shape[0]} but the intrinsics are for "
+                              f"{info.width()}x{info.height()}")
     hsv = hsv_of(rgb)
     grip = gripper_mask(hsv, p)
     region = between_grippers(grip, depth, p)
@@ -270,50 +275,3 @@ class CameraPerception(LeafSystem):
             cloud = np.zeros((0, 3))
         output.set_value(cloud)
         self.process_ms.append(1e3 * (time.perf_counter() - t0))
-
-
-@dataclasses.dataclass(frozen=True)
-class DepthNoiseParams:
-    """A stereo depth camera's errors: Gaussian noise with std
-    `std_at_1m` * z^2 (RealSense D435 at 848 px, 0.08 px subpixel: about
-    2.6 mm at 1 m), and a fraction `dropout` of pixels returning no depth."""
-
-    std_at_1m: float = 0.0026
-    dropout: float = 0.02
-    seed: int = 0
-
-
-def noisy_depth(depth: np.ndarray, p: DepthNoiseParams, rng: np.random.Generator) -> np.ndarray:
-    d = depth.astype(np.float32, copy=True)
-    ok = np.isfinite(d) & (d > 0)
-    d[ok] += (p.std_at_1m * d[ok] ** 2 * rng.standard_normal(int(ok.sum()))).astype(np.float32)
-    d[ok & (rng.random(d.shape) < p.dropout)] = 0.0  # no return
-    return d
-
-
-class DepthNoise(LeafSystem):
-    """A depth image degraded by `noisy_depth`; the noise of a frame depends
-    only on the seed and the time, so a rerun is the same run.
-
-    .. pydrake_system::
-
-        name: DepthNoise
-        input_ports:
-        - depth_image
-        output_ports:
-        - depth_image
-    """
-
-    def __init__(self, params: DepthNoiseParams, width: int, height: int):
-        super().__init__()
-        self.params = params
-        self._in = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
-        self.DeclareAbstractOutputPort("depth_image", lambda: AbstractValue.Make(ImageDepth32F(width, height)),
-                                       self._calc)
-
-    def _calc(self, context, output):
-        img = self._in.Eval(context)
-        d = np.array(img.data, copy=False)[:, :, 0]
-        rng = np.random.default_rng([self.params.seed, int(round(context.get_time() * 1e6))])
-        out = output.get_mutable_value()
-        np.array(out.mutable_data, copy=False)[:, :, 0] = noisy_depth(d, self.params, rng)

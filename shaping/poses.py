@@ -61,6 +61,20 @@ def gripper_distance(X: dict) -> float:
     return float(np.linalg.norm(X["left"].translation() - X["right"].translation()))
 
 
+def look_at(position, target, up=(0.0, 0.0, 1.0)) -> RigidTransform:
+    """A camera pose X_WC looking from `position` at `target` (Drake's
+    camera frame: z forward, x right, y down)."""
+    p, t, up = (np.asarray(v, float) for v in (position, target, up))
+    z = t - p
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:  # looking straight up or down
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
+
+
 def pose_error(X_cur: dict, X_goal: dict) -> np.ndarray:
     """Stacked spatial error [w_l, v_l, w_r, v_r] (12), Drake's [angular; linear] order."""
     out = []

@@ -15,9 +15,11 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, LogVectorOutput, TrajectorySource
 
 from shaping.config import Scenario
-from shaping.grasp import SIDES, forward_kinematics
+from shaping.cell_model import MakeCellModel
+from shaping.grasp import SIDES
 from shaping.scripted_motion import make_joint_trajectory
-from shaping.station import MakeStation, Station
+from shaping.sim_scoring import SimScoring
+from shaping.station import MakeStation
 
 
 def rgb_array(image) -> np.ndarray:
@@ -45,14 +47,15 @@ def make_meshcat() -> Meshcat:
 
 
 def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, log_period: float = 0.05):
-    """Station + joint-trajectory source + loggers, as one diagram."""
-    station = MakeStation(scenario, meshcat)
+    """Station + joint-trajectory source + loggers, as one diagram; returns
+    (diagram, cell, station, logs, trajectory)."""
+    cell = MakeCellModel(scenario)
     traj = make_joint_trajectory(
-        station.arms_plant, station.grasp, station.q_grasp, scenario.scripted_motion,
+        cell.arms_plant, cell.grasp, cell.q_grasp, scenario.scripted_motion,
         joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
     )
     builder = DiagramBuilder()
-    st = builder.AddSystem(station.diagram)
+    st = builder.AddSystem(MakeStation(scenario, meshcat))
     source = builder.AddSystem(TrajectorySource(traj))
     demux = builder.AddSystem(Demultiplexer([7, 7]))
     builder.Connect(source.get_output_port(), demux.get_input_port())
@@ -63,7 +66,7 @@ def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, l
         logs[f"meas_{side}"] = LogVectorOutput(st.GetOutputPort(f"iiwa_{side}.position_measured"), builder, log_period)
     logs["truth"] = LogVectorOutput(st.GetOutputPort("object.sim_ground_truth_positions"), builder, log_period)
     diagram = builder.Build()
-    return diagram, station, st, logs, traj
+    return diagram, cell, st, logs, traj
 
 
 def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: float) -> float:
@@ -80,22 +83,6 @@ def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: flo
     return wall
 
 
-def grasp_tracking_error(station: Station, q_meas: np.ndarray, truth: np.ndarray) -> float:
-    """Max distance [m] between the held plant vertices and where a rigid
-    grasp would put them, given the measured arm joints (one time sample)."""
-    ctx = station.arms_plant.CreateDefaultContext()
-    X0 = forward_kinematics(station.arms_plant, ctx, station.q_grasp)
-    X = forward_kinematics(station.arms_plant, ctx, q_meas)
-    worst = 0.0
-    for side in SIDES:
-        idx = station.held_vertices[side]
-        rest = station.plant_mesh.nodes[idx]
-        X_rel = X[side] @ X0[side].inverse()
-        expect = rest @ X_rel.rotation().matrix().T + X_rel.translation()
-        worst = max(worst, float(np.linalg.norm(truth.reshape(-1, 3)[idx] - expect, axis=1).max()))
-    return worst
-
-
 def run_scripted(
     scenario: Scenario,
     scenario_name: str = "",
@@ -106,7 +93,8 @@ def run_scripted(
 ) -> dict:
     """Simulates the scripted motion; returns the report (a JSON-able dict)."""
     t_build = time.perf_counter()
-    diagram, station, st, logs, traj = build_scripted_diagram(scenario, meshcat)
+    diagram, cell, st, logs, traj = build_scripted_diagram(scenario, meshcat)
+    scoring = SimScoring(scenario)
     build_s = time.perf_counter() - t_build
     duration = scenario.simulation_duration if duration is None else duration
     if not duration > 0:
@@ -121,8 +109,8 @@ def run_scripted(
     report = {
         "scenario": scenario_name,
         "object": scenario.object.kind,
-        "plant_nodes": station.plant_mesh.num_nodes,
-        "model_nodes": station.model_mesh.num_nodes,
+        "plant_nodes": scoring.plant_mesh.num_nodes,
+        "model_nodes": cell.model_mesh.num_nodes,
         "sim_time_s": float(context.get_time()),
         "wall_time_s": wall,
         "build_time_s": build_s,
@@ -139,11 +127,11 @@ def run_scripted(
     meas = np.vstack([log_ctx["meas_left"].data(), log_ctx["meas_right"].data()])
     n = min(truth.shape[1], meas.shape[1])
     report["grasp_tracking_error_max_m"] = max(
-        (grasp_tracking_error(station, meas[:, i], truth[:, i]) for i in range(0, n, max(1, n // 40))),
+        (scoring.grasp_tracking_error(meas[:, i], truth[:, i]) for i in range(0, n, max(1, n // 40))),
         default=0.0,
     )
     final = st.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx).reshape(-1, 3)
-    report["object_max_displacement_m"] = float(np.linalg.norm(final - station.plant_mesh.nodes, axis=1).max())
+    report["object_max_displacement_m"] = float(np.linalg.norm(final - scoring.plant_mesh.nodes, axis=1).max())
     if camera_png is not None:
         rgb = rgb_array(st.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
         save_png(camera_png, rgb)

@@ -27,6 +27,7 @@ from pydrake.systems.framework import LeafSystem
 
 from shaping.config import ControllerConfig
 from shaping.diffik import MotionStatus
+from shaping.signals import RobotFault
 from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
@@ -180,10 +181,12 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
 # -- the system ------------------------------------------------------------------
 
 STOP_REASONS = ("converged", "model_converged", "no_observation", "max_iterations", "stress_limit", "infeasible_step",
-                "stalled", "target_unreachable", "fault", "interrupted", "sim_time_limit")
+                "stalled", "target_unreachable", "fault", "interrupted", "sim_time_limit", "robot_status_timeout",
+                "unsafe_command")
 # `converged`: the model's e AND the observed error (camera vs target) are under their thresholds: the only
 # success. `model_converged`: e is under its threshold with the camera off: nothing says the object is there.
 # `no_observation`: vision.max_blind_iterations iterations in a row saw no cloud.
+# `robot_status_timeout` / `unsafe_command`: the station's `robot.fault` (shaping.signals.RobotFault).
 
 
 @dataclasses.dataclass
@@ -250,6 +253,8 @@ class PcaServo(LeafSystem):
         - shape_quality (optional)
         - shape_memory (optional)
         - observed_error (optional)
+        - robot_fault (optional)
+        - gripper_speed (optional)
         output_ports:
         - X_WG_goal_left
         - X_WG_goal_right
@@ -259,6 +264,10 @@ class PcaServo(LeafSystem):
 
     `shape` is the estimated or camera-corrected tet mesh (3n);
     `von_mises` its element stresses (the limit is checked on their peak).
+    `gripper_speed` (GripperPoses', from the robot's velocity estimates),
+    when connected, must also be under `settle_speed` for the grippers to
+    count as settled. `robot_fault` (the station's `robot.fault`, a RobotFault) other than
+    none stops the servo at once with the fault's stop reason, holding.
     `observed_error` ([rms, coverage, points], ObservedShapeError) is the
     camera's cloud against the target: with `observe`, the run converges
     only when e < (1 - convergence_margin) error_threshold AND rms <=
@@ -306,6 +315,8 @@ class PcaServo(LeafSystem):
         self._quality = self.DeclareVectorInputPort("shape_quality", 6)
         self._observed = self.DeclareVectorInputPort("observed_error", 3)
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
+        self._fault = self.DeclareVectorInputPort("robot_fault", 1)
+        self._speed = self.DeclareVectorInputPort("gripper_speed", 1)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -334,6 +345,12 @@ class PcaServo(LeafSystem):
         REACHED, STUCK, FAULT = self._codes
         if st.phase == "stopped":
             return
+        if self._fault.HasValue(context):
+            fault = RobotFault(int(self._fault.Eval(context)[0]))
+            if fault != RobotFault.NONE:
+                self._stop(st, fault.stop_reason, self._measured_poses(context))
+                state.get_mutable_abstract_state(self._state).set_value(st)
+                return
         if st.phase == "moving":
             code = int(self._status.Eval(context)[0])
             if code == FAULT:
@@ -348,6 +365,9 @@ class PcaServo(LeafSystem):
             if st.settle_last is not None:
                 w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
                 moved = float(np.abs(w * pose_step(st.settle_last, X_now)).max()) / self.cfg.diffik_period
+            if self._speed.HasValue(context):
+                speed = float(self._speed.Eval(context)[0])
+                moved = max(moved, speed) if np.isfinite(speed) else moved
             st.settle_last = X_now
             waited = t - st.t_phase
             if waited >= self.cfg.max_settle_time - 1e-9 or (

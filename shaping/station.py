@@ -1,9 +1,9 @@
-"""The simulated station: two position-controlled IIWA arms holding a
-deformable object, seen by an RGB-D camera.
+"""The station: two position-controlled IIWA arms holding a deformable
+object, seen by an RGB-D camera; simulated, or real over LCM.
 
-``MakeStation(scenario, meshcat)`` builds the whole cell as one Diagram
-whose exported ports are those a real cell has, named
-``{model_instance}.{signal}``:
+``MakeStation(scenario, meshcat, hardware=False)`` returns a Diagram and
+nothing else. Its ports are those a real cell has, named
+``{model_instance}.{signal}``, the same in both modes:
 
 .. pydrake_system::
 
@@ -24,22 +24,26 @@ whose exported ports are those a real cell has, named
     - iiwa_right.torque_external
     - camera.rgb_image
     - camera.depth_image
+    - robot.fault
     - object.sim_ground_truth_positions
 
-``object.sim_ground_truth_positions`` (the plant's deformable vertices,
-world frame, flattened xyz) exists in simulation only: it is for scoring
-and pictures, and no controller may read it.
+``robot.fault`` is a `shaping.signals.RobotFault` (0: none): on hardware
+the command gate's (no status, an unsafe command refused); in simulation
+always none. ``object.sim_ground_truth_positions`` (the plant's deformable
+vertices, world frame, flattened xyz) exists in simulation only: it is for
+scoring (`shaping.sim_scoring`) and pictures, and no controller may read it.
+On hardware (`shaping.hardware`) the arms and the camera come over LCM.
 
-The world is not the model: the plant's object has its own mesh
-(``plant_mesh``) and material (``plant_material``); the controller's FEM
-model (``model_mesh``, ``estimator_material``) is built by later systems
-from the same catalogue entry. Drake's deformable solve costs about n^2 in
-the plant's vertex count, so the plant defaults to ~135 vertices.
-
-The object is held by Drake fixed constraints on the plant-mesh vertices
-inside each gripper's holding box, at the grasp configuration found by IK.
-Both arms go through Drake's ``SimIiwaDriver`` in position mode, so the sim
-takes the commands a real IIWA takes (and lags them as a real one does).
+The simulated world is not the controller's model: the plant's object has
+its own mesh (``plant_mesh``) and material (``plant_material``); the
+controller's model (`shaping.cell_model`) is built from the same catalogue
+entry. Drake's deformable solve costs about n^1.5-2 in the plant's vertex
+count, so the plant defaults to ~135 vertices and renders a fine embedded
+visual surface. The object is held by Drake fixed constraints on the
+plant-mesh vertices inside each gripper's holding box, at the scenario's
+grasp (`grasp.plan_grasp`). Both arms go through Drake's ``SimIiwaDriver``
+in position mode, so the sim takes the commands a real IIWA takes (and lags
+them as a real one does). The module imports nothing of the controller.
 """
 
 from __future__ import annotations
@@ -66,47 +70,34 @@ from pydrake.geometry import (
     Role,
 )
 from pydrake.manipulation import IiwaDriver, SimIiwaDriver
-from pydrake.math import RollPitchYaw, RigidTransform, RotationMatrix
 from pydrake.multibody.fem import DeformableBodyConfig
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import Multiplexer
-from pydrake.systems.sensors import CameraConfig, CameraInfo, RgbdSensor
+from pydrake.systems.primitives import ConstantVectorSource, Multiplexer
+from pydrake.systems.sensors import CameraConfig, RgbdSensor
 
 from shaping import objects
-from shaping.config import MaterialConfig, MeshConfig, Scenario
+from shaping.config import MaterialConfig, Scenario
 from shaping.grasp import (
     ARM,
     GRIPPER,
-    SIDES,
-    Grasp,
+    GraspPlan,
     add_models_package,
-    compute_grasp,
     forward_kinematics,
     load_arms,
     make_arms_plant,
-    object_pose,
+    plan_grasp,
     resolve_url,
-    solve_ik,
 )
 from shaping.mesh import ObjectMesh, boundary_triangles, tet_signed_volumes, write_obj, write_vtk
+from shaping.poses import SIDES, look_at
+from shaping.signals import RobotFault
+from shaping.visualization import DeformableMeshcatVisualizer
 
 DEFAULT_KP = np.array([100.0] * 7)
-
-
-def build_object_mesh(scenario: Scenario, mesh_cfg: MeshConfig) -> ObjectMesh:
-    """The catalogue mesh of the scenario's object at the given resolution,
-    in the object's own frame."""
-    o = scenario.object
-    return objects.make_object_mesh(
-        o.kind,
-        o.size(),
-        target_nodes=mesh_cfg.target_nodes,
-        element_size=mesh_cfg.element_size,
-        visual_refinement=mesh_cfg.visual_refinement,
-        mesh_file=o.mesh_file,
-    )
+ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
 
 
 def _boundary_scene(nodes: np.ndarray, tris: np.ndarray):
@@ -199,19 +190,6 @@ def deformable_config(m: MaterialConfig) -> DeformableBodyConfig:
     return c
 
 
-def look_at(position, target, up=(0.0, 0.0, 1.0)) -> RigidTransform:
-    """Camera pose X_WC (Drake's camera frame: z forward, x right, y down)."""
-    p, t, up = (np.asarray(v, float) for v in (position, target, up))
-    z = t - p
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:  # looking straight up or down
-        x = np.cross(z, [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
-
-
 class ObjectGroundTruth(LeafSystem):
     """Sim-only ground truth: the plant's deformable vertex positions.
 
@@ -236,87 +214,6 @@ class ObjectGroundTruth(LeafSystem):
         output.SetFromVector(self.get_input_port(0).Eval(context).value(self._gid))
 
 
-class DeformableMeshcatVisualizer(LeafSystem):
-    """Draws a deformed surface in Meshcat (Drake 1.51's MeshcatVisualizer
-    skips deformable geometry). Input: node positions (3n, flattened xyz);
-    `surface` maps them to triangles: either the boundary of the tets, or a
-    visual mesh through a barycentric map.
-
-    .. pydrake_system::
-
-        name: DeformableMeshcatVisualizer
-        input_ports:
-        - node_positions
-    """
-
-    def __init__(self, meshcat: Meshcat, path: str, mesh: ObjectMesh | None, tris_of_nodes=None,
-                 rgba=(0.9, 0.8, 0.2, 1.0), publish_period: float = 1 / 30, num_nodes: int | None = None,
-                 wireframe: bool = False):
-        super().__init__()
-        self._meshcat = meshcat
-        self._path = path
-        self._mesh = mesh
-        self._tris = tris_of_nodes
-        self._rgba = Rgba(*rgba)
-        self._wireframe = wireframe
-        n = num_nodes if num_nodes is not None else mesh.num_nodes
-        self.DeclareVectorInputPort("node_positions", 3 * n)
-        self.DeclarePeriodicPublishEvent(publish_period, 0.0, self._publish)
-        self.DeclareForcedPublishEvent(self._publish)
-
-    def _publish(self, context):
-        q = self.get_input_port(0).Eval(context).reshape(-1, 3)
-        if self._tris is not None:
-            verts, faces = q, self._tris
-        else:
-            verts, faces = self._mesh.visual_positions(q), self._mesh.visual_tris
-        self._meshcat.SetTriangleMesh(self._path, verts.T, faces.T, self._rgba, wireframe=self._wireframe)
-
-
-@dataclasses.dataclass
-class Station:
-    """The built station and what a user of it needs to know."""
-
-    diagram: Diagram
-    plant: MultibodyPlant
-    scene_graph: object
-    arms_plant: MultibodyPlant  # kinematics only: the controller's view
-    plant_mesh: ObjectMesh  # the simulated object's mesh, world frame at rest
-    model_mesh: ObjectMesh  # the controller's model mesh, world frame at rest (where the controller believes)
-    model_material_points: np.ndarray  # (n, 3) where the model's nodes really are on the object at rest
-    grasp: Grasp
-    q_grasp: np.ndarray  # (14,) joint positions at the grasp
-    X_WC: RigidTransform  # camera pose (a calibrated, known quantity)
-    camera_info: CameraInfo
-    object_body_id: object
-    held_vertices: dict  # side -> indices of plant-mesh vertices under fixed constraint
-    meshcat: Meshcat | None = None
-
-    def __post_init__(self):
-        from shaping.mesh import barycentric_coordinates
-
-        # Model nodes embedded in the plant's rest mesh, for scoring the
-        # controller's model against the plant's (different) mesh.
-        self._truth_tet, self._truth_w = barycentric_coordinates(
-            self.plant_mesh.nodes, self.plant_mesh.tets, self.model_material_points
-        )
-
-    def truth_at_model_nodes(self, ground_truth_positions: np.ndarray) -> np.ndarray:
-        """Sim-only scoring: the plant's deformed object (the
-        `object.sim_ground_truth_positions` vector) interpolated at the
-        controller model's nodes, (n_model, 3), through the plant tets."""
-        q = np.asarray(ground_truth_positions, float).reshape(-1, 3)
-        if q.shape != self.plant_mesh.nodes.shape:
-            raise ValueError(f"expected {self.plant_mesh.num_nodes} plant vertices, got {q.shape}")
-        return np.einsum("sk,skj->sj", self._truth_w, q[self.plant_mesh.tets[self._truth_tet]])
-
-    def GetInputPort(self, name):
-        return self.diagram.GetInputPort(name)
-
-    def GetOutputPort(self, name):
-        return self.diagram.GetOutputPort(name)
-
-
 def _controller_plant(directives_file: str, gravity: bool) -> MultibodyPlant:
     """One arm with its gripper welded on, base at the origin: the model the
     IIWA driver's inverse dynamics uses (it does not know about the object)."""
@@ -339,8 +236,13 @@ def camera_config(scenario: Scenario) -> CameraConfig:
     cfg.name = c.name
     cfg.width, cfg.height = c.width, c.height
     cfg.focal = CameraConfig.FocalLength(x=c.fx, y=c.fy)
-    cfg.center_x = c.cx
-    cfg.center_y = c.cy
+    # The scenario's principal point is in OpenCV's convention (pixel u's
+    # centre at u; default the image centre). Drake's VTK renderer puts
+    # pixel u's centre at u + 0.5 from the principal point it is given
+    # (measured: back-projected planes 0.65 mm off at 0.8 m, half a pixel,
+    # until shifted), so the rendered camera is given half a pixel more.
+    cfg.center_x = ((c.width - 1) / 2.0 if c.cx is None else c.cx) + 0.5
+    cfg.center_y = ((c.height - 1) / 2.0 if c.cy is None else c.cy) + 0.5
     cfg.z_near, cfg.z_far = c.z_near, c.z_far
     cfg.clipping_near, cfg.clipping_far = min(0.05, c.z_near), c.z_far + 1.0
     cfg.renderer_name = "vtk"
@@ -348,52 +250,92 @@ def camera_config(scenario: Scenario) -> CameraConfig:
     return cfg
 
 
-def pixel_centred_intrinsics(info: CameraInfo) -> CameraInfo:
-    """The intrinsics in the convention the controller uses (pixel (u, v)
-    has its centre at (u, v), as OpenCV's): Drake's VTK renderer puts pixel
-    u's centre at u + 0.5 from the principal point it is given (measured:
-    back-projected planes land 0.65 mm off at 0.8 m, half a pixel, until
-    shifted), so the sim camera's principal point is half a pixel less."""
-    return CameraInfo(info.width(), info.height(), info.focal_x(), info.focal_y(),
-                      info.center_x() - 0.5, info.center_y() - 0.5)
+_SIM_MESHES: dict = {}
 
 
-def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Path | None = None) -> Station:
-    """Builds the simulated station diagram for a scenario (see module doc)."""
-    st = scenario.station
-    X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
-    # the simulated object encloses its visual surface, which its camera renders
-    plant_mesh_O = enclose_visual_surface(build_object_mesh(scenario, scenario.plant_mesh))
-    model_mesh_O = build_object_mesh(scenario, scenario.model_mesh)
-    R, p = X_WO.rotation().matrix(), X_WO.translation()
-    plant_mesh = plant_mesh_O.transformed(R, p)
-    model_true = model_mesh_O.transformed(R, p)  # the model's nodes as material points of the real object
-    # The controller's belief of where the object sits: off by model_offset
-    # (rotation about the object's centre, then translation; world frame).
-    off = scenario.model_offset
-    R_off = RollPitchYaw(np.radians(off.rpy_deg)).ToRotationMatrix().matrix()
-    c = p
-    model_mesh = model_true.transformed(R_off, c - R_off @ c + np.asarray(off.translation, float))
+def sim_object_mesh(scenario: Scenario) -> ObjectMesh:
+    """The simulated object's tet mesh in its own frame: the catalogue mesh
+    at the plant's resolution, enclosing its visual surface (which the
+    camera renders). Cached: the station and the sim scoring share it."""
+    key = repr((dataclasses.asdict(scenario.object), dataclasses.asdict(scenario.plant_mesh)))
+    if key not in _SIM_MESHES:
+        if len(_SIM_MESHES) >= 8:
+            _SIM_MESHES.pop(next(iter(_SIM_MESHES)))
+        _SIM_MESHES[key] = enclose_visual_surface(objects.scenario_mesh(scenario.object, scenario.plant_mesh))
+    return _SIM_MESHES[key]
 
-    # Grasp: poses from the object's geometry, joint positions by IK.
-    arms_plant = make_arms_plant(st.directives_file)
-    grasp = compute_grasp(model_mesh_O, X_WO, scenario.grasp)
-    q_grasp = solve_ik(arms_plant, grasp.X_WG, joint_margin=np.radians(st.ik_joint_margin_deg),
-                       position_tolerance=1e-6, angle_tolerance=1e-5)
 
+def held_vertices(arms_plant: MultibodyPlant, plan: GraspPlan, plant_mesh_W: ObjectMesh) -> dict:
+    """side -> the plant-mesh vertices (world frame, at rest) inside that
+    gripper's holding box at the planned grasp: the fixed constraint's."""
+    X_WG = forward_kinematics(arms_plant, arms_plant.CreateDefaultContext(), plan.q_grasp)
+    held = {s: np.flatnonzero(plan.grasp.box[s].contains(X_WG[s], plant_mesh_W.nodes)) for s in SIDES}
+    for s in SIDES:
+        if len(held[s]) == 0:
+            raise ValueError(f"the {s} holding box contains no vertex of the plant mesh; enlarge grasp.depth")
+    if np.intersect1d(held["left"], held["right"]).size:
+        raise ValueError("the two holding boxes overlap: the object is too short for this grasp.depth")
+    return held
+
+
+def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware: bool | None = None,
+                lcm=None, mesh_dir: Path | None = None) -> Diagram:
+    """The station diagram for a scenario (module doc). `hardware` (default:
+    the scenario's `hardware.enabled`) builds it over LCM (`lcm`: a
+    DrakeLcm, default one on `hardware.lcm_url`)."""
+    if hardware is None:
+        hardware = scenario.hardware.enabled
+    if hardware:
+        from shaping.hardware import MakeHardwareStation
+
+        return MakeHardwareStation(scenario, meshcat, lcm=lcm)
+    if scenario.camera.source not in ("auto", "sim"):
+        raise ValueError(f"camera.source '{scenario.camera.source}' needs the hardware station (hardware: true); "
+                         f"the simulated station renders its own camera")
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
-        MultibodyPlantConfig(time_step=st.time_step, discrete_contact_approximation="sap"), builder
-    )
-    load_arms(plant, st.directives_file)
-    if not st.gravity:
+        MultibodyPlantConfig(time_step=scenario.station.time_step, discrete_contact_approximation="sap"), builder)
+    load_arms(plant, scenario.station.directives_file)
+    if not scenario.station.gravity:
         plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, 0.0])
+    arms_plant = make_arms_plant(scenario.station.directives_file)
+    plan = plan_grasp(scenario, arms_plant)
+    body_id, plant_mesh_W, rgba = _AddObject(plant, scenario, plan, mesh_dir)
+    _AddGraspConstraints(plant, arms_plant, body_id, plan, plant_mesh_W)
+    _AddJointServos(plant, scenario)
+    plant.Finalize()
+    for i, side in enumerate(SIDES):
+        plant.SetDefaultPositions(plant.GetModelInstanceByName(ARM[side]), plan.q_grasp[7 * i:7 * i + 7])
+    keepalive = _AddSimDrivers(builder, plant, scenario)
+    _AddSimCamera(builder, scene_graph, scenario)
+    gt = _AddGroundTruth(builder, plant, body_id, plant_mesh_W.num_nodes)
+    fault = builder.AddSystem(ConstantVectorSource([float(RobotFault.NONE)]))
+    fault.set_name("robot_fault")
+    builder.ExportOutput(fault.get_output_port(), "robot.fault")
+    if meshcat is not None:
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration))
+        viz = builder.AddSystem(DeformableMeshcatVisualizer(
+            meshcat, "/object/plant_ground_truth", None, tris_of_nodes=boundary_triangles(plant_mesh_W.tets),
+            rgba=rgba, num_nodes=plant_mesh_W.num_nodes))
+        viz.set_name("object_meshcat")
+        builder.Connect(gt.get_output_port(0), viz.get_input_port(0))
+    diagram = builder.Build()
+    diagram.set_name("station")
+    diagram._keepalive = keepalive  # the drivers reference these plants
+    return diagram
 
-    # The deformable object, registered at rest in the world frame.
+
+def _AddObject(plant: MultibodyPlant, scenario: Scenario, plan: GraspPlan, mesh_dir):
+    """The deformable object, registered at rest at the planned pose; the
+    camera sees its fine visual surface (a foam's egg-crate face), embedded
+    in and driven by the coarse tet mesh the plant simulates (without it
+    the coarse tet surface renders flat)."""
+    mesh_O = sim_object_mesh(scenario)
+    X_WO = plan.X_WO
     mesh_dir = Path(mesh_dir or tempfile.mkdtemp(prefix="shaping_plant_mesh_"))
     vtk_path = mesh_dir / "object_plant.vtk"
-    write_vtk(vtk_path, plant_mesh_O.nodes, plant_mesh_O.tets)
-    rgba = scenario.object.color or objects.default_color(plant_mesh_O.kind)
+    write_vtk(vtk_path, mesh_O.nodes, mesh_O.tets)
+    rgba = scenario.object.color or objects.default_color(mesh_O.kind)
     instance = GeometryInstance(X_WO, Mesh(str(vtk_path)), "object")
     instance.set_proximity_properties(ProximityProperties())
     illus = IllustrationProperties()
@@ -401,125 +343,97 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, mesh_dir: Pa
     instance.set_illustration_properties(illus)
     percep = PerceptionProperties()
     percep.AddProperty("phong", "diffuse", Rgba(*rgba))
-    # The camera sees the object's fine visual surface (a foam's egg-crate
-    # face), embedded in and driven by the coarse tet mesh that the plant
-    # simulates; without it the coarse tet surface is rendered flat.
     obj_path = mesh_dir / "object_visual.obj"
-    write_obj(obj_path, embedded_surface(plant_mesh_O), plant_mesh_O.visual_tris)
+    write_obj(obj_path, embedded_surface(mesh_O), mesh_O.visual_tris)
     percep.AddProperty("deformable", "embedded_mesh", str(obj_path))
     instance.set_perception_properties(percep)
-    dm = plant.mutable_deformable_model()
-    body_id = dm.RegisterDeformableBody(instance, deformable_config(scenario.plant_material), 1.0)
+    body_id = plant.mutable_deformable_model().RegisterDeformableBody(
+        instance, deformable_config(scenario.plant_material), 1.0)
+    mesh_W = mesh_O.transformed(X_WO.rotation().matrix(), X_WO.translation())
+    return body_id, mesh_W, rgba
 
-    # Fixed constraints: vertices inside each holding box follow the gripper.
+
+def _AddGraspConstraints(plant, arms_plant, body_id, plan: GraspPlan, plant_mesh_W: ObjectMesh) -> None:
+    """Fixed constraints: the vertices inside each holding box follow the gripper."""
+    held_vertices(arms_plant, plan, plant_mesh_W)  # refuses an empty or overlapping box, naming it
     ctx = arms_plant.CreateDefaultContext()
-    X_WG_actual = forward_kinematics(arms_plant, ctx, q_grasp)
-    held = {}
+    X_WG = forward_kinematics(arms_plant, ctx, plan.q_grasp)
+    dm = plant.mutable_deformable_model()
     for side in SIDES:
         gripper_body = plant.GetBodyByName("gripper_body", plant.GetModelInstanceByName(GRIPPER[side]))
-        X_WB = arms_plant.GetBodyByName(
-            "gripper_body", arms_plant.GetModelInstanceByName(GRIPPER[side])
-        ).EvalPoseInWorld(ctx)
-        X_BG = X_WB.inverse() @ X_WG_actual[side]
-        box = grasp.box[side]
-        held[side] = np.flatnonzero(box.contains(X_WG_actual[side], plant_mesh.nodes))
-        if len(held[side]) == 0:
-            raise ValueError(f"the {side} holding box contains no vertex of the plant mesh; enlarge grasp.depth")
-        dm.AddFixedConstraint(body_id, gripper_body, X_WB.inverse() @ X_WO, box.shape(), X_BG @ box.X_GB)
-    if np.intersect1d(held["left"], held["right"]).size:
-        raise ValueError("the two holding boxes overlap: the object is too short for this grasp.depth")
+        X_WB = arms_plant.GetBodyByName("gripper_body", arms_plant.GetModelInstanceByName(GRIPPER[side])
+                                        ).EvalPoseInWorld(ctx)
+        box = plan.grasp.box[side]
+        dm.AddFixedConstraint(body_id, gripper_body, X_WB.inverse() @ plan.X_WO, box.shape(),
+                              X_WB.inverse() @ X_WG[side] @ box.X_GB)
 
-    # Joint servo stiffness: an IIWA's position controller is stiff (the
-    # object's load barely deflects it). The IIWA driver's inverse dynamics
-    # (below) scales its gains by the arm's mass matrix, which leaves the
-    # light wrist joints soft under an object's torque, so the plant's own
-    # PD actuators (integrated implicitly by SAP, hence stable at any gain)
-    # supply the stiffness and the driver supplies gravity/Coriolis
-    # feed-forward. Effort limits still clamp the total.
-    from pydrake.multibody.tree import PdControllerGains
 
-    kp_joint = np.asarray(st.joint_stiffness, float)
+def _AddJointServos(plant: MultibodyPlant, scenario: Scenario) -> None:
+    """Joint servo stiffness: an IIWA's position controller is stiff (the
+    object's load barely deflects it). The IIWA driver's inverse dynamics
+    scales its gains by the arm's mass matrix, which leaves the light wrist
+    joints soft under an object's torque, so the plant's own PD actuators
+    (integrated implicitly by SAP, hence stable at any gain) supply the
+    stiffness and the driver supplies gravity/Coriolis feed-forward. Effort
+    limits still clamp the total."""
+    st = scenario.station
+    kp = np.asarray(st.joint_stiffness, float)
     for side in SIDES:
         inst = plant.GetModelInstanceByName(ARM[side])
         for j in range(7):
             plant.GetJointActuatorByName(f"iiwa_joint_{j + 1}", inst).set_controller_gains(
-                PdControllerGains(p=kp_joint[j], d=st.joint_damping_ratio * kp_joint[j])
-            )
-    plant.Finalize()
-    for i, side in enumerate(SIDES):
-        plant.SetDefaultPositions(plant.GetModelInstanceByName(ARM[side]), q_grasp[7 * i : 7 * i + 7])
+                PdControllerGains(p=kp[j], d=st.joint_damping_ratio * kp[j]))
 
-    # Drivers: Drake's simulated IIWA interface, position mode.
+
+def _AddSimDrivers(builder: DiagramBuilder, plant: MultibodyPlant, scenario: Scenario) -> list:
+    """Drake's simulated IIWA interface, position mode, per arm; returns the
+    controller plants the drivers reference."""
+    st = scenario.station
     kp = np.asarray(st.iiwa_kp_gains if st.iiwa_kp_gains is not None else DEFAULT_KP, float)
-    controller_plants = []
+    plants = []
     for side in SIDES:
         cp = _controller_plant(st.directives_file, st.gravity)
-        controller_plants.append(cp)
+        plants.append(cp)
         cfg = IiwaDriver(control_mode="position_only", desired_kp_gains=kp, lcm_status_period=st.time_step)
-        driver = SimIiwaDriver.AddToBuilder(
-            builder, plant, plant.GetModelInstanceByName(ARM[side]), cfg, cp
-        )
+        inst = plant.GetModelInstanceByName(ARM[side])
+        driver = SimIiwaDriver.AddToBuilder(builder, plant, inst, cfg, cp)
         driver.set_name(f"{ARM[side]}_driver")
         builder.ExportInput(driver.GetInputPort("position"), f"{ARM[side]}.position")
         mux = builder.AddSystem(Multiplexer([7, 7]))
         builder.Connect(driver.GetOutputPort("position_commanded"), mux.get_input_port(0))
         builder.Connect(driver.GetOutputPort("velocity_commanded"), mux.get_input_port(1))
-        builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(plant.GetModelInstanceByName(ARM[side])))
-        for signal in ("position_commanded", "position_measured", "velocity_estimated",
-                       "torque_measured", "torque_external"):
+        builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(inst))
+        for signal in ARM_SIGNALS:
             builder.ExportOutput(driver.GetOutputPort(signal), f"{ARM[side]}.{signal}")
+    return plants
 
-    # Camera (RealSense-D435-like, colour and aligned depth).
+
+def _AddSimCamera(builder: DiagramBuilder, scene_graph, scenario: Scenario) -> None:
+    """The RealSense-D435-like camera (colour and aligned depth), with the
+    scenario's depth noise (`shaping.sim_camera`)."""
     scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
-    cam_cfg = camera_config(scenario)
-    color_camera, depth_camera = cam_cfg.MakeCameras()
-    X_WC = look_at(scenario.camera.position, scenario.camera.look_at)
-    sensor = builder.AddSystem(
-        RgbdSensor(scene_graph.world_frame_id(), X_WC, color_camera, depth_camera)
-    )
+    color_camera, depth_camera = camera_config(scenario).MakeCameras()
+    cam = scenario.camera
+    sensor = builder.AddSystem(RgbdSensor(scene_graph.world_frame_id(), look_at(cam.position, cam.look_at),
+                                          color_camera, depth_camera))
     sensor.set_name("rgbd_sensor")
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
-    builder.ExportOutput(sensor.color_image_output_port(), f"{scenario.camera.name}.rgb_image")
+    builder.ExportOutput(sensor.color_image_output_port(), f"{cam.name}.rgb_image")
     depth_port = sensor.depth_image_32F_output_port()
-    cam = scenario.camera
     if cam.depth_noise_std_at_1m > 0 or cam.depth_dropout > 0:
-        from shaping.perception import DepthNoise, DepthNoiseParams
+        from shaping.sim_camera import DepthNoise, DepthNoiseParams
 
         noise = builder.AddSystem(DepthNoise(
             DepthNoiseParams(cam.depth_noise_std_at_1m, cam.depth_dropout, scenario.random_seed), cam.width, cam.height))
         noise.set_name("depth_noise")
         builder.Connect(depth_port, noise.get_input_port(0))
         depth_port = noise.get_output_port(0)
-    builder.ExportOutput(depth_port, f"{scenario.camera.name}.depth_image")
+    builder.ExportOutput(depth_port, f"{cam.name}.depth_image")
 
-    # Sim-only ground truth of the object.
-    gt = builder.AddSystem(ObjectGroundTruth(dm.GetGeometryId(body_id), plant_mesh.num_nodes))
+
+def _AddGroundTruth(builder: DiagramBuilder, plant: MultibodyPlant, body_id, num_vertices: int):
+    gt = builder.AddSystem(ObjectGroundTruth(plant.deformable_model().GetGeometryId(body_id), num_vertices))
     gt.set_name("object_ground_truth")
     builder.Connect(plant.get_deformable_body_configuration_output_port(), gt.get_input_port(0))
     builder.ExportOutput(gt.get_output_port(0), "object.sim_ground_truth_positions")
-
-    if meshcat is not None:
-        MeshcatVisualizer.AddToBuilder(
-            builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration)
-        )
-        viz = builder.AddSystem(
-            DeformableMeshcatVisualizer(
-                meshcat, "/object/plant_ground_truth", None,
-                tris_of_nodes=boundary_triangles(plant_mesh.tets), rgba=rgba,
-                num_nodes=plant_mesh.num_nodes,
-            )
-        )
-        viz.set_name("object_meshcat")
-        builder.Connect(gt.get_output_port(0), viz.get_input_port(0))
-
-    diagram = builder.Build()
-    diagram.set_name("station")
-    station = Station(
-        diagram=diagram, plant=plant, scene_graph=scene_graph, arms_plant=arms_plant,
-        plant_mesh=plant_mesh, model_mesh=model_mesh, model_material_points=model_true.nodes, grasp=grasp,
-        q_grasp=q_grasp, X_WC=X_WC,
-        camera_info=pixel_centred_intrinsics(color_camera.core().intrinsics()), object_body_id=body_id, held_vertices=held,
-        meshcat=meshcat,
-    )
-    station._keepalive = controller_plants  # the drivers reference these plants
-    return station
+    return gt

@@ -24,7 +24,7 @@ from pydrake.systems.sensors import RgbdSensor
 from shaping.config import Scenario
 from shaping.grasp import R_OG, SIDES, add_models_package, resolve_url
 from shaping.mesh import write_obj
-from shaping.perception import DepthNoiseParams, noisy_depth
+from shaping.sim_camera import DepthNoiseParams, noisy_depth
 
 GRASP_Z_IN_BODY = 0.08  # the grasp frame in the gripper body (models/green_gripper.sdf)
 

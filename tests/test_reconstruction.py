@@ -14,7 +14,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from shaping import objects
 from shaping.config import GraspConfig, Scenario, ScenarioError, load_scenario
 from shaping.grasp import compute_grasp
-from shaping.perception import DepthNoiseParams
+from shaping.sim_camera import DepthNoiseParams
 from shaping.reconstruction import (
     ReconstructionError,
     align_rod,

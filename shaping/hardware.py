@@ -1,0 +1,369 @@
+"""The hardware station: the same ports as the simulated one
+(`shaping.station`), over LCM to two real IIWAs and a camera.
+
+Each arm speaks Drake's IIWA messages as the FRI driver (drake-iiwa-driver)
+does: `lcmt_iiwa_status` at 200 Hz in, `lcmt_iiwa_command` out, echoing the
+status `utime`. The status is decoded by Drake's `LcmSubscriberSystem` +
+`IiwaStatusReceiver`. Commands go out through `IiwaCommandGate` (below),
+not Drake's `IiwaCommandSender` + `LcmPublisherSystem`: a periodic Drake
+publisher cannot withhold a message, and a command must never be published
+
+- once the arm's status is older than `hardware.status_timeout_s` (the
+  robot or its driver is gone: publish nothing, report
+  `RobotFault.STATUS_TIMEOUT`);
+- when it is not finite, leaves the robot's hard joint limits, or jumps
+  past the joint velocity limits from the last published command (the gate
+  holds that command and reports `RobotFault.UNSAFE_COMMAND`).
+
+The camera (`camera.source`): `lcm` receives Drake's `lcmt_image_array`
+(colour + depth aligned to it) through `LcmImageArrayToImages`;
+`realsense` reads a D435 through pyrealsense2 (`RealSenseCamera`). A frame
+older than `hardware.camera_timeout_s` is passed on as an image with no
+depth, so the loop's iteration has no cloud (`no_cloud`) and cannot
+converge on it.
+
+`HardwareLink.connect(scenario)` waits for both arms' first status and the
+first frame (`hardware.connect_timeout_s`, else a `HardwareError` naming
+what is missing): the controller starts from where the robot is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import drake
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Meshcat
+from pydrake.lcm import DrakeLcm
+from pydrake.manipulation import IiwaStatusReceiver, kIiwaLcmStatusPeriod
+from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmImageArrayToImages
+
+from shaping.config import Scenario
+from shaping.grasp import ARM, make_arms_plant
+from shaping.poses import SIDES
+from shaping.signals import RobotFault
+
+ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
+
+
+class HardwareError(RuntimeError):
+    """The robot or the camera cannot be reached, or gave nothing usable."""
+
+
+def make_lcm(scenario: Scenario) -> DrakeLcm:
+    url = scenario.hardware.lcm_url
+    return DrakeLcm(url) if url else DrakeLcm()
+
+
+class ArrivalClock:
+    """When the last message on a channel arrived (wall clock, monotonic),
+    and how many have: a subscription of its own beside the decoding one,
+    stamped as the LCM is pumped."""
+
+    def __init__(self, lcm, channel: str):
+        self.channel, self.count, self.last = channel, 0, -np.inf
+        self._lcm = lcm
+        lcm.Subscribe(channel, self._on_message)
+
+    def _on_message(self, data: bytes) -> None:
+        self.count += 1
+        self.last = time.monotonic()
+
+    def age(self) -> float:
+        """Seconds since the last message, after taking what has arrived
+        meanwhile: a controller event that computed for 0.4 s has not
+        pumped the LCM, and the gates judge in the same step (Drake's
+        LcmInterfaceSystem pumps once a step, before its events)."""
+        self._lcm.HandleSubscriptions(0)
+        return time.monotonic() - self.last
+
+
+class IiwaCommandGate(LeafSystem):
+    """One arm's commands to the robot, published only when safe (module
+    doc). Every `period` (the FRI's 5 ms) it takes the commanded position,
+    checks it against the last published one and the hard limits, and
+    publishes `lcmt_iiwa_command` with the latest status's `utime`.
+
+    .. pydrake_system::
+
+        name: IiwaCommandGate
+        input_ports:
+        - position
+        - position_measured
+        - time_measured
+        output_ports:
+        - fault
+
+    State: [q_last (7), t_change, fault, started]. Before the first
+    status nothing is published; then q_last starts at the measured joints.
+    A step of |dq| is allowed when |dq| <= v_max * min(t - t_change,
+    `max_step_time`) * 1.05 per joint (t_change: when the published command
+    last changed; `max_step_time`: the controller's QP period)."""
+
+    def __init__(self, lcm, channel: str, status_clock: ArrivalClock, q_lo: np.ndarray, q_hi: np.ndarray,
+                 v_max: np.ndarray, status_timeout: float, max_step_time: float,
+                 period: float = kIiwaLcmStatusPeriod):
+        super().__init__()
+        self._msg_type = drake.lcmt_iiwa_command
+        self._lcm, self._channel, self._clock = lcm, channel, status_clock
+        self._lo, self._hi, self._v = (np.asarray(a, float) for a in (q_lo, q_hi, v_max))
+        self._timeout, self._max_dt = status_timeout, max_step_time
+        self._q = self.DeclareVectorInputPort("position", 7)
+        self._meas = self.DeclareVectorInputPort("position_measured", 7)
+        self._time = self.DeclareVectorInputPort("time_measured", 1)
+        self._state = self.DeclareDiscreteState(10)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+        self.DeclareVectorOutputPort("fault", 1, lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._state)[8]),
+                                     prerequisites_of_calc={self.xd_ticket()})
+        self.published = 0  # messages sent (instrumentation for tests)
+        self.fault_detail = ""  # what the fault was, for the report
+
+    def check(self, q_cmd: np.ndarray, q_last: np.ndarray, dt: float) -> str:
+        """'' when q_cmd may follow q_last after dt seconds, else why not."""
+        if not np.isfinite(q_cmd).all():
+            return "a command is not finite"
+        if ((q_cmd < self._lo) | (q_cmd > self._hi)).any():
+            j = int(np.argmax((q_cmd < self._lo) | (q_cmd > self._hi)))
+            return f"joint {j + 1} commanded to {q_cmd[j]:.3f} rad, outside [{self._lo[j]:.3f}, {self._hi[j]:.3f}]"
+        allowed = self._v * min(max(dt, 0.0), self._max_dt) * 1.05 + 1e-6
+        over = np.abs(q_cmd - q_last) > allowed
+        if over.any():
+            j = int(np.argmax(over))
+            return (f"joint {j + 1} would jump {abs(q_cmd[j] - q_last[j]):.4f} rad in {dt:.3f} s, past its "
+                    f"velocity limit {self._v[j]:.3f} rad/s")
+        return ""
+
+    def _update(self, context, discrete_state):
+        x = np.array(context.get_discrete_state(self._state).value())
+        t = context.get_time()
+        if x[8] == RobotFault.NONE and x[9] and self._clock.age() > self._timeout:
+            x[8] = RobotFault.STATUS_TIMEOUT
+            self.fault_detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
+        if x[8] == RobotFault.NONE:
+            if not x[9]:
+                if self._clock.count > 0:  # the first status: start from where the arm is
+                    x[:7], x[7], x[9] = self._meas.Eval(context), t, 1.0
+            elif self._q.HasValue(context):
+                q = np.asarray(self._q.Eval(context), float)
+                why = self.check(q, x[:7], t - x[7])
+                if why:
+                    x[8] = RobotFault.UNSAFE_COMMAND  # hold the last published command
+                    self.fault_detail = f"refused on {self._channel}: {why}"
+                elif np.any(q != x[:7]):
+                    x[:7], x[7] = q, t
+        discrete_state.get_mutable_vector(self._state).SetFromVector(x)
+
+    def _send(self, q: np.ndarray, status_time_s: float) -> None:
+        msg = self._msg_type()
+        msg.utime = int(round(status_time_s * 1e6))
+        msg.num_joints = 7
+        msg.joint_position = [float(v) for v in q]
+        msg.num_torques = 0
+        msg.joint_torque = []
+        self._lcm.Publish(self._channel, msg.encode())
+        self.published += 1
+
+    def _publish(self, context):
+        x = context.get_discrete_state(self._state).value()
+        if x[9] and x[8] != RobotFault.STATUS_TIMEOUT:
+            self._send(x[:7], float(self._time.Eval(context)[0]))
+
+    def hold(self, context, repeats: int = 5) -> None:
+        """Publishes the measured joints as the command (the arm holds where
+        it is), unless the status has timed out (the robot is gone)."""
+        x = context.get_discrete_state(self._state).value()
+        if not x[9] or self._clock.age() > self._timeout:
+            return
+        q = np.asarray(self._meas.Eval(context), float)
+        if not np.isfinite(q).all():
+            return
+        for _ in range(repeats):
+            self._send(q, float(self._time.Eval(context)[0]))
+            time.sleep(kIiwaLcmStatusPeriod)
+
+
+class WorstFault(LeafSystem):
+    """The first fault of several gates (the station's `robot.fault`).
+
+    .. pydrake_system::
+
+        name: WorstFault
+        input_ports:
+        - fault_0
+        - fault_1
+        output_ports:
+        - fault
+    """
+
+    def __init__(self, n: int = 2):
+        super().__init__()
+        self._ins = [self.DeclareVectorInputPort(f"fault_{i}", 1) for i in range(n)]
+
+        def calc(context, out: BasicVector):
+            codes = [int(p.Eval(context)[0]) for p in self._ins]
+            out.SetAtIndex(0, float(next((c for c in codes if c != RobotFault.NONE), RobotFault.NONE)))
+
+        self.DeclareVectorOutputPort("fault", 1, calc)
+
+
+class FrameGate(LeafSystem):
+    """Passes the camera's frames on while they are fresh; an older frame
+    than `timeout` [s] (wall clock since the last message) goes on with no
+    depth, so no cloud comes of it.
+
+    .. pydrake_system::
+
+        name: FrameGate
+        input_ports:
+        - rgb_image
+        - depth_image
+        output_ports:
+        - rgb_image
+        - depth_image
+    """
+
+    def __init__(self, clock, timeout: float, width: int, height: int):
+        super().__init__()
+        self._clock, self._timeout = clock, timeout
+        self._rgb = self.DeclareAbstractInputPort("rgb_image", AbstractValue.Make(ImageRgba8U(width, height)))
+        self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
+        self.DeclareAbstractOutputPort("rgb_image", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
+                                       lambda c, o: o.set_value(self._rgb.Eval(c)))
+        self._blank = ImageDepth32F(width, height)  # zero depth: no return
+
+        def depth(context, out):
+            out.set_value(self._depth.Eval(context) if self.fresh() else self._blank)
+
+        # the decision depends on the wall clock: recomputed every step, not cached on the inputs
+        self.DeclareAbstractOutputPort("depth_image", lambda: AbstractValue.Make(ImageDepth32F(width, height)), depth,
+                                       prerequisites_of_calc={self.time_ticket(), self.all_input_ports_ticket()})
+
+    def fresh(self) -> bool:
+        return self._clock.age() <= self._timeout
+
+
+@dataclasses.dataclass
+class FirstMeasurements:
+    q: np.ndarray  # (14,) measured joints, left then right
+    rgb: np.ndarray  # (h, w, 3) uint8
+    depth: np.ndarray  # (h, w) float32 [m]
+    camera_info: CameraInfo | None = None  # the device's own intrinsics (RealSense), else None: the scenario's
+
+
+def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=None) -> Diagram:
+    """The station over LCM (module doc), with the simulated station's ports
+    (less the simulation's ground truth)."""
+    h = scenario.hardware
+    lcm = lcm or make_lcm(scenario)
+    builder = DiagramBuilder()
+    builder.AddSystem(LcmInterfaceSystem(lcm)).set_name("lcm")
+    arms = make_arms_plant(scenario.station.directives_file)
+    lo, hi, vmax = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
+    worst = builder.AddSystem(WorstFault(len(SIDES)))
+    worst.set_name("robot_fault")
+    clocks, gates = {}, {}
+    for i, side in enumerate(SIDES):
+        cmd_ch, status_ch = h.channels(side)
+        # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
+        sub = builder.AddSystem(LcmSubscriberSystem.Make(
+            status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
+            wait_for_message_on_initialization_timeout=h.connect_timeout_s))
+        sub.set_name(f"{ARM[side]}_status_subscriber")
+        rec = builder.AddSystem(IiwaStatusReceiver(7))
+        rec.set_name(f"{ARM[side]}_status_receiver")
+        builder.Connect(sub.get_output_port(), rec.get_input_port())
+        for signal in ARM_SIGNALS:
+            builder.ExportOutput(rec.GetOutputPort(signal), f"{ARM[side]}.{signal}")
+        clocks[status_ch] = ArrivalClock(lcm, status_ch)
+        sl = slice(7 * i, 7 * i + 7)
+        gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, clocks[status_ch], lo[sl], hi[sl], vmax[sl],
+                                                 h.status_timeout_s, scenario.controller.diffik_period))
+        gate.set_name(f"{ARM[side]}_command_gate")
+        gates[side] = gate
+        builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
+        builder.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
+        builder.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
+        builder.Connect(gate.GetOutputPort("fault"), worst.get_input_port(i))
+    builder.ExportOutput(worst.get_output_port(), "robot.fault")
+    cam = scenario.camera
+    if cam.source in ("auto", "lcm"):
+        sub = builder.AddSystem(LcmSubscriberSystem.Make(
+            cam.lcm_channel, drake.lcmt_image_array, lcm, use_cpp_serializer=True,
+            wait_for_message_on_initialization_timeout=h.connect_timeout_s))
+        sub.set_name("camera_subscriber")
+        images = builder.AddSystem(LcmImageArrayToImages())
+        builder.Connect(sub.get_output_port(), images.GetInputPort("image_array_t"))
+        rgb_port, depth_port = images.GetOutputPort("color_image"), images.GetOutputPort("depth_image")
+        clocks[cam.lcm_channel] = ArrivalClock(lcm, cam.lcm_channel)
+        clock = clocks[cam.lcm_channel]
+    elif cam.source == "realsense":
+        from shaping.realsense import RealSenseCamera
+
+        rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial))
+        rs.set_name("realsense")
+        rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
+    else:
+        raise HardwareError(f"camera.source '{cam.source}' is the simulation's; on hardware use lcm or realsense")
+    gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height))
+    gate.set_name("camera_frame_gate")
+    builder.Connect(rgb_port, gate.GetInputPort("rgb_image"))
+    builder.Connect(depth_port, gate.GetInputPort("depth_image"))
+    builder.ExportOutput(gate.GetOutputPort("rgb_image"), f"{cam.name}.rgb_image")
+    builder.ExportOutput(gate.GetOutputPort("depth_image"), f"{cam.name}.depth_image")
+    diagram = builder.Build()
+    diagram.set_name("station")
+    diagram._clocks, diagram._gates, diagram._lcm = clocks, gates, lcm
+    return diagram
+
+
+class HardwareLink:
+    """The controller's connection to the real cell: the LCM, the first
+    measurements, and the arms' command gates (to hold on Ctrl-C)."""
+
+    def __init__(self, lcm, first: FirstMeasurements):
+        self.lcm, self.first = lcm, first
+
+    @staticmethod
+    def connect(scenario: Scenario, lcm=None) -> "HardwareLink":
+        """Waits for both arms' status and a camera frame (module doc)."""
+        lcm = lcm or make_lcm(scenario)
+        probe = MakeHardwareStation(scenario, lcm=lcm)
+        timeout = scenario.hardware.connect_timeout_s
+        deadline = time.monotonic() + timeout
+        clocks = probe._clocks
+        while time.monotonic() < deadline and not all(c.count for c in clocks.values()):
+            lcm.HandleSubscriptions(10)
+        missing = [ch for ch, c in clocks.items() if not c.count]
+        if missing:
+            raise HardwareError(f"nothing received within hardware.connect_timeout_s = {timeout:g} s on "
+                                f"{', '.join(missing)} (LCM {scenario.hardware.lcm_url or 'default URL'}): is the "
+                                f"robot driver (and the camera) running on this network?")
+        ctx = probe.CreateDefaultContext()
+        probe.ExecuteInitializationEvents(ctx)  # the received messages into the subscribers' state
+        q = np.concatenate([probe.GetOutputPort(f"{ARM[s]}.position_measured").Eval(ctx) for s in SIDES])
+        if not np.isfinite(q).all():
+            raise HardwareError(f"the arms' status gives non-finite joint positions: {q}")
+        cam = scenario.camera.name
+        rgb = np.array(probe.GetOutputPort(f"{cam}.rgb_image").Eval(ctx).data, copy=True)[:, :, :3]
+        depth = np.array(probe.GetOutputPort(f"{cam}.depth_image").Eval(ctx).data, copy=True)[:, :, 0]
+        c = scenario.camera
+        if rgb.shape[:2] != (c.height, c.width) or depth.shape != (c.height, c.width):
+            raise HardwareError(f"the camera sends {rgb.shape[1]}x{rgb.shape[0]} colour and "
+                                f"{depth.shape[1] if depth.ndim == 2 else '?'}x{depth.shape[0]} depth; the scenario "
+                                f"says camera {c.width}x{c.height}")
+        info = getattr(probe.GetSubsystemByName("realsense"), "info", None) if scenario.camera.source == "realsense" \
+            else None
+        return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info))
+
+    def fault_detail(self, station: Diagram) -> str:
+        return "; ".join(g.fault_detail for g in station._gates.values() if g.fault_detail)
+
+    def hold(self, station: Diagram, station_context) -> None:
+        """The arms hold where they are measured (Ctrl-C, an error)."""
+        for gate in station._gates.values():
+            gate.hold(station.GetSubsystemContext(gate, station_context))

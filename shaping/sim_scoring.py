@@ -1,0 +1,80 @@
+"""Simulation only: scoring the controller's model and target against the
+simulated object's ground truth.
+
+Attached only to a station with an `object.sim_ground_truth_positions`
+port (`has_ground_truth`); the controller's systems never import this. The
+plant's object and the controller's model are different meshes, so the
+model's nodes are embedded, as material points, in the plant's rest mesh
+(barycentric coordinates in its tets) and followed through its deformation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shaping.config import Scenario
+from shaping.grasp import forward_kinematics, make_arms_plant, object_pose, plan_grasp
+from shaping.mesh import ObjectMesh, barycentric_coordinates
+from shaping.objects import scenario_mesh
+from shaping.poses import SIDES
+from shaping.station import held_vertices, sim_object_mesh
+
+GROUND_TRUTH_PORT = "object.sim_ground_truth_positions"
+
+
+def has_ground_truth(station) -> bool:
+    return station.HasOutputPort(GROUND_TRUTH_PORT)
+
+
+class SimScoring:
+    """The simulated world's facts for scoring: the plant's rest mesh
+    (world), the vertices each gripper holds, and the controller's model
+    nodes as material points of the real object.
+
+    `model_points_O` (n, 3): where the model's nodes are on the object, in
+    the object's frame; default the catalogue model mesh's nodes (the model
+    is the catalogue object; `model_offset` is the controller's belief, not
+    the object's). A model from the camera passes its nodes scaled to the
+    real size (`shaping.camera_model`)."""
+
+    def __init__(self, scenario: Scenario, model_points_O: np.ndarray | None = None):
+        X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
+        R, p = X_WO.rotation().matrix(), X_WO.translation()
+        self.plant_mesh: ObjectMesh = sim_object_mesh(scenario).transformed(R, p)
+        if model_points_O is None:
+            model_points_O = scenario_mesh(scenario.object, scenario.model_mesh).nodes
+        self.model_material_points = np.asarray(model_points_O, float) @ R.T + p
+        self._tet, self._w = barycentric_coordinates(self.plant_mesh.nodes, self.plant_mesh.tets,
+                                                     self.model_material_points)
+        self._arms_plant = make_arms_plant(scenario.station.directives_file)
+        self.plan = plan_grasp(scenario, self._arms_plant)
+        self.held_vertices = held_vertices(self._arms_plant, self.plan, self.plant_mesh)
+
+    def truth_at_model_nodes(self, ground_truth_positions: np.ndarray) -> np.ndarray:
+        """The plant's deformed object (the ground-truth port's vector)
+        interpolated at the model's nodes, (n_model, 3)."""
+        q = np.asarray(ground_truth_positions, float).reshape(-1, 3)
+        if q.shape != self.plant_mesh.nodes.shape:
+            raise ValueError(f"expected {self.plant_mesh.num_nodes} plant vertices, got {q.shape}")
+        return np.einsum("sk,skj->sj", self._w, q[self.plant_mesh.tets[self._tet]])
+
+    def true_error(self, ground_truth_positions: np.ndarray, m_star: np.ndarray) -> tuple[float, float]:
+        """(e, rms) of the real object against a target mesh m* (n_model, 3):
+        e as eq. 28 (the norm over all model nodes), rms per node."""
+        d = self.truth_at_model_nodes(ground_truth_positions) - np.asarray(m_star, float).reshape(-1, 3)
+        return float(np.linalg.norm(d)), float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+
+    def grasp_tracking_error(self, q_measured: np.ndarray, ground_truth_positions: np.ndarray) -> float:
+        """Max distance [m] between the held plant vertices and where a rigid
+        grasp would put them, given the measured arm joints."""
+        ctx = self._arms_plant.CreateDefaultContext()
+        X0 = forward_kinematics(self._arms_plant, ctx, self.plan.q_grasp)
+        X = forward_kinematics(self._arms_plant, ctx, q_measured)
+        truth = np.asarray(ground_truth_positions, float).reshape(-1, 3)
+        worst = 0.0
+        for side in SIDES:
+            idx = self.held_vertices[side]
+            X_rel = X[side] @ X0[side].inverse()
+            expect = self.plant_mesh.nodes[idx] @ X_rel.rotation().matrix().T + X_rel.translation()
+            worst = max(worst, float(np.linalg.norm(truth[idx] - expect, axis=1).max()))
+        return worst
