@@ -9,7 +9,8 @@ time and speaks what the real cell speaks: each arm takes
 `lcmt_iiwa_command` on its command channel (Drake's `IiwaCommandReceiver`:
 the arm holds where it is until the first command) and publishes
 `lcmt_iiwa_status` at 200 Hz; the camera's colour and depth go out at 30
-Hz of sim time as one `lcmt_image_array` (`ImageToLcmImageArrayT`).
+Hz of sim time as one `lcmt_image_array` (`ImageToLcmImageArrayT`,
+zlib-compressed, depth in millimetres as a RealSense driver sends it).
 
 The status goes out at 200 Hz of *wall* time, from a thread, with the
 simulated arm's latest state (`StatusRelay`): rendering a 640x480 frame
@@ -42,7 +43,7 @@ import numpy as np
 from pydrake.lcm import DrakeLcm
 from pydrake.manipulation import IiwaCommandReceiver, IiwaControlMode, kIiwaLcmStatusPeriod
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import DiagramBuilder, LeafSystem, TriggerType
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem
 from pydrake.systems.sensors import ImageToLcmImageArrayT, PixelType
 
@@ -187,9 +188,12 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None):
     builder.Connect(station.GetOutputPort(f"{cam.name}.rgb_image"), color)
     builder.Connect(station.GetOutputPort(f"{cam.name}.depth_image"), to_mm.get_input_port())
     builder.Connect(to_mm.get_output_port(), depth)
-    pub = builder.AddSystem(LcmPublisherSystem.Make(cam.lcm_channel, drake.lcmt_image_array, lcm,
-                                                    publish_period=CAMERA_PERIOD, use_cpp_serializer=True))
-    builder.Connect(images.get_output_port(), pub.get_input_port())
+    # published by the main loop every CAMERA_PERIOD of sim time (main: frames can be made to stop)
+    camera_pub = builder.AddSystem(LcmPublisherSystem.Make(cam.lcm_channel, drake.lcmt_image_array, lcm,
+                                                           use_cpp_serializer=True,
+                                                           publish_triggers={TriggerType.kForced}))
+    camera_pub.set_name("camera_publisher")
+    builder.Connect(images.get_output_port(), camera_pub.get_input_port())
     truth = None
     if truth_report is not None:
         from shaping.sim_scoring import SimScoring
@@ -201,7 +205,7 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None):
                                               scoring.plant_mesh.num_nodes))
         builder.Connect(station.GetOutputPort("object.sim_ground_truth_positions"), truth.get_input_port())
     diagram = builder.Build()
-    diagram._relays = relays
+    diagram._relays, diagram._camera_pub = relays, camera_pub
     return diagram, truth
 
 
@@ -213,6 +217,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lcm_url", default=None, help="overrides the scenario's hardware.lcm_url")
     ap.add_argument("--truth_report", default=None, help="tests only: the true error against the target, as JSON")
     ap.add_argument("--duration", type=float, default=float("inf"), help="sim seconds to run (default: until stopped)")
+    ap.add_argument("--camera_stops_at", type=float, default=float("inf"),
+                    help="tests only: no camera frame after this sim time [s] (a camera fault)")
     args = ap.parse_args(argv)
 
     from shaping import threads
@@ -236,8 +242,12 @@ def main(argv=None) -> int:
     simulator.Initialize()
     print(f"sim_server: serving on {lcm.get_lcm_url()}", flush=True)
     t0 = time.perf_counter()
-    while not stop and simulator.get_context().get_time() < args.duration:
-        simulator.AdvanceTo(min(simulator.get_context().get_time() + 0.05, args.duration))
+    root = simulator.get_context()
+    pub, pub_ctx = diagram._camera_pub, diagram._camera_pub.GetMyContextFromRoot(root)
+    while not stop and root.get_time() < args.duration:
+        if root.get_time() < args.camera_stops_at:
+            pub.ForcedPublish(pub_ctx)
+        simulator.AdvanceTo(min(root.get_time() + CAMERA_PERIOD, args.duration))
     for relay in diagram._relays:  # the robot goes silent
         relay.stop()
     if truth is not None:
