@@ -206,12 +206,13 @@ def reconstruct_only(scenario, scenario_name: str, meshcat, report_path) -> int:
     from shaping.camera_model import reconstruct_at_station, reconstruction_report
     from shaping.reconstruction import ReconstructionError
     from shaping.run import strict_json, write_report
+    from shaping.cell_model import MakeCellModel
     from shaping.station import MakeStation
 
     t0 = time.perf_counter()
-    station = MakeStation(scenario, meshcat)
+    station = MakeStation(scenario, meshcat, hardware=False)
     try:
-        rec = reconstruct_at_station(station, scenario)
+        rec = reconstruct_at_station(station, MakeCellModel(scenario), scenario)
     except ReconstructionError as e:
         print(f"error: the object's model from the camera: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -230,12 +231,12 @@ def pick_target(scenario, meshcat):
     import dataclasses
 
     from shaping.estimator import FemShapeEstimator
-    from shaping.station import MakeStation
+    from shaping.cell_model import MakeCellModel
     from shaping.target_picker import BUTTON, TargetPicker
 
-    station = MakeStation(scenario)
-    estimator = FemShapeEstimator(station.model_mesh, station.grasp, scenario.estimator_material)
-    picker = TargetPicker(meshcat, estimator, station.grasp, scenario.controller.von_mises_limit)
+    cell = MakeCellModel(scenario)
+    estimator = FemShapeEstimator(cell.model_mesh, cell.grasp, scenario.estimator_material)
+    picker = TargetPicker(meshcat, estimator, cell.grasp, scenario.controller.von_mises_limit)
     print(f"Move the sliders in Meshcat ({meshcat.web_url()}), then press '{BUTTON}'.", flush=True)
     target = picker.wait()
     print(f"target: {target}", flush=True)

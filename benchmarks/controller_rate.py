@@ -111,7 +111,7 @@ def replay(scenario, frames, repeats: int = 1):
     poses, est, icp, per, obs = None, s.estimator, s.icp, s.perception, s.observed
     from shaping.estimator import GripperPoses
 
-    poses = GripperPoses(s.station.arms_plant)
+    poses = GripperPoses(s.cell.arms_plant)
     c_per, c_pose, c_est, c_icp, c_obs = (x.CreateDefaultContext() for x in (per, poses, est, icp, obs))
     window = s.servo.GetOutputPort("servo_state").Eval(s.servo.CreateDefaultContext()).window
     gains = np.broadcast_to(np.asarray(cfg.gains, float), (cfg.num_features,))
@@ -162,7 +162,7 @@ def replay(scenario, frames, repeats: int = 1):
             t5 = time.perf_counter()
             for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
                 times[k].append(1e3 * (b - a))
-    return times, s.station.model_mesh.num_nodes
+    return times, s.cell.model_mesh.num_nodes
 
 
 def main():

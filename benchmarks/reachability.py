@@ -50,14 +50,14 @@ def main():
     from shaping.config import load_scenario, scenario_names
     from shaping.estimator import FemShapeEstimator
     from shaping.poses import apply_pose_step
-    from shaping.station import MakeStation
+    from shaping.cell_model import MakeCellModel
 
     path = HERE.parent / "diagrams" / "table4.yaml"
     tasks = args.tasks or scenario_names(path)
     rows = []
     for name in tasks:
         sc = load_scenario(path, name)
-        st = MakeStation(sc)
+        st = MakeCellModel(sc)
         model = FemShapeEstimator(st.model_mesh, st.grasp, sc.estimator_material, gravity=sc.estimator.gravity)
         real = FemShapeEstimator(st.model_mesh, st.grasp, sc.plant_material, gravity=sc.station.gravity)
         Xt = target_poses(st, sc)

@@ -79,10 +79,10 @@ def table3(trials, D, ks):
     from shaping.estimator import FemShapeEstimator
     from shaping.grasp import forward_kinematics
     from shaping.servo import initial_window, pca
-    from shaping.station import MakeStation
+    from shaping.cell_model import MakeCellModel
 
     sc = load_scenario()
-    st = MakeStation(sc)
+    st = MakeCellModel(sc)
     est = FemShapeEstimator(st.model_mesh, st.grasp, sc.estimator_material)
     X0 = forward_kinematics(st.arms_plant, st.arms_plant.CreateDefaultContext(), st.q_grasp)
     rows = []

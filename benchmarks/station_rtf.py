@@ -44,7 +44,10 @@ def main() -> None:
         scenario = load_scenario(ROOT / "diagrams" / "station.yaml", "sponge_bend_twist",
                                  f"{{plant_mesh: {{target_nodes: {n}}}}}")
         t0 = time.perf_counter()
-        diagram, station, st, _, _ = build_scripted_diagram(scenario)
+        diagram, _, st, _, _ = build_scripted_diagram(scenario)
+        from shaping.sim_scoring import SimScoring
+
+        plant_mesh = SimScoring(scenario).plant_mesh
         build = time.perf_counter() - t0
         sim = Simulator(diagram)
         sim.Initialize()
@@ -62,8 +65,8 @@ def main() -> None:
             frames.append(time.perf_counter() - t1)
         steps = args.duration / scenario.station.time_step
         rows.append({
-            "target_nodes": n, "plant_nodes": station.plant_mesh.num_nodes,
-            "plant_tets": station.plant_mesh.num_tets, "sim_s": args.duration, "wall_s": wall,
+            "target_nodes": n, "plant_nodes": plant_mesh.num_nodes,
+            "plant_tets": plant_mesh.num_tets, "sim_s": args.duration, "wall_s": wall,
             "realtime_factor": args.duration / wall, "ms_per_step": 1e3 * wall / steps,
             "time_step_s": scenario.station.time_step, "build_s": build,
             "camera_frame_ms_median": 1e3 * float(np.median(frames)),

@@ -53,7 +53,7 @@ FAULTS = {
 
 
 def _hard_limits(setup):
-    p = setup.station.arms_plant
+    p = setup.cell.arms_plant
     return p.GetPositionLowerLimits(), p.GetPositionUpperLimits(), p.GetVelocityUpperLimits()
 
 

@@ -12,15 +12,13 @@ from shaping.grasp import SIDES
 from shaping.mesh import boundary_triangles
 from shaping.perception import (
     CameraPerception,
-    DepthNoise,
-    DepthNoiseParams,
     PerceptionError,
     PerceptionParams,
     dominant_hue,
     hsv_of,
-    noisy_depth,
     object_cloud,
 )
+from shaping.sim_camera import DepthNoise, DepthNoiseParams, noisy_depth
 from shaping.run import depth_array, rgb_array
 
 DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
@@ -136,9 +134,9 @@ def test_a_thin_object_wins_over_the_table_behind_it():
     """The PLA piece covers fewer pixels between the grippers than the brown
     table under it; the colour is judged near the line between the grippers."""
     from shaping.config import load_scenario
-    from shaping.station import MakeStation
+    from conftest import make_sim_cell
 
-    st = MakeStation(load_scenario(DIAGRAMS / "station.yaml", "pla_hold"))
+    st = make_sim_cell(load_scenario(DIAGRAMS / "station.yaml", "pla_hold"))
     ctx = st.diagram.CreateDefaultContext()
     for i, s in enumerate(SIDES):
         st.GetInputPort(f"iiwa_{s}.position").FixValue(ctx, st.q_grasp[7 * i:7 * i + 7])

@@ -7,8 +7,9 @@ from pydrake.systems.analysis import Simulator
 
 from shaping.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
 from shaping.grasp import SIDES, forward_kinematics
-from shaping.run import build_scripted_diagram, depth_array, grasp_tracking_error, rgb_array
-from shaping.station import MakeStation, look_at
+from shaping.run import build_scripted_diagram, depth_array, rgb_array
+from shaping.poses import look_at
+from shaping.station import MakeStation
 
 HARDWARE_PORTS = [
     "iiwa_left.position_measured", "iiwa_right.position_measured", "iiwa_left.position_commanded",
@@ -25,7 +26,8 @@ def test_ports_follow_the_naming_convention(default_station):
     assert set(HARDWARE_PORTS) <= outputs
     # The only port beyond what hardware gives says it is simulation ground truth.
     extra = outputs - set(HARDWARE_PORTS) - {"iiwa_right.position_commanded", "iiwa_right.velocity_estimated",
-                                              "iiwa_right.torque_measured", "iiwa_right.torque_external"}
+                                              "iiwa_right.torque_measured", "iiwa_right.torque_external",
+                                              "robot.fault"}
     assert extra == {"object.sim_ground_truth_positions"}
 
 
@@ -51,30 +53,33 @@ def test_held_at_rest_and_plant_mesh_differs_from_model(default_station):
 
 def test_a_commanded_stretch_moves_the_held_vertices_with_the_grippers():
     scenario = load_scenario("diagrams/station.yaml", "sponge_stretch")
-    diagram, station, st, logs, _ = build_scripted_diagram(scenario)
+    diagram, cell, st, logs, _ = build_scripted_diagram(scenario)
+    from shaping.sim_scoring import SimScoring
+
+    scoring = SimScoring(scenario)
     sim = Simulator(diagram)
     sim.AdvanceTo(1.6)
     ctx = st.GetMyContextFromRoot(sim.get_context())
     q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
     truth = st.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx)
     # The grippers really moved 1 cm apart each (a 2 cm stretch) ...
-    arms = station.arms_plant
-    X0 = forward_kinematics(arms, arms.CreateDefaultContext(), station.q_grasp)
+    arms = cell.arms_plant
+    X0 = forward_kinematics(arms, arms.CreateDefaultContext(), cell.q_grasp)
     X = forward_kinematics(arms, arms.CreateDefaultContext(), q)
     dl = X["left"].translation() - X0["left"].translation()
     dr = X["right"].translation() - X0["right"].translation()
     np.testing.assert_allclose(dl, [0, 0.01, 0], atol=1e-3)
     np.testing.assert_allclose(dr, [0, -0.01, 0], atol=1e-3)
     # ... and the held vertices followed them within 2 mm.
-    assert grasp_tracking_error(station, q, truth) < 0.002
+    assert scoring.grasp_tracking_error(q, truth) < 0.002
     # The free middle stretched less than the ends moved (it is elastic, not rigid).
     t = truth.reshape(-1, 3)
-    mid = np.abs(station.plant_mesh.nodes[:, 1]) < 0.02
-    assert np.abs(t[mid, 1] - station.plant_mesh.nodes[mid, 1]).max() < 0.004
+    mid = np.abs(scoring.plant_mesh.nodes[:, 1]) < 0.02
+    assert np.abs(t[mid, 1] - scoring.plant_mesh.nodes[mid, 1]).max() < 0.004
     # The model-node interpolation of the truth sees the same stretch.
-    tm = station.truth_at_model_nodes(truth)
-    end = station.model_mesh.nodes[:, 1] > 0.14
-    assert np.median(tm[end, 1] - station.model_mesh.nodes[end, 1]) == pytest.approx(0.01, abs=0.002)
+    tm = scoring.truth_at_model_nodes(truth)
+    end = cell.model_mesh.nodes[:, 1] > 0.14
+    assert np.median(tm[end, 1] - cell.model_mesh.nodes[end, 1]) == pytest.approx(0.01, abs=0.002)
 
 
 def _project(points_W, X_WC, info):
@@ -128,11 +133,10 @@ def test_meshcat_shows_the_deformed_object():
 
     meshcat = make_meshcat()
     assert meshcat.web_url().startswith("http://localhost")
-    station = MakeStation(Scenario(), meshcat)
-    d = station.diagram
+    d = MakeStation(Scenario(), meshcat)
     ctx = d.CreateDefaultContext()
-    d.GetInputPort("iiwa_left.position").FixValue(ctx, station.q_grasp[:7])
-    d.GetInputPort("iiwa_right.position").FixValue(ctx, station.q_grasp[7:])
+    for side in SIDES:
+        d.GetInputPort(f"iiwa_{side}.position").FixValue(ctx, d.GetOutputPort(f"iiwa_{side}.position_measured").Eval(ctx))
     d.ForcedPublish(ctx)
     assert meshcat.HasPath("/object/plant_ground_truth")
     assert meshcat.HasPath("/drake/visualizer/iiwa_left")
@@ -163,12 +167,15 @@ def test_the_camera_sees_the_fine_visual_surface():
     from shaping.config import load_scenario
     from shaping.mesh import barycentric_coordinates, boundary_triangles
     from shaping.run import depth_array
-    from shaping.station import MakeStation, build_object_mesh, embedded_surface
+    from shaping.objects import scenario_mesh
+    from shaping.station import embedded_surface
+
+    from conftest import make_sim_cell
 
     sc = load_scenario(scenario_text="{object: {kind: convoluted_foam}, plant_mesh: {target_nodes: 135}, "
                                      "camera: {position: [0.6, 0.0, 1.1], look_at: [0.6, 0.0, 0.35]}, "
                                      "station: {gravity: false}}")
-    st = MakeStation(sc)
+    st = make_sim_cell(sc)
     sim = Simulator(st.diagram)
     sim.Initialize()
     d = depth_array(st.GetOutputPort("camera.depth_image").Eval(sim.get_context()))
@@ -194,6 +201,6 @@ def test_the_camera_sees_the_fine_visual_surface():
     err_coarse = np.sqrt(np.mean((seen - coarse) ** 2))
     assert err_fine < 0.0005 and err_coarse > 3 * err_fine, (err_fine, err_coarse)
     # the embedded surface lies inside the plant's tets (Drake's requirement)
-    pm_O = build_object_mesh(sc, sc.plant_mesh)
+    pm_O = scenario_mesh(sc.object, sc.plant_mesh)
     _, wts = barycentric_coordinates(pm_O.nodes, pm_O.tets, embedded_surface(pm_O))
     assert wts.min() > -1e-9

@@ -1,0 +1,256 @@
+"""Hardware mode: the station over LCM, its command and frame gates, and
+two-process rehearsals against shaping.sim_server (LCM inside a private
+network namespace the test makes: nothing reaches the host's network)."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import drake
+import numpy as np
+import pytest
+from pydrake.lcm import DrakeLcm
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
+
+from shaping.config import Scenario, ScenarioError, load_scenario
+from shaping.hardware import ArrivalClock, FrameGate, IiwaCommandGate, MakeHardwareStation
+from shaping.signals import RobotFault
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_hardware_and_simulated_stations_export_the_same_ports(default_station):
+    sim = default_station.diagram
+    hw = MakeHardwareStation(Scenario(), lcm=DrakeLcm("memq://"))
+
+    def ports(d, out):
+        n = d.num_output_ports() if out else d.num_input_ports()
+        return {(d.get_output_port(i) if out else d.get_input_port(i)).get_name() for i in range(n)}
+
+    assert ports(hw, False) == ports(sim, False) == {"iiwa_left.position", "iiwa_right.position"}
+    # the simulation adds its ground truth, for scoring only
+    assert ports(sim, True) - ports(hw, True) == {"object.sim_ground_truth_positions"}
+    assert ports(hw, True) <= ports(sim, True)
+    assert {"robot.fault", "camera.rgb_image", "camera.depth_image", "iiwa_left.position_measured"} <= ports(hw, True)
+
+
+class _Robot:
+    """A fake arm on an in-process LCM: publishes status when asked, and
+    records the commands the gate sends."""
+
+    def __init__(self, lcm, q):
+        self.lcm, self.q, self.commands = lcm, np.asarray(q, float), []
+        lcm.Subscribe("CMD", lambda data: self.commands.append(drake.lcmt_iiwa_command.decode(data)))
+
+    def status(self, t):
+        m = drake.lcmt_iiwa_status()
+        m.utime, m.num_joints = int(t * 1e6), 7
+        for f in ("joint_position_measured", "joint_position_commanded", "joint_position_ipo"):
+            setattr(m, f, list(self.q))
+        for f in ("joint_velocity_estimated", "joint_torque_measured", "joint_torque_commanded",
+                  "joint_torque_external"):
+            setattr(m, f, [0.0] * 7)
+        self.lcm.Publish("STATUS", m.encode())
+
+
+def _gate_sim(timeout=0.05):
+    from pydrake.manipulation import IiwaStatusReceiver
+    from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
+
+    lcm = DrakeLcm("memq://")
+    b = DiagramBuilder()
+    b.AddSystem(LcmInterfaceSystem(lcm))
+    sub = b.AddSystem(LcmSubscriberSystem.Make("STATUS", drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True))
+    rec = b.AddSystem(IiwaStatusReceiver(7))
+    b.Connect(sub.get_output_port(), rec.get_input_port())
+    clock = ArrivalClock(lcm, "STATUS")
+    lim = np.full(7, 2.0)
+    gate = b.AddSystem(IiwaCommandGate(lcm, "CMD", clock, -lim, lim, np.full(7, 1.0), timeout, 0.01))
+    b.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
+    b.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
+    b.ExportInput(gate.GetInputPort("position"), "position")
+    b.ExportOutput(gate.GetOutputPort("fault"), "fault")
+    d = b.Build()
+    return lcm, d, gate
+
+
+def test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fast():
+    lim = np.full(7, 2.0)
+    gate = IiwaCommandGate(DrakeLcm("memq://"), "CMD", ArrivalClock(DrakeLcm("memq://"), "S"), -lim, lim,
+                           np.full(7, 1.0), 0.05, 0.01)
+    q = np.zeros(7)
+    assert gate.check(q + 0.01, q, 0.01) == ""  # 1 rad/s for 10 ms: allowed
+    assert "velocity limit" in gate.check(q + np.r_[0.05, np.zeros(6)], q, 0.01)
+    # a long hold does not license a jump: the step is judged over at most the QP period
+    assert "velocity limit" in gate.check(q + 0.1, q, 5.0)
+    assert "outside" in gate.check(np.r_[2.5, np.zeros(6)], np.r_[2.5, np.zeros(6)], 0.01)
+    assert "not finite" in gate.check(np.r_[np.nan, np.zeros(6)], q, 0.01)
+
+
+def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops():
+    lcm, d, gate = _gate_sim(timeout=0.05)
+    robot = _Robot(lcm, np.full(7, 0.3))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    d.GetInputPort("position").FixValue(ctx, np.full(7, 0.3))
+    sim.set_target_realtime_rate(1.0)
+    sim.Initialize()
+    t = 0.0
+    while t < 0.2:  # the robot answers for 0.2 s
+        robot.status(t)
+        t += 0.005
+        sim.AdvanceTo(t)
+    n_alive = len(robot.commands)
+    assert n_alive > 20
+    assert robot.commands[-1].utime >= int(0.18 * 1e6)  # commands echo the status time
+    np.testing.assert_allclose(robot.commands[-1].joint_position, 0.3)
+    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.NONE
+    sim.AdvanceTo(t + 0.3)  # the robot is silent
+    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.STATUS_TIMEOUT
+    # nothing after the timeout: at most the ticks within 0.05 s (+ one step)
+    assert len(robot.commands) - n_alive <= 12
+    n = len(robot.commands)
+    sim.AdvanceTo(t + 0.5)
+    assert len(robot.commands) == n
+    assert "IIWA" not in gate.fault_detail and "no status on STATUS" in gate.fault_detail
+
+
+def test_the_gate_holds_the_last_safe_command_on_a_jump():
+    lcm, d, gate = _gate_sim(timeout=1.0)
+    robot = _Robot(lcm, np.zeros(7))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    port = d.GetInputPort("position")
+    port.FixValue(ctx, np.zeros(7))
+    sim.Initialize()
+    t = 0.0
+    for k in range(40):
+        q = np.full(7, 0.005 * min(k, 10))  # 0.5 rad/s, then a stop
+        if k == 20:
+            q = np.full(7, 0.5)  # a 0.45 rad jump
+        port.FixValue(ctx, q)
+        robot.status(t)
+        t += 0.01
+        sim.AdvanceTo(t)
+    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.UNSAFE_COMMAND
+    sent = np.array([c.joint_position for c in robot.commands])
+    assert sent.max() <= 0.05 + 1e-12  # the jump never left the controller
+    np.testing.assert_allclose(sent[-1], 0.05)  # holding
+    assert "velocity limit" in gate.fault_detail
+
+
+def test_a_stale_camera_frame_goes_on_without_depth():
+    lcm = DrakeLcm("memq://")
+    clock = ArrivalClock(lcm, "CAM")
+    gate = FrameGate(clock, 0.1, 4, 3)
+    ctx = gate.CreateDefaultContext()
+    depth = ImageDepth32F(4, 3)
+    np.array(depth.mutable_data, copy=False)[:] = 0.8
+    gate.GetInputPort("rgb_image").FixValue(ctx, ImageRgba8U(4, 3))
+    gate.GetInputPort("depth_image").FixValue(ctx, depth)
+    lcm.Publish("CAM", b"x")
+    ctx.SetTime(0.01)
+    assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() == pytest.approx(0.8)
+    time.sleep(0.15)
+    ctx.SetTime(0.02)
+    assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).max() == 0.0
+
+
+def test_the_servo_stops_on_a_robot_fault(default_station):
+    from shaping.closed_loop import build_shaping_diagram
+
+    s = build_shaping_diagram(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z",
+                                            "{vision: {enabled: false}}"))
+    ctx = s.servo.CreateDefaultContext()
+    for name in ("shape", "von_mises", "motion_status"):
+        p = s.servo.GetInputPort(name)
+        p.FixValue(ctx, np.zeros(p.size()))
+    for side in ("left", "right"):
+        s.servo.GetInputPort(f"X_WG_{side}").FixValue(ctx, s.cell.grasp.X_WG[side])
+    s.servo.GetInputPort("robot_fault").FixValue(ctx, [float(RobotFault.STATUS_TIMEOUT)])
+    state = ctx.get_mutable_abstract_state(0)
+    s.servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
+    st = s.servo.GetOutputPort("servo_state").Eval(ctx)
+    assert (st.phase, st.stop_reason) == ("stopped", "robot_status_timeout")
+    del state
+
+
+def test_hardware_keys_are_checked():
+    assert load_scenario(scenario_text="{hardware: true}").hardware.enabled
+    with pytest.raises(ScenarioError, match="hardware.status_timeout_s"):
+        load_scenario(scenario_text="{hardware: {status_timeout_s: 0}}")
+    with pytest.raises(ScenarioError, match="channel"):
+        load_scenario(scenario_text="{hardware: {left_status_channel: 'A B'}}")
+    with pytest.raises(ScenarioError, match="camera.source"):
+        load_scenario(scenario_text="{camera: {source: webcam}}")
+    with pytest.raises(ScenarioError, match="unknown scenario key 'hardware.url'"):
+        load_scenario(scenario_text="{hardware: {url: x}}")
+
+
+def test_the_simulated_station_refuses_a_hardware_camera():
+    from shaping.station import MakeStation
+
+    with pytest.raises(ValueError, match="needs the hardware station"):
+        MakeStation(load_scenario(scenario_text="{camera: {source: lcm}}"))
+
+
+def _rehearse(mode: str, tmp_path) -> dict:
+    out = tmp_path / f"{mode}.json"
+    proc = subprocess.run(["unshare", "--net", "bash", str(ROOT / "tests" / "netns.sh"), sys.executable,
+                           str(ROOT / "tests" / "lcm_cell.py"), mode, str(out)],
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
+    """shaping.sim_server plays the robot; run_diagram.py --hardware shapes
+    the default task through LCM to about the in-process result."""
+    from shaping.closed_loop import run_shaping
+
+    r = _rehearse("converge", tmp_path)
+    rep = r["report"]
+    assert r["controller_rc"] == 0, r["controller_stderr"]
+    assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
+    assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
+    e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
+    inproc = run_shaping(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z"))
+    assert e_lcm <= 0.05
+    # measured: 0.038-0.041 over LCM vs 0.031 in process (the simulated cell runs at 0.4 of real time here)
+    assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.35 * inproc["final_true_error_m"]
+
+
+def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
+    r = _rehearse("server_killed", tmp_path)
+    rep = r["report"]
+    assert r["controller_rc"] == 3
+    assert rep["stop_reason"] == "robot_status_timeout" and not rep["success"]
+    assert "no status on IIWA_STATUS" in rep["stop_detail"]
+    after = r["commands_after_event"]
+    assert after and max(after) <= 0.25 + 0.05  # nothing published once the status is older than the timeout
+
+
+def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
+    r = _rehearse("interrupt", tmp_path)
+    assert r["controller_rc"] == 0, r["controller_stderr"]
+    assert r["report"]["stop_reason"] == "interrupted"
+    after = r["commands_after_event"]
+    assert 2 <= len(after) <= 30 and max(after) < 1.0  # the hold commands, then silence
+
+
+def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
+    r = _rehearse("no_robot", tmp_path)
+    assert r["controller_rc"] == 1 and r["report"] is None
+    assert "nothing received within hardware.connect_timeout_s = 1 s on IIWA_STATUS_LEFT" in r["controller_stderr"]
+    assert "Traceback" not in r["controller_stderr"]
+
+
+def test_over_lcm_a_camera_that_stops_means_no_cloud_and_no_success(tmp_path):
+    r = _rehearse("camera_stops", tmp_path)
+    rep = r["report"]
+    assert rep["stop_reason"] == "no_observation" and not rep["success"]
+    assert "no_cloud" in rep["vision_status"]
