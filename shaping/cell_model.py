@@ -36,7 +36,7 @@ from shaping.config import CameraSettings, Scenario
 from shaping.grasp import Grasp, compute_grasp, forward_kinematics, make_arms_plant, object_pose, plan_grasp
 from shaping.mesh import ObjectMesh
 from shaping.objects import scenario_mesh
-from shaping.poses import look_at
+from shaping.poses import camera_pose
 
 
 class CellModelError(ValueError):
@@ -65,10 +65,6 @@ def camera_intrinsics(c: CameraSettings) -> CameraInfo:
     cx = (c.width - 1) / 2.0 if c.cx is None else c.cx
     cy = (c.height - 1) / 2.0 if c.cy is None else c.cy
     return CameraInfo(c.width, c.height, c.fx, c.fy, cx, cy)
-
-
-def camera_pose(c: CameraSettings) -> RigidTransform:
-    return look_at(c.position, c.look_at)
 
 
 def _offset(scenario: Scenario, X_WO: RigidTransform) -> tuple[np.ndarray, np.ndarray]:

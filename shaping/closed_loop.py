@@ -82,7 +82,8 @@ def _cell_and_scoring(scenario: Scenario, station, hardware_link):
         if not scenario.model_mesh.from_camera:
             from shaping.perception import PerceptionError, PerceptionParams, object_cloud
 
-            from shaping.cell_model import camera_intrinsics, camera_pose
+            from shaping.cell_model import camera_intrinsics
+            from shaping.poses import camera_pose
 
             try:
                 cloud, _ = object_cloud(first.rgb, first.depth, camera_intrinsics(scenario.camera),

@@ -93,9 +93,19 @@ class GraspConfig:
 
 
 @dataclasses.dataclass
+class PoseConfig:
+    """A pose: a translation [m] and roll-pitch-yaw [deg] (fixed world axes)."""
+
+    translation: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclasses.dataclass
 class CameraSettings:
     """A RealSense-D435-like RGB-D camera (colour and aligned depth share the
-    intrinsics), placed at `position` looking at `look_at` (world frame)."""
+    intrinsics), placed at `position` looking at `look_at` (world frame),
+    or at `X_WC` when given (the full pose of Drake's camera frame: z
+    forward, x right, y down; what `python -m shaping.calibrate` writes)."""
 
     name: str = "camera"
     width: int = 640
@@ -109,6 +119,7 @@ class CameraSettings:
     position: list[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
     look_at: list[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
     background: list[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
+    X_WC: Optional[PoseConfig] = None
     # D435-like depth errors (0: a perfect depth image): noise std = depth_noise_std_at_1m * z^2 [m],
     # and the fraction of pixels with no depth.
     depth_noise_std_at_1m: float = 0.0
@@ -642,6 +653,9 @@ def validate_scenario(s: Scenario) -> None:
         raise ScenarioError("camera.depth_noise_std_at_1m must be >= 0 and camera.depth_dropout in [0, 1)")
     _vec(s.model_offset.translation, 3, "model_offset.translation")
     _vec(s.model_offset.rpy_deg, 3, "model_offset.rpy_deg")
+    if c.X_WC is not None:
+        _vec(c.X_WC.translation, 3, "camera.X_WC.translation")
+        _vec(c.X_WC.rpy_deg, 3, "camera.X_WC.rpy_deg")
     if c.source not in ("auto", "sim", "lcm", "realsense"):
         raise ScenarioError(f"camera.source must be auto, sim, lcm or realsense, got '{c.source}'")
     h = s.hardware

@@ -75,6 +75,16 @@ def look_at(position, target, up=(0.0, 0.0, 1.0)) -> RigidTransform:
     return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
 
 
+def camera_pose(camera) -> RigidTransform:
+    """X_WC of a scenario's camera (`CameraSettings`): its `X_WC` when
+    given, else looking from `position` at `look_at`."""
+    if camera.X_WC is not None:
+        from pydrake.math import RollPitchYaw
+
+        return RigidTransform(RollPitchYaw(np.radians(camera.X_WC.rpy_deg)), np.asarray(camera.X_WC.translation, float))
+    return look_at(camera.position, camera.look_at)
+
+
 def pose_error(X_cur: dict, X_goal: dict) -> np.ndarray:
     """Stacked spatial error [w_l, v_l, w_r, v_r] (12), Drake's [angular; linear] order."""
     out = []

@@ -92,7 +92,7 @@ from shaping.grasp import (
     resolve_url,
 )
 from shaping.mesh import ObjectMesh, boundary_triangles, tet_signed_volumes, write_obj, write_vtk
-from shaping.poses import SIDES, look_at
+from shaping.poses import SIDES, camera_pose
 from shaping.signals import RobotFault
 from shaping.visualization import DeformableMeshcatVisualizer
 
@@ -414,8 +414,7 @@ def _AddSimCamera(builder: DiagramBuilder, scene_graph, scenario: Scenario) -> N
     scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
     color_camera, depth_camera = camera_config(scenario).MakeCameras()
     cam = scenario.camera
-    sensor = builder.AddSystem(RgbdSensor(scene_graph.world_frame_id(), look_at(cam.position, cam.look_at),
-                                          color_camera, depth_camera))
+    sensor = builder.AddSystem(RgbdSensor(scene_graph.world_frame_id(), camera_pose(cam), color_camera, depth_camera))
     sensor.set_name("rgbd_sensor")
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     builder.ExportOutput(sensor.color_image_output_port(), f"{cam.name}.rgb_image")

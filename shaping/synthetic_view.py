@@ -122,7 +122,9 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
            noise: DepthNoiseParams | None = DepthNoiseParams(), table: bool = True) -> View:
     """Renders the surface (world frame) with the grippers at X_WG from the
     scenario's camera (default: the default scenario's)."""
-    from shaping.station import camera_config, look_at, pixel_centred_intrinsics
+    from shaping.cell_model import camera_intrinsics
+    from shaping.poses import camera_pose
+    from shaping.station import camera_config
 
     scenario = scenario or Scenario()
     builder = DiagramBuilder()
@@ -143,7 +145,7 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
     plant.Finalize()
     sg.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
     color, depth_cam = camera_config(scenario).MakeCameras()
-    X_WC = look_at(scenario.camera.position, scenario.camera.look_at)
+    X_WC = camera_pose(scenario.camera)
     sensor = builder.AddSystem(RgbdSensor(sg.world_frame_id(), X_WC, color, depth_cam))
     builder.Connect(sg.get_query_output_port(), sensor.query_object_input_port())
     diagram = builder.Build()
@@ -153,4 +155,4 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
     d = np.array(sensor.depth_image_32F_output_port().Eval(sctx).data, copy=True)[:, :, 0]
     if noise is not None:
         d = noisy_depth(d, noise, np.random.default_rng(noise.seed))
-    return View(np.ascontiguousarray(rgb), d, pixel_centred_intrinsics(color.core().intrinsics()), X_WC, X_WG)
+    return View(np.ascontiguousarray(rgb), d, camera_intrinsics(scenario.camera), X_WC, X_WG)

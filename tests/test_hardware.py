@@ -254,3 +254,32 @@ def test_over_lcm_a_camera_that_stops_means_no_cloud_and_no_success(tmp_path):
     rep = r["report"]
     assert rep["stop_reason"] == "no_observation" and not rep["success"]
     assert "no_cloud" in rep["vision_status"]
+
+
+def test_calibration_recovers_a_camera_moved_2_cm_and_2_degrees():
+    """The simulated camera sits 2 cm and 2 degrees from where the scenario
+    says; the grippers seen at nine arm poses give it back."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from shaping.calibrate import calibrate, overlay_yaml
+    from shaping.poses import camera_pose
+
+    noise = "camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}"
+    believed = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", "{%s}" % noise)
+    X0 = camera_pose(believed.camera)
+    d = RigidTransform(RollPitchYaw(np.radians([1.2, -1.0, 1.2])), [0.012, -0.011, 0.012])
+    assert np.linalg.norm(d.translation()) == pytest.approx(0.02, abs=5e-4)
+    assert np.degrees(np.arccos((np.trace(d.rotation().matrix()) - 1) / 2)) == pytest.approx(2.0, abs=0.05)
+    X_true = X0 @ d
+    rpy = np.degrees(RollPitchYaw(X_true.rotation()).vector())
+    world = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", "{camera: {%s, X_WC: {translation: %s, "
+                          "rpy_deg: %s}}}" % (noise[9:-1], X_true.translation().tolist(), rpy.tolist()))
+    report = calibrate(believed, sim_world=world)
+    X = RigidTransform(np.array(report["X_WC_matrix"]))
+    e = X_true.inverse() @ X
+    assert np.linalg.norm(e.translation()) < 0.003
+    assert np.degrees(np.arccos(np.clip((np.trace(e.rotation().matrix()) - 1) / 2, -1, 1))) < 0.3
+    assert report["moved_from_scenario_m"] == pytest.approx(0.02, abs=0.003)
+    # the overlay it writes is a scenario overlay that puts the camera there
+    fixed = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", overlay_yaml(report))
+    np.testing.assert_allclose(camera_pose(fixed.camera).GetAsMatrix4(), X.GetAsMatrix4(), atol=1e-5)

@@ -138,8 +138,8 @@ def test_no_object_pixels_is_named():
 
 def test_an_object_cut_by_the_image_border_is_named():
     s = Scenario()  # the camera looks lower: the rod's bow leaves the image at the top, the grippers stay
-    s.camera.look_at = (CENTRE + [0.0, 0.0, -0.12]).tolist()
-    s.camera.position = (CENTRE + [0.0, 0.0, -0.12] + 0.81 * TOWARD_CAMERA).tolist()
+    s.camera.look_at = (CENTRE + [0.0, 0.0, -0.14]).tolist()
+    s.camera.position = (CENTRE + [0.0, 0.0, -0.14] + 0.81 * TOWARD_CAMERA).tolist()
     view, _ = _rod_view(0.02, 0.63, bend_deg=150.0, towards=IMAGE_UP, scenario=s)
     with pytest.raises(ReconstructionError, match="cut by the image border"):
         _rec(view)
