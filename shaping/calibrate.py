@@ -178,7 +178,7 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import Demultiplexer, TrajectorySource
 
-    from shaping.cell_model import MakeCellModel, camera_intrinsics
+    from shaping.cell_model import MakeCellModel
     from shaping.grasp import forward_kinematics, grasp_frame
     from shaping.run import depth_array, rgb_array
     from shaping.scripted_motion import make_joint_trajectory

@@ -77,12 +77,14 @@ def _offset(scenario: Scenario, X_WO: RigidTransform) -> tuple[np.ndarray, np.nd
 
 
 def MakeCellModel(scenario: Scenario, *, q_measured: np.ndarray | None = None,
-                  cloud_W: np.ndarray | None = None) -> CellModel:
+                  cloud_W: np.ndarray | None = None, camera_info: CameraInfo | None = None) -> CellModel:
     """The controller's cell (module doc): from the scenario, or on hardware
-    from the measured joints (and the first cloud of the object)."""
+    from the measured joints (and the first cloud of the object);
+    `camera_info`: the device's own intrinsics (a RealSense's), else the
+    scenario's."""
     arms_plant = make_arms_plant(scenario.station.directives_file)
     mesh_O = scenario_mesh(scenario.object, scenario.model_mesh)
-    info, X_WC = camera_intrinsics(scenario.camera), camera_pose(scenario.camera)
+    info, X_WC = camera_info or camera_intrinsics(scenario.camera), camera_pose(scenario.camera)
     if q_measured is None:
         plan = plan_grasp(scenario, arms_plant)
         X = plan.X_WO

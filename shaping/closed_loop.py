@@ -86,14 +86,14 @@ def _cell_and_scoring(scenario: Scenario, station, hardware_link):
             from shaping.poses import camera_pose
 
             try:
-                cloud, _ = object_cloud(first.rgb, first.depth, camera_intrinsics(scenario.camera),
+                cloud, _ = object_cloud(first.rgb, first.depth, first.camera_info or camera_intrinsics(scenario.camera),
                                         camera_pose(scenario.camera), None,
                                         PerceptionParams(depth_margin=scenario.vision.depth_margin))
             except PerceptionError as e:
                 from shaping.cell_model import CellModelError
 
                 raise CellModelError(f"the first camera frame shows no object between the grippers ({e})") from e
-        cell = MakeCellModel(scenario, q_measured=first.q, cloud_W=cloud)
+        cell = MakeCellModel(scenario, q_measured=first.q, cloud_W=cloud, camera_info=first.camera_info)
         frame = (first.rgb, first.depth, cell.X_WG())
     else:
         cell = MakeCellModel(scenario)

@@ -307,6 +307,7 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
         rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial))
         rs.set_name("realsense")
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
+        clocks["realsense"] = clock
     else:
         raise HardwareError(f"camera.source '{cam.source}' is the simulation's; on hardware use lcm or realsense")
     gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height))
@@ -338,6 +339,9 @@ class HardwareLink:
         clocks = probe._clocks
         while time.monotonic() < deadline and not all(c.count for c in clocks.values()):
             lcm.HandleSubscriptions(10)
+            for c in clocks.values():
+                if hasattr(c, "poll"):  # a camera read directly, not over LCM
+                    c.poll()
         missing = [ch for ch, c in clocks.items() if not c.count]
         if missing:
             raise HardwareError(f"nothing received within hardware.connect_timeout_s = {timeout:g} s on "
@@ -349,15 +353,18 @@ class HardwareLink:
         if not np.isfinite(q).all():
             raise HardwareError(f"the arms' status gives non-finite joint positions: {q}")
         cam = scenario.camera.name
-        rgb = np.array(probe.GetOutputPort(f"{cam}.rgb_image").Eval(ctx).data, copy=True)[:, :, :3]
-        depth = np.array(probe.GetOutputPort(f"{cam}.depth_image").Eval(ctx).data, copy=True)[:, :, 0]
+        info = None
+        if scenario.camera.source == "realsense":
+            rs = probe.GetSubsystemByName("realsense")
+            (rgb, depth), info = rs.latest(), rs.info
+        else:
+            rgb = np.array(probe.GetOutputPort(f"{cam}.rgb_image").Eval(ctx).data, copy=True)[:, :, :3]
+            depth = np.array(probe.GetOutputPort(f"{cam}.depth_image").Eval(ctx).data, copy=True)[:, :, 0]
         c = scenario.camera
         if rgb.shape[:2] != (c.height, c.width) or depth.shape != (c.height, c.width):
             raise HardwareError(f"the camera sends {rgb.shape[1]}x{rgb.shape[0]} colour and "
                                 f"{depth.shape[1] if depth.ndim == 2 else '?'}x{depth.shape[0]} depth; the scenario "
                                 f"says camera {c.width}x{c.height}")
-        info = getattr(probe.GetSubsystemByName("realsense"), "info", None) if scenario.camera.source == "realsense" \
-            else None
         return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info))
 
     def fault_detail(self, station: Diagram) -> str:

@@ -283,3 +283,11 @@ def test_calibration_recovers_a_camera_moved_2_cm_and_2_degrees():
     # the overlay it writes is a scenario overlay that puts the camera there
     fixed = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", overlay_yaml(report))
     np.testing.assert_allclose(camera_pose(fixed.camera).GetAsMatrix4(), X.GetAsMatrix4(), atol=1e-5)
+
+
+def test_a_realsense_camera_that_is_not_there_is_a_clear_error():
+    from shaping.hardware import HardwareError
+
+    sc = load_scenario(scenario_text="{hardware: true, camera: {source: realsense}}")
+    with pytest.raises(HardwareError, match="no RealSense camera found|pip install pyrealsense2"):
+        MakeHardwareStation(sc, lcm=DrakeLcm("memq://"))
