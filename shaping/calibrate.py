@@ -180,7 +180,7 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
 
     from shaping.cell_model import MakeCellModel
     from shaping.grasp import forward_kinematics, grasp_frame
-    from shaping.run import depth_array, rgb_array
+    from shaping.images import depth_array, rgb_array
     from shaping.scripted_motion import make_joint_trajectory
     from shaping.station import MakeStation
 

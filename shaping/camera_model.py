@@ -28,7 +28,7 @@ from shaping.reconstruction import (
     expected_class,
     reconstruct,
 )
-from shaping.run import depth_array, rgb_array
+from shaping.images import depth_array, rgb_array
 
 
 def first_frame(station, cell: CellModel, context=None):

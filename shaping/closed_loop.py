@@ -32,7 +32,8 @@ from shaping.cloud_fit import FitParams
 from shaping.icp import STATUS, IcpCorrection, IcpParams, SurfaceSampler
 from shaping.observation import ObservedShapeError, TargetView, default_threshold
 from shaping.perception import CameraPerception, PerceptionParams
-from shaping.run import advance_recorded, rgb_array, save_png
+from shaping.images import rgb_array, save_png
+from shaping.run import advance_recorded
 from shaping.servo import PcaServo, ServoState, initial_window
 from shaping.cell_model import CellModel, MakeCellModel
 from shaping.station import MakeStation

@@ -15,30 +15,12 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, LogVectorOutput, TrajectorySource
 
 from shaping.config import Scenario
+from shaping.images import rgb_array, save_png
 from shaping.cell_model import MakeCellModel
 from shaping.grasp import SIDES
 from shaping.scripted_motion import make_joint_trajectory
 from shaping.sim_scoring import SimScoring
 from shaping.station import MakeStation
-
-
-def rgb_array(image) -> np.ndarray:
-    """(h, w, 3) uint8 RGB from a Drake ImageRgba8U."""
-    return np.array(image.data, copy=True)[:, :, :3]
-
-
-def depth_array(image) -> np.ndarray:
-    """(h, w) float32 depth [m], inf/0 where nothing was seen, from ImageDepth32F."""
-    return np.array(image.data, copy=True)[:, :, 0]
-
-
-def save_png(path: Path, rgb: np.ndarray) -> None:
-    import cv2
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
 
 
 def make_meshcat() -> Meshcat:

@@ -114,7 +114,7 @@ def test_a_jumping_icp_is_rejected(model):
     """The rendered flat sponge: point-to-plane ICP is singular along the
     faces and flies off; the jump is not applied."""
     from shaping.perception import object_cloud
-    from shaping.run import depth_array, rgb_array
+    from shaping.images import depth_array, rgb_array
 
     st, est, X0, sampler = model
     ctx = st.diagram.CreateDefaultContext()

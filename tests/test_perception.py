@@ -19,7 +19,7 @@ from shaping.perception import (
     object_cloud,
 )
 from shaping.sim_camera import DepthNoise, DepthNoiseParams, noisy_depth
-from shaping.run import depth_array, rgb_array
+from shaping.images import depth_array, rgb_array
 
 DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
 

@@ -7,7 +7,8 @@ from pydrake.systems.analysis import Simulator
 
 from shaping.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
 from shaping.grasp import SIDES, forward_kinematics
-from shaping.run import build_scripted_diagram, depth_array, rgb_array
+from shaping.images import depth_array, rgb_array
+from shaping.run import build_scripted_diagram
 from shaping.poses import look_at
 from shaping.station import MakeStation
 
@@ -166,7 +167,7 @@ def test_the_camera_sees_the_fine_visual_surface():
 
     from shaping.config import load_scenario
     from shaping.mesh import barycentric_coordinates, boundary_triangles
-    from shaping.run import depth_array
+    from shaping.images import depth_array
     from shaping.objects import scenario_mesh
     from shaping.station import embedded_surface
 
