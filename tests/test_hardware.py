@@ -160,7 +160,7 @@ def test_a_stale_camera_frame_goes_on_without_depth():
     assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).max() == 0.0
 
 
-def test_the_servo_stops_on_a_robot_fault(default_station):
+def test_the_servo_stops_on_a_robot_fault():
     from shaping.closed_loop import build_shaping_diagram
 
     s = build_shaping_diagram(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z",
@@ -172,11 +172,9 @@ def test_the_servo_stops_on_a_robot_fault(default_station):
     for side in ("left", "right"):
         s.servo.GetInputPort(f"X_WG_{side}").FixValue(ctx, s.cell.grasp.X_WG[side])
     s.servo.GetInputPort("robot_fault").FixValue(ctx, [float(RobotFault.STATUS_TIMEOUT)])
-    state = ctx.get_mutable_abstract_state(0)
     s.servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
     st = s.servo.GetOutputPort("servo_state").Eval(ctx)
     assert (st.phase, st.stop_reason) == ("stopped", "robot_status_timeout")
-    del state
 
 
 def test_hardware_keys_are_checked():
