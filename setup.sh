@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Installs everything the project needs on a fresh Debian/Ubuntu machine:
 # system libraries (Open3D needs libusb-1.0-0; the gmsh wheel links libGL,
-# libGLU and X11 client libraries that it does not carry), a virtual
-# environment in .venv, and the package with its test extras.
+# libGLU and X11 client libraries that it does not carry; the hardware-mode
+# tests make a private network namespace with util-linux's unshare and
+# iproute2's ip), a virtual environment in .venv, and the package with its
+# test extras.
 set -euo pipefail
 cd "$(dirname "$0")"
 
-PKGS="libusb-1.0-0 libgomp1 libgl1 libglu1-mesa libx11-6 libxext6 libxrender1 libxcursor1 libxfixes3 libxft2 libxinerama1 libfontconfig1"
+PKGS="iproute2 util-linux libusb-1.0-0 libgomp1 libgl1 libglu1-mesa libx11-6 libxext6 libxrender1 libxcursor1 libxfixes3 libxft2 libxinerama1 libfontconfig1"
 missing=""
 for p in $PKGS; do
   dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"
