@@ -45,9 +45,8 @@ from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmI
 from shaping.config import Scenario
 from shaping.grasp import ARM, make_arms_plant
 from shaping.poses import SIDES
-from shaping.signals import RobotFault
+from shaping.signals import ARM_SIGNALS, RobotFault
 
-ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
 
 
 class HardwareError(RuntimeError):

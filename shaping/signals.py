@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import enum
 
+# what each arm's station exports, simulated or real (`{model_instance}.{signal}`)
+ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
+
 
 class RobotFault(enum.IntEnum):
     """The station's `robot.fault` port: why the robot can no longer be

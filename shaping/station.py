@@ -93,11 +93,10 @@ from shaping.grasp import (
 )
 from shaping.mesh import ObjectMesh, boundary_triangles, tet_signed_volumes, write_obj, write_vtk
 from shaping.poses import SIDES, camera_pose
-from shaping.signals import RobotFault
+from shaping.signals import ARM_SIGNALS, RobotFault
 from shaping.visualization import DeformableMeshcatVisualizer
 
 DEFAULT_KP = np.array([100.0] * 7)
-ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
 
 
 def _boundary_scene(nodes: np.ndarray, tris: np.ndarray):
