@@ -77,8 +77,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     ap.add_argument("--hardware", action="store_true",
                     help="drive the real cell over LCM (the scenario's hardware keys; see README: Running on your robot)")
-    ap.add_argument("--lcm_url", default=None, help="with --hardware: the LCM URL (default the scenario's, else "
-                                                    "Drake's default)")
+    ap.add_argument("--lcm_url", default=None, help="with --hardware: the URL of every LCM bus (default the scenario's "
+                                                    "lcm_buses)")
     ap.add_argument("--reconstruct", action="store_true",
                     help="only measure the object's model on the camera's first frame and report it")
     ap.add_argument("--pick_target", action="store_true",
@@ -104,10 +104,9 @@ def main(argv=None) -> int:
 
             if args.lcm_url is not None and not (args.hardware or scenario.hardware.enabled):
                 raise ScenarioError("--lcm_url needs --hardware (or hardware: true in the scenario)")
-            hw = dataclasses.replace(scenario.hardware, enabled=True)
+            scenario = dataclasses.replace(scenario, hardware=dataclasses.replace(scenario.hardware, enabled=True))
             if args.lcm_url is not None:
-                hw.lcm_url = args.lcm_url
-            scenario = dataclasses.replace(scenario, hardware=hw)
+                scenario = scenario.with_lcm_url(args.lcm_url)
             from shaping.config import validate_scenario
 
             validate_scenario(scenario)

@@ -135,6 +135,7 @@ def replay(scenario, frames, repeats: int = 1):
                 est.GetInputPort(f"X_WG_{side}").FixValue(c_est, X[side])
             if memory is not None and scenario.vision.correction == "least_squares":
                 est.GetInputPort("correction").FixValue(c_est, memory)
+            est.GetInputPort("warm_start").FixValue(c_est, window.M[:, -1])  # the servo's last shape, as in the loop
             tet = est.GetOutputPort("tet_positions").Eval(c_est)
             applied = est.GetOutputPort("correction_applied").Eval(c_est)
             t2 = time.perf_counter()

@@ -61,8 +61,8 @@ def main():
         model = FemShapeEstimator(st.model_mesh, st.grasp, sc.estimator_material, gravity=sc.estimator.gravity)
         real = FemShapeEstimator(st.model_mesh, st.grasp, sc.plant_material, gravity=sc.station.gravity)
         Xt = target_poses(st, sc)
-        m_star = model.predict(Xt, warm=False)[0]
-        at_target = float(np.linalg.norm(real.predict(Xt, warm=False)[0] - m_star))
+        m_star = model.predict(Xt)[0]
+        at_target = float(np.linalg.norm(real.predict(Xt)[0] - m_star))
         w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)  # rotations weighed at 0.1 m per rad
 
         def residual(z):

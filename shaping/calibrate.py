@@ -19,7 +19,8 @@ translation and turns of 15-25 degrees (`DEFAULT_POSES`), each held
 until the arms settle. On hardware the same motion goes through the hardware
 station's command gates.
 
-The result is a scenario overlay: `camera: {X_WC: {translation, rpy_deg}}`
+The result is a scenario overlay in Drake's Transform schema:
+`camera: {X_WC: {translation: [...], rotation: !Rpy {deg: [...]}}}`
 (apply it with `--scenario_text "$(cat camera_overlay.yaml)"` or paste it
 into the scenario); the report gives the residual and how far the camera
 moved from the scenario's pose.
@@ -245,7 +246,7 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
 def overlay_yaml(report: dict) -> str:
     t, r = report["X_WC"]["translation"], report["X_WC"]["rpy_deg"]
     fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
-    return f"camera: {{X_WC: {{translation: {fmt(t)}, rpy_deg: {fmt(r)}}}}}\n"
+    return f"camera: {{X_WC: {{translation: {fmt(t)}, rotation: !Rpy {{deg: {fmt(r)}}}}}}}\n"
 
 
 def main(argv=None) -> int:
@@ -265,8 +266,7 @@ def main(argv=None) -> int:
     try:
         scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
         if args.lcm_url is not None:
-            scenario = dataclasses.replace(scenario, hardware=dataclasses.replace(scenario.hardware,
-                                                                                  lcm_url=args.lcm_url))
+            scenario = scenario.with_lcm_url(args.lcm_url)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

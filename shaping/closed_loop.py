@@ -29,7 +29,8 @@ from shaping.estimator import FemShapeEstimator, GripperPoses
 from shaping.fem import FemError
 from shaping.grasp import SIDES, UnreachableError, displaced_pose, solve_ik
 from shaping.cloud_fit import FitParams
-from shaping.icp import STATUS, IcpCorrection, IcpParams, SurfaceSampler
+from shaping.icp import IcpCorrection, IcpParams, SurfaceSampler
+from shaping.signals import IcpStatus, StopReason
 from shaping.observation import ObservedShapeError, TargetView, default_threshold
 from shaping.perception import CameraPerception, PerceptionParams
 from shaping.images import rgb_array, save_png
@@ -52,7 +53,7 @@ class ShapingSetup:
     target_mesh: np.ndarray  # (n, 3) m*, the estimator's prediction at the target poses
     target_max_von_mises_pa: float
     discarded_samples: int
-    target_check: str  # "" or the reason the target was refused
+    target_check: StopReason | None  # None, or why the target was refused
     perception: CameraPerception | None = None
     icp: IcpCorrection | None = None
     observed_error_threshold: float | None = None  # [m], None with the camera off
@@ -137,21 +138,21 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
     # stress limit is not refused: the servo goes toward it and stops before
     # a step that would cross the limit (the paper's Fig. 22).
     X_target = target_poses(cell, scenario)
-    target_check, target_detail = "", ""
+    target_check, target_detail = None, ""
     try:
         solve_ik(cell.arms_plant, X_target, q_guess=cell.q_grasp, joint_margin=margin)
     except UnreachableError as e:
-        target_check, target_detail = "target_unreachable", str(e)
+        target_check, target_detail = StopReason.TARGET_UNREACHABLE, str(e)
     if target_check:
         # The servo starts stopped and never uses a target shape; the model's
         # shape at poses the arms cannot reach is not computed.
         m_star, vm_star = cell.model_mesh.nodes.copy(), np.zeros(cell.model_mesh.num_nodes)
     else:
         try:
-            m_star, vm_star = estimator.predict(X_target, warm=False)
+            m_star, vm_star = estimator.predict(X_target)
         except FemError as e:
             # refused before moving, with a stop reason and a report
-            target_check = "target_unreachable"
+            target_check = StopReason.TARGET_UNREACHABLE
             target_detail = (f"the target gripper poses give the model no equilibrium shape ({e}); "
                              "choose a target that does not buckle or crush the object")
             m_star, vm_star = cell.model_mesh.nodes.copy(), np.zeros(cell.model_mesh.num_tets)
@@ -243,6 +244,8 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
     builder.Connect(st.GetOutputPort("robot.fault"), servo.GetInputPort("robot_fault"))
     builder.Connect(poses.GetOutputPort("gripper_speed"), servo.GetInputPort("gripper_speed"))
+    # the FEM's Newton solve starts from the servo's last measured shape (held in the servo's state)
+    builder.Connect(servo.GetOutputPort("last_shape"), estimator.GetInputPort("warm_start"))
     if meshcat is not None:
         target_vis = builder.AddSystem(DeformableMeshcatVisualizer(
             meshcat, "/shaping/target", mesh, rgba=(0.9, 0.1, 0.1, 1.0), publish_period=1.0, wireframe=True))
@@ -367,8 +370,8 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     if max_sim_time is None:  # generous: every iteration may use its whole motion timeout
         max_sim_time = (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
     simulator = Simulator(s.diagram)
-    # the real cell runs in real time: the controller's clock is the wall clock
-    simulator.set_target_realtime_rate(1.0 if s.hardware is not None else realtime_rate)
+    # on hardware the controller's clock is the robot's (HardwareLink.advance paces it)
+    simulator.set_target_realtime_rate(0.0 if s.hardware is not None else realtime_rate)
     root = simulator.get_mutable_context()
     servo_ctx = s.servo.GetMyContextFromRoot(root)
     st_ctx = s.station_system.GetMyContextFromRoot(root)
@@ -401,7 +404,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
                 print(progress_line(state.log, i, true_err[i] if truth is not None else None, context.get_time()),
                       flush=True)
         if state.phase == "stopped":
-            return EventStatus.ReachedTermination(s.servo, state.stop_reason)
+            return EventStatus.ReachedTermination(s.servo, str(state.stop_reason))
         return EventStatus.DidNothing()
 
     simulator.set_monitor(monitor)
@@ -409,17 +412,20 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     t_run = time.perf_counter()
     try:
         simulator.Initialize()
-        wall = advance_recorded(simulator, meshcat, max_sim_time)
+        advance = None
+        if s.hardware is not None:
+            advance = lambda sim, t: s.hardware.advance(sim, s.station_system, t)  # noqa: E731
+        wall = advance_recorded(simulator, meshcat, max_sim_time, advance)
     except KeyboardInterrupt:
         # Ctrl-C: the run stops where it is, the arms hold (on hardware the
-        # gates publish the measured joints, then nothing) and the report
+        # gates publish the last command again, then nothing) and the report
         # of what ran is kept
         interrupted, wall = True, time.perf_counter() - t_run
     if s.hardware is not None:
         s.hardware.hold(s.station_system, st_ctx)
     state: ServoState = s.servo.GetOutputPort("servo_state").Eval(servo_ctx)
     log = state.log
-    stop = "interrupted" if interrupted else (state.stop_reason or "sim_time_limit")
+    stop = StopReason.INTERRUPTED if interrupted else (state.stop_reason or StopReason.SIM_TIME_LIMIT)
     final_true = true_err[-1] if true_err else None
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     report = {
@@ -430,11 +436,11 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "hardware": s.hardware is not None,
         "model_placement": s.cell.placement,
         # success is a claim about the object: the model AND the camera say it is there
-        "success": stop == "converged",
+        "success": stop == StopReason.CONVERGED,
         # simulation only, for comparison: the plant's ground truth meets the threshold
         "true_success": final_true is not None and final_true <= cfg.error_threshold,
-        "stop_reason": stop,
-        "stop_detail": s.target_detail or (s.estimator.last_error if stop == "fault" else "") or (
+        "stop_reason": str(stop),
+        "stop_detail": s.target_detail or (s.estimator.last_error if stop == StopReason.FAULT else "") or (
             s.hardware.fault_detail(s.station_system) if s.hardware is not None else ""),
         "iterations": state.iteration,
         "error_threshold_m": cfg.error_threshold,
@@ -475,10 +481,10 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "icp_fitness": log.icp_fitness,
         "corrections": log.corrections,
         "total_corrections": int(np.sum(log.corrections)),
-        "vision_status": [STATUS[k] if k >= 0 else "none" for k in log.vision_status],
+        "vision_status": [str(k) if k is not None else "none" for k in log.vision_status],
         "icp_translation_m": log.icp_translation_m,
         "icp_rotation_deg": log.icp_rotation_deg,
-        "iterations_without_cloud": sum(1 for k in log.vision_status if k >= 0 and STATUS[k] == "no_cloud"),
+        "iterations_without_cloud": sum(1 for k in log.vision_status if k == IcpStatus.NO_CLOUD),
         "timing_ms": {
             "shape": _stats(log.shape_ms),  # the servo reading its shape: FEM, and with the camera, cloud and ICP
             "servo": _stats(log.servo_ms),

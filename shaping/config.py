@@ -17,10 +17,13 @@ import dataclasses
 import math
 import typing
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 import yaml
+from pydrake.common.schema import Transform
+from pydrake.lcm import DrakeLcmParams
+from pydrake.manipulation import IiwaDriver
 
 from shaping import objects
 
@@ -93,19 +96,15 @@ class GraspConfig:
 
 
 @dataclasses.dataclass
-class PoseConfig:
-    """A pose: a translation [m] and roll-pitch-yaw [deg] (fixed world axes)."""
-
-    translation: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
-
-
-@dataclasses.dataclass
 class CameraSettings:
     """A RealSense-D435-like RGB-D camera (colour and aligned depth share the
     intrinsics), placed at `position` looking at `look_at` (world frame),
-    or at `X_WC` when given (the full pose of Drake's camera frame: z
-    forward, x right, y down; what `python -m shaping.calibrate` writes)."""
+    or at `X_WC` when given: the full pose of Drake's camera frame (z
+    forward, x right, y down) as Drake's own `Transform` schema
+    (`{translation: [x, y, z], rotation: !Rpy {deg: [r, p, y]}}`, or
+    `!AngleAxis {angle_deg, axis}`; deterministic, in the world frame), what
+    `python -m shaping.calibrate` writes. `lcm_bus` (camera.source lcm):
+    the scenario's `lcm_buses` entry the frames arrive on."""
 
     name: str = "camera"
     width: int = 640
@@ -119,7 +118,7 @@ class CameraSettings:
     position: list[float] = dataclasses.field(default_factory=lambda: [1.15, 0.0, 0.95])
     look_at: list[float] = dataclasses.field(default_factory=lambda: [0.60, 0.0, 0.35])
     background: list[float] = dataclasses.field(default_factory=lambda: [0.80, 0.83, 0.88, 1.0])
-    X_WC: Optional[PoseConfig] = None
+    X_WC: Optional[Transform] = None
     # D435-like depth errors (0: a perfect depth image): noise std = depth_noise_std_at_1m * z^2 [m],
     # and the fraction of pixels with no depth.
     depth_noise_std_at_1m: float = 0.0
@@ -130,21 +129,21 @@ class CameraSettings:
     # through pyrealsense2; `realsense_serial` picks one, "" the first).
     source: str = "auto"
     lcm_channel: str = "CAMERA_IMAGES"
+    lcm_bus: str = "default"
     realsense_serial: str = ""
 
 
 @dataclasses.dataclass
 class StationConfig:
-    """The simulated cell: plant step, gravity, directives, drivers.
+    """The simulated cell: plant step, gravity, directives, joint servos.
 
-    `iiwa_kp_gains` are the IIWA driver's inverse-dynamics gains (1/s^2);
     `joint_stiffness` [N m/rad] and `joint_damping_ratio` [s] (damping =
-    ratio * stiffness) are the joint servos' implicit PD gains."""
+    ratio * stiffness) are the joint servos' implicit PD gains; the IIWA
+    drivers are the scenario's `model_drivers`."""
 
     time_step: float = 0.01
     gravity: bool = True
     directives_file: str = "package://shaping_models/two_iiwa_green_grippers.dmd.yaml"
-    iiwa_kp_gains: Optional[list[float]] = None
     joint_stiffness: list[float] = dataclasses.field(
         default_factory=lambda: [20000.0, 20000.0, 10000.0, 10000.0, 5000.0, 2000.0, 2000.0]
     )
@@ -299,8 +298,9 @@ class EstimatorConfig:
 class HardwareConfig:
     """The station over LCM (`enabled`, or `run_diagram.py --hardware`):
     each arm through Drake's IIWA messages as the FRI driver
-    (drake-iiwa-driver) speaks them, on the named channels; `lcm_url` ""
-    is Drake's default ($LCM_DEFAULT_URL, else udpm://239.255.76.67:7667).
+    (drake-iiwa-driver) speaks them, on the named channels, on the LCM bus
+    its `model_drivers` entry names (`lcm_bus`, one of the scenario's
+    `lcm_buses`).
     The controller waits `connect_timeout_s` for both arms' status and the
     first camera frame; no status for `status_timeout_s` stops it
     (robot_status_timeout), no new frame for `camera_timeout_s` makes an
@@ -308,7 +308,6 @@ class HardwareConfig:
     `hardware: {enabled: true}`."""
 
     enabled: bool = False
-    lcm_url: str = ""
     connect_timeout_s: float = 10.0
     status_timeout_s: float = 0.05
     camera_timeout_s: float = 0.2
@@ -348,21 +347,106 @@ class Scenario:
     # misaligned noodle. The camera correction has to find it.
     model_offset: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
     hardware: HardwareConfig = dataclasses.field(default_factory=HardwareConfig)
+    # Drake's own config types. Each arm's IIWA driver (model instance name ->
+    # pydrake.manipulation.IiwaDriver): `control_mode` (position_only: the
+    # controller commands joint positions), `desired_kp_gains` (the simulated
+    # driver's inverse-dynamics gains, 1/s^2; null: Drake's), `ext_joint_filter_tau`,
+    # `lcm_status_period` (the simulated driver's status period; the real FRI
+    # driver's is 5 ms) and, on hardware, `lcm_bus`.
+    model_drivers: Dict[str, IiwaDriver] = dataclasses.field(default_factory=lambda: {
+        arm: IiwaDriver(control_mode="position_only", lcm_status_period=0.01, lcm_bus="default")
+        for arm in ("iiwa_left", "iiwa_right")})
+    # LCM buses by name (pydrake.lcm.DrakeLcmParams: `lcm_url` "" is Drake's
+    # default, $LCM_DEFAULT_URL else udpm://239.255.76.67:7667; `channel_suffix`).
+    # `run_diagram.py --lcm_url` sets every bus's URL.
+    lcm_buses: Dict[str, DrakeLcmParams] = dataclasses.field(
+        default_factory=lambda: {"default": DrakeLcmParams()})
+
+    def used_buses(self) -> dict:
+        """bus name -> what uses it (the arms' drivers, an LCM camera)."""
+        out: dict = {}
+        for arm, d in sorted(self.model_drivers.items()):
+            out.setdefault(d.lcm_bus, []).append(arm)
+        if self.camera.source in ("auto", "lcm"):
+            out.setdefault(self.camera.lcm_bus, []).append("camera")
+        return out
+
+    def with_lcm_url(self, url: str) -> "Scenario":
+        """This scenario with every LCM bus on `url` (`--lcm_url`)."""
+        return dataclasses.replace(self, lcm_buses={
+            name: DrakeLcmParams(lcm_url=url, channel_suffix=p.channel_suffix,
+                                 defer_initialization=p.defer_initialization)
+            for name, p in self.lcm_buses.items()})
 
 
 # ----------------------------------------------------------------------------
 # Loading
 
 
+class _Tagged:
+    """A YAML node with a tag (`!Rpy {deg: [...]}`): Drake's typed loader
+    picks a variant by it; PyYAML's safe loader would refuse it."""
+
+    def __init__(self, tag: str, value):
+        self.tag, self.value = tag, value
+
+
+class _TagLoader(yaml.SafeLoader):
+    pass
+
+
+class _TagDumper(yaml.SafeDumper):
+    pass
+
+
+def _construct_tagged(loader, tag_suffix, node):
+    if isinstance(node, yaml.MappingNode):
+        value = loader.construct_mapping(node, deep=True)
+    elif isinstance(node, yaml.SequenceNode):
+        value = loader.construct_sequence(node, deep=True)
+    else:
+        value = loader.construct_scalar(node)
+    return _Tagged("!" + tag_suffix, value)
+
+
+def _represent_tagged(dumper, t: _Tagged):
+    if isinstance(t.value, dict):
+        return dumper.represent_mapping(t.tag, t.value)
+    if isinstance(t.value, list):
+        return dumper.represent_sequence(t.tag, t.value)
+    return dumper.represent_scalar(t.tag, t.value)
+
+
+_TagLoader.add_multi_constructor("!", _construct_tagged)
+_TagDumper.add_representer(_Tagged, _represent_tagged)
+
+
+def _fields_of(schema) -> dict | None:
+    """name -> type of a dataclass or of a Drake config type (a pydrake
+    class with `__fields__`), else None."""
+    if dataclasses.is_dataclass(schema):
+        hints = typing.get_type_hints(schema)
+        return {f.name: hints[f.name] for f in dataclasses.fields(schema)}
+    fields = getattr(schema, "__fields__", None)
+    if isinstance(fields, tuple) and all(hasattr(f, "name") for f in fields):
+        return {f.name: f.type for f in fields}
+    return None
+
+
 def _schema_of(tp):
-    """The dataclass inside Optional[...] / List[...], or None."""
+    """What to check a value against: a dataclass or Drake config type,
+    ("list", inner), ("dict", inner), ("variant", alternatives), or None."""
     origin = typing.get_origin(tp)
     if origin in (list, List):
         return ("list", _schema_of(typing.get_args(tp)[0]))
+    if origin in (dict, Dict):
+        return ("dict", _schema_of(typing.get_args(tp)[1]))
     if origin is typing.Union:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _schema_of(args[0]) if len(args) == 1 else None
-    if dataclasses.is_dataclass(tp):
+        if len(args) == 1:
+            return _schema_of(args[0])
+        return ("variant", args)
+    if _fields_of(tp) is not None:
         return tp
     return None
 
@@ -370,18 +454,37 @@ def _schema_of(tp):
 def _check_keys(raw, schema, path: str) -> None:
     if raw is None:
         return
-    if isinstance(schema, tuple):  # ("list", inner)
-        if not isinstance(raw, list):
-            raise ScenarioError(f"{path} must be a list, got {type(raw).__name__}")
-        for i, item in enumerate(raw):
-            _check_keys(item, schema[1], f"{path}[{i}]")
+    if isinstance(schema, tuple) and schema[0] == "variant":
+        # Drake's variants: the tag names the alternative (`!Rpy`); untagged, the first
+        if isinstance(raw, _Tagged):
+            names = {getattr(a, "__name__", str(a)): a for a in schema[1]}
+            alt = names.get(raw.tag[1:])
+            if alt is None:
+                raise ScenarioError(f"{path}: unknown tag '{raw.tag}'; valid tags: "
+                                    + ", ".join("!" + n for n in names if not n.startswith("_")))
+            _check_keys(raw.value, _schema_of(alt), path)
+        return
+    if isinstance(raw, _Tagged):
+        raise ScenarioError(f"{path}: a tag ('{raw.tag}') is only for a choice of types (e.g. rotation: !Rpy)")
+    if isinstance(schema, tuple):
+        kind, inner = schema
+        if kind == "list":
+            if not isinstance(raw, list):
+                raise ScenarioError(f"{path} must be a list, got {type(raw).__name__}")
+            for i, item in enumerate(raw):
+                _check_keys(item, inner, f"{path}[{i}]")
+        else:
+            if not isinstance(raw, dict):
+                raise ScenarioError(f"{path} must be a mapping of names, got {raw!r}")
+            for k, item in raw.items():
+                _check_keys(item, inner, f"{path}.{k}")
         return
     if schema is None:
         return
     if not isinstance(raw, dict):
         raise ScenarioError(f"{path or 'scenario'} must be a mapping of keys, got {raw!r}")
-    hints = typing.get_type_hints(schema)
-    names = [f.name for f in dataclasses.fields(schema)]
+    hints = _fields_of(schema)
+    names = list(hints)
     for key, value in raw.items():
         where = f"{path}.{key}" if path else str(key)
         if key not in names:
@@ -389,8 +492,11 @@ def _check_keys(raw, schema, path: str) -> None:
                 f"unknown scenario key '{where}'; valid keys{' under ' + path if path else ''}: "
                 + ", ".join(names)
             )
+        sub = _schema_of(hints[key])
+        if isinstance(value, _Tagged) and not (isinstance(sub, tuple) and sub[0] == "variant"):
+            raise ScenarioError(f"{where}: a tag ('{value.tag}') is only for a choice of types (e.g. rotation: !Rpy)")
         _check_type(value, hints[key], where)
-        _check_keys(value, _schema_of(hints[key]), where)
+        _check_keys(value, sub, where)
 
 
 def _leaf_type(tp):
@@ -446,8 +552,23 @@ def _check_finite(obj, path: str = "") -> None:
     elif isinstance(obj, list):
         for i, v in enumerate(obj):
             _check_finite(v, f"{path}[{i}]")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, f"{path}.{k}")
     elif isinstance(obj, float) and not math.isfinite(obj):
         raise ScenarioError(f"{path} must be a finite number, got {obj}")
+
+
+def _parse_yaml(text: str, where: str):
+    """YAML text (Drake's tags kept), with errors that name where, the line and the problem."""
+    try:
+        return yaml.load(text, Loader=_TagLoader)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        at = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
+        raise ScenarioError(f"{where}: {at}: malformed YAML: {e.problem or e.context}") from None
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{where}: malformed YAML: {e}") from None
 
 
 def _read_yaml(path: Path):
@@ -457,14 +578,7 @@ def _read_yaml(path: Path):
     except UnicodeDecodeError as e:
         line = path.read_bytes()[:e.start].count(b"\n") + 1
         raise ScenarioError(f"{path}: line {line}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark or e.context_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
-        raise ScenarioError(f"{path}: {where}: malformed YAML: {e.problem or e.context}") from None
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"{path}: malformed YAML: {e}") from None
+    return _parse_yaml(text, str(path))
 
 
 def scenario_names(scenario_file: str | Path) -> list[str]:
@@ -480,7 +594,13 @@ def load_scenario(
     scenario_name: str | None = None,
     scenario_text: str = "{}",
 ) -> Scenario:
-    """Loads a named scenario from a file, applies a YAML overlay, validates."""
+    """Loads a named scenario from a file, applies a YAML overlay, validates.
+
+    Drake's `yaml_load_typed` reads the file itself (`filename=`,
+    `child_name=`), so Drake's YAML conventions hold, tags for its variant
+    types included (`rotation: !Rpy {deg: [...]}`). Before it, every key
+    is checked against the schema, so an unknown one is an error naming
+    its path and the valid keys (Drake's own says only which fields)."""
     from pydrake.common.yaml import yaml_load_typed
 
     scenario = Scenario()
@@ -503,37 +623,40 @@ def load_scenario(
             raise ScenarioError(
                 f"no scenario named '{scenario_name}' in {path}; it has: {', '.join(map(str, raw))}"
             )
-        raw[scenario_name] = _shorthands(raw[scenario_name])
-        _check_keys(raw[scenario_name], Scenario, "")
+        entry = raw[scenario_name] or {}
+        expanded = _shorthands(entry)
+        _check_keys(expanded, Scenario, "")
         try:
-            scenario = yaml_load_typed(
-                schema=Scenario, data=yaml.safe_dump(raw[scenario_name] or {}), defaults=scenario
-            )
+            if expanded is entry:
+                scenario = yaml_load_typed(schema=Scenario, filename=str(path), child_name=scenario_name,
+                                           defaults=scenario)
+            else:  # a shorthand was expanded: Drake reads the expanded scenario
+                scenario = yaml_load_typed(schema=Scenario, data=_dump(expanded), defaults=scenario)
         except (RuntimeError, ValueError, TypeError) as e:
             raise ScenarioError(f"scenario '{scenario_name}' in {path}: {e}") from e
     elif scenario_name is not None:
         raise ScenarioError("--scenario_name needs --scenario_file")
-    try:
-        overlay = yaml.safe_load(scenario_text) if scenario_text else None
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark
-        raise ScenarioError(f"--scenario_text: column {mark.column + 1 if mark else '?'}: malformed YAML: "
-                            f"{e.problem}") from None
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"--scenario_text is not valid YAML: {e}") from e
+    overlay = _parse_yaml(scenario_text, "--scenario_text") if scenario_text else None
     if overlay:
+        if not isinstance(overlay, dict):
+            raise ScenarioError(f"--scenario_text must be a mapping of scenario keys, got {overlay!r}")
         overlay = _shorthands(overlay)
         _check_keys(overlay, Scenario, "")
         try:
-            scenario = yaml_load_typed(schema=Scenario, data=yaml.safe_dump(overlay), defaults=scenario)
+            scenario = yaml_load_typed(schema=Scenario, data=_dump(overlay), defaults=scenario)
         except (RuntimeError, ValueError, TypeError) as e:
             raise ScenarioError(f"--scenario_text: {e}") from e
     validate_scenario(scenario)
     return scenario
 
 
+def _dump(raw) -> str:
+    return yaml.dump(raw, Dumper=_TagDumper)
+
+
 def _shorthands(raw):
-    """`hardware: true` / `false` for `hardware: {enabled: ...}`."""
+    """`hardware: true` / `false` for `hardware: {enabled: ...}` (a new
+    mapping when it expands one, the same object otherwise)."""
     if isinstance(raw, dict) and isinstance(raw.get("hardware"), bool):
         raw = dict(raw, hardware={"enabled": raw["hardware"]})
     return raw
@@ -603,10 +726,6 @@ def validate_scenario(s: Scenario) -> None:
         raise ScenarioError("camera.look_at must differ from camera.position")
     if not 0 < s.station.time_step <= 0.05:
         raise ScenarioError(f"station.time_step must be in (0, 0.05] s, got {s.station.time_step}")
-    if s.station.iiwa_kp_gains is not None:
-        g = _vec(s.station.iiwa_kp_gains, 7, "station.iiwa_kp_gains")
-        if (g <= 0).any():
-            raise ScenarioError("station.iiwa_kp_gains must be positive")
     k = _vec(s.station.joint_stiffness, 7, "station.joint_stiffness")
     if (k <= 0).any() or not s.station.joint_damping_ratio > 0:
         raise ScenarioError("station.joint_stiffness and joint_damping_ratio must be positive")
@@ -654,8 +773,15 @@ def validate_scenario(s: Scenario) -> None:
     _vec(s.model_offset.translation, 3, "model_offset.translation")
     _vec(s.model_offset.rpy_deg, 3, "model_offset.rpy_deg")
     if c.X_WC is not None:
-        _vec(c.X_WC.translation, 3, "camera.X_WC.translation")
-        _vec(c.X_WC.rpy_deg, 3, "camera.X_WC.rpy_deg")
+        if c.X_WC.base_frame not in (None, "", "world"):
+            raise ScenarioError(f"camera.X_WC.base_frame must be the world (or unset), got '{c.X_WC.base_frame}'")
+        if not c.X_WC.IsDeterministic():
+            raise ScenarioError("camera.X_WC must be one pose (a deterministic translation and rotation), "
+                                "not a distribution")
+        X = c.X_WC.GetDeterministicValue()
+        if not np.isfinite(X.GetAsMatrix4()).all():
+            raise ScenarioError("camera.X_WC must be finite")
+    _check_drivers(s)
     if c.source not in ("auto", "sim", "lcm", "realsense"):
         raise ScenarioError(f"camera.source must be auto, sim, lcm or realsense, got '{c.source}'")
     h = s.hardware
@@ -668,6 +794,36 @@ def validate_scenario(s: Scenario) -> None:
                 raise ScenarioError(f"hardware {side} LCM channel names must be non-empty without spaces, got '{ch}'")
     if h.enabled and c.source == "sim":
         raise ScenarioError("camera.source sim needs the simulated station; on hardware use lcm or realsense")
+
+
+def _check_drivers(s: Scenario) -> None:
+    arms = ("iiwa_left", "iiwa_right")
+    if sorted(s.model_drivers) != sorted(arms):
+        raise ScenarioError(f"model_drivers must name exactly the two arms {', '.join(arms)}; got "
+                            f"{', '.join(s.model_drivers) or 'none'}")
+    for arm, d in s.model_drivers.items():
+        if not isinstance(d, IiwaDriver):
+            raise ScenarioError(f"model_drivers.{arm} must be an IiwaDriver, got {type(d).__name__}")
+        if d.control_mode != "position_only":
+            raise ScenarioError(f"model_drivers.{arm}.control_mode must be position_only (the controller commands "
+                                f"joint positions), got '{d.control_mode}'")
+        if d.desired_kp_gains is not None:
+            g = _vec(d.desired_kp_gains, 7, f"model_drivers.{arm}.desired_kp_gains")
+            if (g <= 0).any():
+                raise ScenarioError(f"model_drivers.{arm}.desired_kp_gains must be positive")
+        if not 0 < d.lcm_status_period <= 0.05:
+            raise ScenarioError(f"model_drivers.{arm}.lcm_status_period must be in (0, 0.05] s, got "
+                                f"{d.lcm_status_period}")
+        if not (np.isfinite(d.ext_joint_filter_tau) and d.ext_joint_filter_tau > 0):
+            raise ScenarioError(f"model_drivers.{arm}.ext_joint_filter_tau must be positive, got "
+                                f"{d.ext_joint_filter_tau}")
+    if s.hardware.enabled:
+        for bus, users in s.used_buses().items():
+            if bus not in s.lcm_buses:
+                raise ScenarioError(f"{', '.join(users)}: LCM bus '{bus}' is not in lcm_buses "
+                                    f"({', '.join(s.lcm_buses) or 'none'})")
+            if s.lcm_buses[bus] is None:
+                raise ScenarioError(f"lcm_buses.{bus} is null: {', '.join(users)} need an LCM on the network")
 
 
 def validate_controller(c: "ControllerConfig") -> None:

@@ -21,7 +21,6 @@ only to start from where the arms are.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import time
 
 import numpy as np
@@ -38,16 +37,7 @@ from pydrake.systems.framework import LeafSystem
 
 from shaping.grasp import SIDES, grasp_frame
 from shaping.poses import pose_error
-
-class MotionStatus(enum.IntEnum):
-    """The QP's report of the commanded motion (its `motion_status` port
-    carries the value as a number: Drake vector ports are numeric)."""
-
-    MOVING = 0
-    REACHED = 1
-    STUCK = 2
-    FAULT = 3
-
+from shaping.signals import MotionStatus
 
 MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, MotionStatus.STUCK, MotionStatus.FAULT)
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
@@ -160,8 +150,10 @@ class DualArmDiffIk(LeafSystem):
                 f"iiwa_{s}.position", 7,
                 lambda c, o, i=i: o.SetFromVector(c.get_discrete_state(self._state).value()[7 * i:7 * i + 7]),
                 prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort(
-            "motion_status", 1, lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._state).value()[2 * nq]),
+        # a MotionStatus (the state holds it as a number: discrete state is numeric)
+        self.DeclareAbstractOutputPort(
+            "motion_status", lambda: AbstractValue.Make(MotionStatus.MOVING),
+            lambda c, o: o.set_value(MotionStatus(int(c.get_discrete_state(self._state).value()[2 * nq]))),
             prerequisites_of_calc={self.xd_ticket()})
         self.solve_times_s: list[float] = []
 

@@ -14,7 +14,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from shaping.config import MaterialConfig
 from shaping.fem import CorotatedFem, FemError
@@ -176,6 +176,17 @@ class GripperPoses(LeafSystem):
         return forward_kinematics(self._plant, self._ctx, q)
 
 
+@dataclasses.dataclass
+class FemSolution:
+    """One solve of the estimator (its cache entry, in the Context)."""
+
+    x: np.ndarray  # (n, 3) tet node positions (NaN: no equilibrium)
+    von_mises_element: np.ndarray  # (m,)
+    von_mises_node: np.ndarray  # (n,)
+    correction_applied: bool
+    error: str = ""  # why the correction was dropped, or why there is no shape
+
+
 class FemShapeEstimator(LeafSystem):
     """Predicted object shape (quasi-static corotated FEM) from the two
     gripper poses: the holding nodes (inside each gripper's box at the
@@ -190,12 +201,21 @@ class FemShapeEstimator(LeafSystem):
         - X_WG_left
         - X_WG_right
         - correction (optional)
+        - warm_start (optional)
         output_ports:
         - tet_positions
         - visual_positions
         - von_mises_node
         - von_mises_element
         - correction_applied
+
+    The system keeps nothing between evaluations on itself: the solve is a
+    cache entry of the Context (per context, recomputed when an input
+    changes), and the Newton solve starts from `warm_start` (the servo's
+    last measured shape, which the servo's state holds), or from rest when
+    it is unconnected. `predict` is a pure function of its arguments. What
+    the object holds is what does not change: the mesh, the grasp and one
+    FEM model (with its factorisations) per material.
     """
 
     def __init__(self, mesh: ObjectMesh, grasp: Grasp, material: MaterialConfig, gravity: bool = False):
@@ -224,73 +244,86 @@ class FemShapeEstimator(LeafSystem):
         # estimator solves the corrected model directly
         self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(object()))
         n, v, m = mesh.num_nodes, len(mesh.visual_nodes), mesh.num_tets
-        self.DeclareVectorOutputPort("tet_positions", 3 * n, lambda c, o: o.SetFromVector(self._solve(c)[0].ravel()))
+        self._warm = self.DeclareVectorInputPort("warm_start", 3 * n)
+        blank = FemSolution(mesh.nodes.copy(), np.zeros(m), np.zeros(n), True)
+        self._solution = self.DeclareCacheEntry(
+            "fem_solution", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
+            prerequisites_of_calc={self.all_input_ports_ticket()})
+        dep = {self._solution.ticket()}
+        self.DeclareVectorOutputPort("tet_positions", 3 * n, lambda c, o: o.SetFromVector(self.solution(c).x.ravel()),
+                                     prerequisites_of_calc=dep)
         self.DeclareVectorOutputPort(
-            "visual_positions", 3 * v, lambda c, o: o.SetFromVector(self.mesh.visual_positions(self._solve(c)[0]).ravel()))
-        self.DeclareVectorOutputPort("von_mises_node", n, lambda c, o: o.SetFromVector(self._solve(c)[2]))
-        self.DeclareVectorOutputPort("von_mises_element", m, lambda c, o: o.SetFromVector(self._solve(c)[1]))
+            "visual_positions", 3 * v, lambda c, o: o.SetFromVector(self.mesh.visual_positions(self.solution(c).x).ravel()),
+            prerequisites_of_calc=dep)
+        self.DeclareVectorOutputPort("von_mises_node", n, lambda c, o: o.SetFromVector(self.solution(c).von_mises_node),
+                                     prerequisites_of_calc=dep)
+        self.DeclareVectorOutputPort("von_mises_element", m,
+                                     lambda c, o: o.SetFromVector(self.solution(c).von_mises_element),
+                                     prerequisites_of_calc=dep)
         # 1 when the correction input was solved with, 0 when it had to be dropped
         self.DeclareVectorOutputPort("correction_applied", 1,
-                                     lambda c, o: o.SetAtIndex(0, 1.0 if self._solve(c)[3] else 0.0))
-        self._memo = (None, None)
-        self._last = mesh.nodes.copy()  # warm start for the next solve
+                                     lambda c, o: o.SetAtIndex(0, 1.0 if self.solution(c).correction_applied else 0.0),
+                                     prerequisites_of_calc=dep)
+        # instrumentation, never read by a computation: the time of each solve of
+        # the system's own output, and the last solve's error (for the report)
+        self.solve_ms: list[float] = []
         self.last_error = ""
-        self.solve_ms: list[float] = []  # instrumentation: time per solve of the system's own output
 
-    def _solve(self, context):
-        X = {s: p.Eval(context) for s, p in zip(SIDES, self._inputs)}
+    def solution(self, context) -> FemSolution:
+        """The solve at this context's inputs (cached in the context)."""
+        return self._solution.Eval(context)
+
+    def _calc(self, context, value) -> None:
+        t0 = time.perf_counter()
+        X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._inputs)}
         corr = as_correction(self._correction.Eval(context)) if self._correction.HasValue(context) \
             else ShapeCorrection()
-        key = np.concatenate([X[s].GetAsMatrix34().ravel() for s in SIDES]).tobytes() + corr.key()
-        if self._memo[0] != key:
-            t0 = time.perf_counter()
-            applied = True
+        x0 = None
+        if self._warm.HasValue(context):
+            w = self._warm.Eval(context).reshape(-1, 3)
+            x0 = w.copy() if np.isfinite(w).all() else None
+        applied, error = True, ""
+        try:
+            x, fem = self._solve_with(X, corr, x0)
+        except FemError as e:
             try:
-                x, fem = self._solve_with(X, corr)
-            except FemError as e:
-                try:
-                    if corr.empty:
-                        raise
-                    # the model has no equilibrium with this correction: the
-                    # prediction without it (correction_applied says so)
-                    x, fem = self._solve_with(X, ShapeCorrection())
-                    applied = False
-                    self.last_error = f"the correction was dropped: {e}"
-                except FemError as e2:
-                    # No shape for these poses (e.g. a buckling load): say so with
-                    # NaN outputs, which the servo treats as a fault and stops on;
-                    # the warm start stays at the last good shape.
-                    self.last_error = str(e2)
-                    nan = (np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
-                           np.full(self.mesh.num_nodes, np.nan), False)
-                    self._memo = (key, nan)
-                    return nan
-            self._last = x
-            vm_e, vm_n = fem.stress(x)
-            self._memo = (key, (x, vm_e, vm_n, applied))
-            self.solve_ms.append(1e3 * (time.perf_counter() - t0))
-        return self._memo[1]
+                if corr.empty:
+                    raise
+                # the model has no equilibrium with this correction: the
+                # prediction without it (correction_applied says so)
+                x, fem = self._solve_with(X, ShapeCorrection(), x0)
+                applied, error = False, f"the correction was dropped: {e}"
+            except FemError as e2:
+                # No shape for these poses (e.g. a buckling load): say so with
+                # NaN outputs, which the servo treats as a fault and stops on.
+                self.last_error = str(e2)
+                value.set_value(FemSolution(np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
+                                            np.full(self.mesh.num_nodes, np.nan), False, str(e2)))
+                return
+        if error:
+            self.last_error = error
+        vm_e, vm_n = fem.stress(x)
+        value.set_value(FemSolution(x, vm_e, vm_n, applied, error))
+        self.solve_ms.append(1e3 * (time.perf_counter() - t0))
 
-    def _solve_with(self, X: dict, corr: ShapeCorrection):
+    def _solve_with(self, X: dict, corr: ShapeCorrection, x0: np.ndarray | None):
         nodes, pos = self.dirichlet(X, corr)
         fem = self.fem_for(corr)
-        x, _ = fem.solve(nodes, pos, x0=self._last, loads=corr.loads)
+        x, _ = fem.solve(nodes, pos, x0=x0, loads=corr.loads)
         return x, fem
 
     def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,
-                warm: bool = True, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The model's shape (n, 3) and element von Mises stress (m,) at gripper
         poses X_WE (the stress limit is judged on the element peak: the
-        node average runs 15-19 % lower), without touching the system's own warm start: for
-        initial samples, target selection and look-ahead checks. warm=False
-        solves from rest; x0 starts from a given shape (a correction's
-        re-solve starts from the shape it corrects). Raises FemError when
-        there is no equilibrium."""
+        node average runs 15-19 % lower): for initial samples, target
+        selection, look-ahead checks and the camera's corrections. Solves
+        from rest, or from `x0` (a correction's re-solve starts from the
+        shape it corrects). Raises FemError when there is no equilibrium."""
         c = correction or ShapeCorrection()
         nodes, pos = self.dirichlet(X_WE, c)
         fem = self.fem_for(c)
-        start = x0 if x0 is not None else (self._last if warm else None)
-        x, _ = fem.solve(nodes, pos, x0=start, loads=c.loads)
+        x, _ = fem.solve(nodes, pos, x0=x0, loads=c.loads)
         return x, fem.stress(x)[0]
 
     def fem_for(self, correction: ShapeCorrection) -> CorotatedFem:

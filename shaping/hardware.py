@@ -53,9 +53,42 @@ class HardwareError(RuntimeError):
     """The robot or the camera cannot be reached, or gave nothing usable."""
 
 
-def make_lcm(scenario: Scenario) -> DrakeLcm:
-    url = scenario.hardware.lcm_url
-    return DrakeLcm(url) if url else DrakeLcm()
+class LcmBusSet:
+    """The scenario's LCM buses that the cell uses (Drake's `lcm_buses`,
+    `DrakeLcmParams` each): bus name -> DrakeLcm, one per bus, or one given
+    DrakeLcm for all (tests, a caller that owns the LCM). Built here, not by
+    Drake's `ApplyLcmBusConfig`, because the connection outlives one diagram:
+    `HardwareLink.connect` listens on it before the station that runs is
+    built, so nothing the robot sent in between is lost."""
+
+    def __init__(self, scenario: Scenario, lcm=None):
+        self.users = scenario.used_buses()
+        if lcm is not None:
+            self.by_bus = {bus: lcm for bus in self.users}
+        else:
+            self.by_bus = {bus: DrakeLcm(scenario.lcm_buses[bus]) for bus in self.users}
+
+    def __getitem__(self, bus: str):
+        return self.by_bus[bus]
+
+    def unique(self) -> list:
+        out = []
+        for lcm in self.by_bus.values():
+            if all(lcm is not o for o in out):
+                out.append(lcm)
+        return out
+
+    def pump(self, timeout_ms: int) -> None:
+        lcms = self.unique()
+        for i, lcm in enumerate(lcms):
+            lcm.HandleSubscriptions(timeout_ms if i == 0 else 0)
+
+    def describe(self) -> str:
+        return ", ".join(f"{bus} {lcm.get_lcm_url()}" for bus, lcm in self.by_bus.items())
+
+
+def arm_bus(scenario: Scenario, side: str) -> str:
+    return scenario.model_drivers[ARM[side]].lcm_bus
 
 
 class ArrivalClock:
@@ -79,6 +112,29 @@ class ArrivalClock:
         LcmInterfaceSystem pumps once a step, before its events)."""
         self._lcm.HandleSubscriptions(0)
         return time.monotonic() - self.last
+
+
+class RobotClock:
+    """The robot's own clock: the `utime` of the arm's latest
+    `lcmt_iiwa_status` (the FRI driver's time; the simulated cell's sim
+    time). The controller's time follows it on hardware
+    (`HardwareLink.advance`), as a ROS node follows `/clock`: on a real
+    robot it runs with the wall clock, and behind a simulated cell slower
+    than real time the controller's motions, settling and timeouts keep
+    the robot's pace instead of running ahead of it."""
+
+    def __init__(self, lcm, channel: str):
+        self.utime: int | None = None
+        self.arrived = -np.inf  # wall clock (monotonic) of the last status
+        self._lcm = lcm
+        lcm.Subscribe(channel, self._on_message)
+
+    def _on_message(self, data: bytes) -> None:
+        self.utime = drake.lcmt_iiwa_status.decode(data).utime
+        self.arrived = time.monotonic()
+
+    def pump(self, timeout_ms: int = 0) -> None:
+        self._lcm.HandleSubscriptions(timeout_ms)
 
 
 class IiwaCommandGate(LeafSystem):
@@ -173,12 +229,17 @@ class IiwaCommandGate(LeafSystem):
             self._send(x[:7], float(self._time.Eval(context)[0]))
 
     def hold(self, context, repeats: int = 5) -> None:
-        """Publishes the measured joints as the command (the arm holds where
-        it is), unless the status has timed out (the robot is gone)."""
+        """Publishes the last command published (the arm stops there, within
+        one 5 ms step of where it was going), unless the status has timed
+        out (the robot is gone). Not the measured joints: under the
+        object's load a position-controlled arm sits a little off its
+        command, and commanding where it is measured lets it give way by
+        that much again (measured over LCM on the default task: the true e
+        went from 0.032 to 0.040 m after such a hold)."""
         x = context.get_discrete_state(self._state).value()
         if not x[9] or self._clock.age() > self._timeout:
             return
-        q = np.asarray(self._meas.Eval(context), float)
+        q = np.array(x[:7], float)
         if not np.isfinite(q).all():
             return
         for _ in range(repeats):
@@ -256,18 +317,24 @@ class FirstMeasurements:
 
 def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=None) -> Diagram:
     """The station over LCM (module doc), with the simulated station's ports
-    (less the simulation's ground truth)."""
+    (less the simulation's ground truth). `lcm`: an `LcmBusSet`, one
+    DrakeLcm for every bus, or None (the scenario's `lcm_buses`)."""
     h = scenario.hardware
-    lcm = lcm or make_lcm(scenario)
+    buses = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
     builder = DiagramBuilder()
-    builder.AddSystem(LcmInterfaceSystem(lcm)).set_name("lcm")
+    for i, bus_lcm in enumerate(buses.unique()):
+        builder.AddSystem(LcmInterfaceSystem(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
     arms = make_arms_plant(scenario.station.directives_file)
     lo, hi, vmax = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
     worst = builder.AddSystem(WorstFault(len(SIDES)))
     worst.set_name("robot_fault")
     clocks, gates = {}, {}
+    robot_clock = None
     for i, side in enumerate(SIDES):
         cmd_ch, status_ch = h.channels(side)
+        lcm = buses[arm_bus(scenario, side)]
+        if robot_clock is None:
+            robot_clock = RobotClock(lcm, status_ch)
         # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
         sub = builder.AddSystem(LcmSubscriberSystem.Make(
             status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
@@ -291,6 +358,7 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     builder.ExportOutput(worst.get_output_port(), "robot.fault")
     cam = scenario.camera
     if cam.source in ("auto", "lcm"):
+        lcm = buses[cam.lcm_bus]
         sub = builder.AddSystem(LcmSubscriberSystem.Make(
             cam.lcm_channel, drake.lcmt_image_array, lcm, use_cpp_serializer=True,
             wait_for_message_on_initialization_timeout=h.connect_timeout_s))
@@ -317,7 +385,8 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     builder.ExportOutput(gate.GetOutputPort("depth_image"), f"{cam.name}.depth_image")
     diagram = builder.Build()
     diagram.set_name("station")
-    diagram._clocks, diagram._gates, diagram._lcm = clocks, gates, lcm
+    diagram._clocks, diagram._gates, diagram._lcm = clocks, gates, buses
+    diagram._robot_clock = robot_clock
     return diagram
 
 
@@ -325,26 +394,27 @@ class HardwareLink:
     """The controller's connection to the real cell: the LCM, the first
     measurements, and the arms' command gates (to hold on Ctrl-C)."""
 
-    def __init__(self, lcm, first: FirstMeasurements):
-        self.lcm, self.first = lcm, first
+    def __init__(self, lcm, first: FirstMeasurements, scenario: Scenario):
+        self.lcm, self.first, self.scenario = lcm, first, scenario
 
     @staticmethod
     def connect(scenario: Scenario, lcm=None) -> "HardwareLink":
-        """Waits for both arms' status and a camera frame (module doc)."""
-        lcm = lcm or make_lcm(scenario)
+        """Waits for both arms' status and a camera frame (module doc). `lcm`
+        as MakeHardwareStation's."""
+        lcm = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
         probe = MakeHardwareStation(scenario, lcm=lcm)
         timeout = scenario.hardware.connect_timeout_s
         deadline = time.monotonic() + timeout
         clocks = probe._clocks
         while time.monotonic() < deadline and not all(c.count for c in clocks.values()):
-            lcm.HandleSubscriptions(10)
+            lcm.pump(10)
             for c in clocks.values():
                 if hasattr(c, "poll"):  # a camera read directly, not over LCM
                     c.poll()
         missing = [ch for ch, c in clocks.items() if not c.count]
         if missing:
             raise HardwareError(f"nothing received within hardware.connect_timeout_s = {timeout:g} s on "
-                                f"{', '.join(missing)} (LCM {scenario.hardware.lcm_url or 'default URL'}): is the "
+                                f"{', '.join(missing)} (LCM {lcm.describe()}): is the "
                                 f"robot driver (and the camera) running on this network?")
         ctx = probe.CreateDefaultContext()
         probe.ExecuteInitializationEvents(ctx)  # the received messages into the subscribers' state
@@ -364,7 +434,37 @@ class HardwareLink:
             raise HardwareError(f"the camera sends {rgb.shape[1]}x{rgb.shape[0]} colour and "
                                 f"{depth.shape[1] if depth.ndim == 2 else '?'}x{depth.shape[0]} depth; the scenario "
                                 f"says camera {c.width}x{c.height}")
-        return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info))
+        return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info), scenario)
+
+    def advance(self, simulator, station: Diagram, t_final: float) -> None:
+        """Runs the controller's simulator on the robot's clock (RobotClock)
+        to t_final or until a monitor stops it. While the robot is silent
+        past `hardware.status_timeout_s` the controller's time goes on with
+        the wall clock, so that the command gates see the silence, stop
+        publishing and the servo stops (robot_status_timeout)."""
+        from pydrake.systems.analysis import SimulatorStatus
+
+        clock: RobotClock = station._robot_clock
+        timeout = self.scenario.hardware.status_timeout_s
+        ctx = simulator.get_context()
+        clock.pump()
+        start_utime, start_t = clock.utime, ctx.get_time()
+        wall = time.monotonic()
+        while ctx.get_time() < t_final:
+            clock.pump(1)
+            now = time.monotonic()
+            if clock.utime is None or now - clock.arrived > timeout:
+                target = ctx.get_time() + (now - wall)  # silent: wall-clock time, so the gates judge it
+            else:
+                if start_utime is None:
+                    start_utime, start_t = clock.utime, ctx.get_time()
+                target = start_t + 1e-6 * (clock.utime - start_utime)
+            wall = now
+            if target <= ctx.get_time() + 1e-9:
+                continue
+            status = simulator.AdvanceTo(min(target, t_final))
+            if status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition:
+                return
 
     def fault_detail(self, station: Diagram) -> str:
         return "; ".join(g.fault_detail for g in station._gates.values() if g.fault_detail)

@@ -63,9 +63,9 @@ from shaping.estimator import ShapeCorrection
 from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.mesh import ObjectMesh
+from shaping.signals import IcpStatus, ShapeQuality
 
-STATUS = ("aligned", "corrected", "max_corrections", "no_cloud", "icp_rejected", "correction_failed", "kept", "fitted",
-          "fit_rejected")
+STATUS = tuple(IcpStatus)  # the statuses, in a fixed order (benchmark tables)
 CORRECTIONS = ("least_squares", "paper")
 
 
@@ -125,7 +125,7 @@ class IcpResult:
     fitness: float  # after the last correction
     initial_fitness: float
     corrections: int
-    status: str
+    status: IcpStatus
     correction: ShapeCorrection
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
     memory: object = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
@@ -245,14 +245,14 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
     if the cloud agrees better without them."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none)
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none)
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     # The grippers are measured, so the object is near the model: a point far
     # from it is something else (a surface of the object's colour behind it).
     d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(pts)))
     cloud = cloud[d <= p.outlier_distance]
     if len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none)
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none)
     T, fit, rejected = robust_align(cloud, pts, nrm, p)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
     if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
@@ -306,15 +306,15 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
     if p.use_transform:
         X_MC = RigidTransform(_rotation(T), T[:3, 3])
     if failed:
-        status = "correction_failed"
+        status = IcpStatus.CORRECTION_FAILED
     elif used and n_corr == 0:
-        status = "kept"
+        status = IcpStatus.KEPT
     elif rejected and p.use_transform and n_corr == 0:
-        status = "icp_rejected"
+        status = IcpStatus.ICP_REJECTED
     elif n_corr == 0:
-        status = "aligned"
+        status = IcpStatus.ALIGNED
     else:
-        status = "corrected" if fit >= p.fitness_threshold else "max_corrections"
+        status = IcpStatus.CORRECTED if fit >= p.fitness_threshold else IcpStatus.MAX_CORRECTIONS
     changed = n_corr > 0 or used
     return IcpResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
                      CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used, cloud=cloud)
@@ -330,7 +330,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     correction already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
@@ -338,7 +338,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     keep = np.isfinite(d)
     cloud = cloud[keep]
     if len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud", none, memory=state)
+        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
     few = cloud if len(cloud) <= p.report_icp_points else \
         cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
     T, _, _ = robust_align(few, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations),
@@ -364,13 +364,13 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     try:
         res = fitter.fit(x, cloud, X_WE, state, fem_for, predict)
     except FemError:
-        return IcpResult(x, X_MC, first, first, 0, "correction_failed", state.correction(), memory=state,
+        return IcpResult(x, X_MC, first, first, 0, IcpStatus.CORRECTION_FAILED, state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
     if not res.explained:
         # the model cannot explain what the camera sees: its corrections are not
         # trusted; the loop goes on with the plain model (and the observed error)
         fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
-        return IcpResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, "fit_rejected",
+        return IcpResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, IcpStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=kept, explained=False)
     x = res.x
@@ -380,7 +380,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
         d_after, _ = cKDTree(sampler.points_normals(mesh.visual_positions(x))[0]).query(
             cloud, distance_upper_bound=p.fitness_distance)
         fit_after = float(np.mean(np.isfinite(d_after)))
-    status = "fitted" if res.accepted else ("kept" if used else "aligned")
+    status = IcpStatus.FITTED if res.accepted else (IcpStatus.KEPT if used else IcpStatus.ALIGNED)
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
                      explained=res.explained)
@@ -419,9 +419,10 @@ class IcpCorrection(LeafSystem):
     colour: a table under a noodle), what the correction and the observed
     error both judge; `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
-    quality is [fitness, corrections, status index in STATUS, nu estimate,
-    fit residual, explained (1: the corrected model explains the cloud to
-    within the fit's max_unexplained, whichever the correction)]. `memory` out
+    quality is a `shaping.signals.ShapeQuality` (fitness, corrections, the
+    IcpStatus, the nu estimate, the fit residual, and whether the corrected
+    model explains the cloud to within the fit's max_unexplained, whichever
+    the correction). `memory` out
     is what to keep for the next iteration; the servo holds it in its state
     and feeds it back to `memory` in (a system's outputs cannot write its
     own state, and the correction runs inside the servo's measurement).
@@ -451,7 +452,7 @@ class IcpCorrection(LeafSystem):
         # the estimator's correction_applied: with prediction_corrected, 0 means the kept
         # correction could not be solved with and tet_positions is the plain prediction
         self._applied = self.DeclareVectorInputPort("correction_applied", 1)
-        blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, "aligned", ShapeCorrection())
+        blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, IcpStatus.ALIGNED, ShapeCorrection())
         self._result = self.DeclareCacheEntry(
             "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
             prerequisites_of_calc={self.all_input_ports_ticket()})
@@ -464,8 +465,8 @@ class IcpCorrection(LeafSystem):
         self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(object()),
                                        lambda c, o: o.set_value(self._get(c).memory),
                                        prerequisites_of_calc={self._result.ticket()})
-        self.DeclareVectorOutputPort(
-            "quality", 6, lambda c, o: o.SetFromVector(self._quality(self._get(c))),
+        self.DeclareAbstractOutputPort(
+            "quality", lambda: AbstractValue.Make(ShapeQuality()), lambda c, o: o.set_value(self._quality(self._get(c))),
             prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort("object_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))),
                                        lambda c, o: o.set_value(self._get(c).cloud),
@@ -476,9 +477,9 @@ class IcpCorrection(LeafSystem):
         self.correct_ms: list[float] = []  # instrumentation: time per correction pass
 
     @staticmethod
-    def _quality(r: IcpResult) -> np.ndarray:
-        return np.array([r.fitness, r.corrections, STATUS.index(r.status), r.nu_estimate, r.residual_rms,
-                         1.0 if r.explained else 0.0], float)
+    def _quality(r: IcpResult) -> ShapeQuality:
+        return ShapeQuality(float(r.fitness), int(r.corrections), IcpStatus(r.status), float(r.nu_estimate),
+                            float(r.residual_rms), bool(r.explained))
 
     def _von_mises(self, context) -> np.ndarray:
         """Element von Mises stress of the corrected model (the stress limit
@@ -498,7 +499,7 @@ class IcpCorrection(LeafSystem):
         memory = self._mem.Eval(context) if (self._mem.HasValue(context) and self.params.keep_corrections) else None
         t0 = time.perf_counter()
         if not np.isfinite(x).all():  # no model shape: nothing to correct
-            value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, "no_cloud",
+            value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD,
                                       ShapeCorrection()))
             return
         if self.params.correction == "least_squares":
@@ -513,7 +514,7 @@ class IcpCorrection(LeafSystem):
         else:
             mem = memory if isinstance(memory, CorrectionMemory) else None
             r = correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
-                              lambda X_WE, c: self._predict(X_WE, c, None), self.params, mem)
+                              lambda X_WE, c: self._predict(X_WE, c, x), self.params, mem)
             if len(r.cloud) >= self.params.min_points and np.isfinite(r.corrected).all():
                 r = dataclasses.replace(r, explained=self.fitter.explains(r.corrected, r.cloud)[0])
             value.set_value(r)

@@ -78,10 +78,8 @@ def look_at(position, target, up=(0.0, 0.0, 1.0)) -> RigidTransform:
 def camera_pose(camera) -> RigidTransform:
     """X_WC of a scenario's camera (`CameraSettings`): its `X_WC` when
     given, else looking from `position` at `look_at`."""
-    if camera.X_WC is not None:
-        from pydrake.math import RollPitchYaw
-
-        return RigidTransform(RollPitchYaw(np.radians(camera.X_WC.rpy_deg)), np.asarray(camera.X_WC.translation, float))
+    if camera.X_WC is not None:  # Drake's schema Transform (validated deterministic, world frame)
+        return camera.X_WC.GetDeterministicValue()
     return look_at(camera.position, camera.look_at)
 
 

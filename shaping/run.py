@@ -51,13 +51,14 @@ def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, l
     return diagram, cell, st, logs, traj
 
 
-def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: float) -> float:
-    """Simulates to t_final, recording to Meshcat when there is one (the
-    replay stays in the page); returns the wall time [s]."""
+def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: float, advance=None) -> float:
+    """Simulates to t_final (`advance(simulator, t_final)`, default
+    AdvanceTo), recording to Meshcat when there is one (the replay stays in
+    the page); returns the wall time [s]."""
     if meshcat is not None:
         meshcat.StartRecording(set_visualizations_while_recording=True)
     t0 = time.perf_counter()
-    simulator.AdvanceTo(t_final)
+    (advance or Simulator.AdvanceTo)(simulator, t_final)
     wall = time.perf_counter() - t0
     if meshcat is not None:
         meshcat.StopRecording()

@@ -26,8 +26,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from shaping.config import ControllerConfig
-from shaping.diffik import MotionStatus
-from shaping.signals import RobotFault
+from shaping.signals import MotionStatus, RobotFault, ShapeQuality, StopReason
 from shaping.fem import FemError
 from shaping.grasp import SIDES
 from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
@@ -180,13 +179,7 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
 
 # -- the system ------------------------------------------------------------------
 
-STOP_REASONS = ("converged", "model_converged", "no_observation", "max_iterations", "stress_limit", "infeasible_step",
-                "stalled", "target_unreachable", "fault", "interrupted", "sim_time_limit", "robot_status_timeout",
-                "unsafe_command")
-# `converged`: the model's e AND the observed error (camera vs target) are under their thresholds: the only
-# success. `model_converged`: e is under its threshold with the camera off: nothing says the object is there.
-# `no_observation`: vision.max_blind_iterations iterations in a row saw no cloud.
-# `robot_status_timeout` / `unsafe_command`: the station's `robot.fault` (shaping.signals.RobotFault).
+STOP_REASONS = tuple(StopReason)  # shaping.signals.StopReason: what each means
 
 
 @dataclasses.dataclass
@@ -225,7 +218,7 @@ class ServoState:
     commanded_step: np.ndarray | None = None
     step_start: dict | None = None
     t_phase: float = 0.0
-    stop_reason: str = ""
+    stop_reason: StopReason | None = None
     blind_run: int = 0  # iterations in a row without an observation
     shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
     settle_last: dict | None = None  # the measured grippers at the last tick while settling
@@ -272,15 +265,15 @@ class PcaServo(LeafSystem):
     camera's cloud against the target: with `observe`, the run converges
     only when e < (1 - convergence_margin) error_threshold AND rms <=
     observed_threshold with coverage >= min_coverage AND the corrected model
-    explains the cloud (shape_quality's last entry: a model the camera
+    explains the cloud (shape_quality's `explained`: a model the camera
     contradicts says nothing with its e); an iteration without a cloud cannot converge,
     and `max_blind` of them in a row stop it (`no_observation`). Without
     `observe` (camera off) e under the threshold stops it as
     `model_converged`, never `converged`. With the
     camera, X_MC is the ICP transform from the cloud to the model; with
     error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
-    ||m* - m~||, see VisionConfig); shape_quality ([fitness,
-    corrections, status index], from IcpCorrection) is logged, and
+    ||m* - m~||, see VisionConfig); shape_quality (a ShapeQuality, from
+    IcpCorrection) is logged, and
     shape_memory (what the shape source wants back at the next
     measurement) is kept in the state and sent out again. The goals
     start at the initial poses, and on a stop they are the poses measured
@@ -291,7 +284,7 @@ class PcaServo(LeafSystem):
     """
 
     def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
-                 predict: Predictor | None = None, stop_reason: str = "", error_in_cloud_frame: bool = False,
+                 predict: Predictor | None = None, stop_reason: StopReason | None = None, error_in_cloud_frame: bool = False,
                  num_stress_values: int | None = None, observe: bool = False, observed_threshold: float = np.inf,
                  min_coverage: float = 0.5, max_blind: int = 10):
         super().__init__()
@@ -305,14 +298,18 @@ class PcaServo(LeafSystem):
         n3 = len(self.m_star)
         if window.M.shape[0] != n3:
             raise ValueError(f"the target has {n3} coordinates but the data window's shapes have {window.M.shape[0]}")
-        if stop_reason and stop_reason not in STOP_REASONS:
-            raise ValueError(f"unknown stop reason '{stop_reason}'")
+        if stop_reason:
+            if stop_reason not in STOP_REASONS:
+                raise ValueError(f"unknown stop reason '{stop_reason}'")
+            stop_reason = StopReason(stop_reason)
+        else:
+            stop_reason = None
         self._shape = self.DeclareVectorInputPort("shape", n3)
         self._vm = self.DeclareVectorInputPort("von_mises", num_stress_values or n3 // 3)
         self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
-        self._status = self.DeclareVectorInputPort("motion_status", 1)
+        self._status = self.DeclareAbstractInputPort("motion_status", AbstractValue.Make(MotionStatus.MOVING))
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
-        self._quality = self.DeclareVectorInputPort("shape_quality", 6)
+        self._quality = self.DeclareAbstractInputPort("shape_quality", AbstractValue.Make(ShapeQuality()))
         self._observed = self.DeclareVectorInputPort("observed_error", 3)
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
         self._fault = self.DeclareVectorInputPort("robot_fault", 1)
@@ -352,9 +349,9 @@ class PcaServo(LeafSystem):
                 state.get_mutable_abstract_state(self._state).set_value(st)
                 return
         if st.phase == "moving":
-            code = int(self._status.Eval(context)[0])
+            code = MotionStatus(self._status.Eval(context))
             if code == FAULT:
-                self._stop(st, "fault", self._measured_poses(context))
+                self._stop(st, StopReason.FAULT, self._measured_poses(context))
             elif code in (REACHED, STUCK) or t - st.t_phase > self.cfg.motion_timeout:
                 st.motion_reached = code == REACHED  # the QP made the whole step in command space
                 st.phase, st.t_phase, st.settle_last = "settling", t, self._measured_poses(context)
@@ -379,7 +376,7 @@ class PcaServo(LeafSystem):
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
             X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
-            quality = self._quality.Eval(context) if self._quality.HasValue(context) else np.full(6, np.nan)
+            quality = self._quality.Eval(context) if self._quality.HasValue(context) else ShapeQuality()
             observed = self._observed.Eval(context).copy() if self._observed.HasValue(context) else None
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
@@ -400,13 +397,13 @@ class PcaServo(LeafSystem):
         st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
 
     def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
-                 X_MC: RigidTransform | None = None, quality: np.ndarray | None = None,
+                 X_MC: RigidTransform | None = None, quality: ShapeQuality | None = None,
                  observed: np.ndarray | None = None) -> None:
         cfg = self.cfg
         st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
         st.log = copy_log(st.log)
         if not (np.isfinite(m).all() and np.isfinite(vm).all()):
-            return self._stop(st, "fault", X)
+            return self._stop(st, StopReason.FAULT, X)
         fraction = remaining = np.nan
         if st.commanded_step is not None:
             # how much of the commanded step the grippers made (rotations weighed
@@ -424,18 +421,18 @@ class PcaServo(LeafSystem):
             X_CM = X_MC.inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
         e = shape_error(m_seen, self.m_star)
-        q = np.full(6, np.nan) if quality is None else quality
+        q = ShapeQuality() if quality is None else quality
         obs = np.array([np.nan, 0.0, 0.0]) if observed is None else observed
         seen = bool(np.isfinite(obs[0]))
         st.blind_run = 0 if seen else st.blind_run + 1
         st.log.observed_error_m.append(float(obs[0]))
         st.log.observed_coverage.append(float(obs[1]))
         st.log.blind.append(self._observe and not seen)
-        st.log.nu_estimate.append(float(q[3]))
-        st.log.fit_residual_m.append(float(q[4]))
-        st.log.icp_fitness.append(float(q[0]))
-        st.log.corrections.append(int(q[1]) if np.isfinite(q[1]) else 0)
-        st.log.vision_status.append(int(q[2]) if np.isfinite(q[2]) else -1)
+        st.log.nu_estimate.append(q.nu_estimate)
+        st.log.fit_residual_m.append(q.residual_rms)
+        st.log.icp_fitness.append(q.fitness)
+        st.log.corrections.append(q.corrections)
+        st.log.vision_status.append(q.status)
         st.log.icp_translation_m.append(float(np.linalg.norm(X_MC.translation())) if X_MC is not None else np.nan)
         st.log.icp_rotation_deg.append(float(np.degrees(X_MC.rotation().ToAngleAxis().angle()))
                                        if X_MC is not None else np.nan)
@@ -449,18 +446,18 @@ class PcaServo(LeafSystem):
         # the camera sees the object at the target, and the model that says e
         # explains what the camera sees (without a shape source that judges
         # it, the observation alone decides)
-        explained = bool(q[5] > 0.5) if np.isfinite(q[5]) else True
+        explained = True if q.explained is None else q.explained
         st.log.model_explained.append(explained)
         observed_ok = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
         if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
             if not self._observe:
-                return self._stop(st, "model_converged", X)
+                return self._stop(st, StopReason.MODEL_CONVERGED, X)
             if observed_ok:
-                return self._stop(st, "converged", X)
+                return self._stop(st, StopReason.CONVERGED, X)
         if self._observe and st.blind_run >= self._max_blind:
-            return self._stop(st, "no_observation", X)
+            return self._stop(st, StopReason.NO_OBSERVATION, X)
         if vm.max() > limit:
-            return self._stop(st, "stress_limit", X)
+            return self._stop(st, StopReason.STRESS_LIMIT, X)
         c = st.commanded_step
         if (c is not None and not st.motion_reached and fraction < 0.1 and remaining > 0.9
                 and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
@@ -468,19 +465,19 @@ class PcaServo(LeafSystem):
             # move (a real step: over 1 mm or 0.2 deg; smaller ones drown in the arms' compliance under
             # the object's load). A step the QP made is never infeasible: the measured grippers lag it
             # under load by up to a millimetre (a stretched sponge pulls them back)
-            return self._stop(st, "infeasible_step", X)
+            return self._stop(st, StopReason.INFEASIBLE_STEP, X)
         w = cfg.stall_iterations
         # progress: the worse of the model's and the observed error, each over its threshold
         errs = [max(ei / cfg.error_threshold, (oi / self._obs_thr) if (self._observe and np.isfinite(oi)) else 0.0)
                 for ei, oi in zip(st.log.estimated_error_m, st.log.observed_error_m)]
         if w and len(errs) > w and min(errs[-w:]) > 0.98 * min(errs[:-w]):
-            return self._stop(st, "stalled", X)
+            return self._stop(st, StopReason.STALLED, X)
         if st.iteration >= cfg.max_iterations:
-            return self._stop(st, "max_iterations", X)
+            return self._stop(st, StopReason.MAX_ITERATIONS, X)
         dr = control_step(m, self.m_star, p, L_inv, self._gains, cfg.interpolation_steps)
         dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
         if not np.isfinite(dr).all():
-            return self._stop(st, "fault", X)
+            return self._stop(st, StopReason.FAULT, X)
         # The step is added to the last goal, not to the measured pose: under
         # the object's load the arms sit a little off their commands, and
         # re-basing on the measurement would undo that much of every step.
@@ -489,9 +486,9 @@ class PcaServo(LeafSystem):
             try:
                 _, vm_next = self._predict(goal)
             except FemError:
-                return self._stop(st, "infeasible_step", X)
+                return self._stop(st, StopReason.INFEASIBLE_STEP, X)
             if vm_next.max() > limit:  # look ahead: never command a step the model says overstresses
-                return self._stop(st, "stress_limit", X)
+                return self._stop(st, StopReason.STRESS_LIMIT, X)
         st.goal, st.commanded_step, st.step_start = goal, dr, X
         st.phase, st.t_phase = "moving", t
         st.iteration += 1

@@ -1,11 +1,42 @@
-"""Typed values that travel between the station and the controller."""
+"""Typed values that travel between the station and the controller, and
+between the controller's systems (never floats that mean codes)."""
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+import math
 
 # what each arm's station exports, simulated or real (`{model_instance}.{signal}`)
 ARM_SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
+
+
+class StopReason(enum.StrEnum):
+    """Why a shaping run stopped (the report's `stop_reason`; a str, so it
+    compares and serialises as its name)."""
+
+    CONVERGED = "converged"  # the model's e AND the observed error under their thresholds: the only success
+    MODEL_CONVERGED = "model_converged"  # e under its threshold with the camera off: nothing says the object is there
+    NO_OBSERVATION = "no_observation"  # vision.max_blind_iterations iterations in a row saw no cloud
+    MAX_ITERATIONS = "max_iterations"
+    STRESS_LIMIT = "stress_limit"
+    INFEASIBLE_STEP = "infeasible_step"
+    STALLED = "stalled"
+    TARGET_UNREACHABLE = "target_unreachable"
+    FAULT = "fault"  # no model shape (the FEM found no equilibrium), or the arms stopped short
+    INTERRUPTED = "interrupted"  # Ctrl-C: the arms hold, the report is written
+    SIM_TIME_LIMIT = "sim_time_limit"
+    ROBOT_STATUS_TIMEOUT = "robot_status_timeout"  # RobotFault.STATUS_TIMEOUT
+    UNSAFE_COMMAND = "unsafe_command"  # RobotFault.UNSAFE_COMMAND
+
+
+class MotionStatus(enum.IntEnum):
+    """The QP's report of the commanded motion (its `motion_status` port)."""
+
+    MOVING = 0
+    REACHED = 1
+    STUCK = 2
+    FAULT = 3
 
 
 class RobotFault(enum.IntEnum):
@@ -17,6 +48,34 @@ class RobotFault(enum.IntEnum):
     UNSAFE_COMMAND = 2  # a command past the joint limits or velocity limits (or NaN) was refused: holding
 
     @property
-    def stop_reason(self) -> str:
-        return {RobotFault.NONE: "", RobotFault.STATUS_TIMEOUT: "robot_status_timeout",
-                RobotFault.UNSAFE_COMMAND: "unsafe_command"}[self]
+    def stop_reason(self) -> StopReason | None:
+        return {RobotFault.NONE: None, RobotFault.STATUS_TIMEOUT: StopReason.ROBOT_STATUS_TIMEOUT,
+                RobotFault.UNSAFE_COMMAND: StopReason.UNSAFE_COMMAND}[self]
+
+
+class IcpStatus(enum.StrEnum):
+    """What the camera correction did with an iteration's cloud (the
+    report's `vision_status`)."""
+
+    ALIGNED = "aligned"  # ICP only: the model explained the cloud
+    CORRECTED = "corrected"  # paper: slice corrections until the fitness passed
+    MAX_CORRECTIONS = "max_corrections"  # paper: corrections ran out before the fitness passed
+    NO_CLOUD = "no_cloud"  # nothing of the object seen (or no model shape to compare)
+    ICP_REJECTED = "icp_rejected"  # the alignment jumped and was replaced by the identity
+    CORRECTION_FAILED = "correction_failed"  # the corrected model had no equilibrium
+    KEPT = "kept"  # the last iteration's correction still explains the cloud
+    FITTED = "fitted"  # least squares: the model was fitted to the cloud through the FEM
+    FIT_REJECTED = "fit_rejected"  # least squares: the fit did not explain the cloud better
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeQuality:
+    """The camera correction's judgement of one iteration (IcpCorrection's
+    `quality` port, the servo's `shape_quality`)."""
+
+    fitness: float = math.nan  # eq. 10, after the last correction (NaN: no cloud)
+    corrections: int = 0
+    status: IcpStatus | None = None
+    nu_estimate: float = math.nan  # the whole-cloud fit's Poisson ratio (NaN: none)
+    residual_rms: float = math.nan  # the fit's smoothed cloud residual after correcting [m]
+    explained: bool | None = None  # the corrected model explains the cloud (None: nothing to judge)

@@ -18,8 +18,9 @@ and compressing it costs ~60 ms here, so the simulated cell runs at about
 0.4 of real time, and a status paced by the simulation would stall for
 that long at every frame, where a real robot's FRI loop never does (the
 controller would stop, rightly, with robot_status_timeout).
-Channels and URL are the scenario's `hardware` keys (`--lcm_url`
-overrides).
+Channels are the scenario's `hardware` keys, on the buses its
+`model_drivers` and `camera.lcm_bus` name (`lcm_buses`; `--lcm_url` puts
+them all on one URL).
 
 `--truth_report` (tests only: a real cell has no ground truth) writes,
 every 0.2 s and on exit, the simulated object's true error against the
@@ -30,6 +31,7 @@ poses of the scenario's grasp) as JSON. SIGINT / SIGTERM end it cleanly.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -40,7 +42,6 @@ from pathlib import Path
 
 import drake
 import numpy as np
-from pydrake.lcm import DrakeLcm
 from pydrake.manipulation import IiwaCommandReceiver, IiwaControlMode, kIiwaLcmStatusPeriod
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem, TriggerType
@@ -135,12 +136,15 @@ class TruthReport(LeafSystem):
         self._in = self.DeclareVectorInputPort("sim_ground_truth_positions", 3 * num_plant_vertices)
         self.DeclarePeriodicPublishEvent(period, 0.0, self.write)
         self.DeclareForcedPublishEvent(self.write)
+        self._history: list = []  # (sim time, true e): a test's record, not the controller's
 
     def write(self, context):
         e, rms = self._scoring.true_error(self._in.Eval(context), self._m_star)
+        self._history.append([context.get_time(), e])
         self._path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self._path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"time_s": context.get_time(), "true_error_m": e, "true_rms_m": rms}) + "\n")
+        tmp.write_text(json.dumps({"time_s": context.get_time(), "true_error_m": e, "true_rms_m": rms,
+                                   "history": self._history}) + "\n")
         os.replace(tmp, self._path)
 
 
@@ -154,18 +158,26 @@ def _target_shape(scenario: Scenario):
     cell = MakeCellModel(scenario)
     est = FemShapeEstimator(cell.model_mesh, cell.grasp, scenario.estimator_material, gravity=scenario.estimator.gravity)
     X = {s: displaced_pose(cell.grasp.X_WG[s], getattr(scenario.target, s)) for s in SIDES}
-    return est.predict(X, warm=False)[0]
+    return est.predict(X)[0]
 
 
 def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None):
-    """The simulated station wired to LCM (module doc); returns the diagram."""
+    """The simulated station wired to LCM (module doc); returns the diagram.
+    `lcm`: a `shaping.hardware.LcmBusSet` or one DrakeLcm for every bus."""
+    from shaping.hardware import LcmBusSet, arm_bus
+
     h = scenario.hardware
+    if not isinstance(lcm, LcmBusSet):
+        lcm = LcmBusSet(dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, source="lcm")), lcm)
+    buses = lcm
     builder = DiagramBuilder()
     station = builder.AddSystem(MakeStation(scenario, hardware=False))
-    builder.AddSystem(LcmInterfaceSystem(lcm)).set_name("lcm")
+    for i, bus_lcm in enumerate(buses.unique()):
+        builder.AddSystem(LcmInterfaceSystem(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
     relays = []
     for side in SIDES:
         cmd_ch, status_ch = h.channels(side)
+        lcm = buses[arm_bus(scenario, side)]
         sub = builder.AddSystem(LcmSubscriberSystem.Make(cmd_ch, drake.lcmt_iiwa_command, lcm,
                                                          use_cpp_serializer=True))
         rec = builder.AddSystem(IiwaCommandReceiver(7, IiwaControlMode.kPositionOnly))
@@ -178,6 +190,7 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None):
         for signal_name in StatusRelay.SIGNALS:
             builder.Connect(station.GetOutputPort(f"{ARM[side]}.{signal_name}"), relay.GetInputPort(signal_name))
     cam = scenario.camera
+    lcm = buses[cam.lcm_bus]
     # zlib-compressed, depth in mm (16U) as a RealSense driver sends it. (Drake 1.51's
     # LcmImageArrayToImages decodes an uncompressed image array wrongly: it copies
     # width x height bytes, a quarter of a 32F depth image, half of a 16U one.)
@@ -214,7 +227,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario_file", required=True)
     ap.add_argument("--scenario_name", default=None)
     ap.add_argument("--scenario_text", default="{}")
-    ap.add_argument("--lcm_url", default=None, help="overrides the scenario's hardware.lcm_url")
+    ap.add_argument("--lcm_url", default=None, help="the URL of every LCM bus (default: the scenario's lcm_buses)")
     ap.add_argument("--truth_report", default=None, help="tests only: the true error against the target, as JSON")
     ap.add_argument("--duration", type=float, default=float("inf"), help="sim seconds to run (default: until stopped)")
     ap.add_argument("--camera_stops_at", type=float, default=float("inf"),
@@ -231,8 +244,11 @@ def main(argv=None) -> int:
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    url = args.lcm_url if args.lcm_url is not None else scenario.hardware.lcm_url
-    lcm = DrakeLcm(url) if url else DrakeLcm()
+    if args.lcm_url is not None:
+        scenario = scenario.with_lcm_url(args.lcm_url)
+    from shaping.hardware import LcmBusSet
+
+    lcm = LcmBusSet(dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, source="lcm")))
     diagram, truth = build_sim_server(scenario, lcm, Path(args.truth_report) if args.truth_report else None)
     simulator = Simulator(diagram)
     simulator.set_target_realtime_rate(1.0)
@@ -240,7 +256,7 @@ def main(argv=None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
     simulator.Initialize()
-    print(f"sim_server: serving on {lcm.get_lcm_url()}", flush=True)
+    print(f"sim_server: serving on {lcm.describe()}", flush=True)
     t0 = time.perf_counter()
     root = simulator.get_context()
     pub, pub_ctx = diagram._camera_pub, diagram._camera_pub.GetMyContextFromRoot(root)

@@ -281,7 +281,8 @@ def MakeStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware:
                 lcm=None, mesh_dir: Path | None = None) -> Diagram:
     """The station diagram for a scenario (module doc). `hardware` (default:
     the scenario's `hardware.enabled`) builds it over LCM (`lcm`: a
-    DrakeLcm, default one on `hardware.lcm_url`)."""
+    DrakeLcm for every bus, or a `shaping.hardware.LcmBusSet`; default the
+    scenario's `lcm_buses`)."""
     if hardware is None:
         hardware = scenario.hardware.enabled
     if hardware:
@@ -385,15 +386,18 @@ def _AddJointServos(plant: MultibodyPlant, scenario: Scenario) -> None:
 
 
 def _AddSimDrivers(builder: DiagramBuilder, plant: MultibodyPlant, scenario: Scenario) -> list:
-    """Drake's simulated IIWA interface, position mode, per arm; returns the
-    controller plants the drivers reference."""
+    """Drake's simulated IIWA interface per arm, configured by the
+    scenario's `model_drivers` (position mode); returns the controller
+    plants the drivers reference."""
     st = scenario.station
-    kp = np.asarray(st.iiwa_kp_gains if st.iiwa_kp_gains is not None else DEFAULT_KP, float)
     plants = []
     for side in SIDES:
         cp = _controller_plant(st.directives_file, st.gravity)
         plants.append(cp)
-        cfg = IiwaDriver(control_mode="position_only", desired_kp_gains=kp, lcm_status_period=st.time_step)
+        d = scenario.model_drivers[ARM[side]]  # Drake's IiwaDriver config (the sim needs no LCM bus)
+        cfg = IiwaDriver(control_mode=d.control_mode, ext_joint_filter_tau=d.ext_joint_filter_tau,
+                         desired_kp_gains=DEFAULT_KP if d.desired_kp_gains is None else d.desired_kp_gains,
+                         lcm_status_period=d.lcm_status_period)
         inst = plant.GetModelInstanceByName(ARM[side])
         driver = SimIiwaDriver.AddToBuilder(builder, plant, inst, cfg, cp)
         driver.set_name(f"{ARM[side]}_driver")

@@ -109,3 +109,68 @@ def test_settle_keys_are_checked():
         load_scenario(None, None, "{controller: {settle_speed: 0.0}}")
     with pytest.raises(ScenarioError, match="max_settle_time"):
         load_scenario(None, None, "{controller: {settle_time: 0.2, max_settle_time: 0.1}}")
+
+
+def test_drake_config_types_and_yaml_tags_from_a_file(tmp_path):
+    """Drake reads the file itself (filename=, child_name=): its tags select
+    a variant (rotation: !Rpy / !AngleAxis), and its config types (IiwaDriver,
+    DrakeLcmParams) are the scenario's `model_drivers` and `lcm_buses`."""
+    import numpy as np
+    from pydrake.math import RollPitchYaw
+
+    from shaping.poses import camera_pose
+
+    p = _write(tmp_path, """
+        tagged:
+          camera:
+            X_WC: {translation: [1.1, 0.1, 0.9], rotation: !Rpy {deg: [-120, 2, 90]}}
+          model_drivers:
+            iiwa_left: {control_mode: position_only, lcm_bus: left, desired_kp_gains: [90, 90, 90, 90, 90, 90, 90]}
+            iiwa_right: {control_mode: position_only, lcm_bus: right}
+          lcm_buses:
+            left: {lcm_url: "udpm://239.255.76.67:7670?ttl=0"}
+            right: {lcm_url: "udpm://239.255.76.67:7671?ttl=0"}
+          hardware: {enabled: true}
+        angle_axis:
+          hardware: true
+          camera: {X_WC: {translation: [1, 0, 1], rotation: !AngleAxis {angle_deg: 30, axis: [0, 0, 1]}}}
+    """)
+    s = load_scenario(p, "tagged")
+    X = camera_pose(s.camera)
+    np.testing.assert_allclose(X.translation(), [1.1, 0.1, 0.9])
+    np.testing.assert_allclose(np.degrees(RollPitchYaw(X.rotation()).vector()), [-120, 2, 90], atol=1e-9)
+    assert s.model_drivers["iiwa_left"].lcm_bus == "left"
+    np.testing.assert_allclose(s.model_drivers["iiwa_left"].desired_kp_gains, [90] * 7)
+    assert s.model_drivers["iiwa_right"].desired_kp_gains is None
+    assert s.used_buses() == {"left": ["iiwa_left"], "right": ["iiwa_right"], "default": ["camera"]}
+    moved = s.with_lcm_url("udpm://239.255.76.67:7667?ttl=0")
+    assert {b.lcm_url for b in moved.lcm_buses.values()} == {"udpm://239.255.76.67:7667?ttl=0"}
+    # a shorthand (hardware: true) and a tag in the same scenario
+    s = load_scenario(p, "angle_axis")
+    assert s.hardware.enabled
+    R = camera_pose(s.camera).rotation().matrix()
+    np.testing.assert_allclose(R[:2, :2], [[np.cos(np.pi / 6), -np.sin(np.pi / 6)], [np.sin(np.pi / 6), np.cos(np.pi / 6)]],
+                               atol=1e-12)
+    # the overlay reads tags too
+    s = load_scenario(scenario_text="{camera: {X_WC: {translation: [1, 0, 1], rotation: !Rpy {deg: [0, 0, 45]}}}}")
+    np.testing.assert_allclose(np.degrees(RollPitchYaw(camera_pose(s.camera).rotation()).vector()), [0, 0, 45],
+                               atol=1e-9)
+
+
+@pytest.mark.parametrize("overlay, message", [
+    ("{camera: {X_WC: {rotation: !Quaternion {w: 1}}}}", "camera.X_WC.rotation: unknown tag '!Quaternion'"),
+    ("{camera: {X_WC: {rotation: !Rpy {degrees: [0, 0, 1]}}}}", "camera.X_WC.rotation.degrees"),
+    ("{camera: {X_WC: {translation: [1, 0, 1], rotation: !Uniform {}}}}", "camera.X_WC must be one pose"),
+    ("{camera: {X_WC: {base_frame: iiwa_link_7, translation: [1, 0, 1]}}}", "camera.X_WC.base_frame"),
+    ("{camera: {position: !Rpy {deg: [0, 0, 1]}}}", "camera.position: a tag"),
+    ("{model_drivers: {iiwa_left: {gains: [1]}}}", "model_drivers.iiwa_left.gains"),
+    ("{model_drivers: {iiwa_left: {control_mode: position_and_torque}}}", "control_mode must be position_only"),
+    ("{model_drivers: {iiwa_middle: {}}}", "model_drivers must name exactly the two arms"),
+    ("{model_drivers: {iiwa_left: {desired_kp_gains: [1, 2]}}}", "model_drivers.iiwa_left.desired_kp_gains"),
+    ("{model_drivers: {iiwa_left: {lcm_status_period: 0}}}", "lcm_status_period"),
+    ("{hardware: true, model_drivers: {iiwa_left: {lcm_bus: arm}}}", "LCM bus 'arm' is not in lcm_buses"),
+    ("{lcm_buses: {default: {url: x}}}", "lcm_buses.default.url"),
+])
+def test_drake_config_types_are_checked_by_name(overlay, message):
+    with pytest.raises(ScenarioError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        load_scenario(scenario_text=overlay)

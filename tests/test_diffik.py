@@ -92,12 +92,12 @@ def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms
     sim.AdvanceTo(0.05)
     q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
     np.testing.assert_allclose(q, q0, atol=1e-9)
-    assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == REACHED
+    assert ik.GetOutputPort("motion_status").Eval(ctx) is REACHED
     bad = RigidTransform()
     bad.set_translation([np.nan, 0.0, 0.0])
     ik.GetInputPort("X_WG_goal_left").FixValue(ctx, bad)
     sim.AdvanceTo(0.1)
-    assert ik.GetOutputPort("motion_status").Eval(ctx)[0] == FAULT
+    assert ik.GetOutputPort("motion_status").Eval(ctx) is FAULT
     q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
     assert np.isfinite(q).all()
     np.testing.assert_allclose(q, q0, atol=1e-9)

@@ -38,7 +38,7 @@ def test_a_nan_pose_gives_a_nan_shape_not_a_crash(estimator):
     est.GetInputPort("X_WG_left").FixValue(ctx, bad)
     est.GetInputPort("X_WG_right").FixValue(ctx, st.grasp.X_WG["right"])
     assert np.isnan(est.GetOutputPort("tet_positions").Eval(ctx)).all()
-    assert "finite" in est.last_error
+    assert "finite" in est.solution(ctx).error
 
 
 def test_estimator_rest_and_displaced(estimator):
@@ -96,3 +96,33 @@ def test_empty_holding_box_is_refused(default_station):
     far = dataclasses.replace(g, X_WG={**g.X_WG, "left": RigidTransform(g.X_WG["left"].rotation(), [5.0, 5.0, 5.0])})
     with pytest.raises(ValueError, match="left holding box contains no node"):
         FemShapeEstimator(st.model_mesh, far, Scenario().estimator_material)
+
+
+def test_the_estimators_state_is_in_the_context(estimator):
+    """Two contexts of one estimator do not share a solve or a warm start:
+    each context's outputs depend only on its own inputs, whatever was
+    evaluated in another, and a warm start changes the work, not the shape."""
+    st, est = estimator
+    # each gripper turned 0.3 rad about the vertical, in place: a bend
+    X_bent = {s: RigidTransform(RollPitchYaw(0, 0, 0.3 if s == "left" else -0.3).ToRotationMatrix()
+                                @ st.grasp.X_WG[s].rotation(), st.grasp.X_WG[s].translation()) for s in SIDES}
+    a, b = est.CreateDefaultContext(), est.CreateDefaultContext()
+    for s in SIDES:
+        est.GetInputPort(f"X_WG_{s}").FixValue(a, st.grasp.X_WG[s])
+        est.GetInputPort(f"X_WG_{s}").FixValue(b, X_bent[s])
+    rest = est.GetOutputPort("tet_positions").Eval(a).copy()
+    bent = est.GetOutputPort("tet_positions").Eval(b).copy()
+    np.testing.assert_allclose(rest.reshape(-1, 3), st.model_mesh.nodes, atol=1e-6)
+    assert np.abs(bent - rest).max() > 0.005
+    # evaluating b did not touch a's cached solve, and a fresh context agrees with b
+    np.testing.assert_array_equal(est.GetOutputPort("tet_positions").Eval(a), rest)
+    c = est.CreateDefaultContext()
+    for s in SIDES:
+        est.GetInputPort(f"X_WG_{s}").FixValue(c, X_bent[s])
+    np.testing.assert_allclose(est.GetOutputPort("tet_positions").Eval(c), bent, atol=1e-4)
+    # a warm start from the shape itself: the same shape, with (almost) no work
+    n_solves = len(est.solve_ms)
+    est.GetInputPort("warm_start").FixValue(c, bent)
+    np.testing.assert_allclose(est.GetOutputPort("tet_positions").Eval(c), bent, atol=1e-4)
+    assert len(est.solve_ms) == n_solves + 1  # the new input is a new solve, in this context only
+    np.testing.assert_allclose(est.predict(X_bent)[0].ravel(), bent, atol=1e-4)  # predict: a pure function

@@ -11,6 +11,7 @@ from pathlib import Path
 import drake
 import numpy as np
 import pytest
+from pydrake.common.value import AbstractValue
 from pydrake.lcm import DrakeLcm
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
@@ -18,7 +19,7 @@ from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from shaping.config import Scenario, ScenarioError, load_scenario
 from shaping.hardware import ArrivalClock, FrameGate, IiwaCommandGate, MakeHardwareStation
-from shaping.signals import RobotFault
+from shaping.signals import MotionStatus, RobotFault
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -166,9 +167,10 @@ def test_the_servo_stops_on_a_robot_fault():
     s = build_shaping_diagram(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z",
                                             "{vision: {enabled: false}}"))
     ctx = s.servo.CreateDefaultContext()
-    for name in ("shape", "von_mises", "motion_status"):
+    for name in ("shape", "von_mises"):
         p = s.servo.GetInputPort(name)
         p.FixValue(ctx, np.zeros(p.size()))
+    s.servo.GetInputPort("motion_status").FixValue(ctx, AbstractValue.Make(MotionStatus.MOVING))
     for side in ("left", "right"):
         s.servo.GetInputPort(f"X_WG_{side}").FixValue(ctx, s.cell.grasp.X_WG[side])
     s.servo.GetInputPort("robot_fault").FixValue(ctx, [float(RobotFault.STATUS_TIMEOUT)])
@@ -218,8 +220,11 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
     inproc = run_shaping(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z"))
     assert e_lcm <= 0.05
-    # measured: 0.038-0.041 over LCM vs 0.031 in process (the simulated cell runs at 0.4 of real time here)
-    assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.35 * inproc["final_true_error_m"]
+    # measured: 0.030-0.031 over LCM (after the final hold, the arms on the robot's clock) vs 0.031 in process;
+    # 0.038-0.041 while the controller ran on the wall clock and held the measured joints at the end
+    assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.10 * inproc["final_true_error_m"]
+    history = r["truth"]["history"]  # the hold at the end does not move the object
+    assert abs(history[-1][1] - history[-3][1]) < 0.003
 
 
 def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
@@ -271,7 +276,7 @@ def test_calibration_recovers_a_camera_moved_2_cm_and_2_degrees():
     X_true = X0 @ d
     rpy = np.degrees(RollPitchYaw(X_true.rotation()).vector())
     world = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", "{camera: {%s, X_WC: {translation: %s, "
-                          "rpy_deg: %s}}}" % (noise[9:-1], X_true.translation().tolist(), rpy.tolist()))
+                          "rotation: !Rpy {deg: %s}}}}" % (noise[9:-1], X_true.translation().tolist(), rpy.tolist()))
     report = calibrate(believed, sim_world=world)
     X = RigidTransform(np.array(report["X_WC_matrix"]))
     e = X_true.inverse() @ X

@@ -10,6 +10,7 @@ from shaping.estimator import FemShapeEstimator, ShapeCorrection
 from shaping.grasp import SIDES, forward_kinematics
 from shaping.icp import IcpCorrection, IcpParams, SurfaceSampler, correct_shape, icp_align
 from shaping.poses import apply_pose_step
+from shaping.signals import IcpStatus
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +153,7 @@ def test_the_system_outputs(model):
         sys.GetInputPort(f"X_WG_{s}").FixValue(ctx, X0[s])
     sys.GetInputPort("point_cloud_W").FixValue(ctx, _seen_cloud(st, sampler, x0))
     q = sys.GetOutputPort("quality").Eval(ctx)
-    assert q[0] > 0.95 and q[1] == 0
+    assert q.fitness > 0.95 and q.corrections == 0 and isinstance(q.status, IcpStatus) and q.explained
     np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel(), atol=1e-4)
     vm = sys.GetOutputPort("von_mises_element").Eval(ctx)
     assert vm.shape == (st.model_mesh.num_tets,) and np.isfinite(vm).all()

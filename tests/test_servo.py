@@ -2,11 +2,13 @@
 
 import numpy as np
 import pytest
+from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.config import ControllerConfig
 from shaping.grasp import SIDES
 from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
+from shaping.signals import IcpStatus, MotionStatus, ShapeQuality
 from shaping.servo import (
     DataWindow,
     PcaServo,
@@ -162,7 +164,7 @@ def _fix(servo, ctx, m, vm, X, status):
     servo.GetInputPort("von_mises").FixValue(ctx, vm)
     for s in SIDES:
         servo.GetInputPort(f"X_WG_{s}").FixValue(ctx, X[s])
-    servo.GetInputPort("motion_status").FixValue(ctx, [status])
+    servo.GetInputPort("motion_status").FixValue(ctx, AbstractValue.Make(MotionStatus(status)))
 
 
 def _tick(servo, ctx):
@@ -306,7 +308,8 @@ def test_no_success_while_the_camera_contradicts_the_model():
     for explained, expect in ((0.0, "measure"), (1.0, "stopped")):
         _fix(servo, ctx, m, vm, X0, REACHED)
         servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
-        servo.GetInputPort("shape_quality").FixValue(ctx, [1.0, 0, 7, 0.3, 0.0005, explained])
+        servo.GetInputPort("shape_quality").FixValue(ctx, AbstractValue.Make(ShapeQuality(
+            1.0, 0, IcpStatus.FITTED, 0.3, 0.0005, bool(explained))))
         _tick(servo, ctx)
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         assert (st.phase == "stopped") == (expect == "stopped"), (explained, st.phase, st.stop_reason)

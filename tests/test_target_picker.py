@@ -29,7 +29,7 @@ def test_sliders_give_the_target_and_its_predicted_shape(picker):
     assert t.right.rpy_deg == [0.0, 0.0, 12.0] and t.left.translation == pytest.approx([0.0, 0.0, 0.015])
     x, vm = picker.preview()
     X = {s: displaced_pose(picker.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
-    expect, _ = picker.estimator.predict(X, warm=False)
+    expect, _ = picker.estimator.predict(X)
     np.testing.assert_allclose(x, expect, atol=1e-4)
     assert vm.max() > 1e4 and "% of the limit" in picker.message
     assert not picker.accepted()
