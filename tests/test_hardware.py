@@ -233,8 +233,11 @@ def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
     assert r["controller_rc"] == 3
     assert rep["stop_reason"] == "robot_status_timeout" and not rep["success"]
     assert "no status on IIWA_STATUS" in rep["stop_detail"]
+    assert r["commands"] > 100  # the arms were commanded until then
+    # nothing published once the status is older than the timeout (on the robot's clock the controller's
+    # time stops with the robot's status, so commands stop at once: measured none after the kill)
     after = r["commands_after_event"]
-    assert after and max(after) <= 0.25 + 0.05  # nothing published once the status is older than the timeout
+    assert not after or max(after) <= 0.25 + 0.05
 
 
 def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
@@ -294,3 +297,76 @@ def test_a_realsense_camera_that_is_not_there_is_a_clear_error():
     sc = load_scenario(scenario_text="{hardware: true, camera: {source: realsense}}")
     with pytest.raises(HardwareError, match="no RealSense camera found|pip install pyrealsense2"):
         MakeHardwareStation(sc, lcm=DrakeLcm("memq://"))
+
+
+def test_the_controller_follows_the_robots_clock():
+    """HardwareLink.advance: the controller's time is the robot's status
+    utime (here a robot at half of real time), and runs on with the wall
+    clock once the robot is silent past status_timeout_s (so the gates can
+    see it)."""
+    import threading
+    import types
+
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from shaping.hardware import HardwareLink, RobotClock
+
+    lcm = DrakeLcm("memq://")
+    robot = _Robot(lcm, np.zeros(7))
+    clock = RobotClock(lcm, "STATUS")
+    b = DiagramBuilder()
+    b.AddSystem(ConstantVectorSource([0.0]))
+    sim = Simulator(b.Build())
+    sim.Initialize()
+    stop_at, t_robot = [1.0], [0.0]
+
+    def robot_loop():  # status every 5 ms of wall time, its clock at half speed, silent after stop_at[0] s
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < stop_at[0]:
+            t_robot[0] = 0.5 * (time.monotonic() - t0)
+            robot.status(100.0 + t_robot[0])  # the robot's clock does not start at zero
+            time.sleep(0.005)
+
+    scenario = load_scenario(scenario_text="{hardware: {status_timeout_s: 0.1}}")
+    link = HardwareLink(None, None, scenario)
+    station = types.SimpleNamespace(_robot_clock=clock)
+    thread = threading.Thread(target=robot_loop)
+    thread.start()
+    t0 = time.monotonic()
+    link.advance(sim, station, 0.3)
+    wall = time.monotonic() - t0
+    assert sim.get_context().get_time() == pytest.approx(0.3)
+    assert 0.55 <= wall <= 0.9  # 0.3 s of the robot's time at half speed (less the first status's wait)
+    thread.join()
+    # the robot is silent now: the controller's time goes on with the wall clock
+    t0 = time.monotonic()
+    link.advance(sim, station, 0.6)
+    wall = time.monotonic() - t0
+    assert sim.get_context().get_time() == pytest.approx(0.6)
+    assert 0.25 <= wall <= 0.6
+
+
+def test_a_hold_sends_the_last_command_not_the_measured_joints():
+    """Under the object's load the arm sits off its command; holding the
+    measured joints would let it give way by that much again."""
+    lcm, d, gate = _gate_sim(timeout=1.0)
+    robot = _Robot(lcm, np.full(7, 0.29))  # measured: 0.01 rad short of the command
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    sim.Initialize()
+    t = 0.0
+    for k in range(20):
+        d.GetInputPort("position").FixValue(ctx, np.full(7, 0.29 + 0.0005 * min(k, 20)))
+        robot.status(t)
+        t += 0.005
+        sim.AdvanceTo(t)
+    last = np.full(7, 0.29 + 0.0005 * 19)  # the last command the gate took
+    assert np.abs(np.array(robot.commands[-1].joint_position) - last).max() <= 0.0005 + 1e-12
+    n = len(robot.commands)
+    gate.hold(gate.GetMyContextFromRoot(ctx))
+    lcm.HandleSubscriptions(0)
+    held = robot.commands[n:]
+    assert len(held) == 5
+    for m in held:
+        np.testing.assert_allclose(m.joint_position, last)
+    assert np.abs(last - 0.29).max() > 0.005
