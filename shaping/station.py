@@ -388,7 +388,13 @@ def _AddJointServos(plant: MultibodyPlant, scenario: Scenario) -> None:
 def _AddSimDrivers(builder: DiagramBuilder, plant: MultibodyPlant, scenario: Scenario) -> list:
     """Drake's simulated IIWA interface per arm, configured by the
     scenario's `model_drivers` (position mode); returns the controller
-    plants the drivers reference."""
+    plants the drivers reference. Drake's `ApplyDriverConfigs` is not used:
+    it wires each IiwaDriver through LCM on the fixed channels IIWA_COMMAND
+    / IIWA_STATUS (one bus per arm), where the simulated station takes the
+    commands on its ports, and the cell over LCM names a channel per arm
+    on one bus as drake-iiwa-driver allows (`shaping.sim_server`,
+    `shaping.hardware`, whose command gate must be able to withhold a
+    message, which Drake's periodic publisher cannot)."""
     st = scenario.station
     plants = []
     for side in SIDES:
@@ -413,7 +419,11 @@ def _AddSimDrivers(builder: DiagramBuilder, plant: MultibodyPlant, scenario: Sce
 
 def _AddSimCamera(builder: DiagramBuilder, scene_graph, scenario: Scenario) -> None:
     """The RealSense-D435-like camera (colour and aligned depth), with the
-    scenario's depth noise (`shaping.sim_camera`)."""
+    scenario's depth noise (`shaping.sim_camera`). Drake's CameraConfig
+    makes the cameras; `ApplyCameraConfig` does not add the sensor: it
+    adds one only with an LCM publisher, which samples and renders at `fps`
+    whether or not anything reads the frame (~60 ms a render here), where
+    this camera renders when the controller measures."""
     scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
     color_camera, depth_camera = camera_config(scenario).MakeCameras()
     cam = scenario.camera
