@@ -211,12 +211,12 @@ class CloudFit:
         r = np.einsum("ij,ij->i", nrm[k], cloud - pts[k])
         return r, k, nrm[k]
 
-    def fit(self, x: np.ndarray, cloud: np.ndarray, X_WE: dict, state: FitState,
+    def fit(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
             fem_for: Callable[[ShapeCorrection], CorotatedFem],
             predict: Callable[[dict, ShapeCorrection, np.ndarray], np.ndarray], force: bool = False) -> FitResult:
-        """One fit at the measured poses X_WE, starting from x (the model's
+        """One fit at the measured poses X_WG, starting from x (the model's
         prediction with `state`'s correction applied); `fem_for` gives the
-        FEM model a correction is solved with, `predict(X_WE, correction,
+        FEM model a correction is solved with, `predict(X_WG, correction,
         x0)` re-solves with a new correction starting from x0."""
         p = self.params
         if len(cloud) > p.max_points:  # a fixed subset: the same points every pass of this fit
@@ -227,7 +227,7 @@ class CloudFit:
         if not force and systematic <= p.fire_level:
             return FitResult(x, state, False, before, before, False)
         n = self.mesh.num_nodes
-        axis = X_WE["left"].translation() - X_WE["right"].translation()
+        axis = X_WG["left"].translation() - X_WG["right"].translation()
         a = axis / np.linalg.norm(axis)
         # two directions across the axis, for the holding offsets
         u = np.cross(a, [0.0, 0.0, 1.0])
@@ -326,7 +326,7 @@ class CloudFit:
                 if material and cand.nu_model != cur_state.nu_model:
                     # the model's nu is switched (a refactorisation): re-solve it
                     try:
-                        x_new = predict(X_WE, cand.correction(), cur_x)
+                        x_new = predict(X_WG, cand.correction(), cur_x)
                     except (FemError, ValueError):
                         continue
                     if cand.nu_estimate != cand.nu_model:  # the rest of the estimate, to first order

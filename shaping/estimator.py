@@ -312,16 +312,16 @@ class FemShapeEstimator(LeafSystem):
         x, _ = fem.solve(nodes, pos, x0=x0, loads=corr.loads)
         return x, fem
 
-    def predict(self, X_WE: dict, correction: ShapeCorrection | None = None,
+    def predict(self, X_WG: dict, correction: ShapeCorrection | None = None,
                 x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The model's shape (n, 3) and element von Mises stress (m,) at gripper
-        poses X_WE (the stress limit is judged on the element peak: the
+        poses X_WG (the stress limit is judged on the element peak: the
         node average runs 15-19 % lower): for initial samples, target
         selection, look-ahead checks and the camera's corrections. Solves
         from rest, or from `x0` (a correction's re-solve starts from the
         shape it corrects). Raises FemError when there is no equilibrium."""
         c = correction or ShapeCorrection()
-        nodes, pos = self.dirichlet(X_WE, c)
+        nodes, pos = self.dirichlet(X_WG, c)
         fem = self.fem_for(c)
         x, _ = fem.solve(nodes, pos, x0=x0, loads=c.loads)
         return x, fem.stress(x)[0]
@@ -341,7 +341,7 @@ class FemShapeEstimator(LeafSystem):
             self.models_built += 1
         return fem
 
-    def dirichlet(self, X_WE: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:
+    def dirichlet(self, X_WG: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:
         """All prescribed nodes and their positions: the held nodes with
         their grippers, then the correction's nodes that no gripper holds."""
         c = correction
@@ -349,7 +349,7 @@ class FemShapeEstimator(LeafSystem):
             raise ValueError(f"correction node index out of range 0..{self.mesh.num_nodes - 1}")
         keep = ~np.isin(c.nodes, self._fixed)
         nodes, first = np.unique(c.nodes[keep], return_index=True)
-        held = holding_targets(self.grasp, self.mesh.nodes, self.holding, X_WE)
+        held = holding_targets(self.grasp, self.mesh.nodes, self.holding, X_WG)
         nl = len(self.holding["left"])
         held[:nl] += c.holding_offsets[0]
         held[nl:] += c.holding_offsets[1]

@@ -245,12 +245,12 @@ def holding_nodes(grasp: "Grasp", nodes_W: np.ndarray) -> dict:
     return {s: np.flatnonzero(grasp.box[s].contains(grasp.X_WG[s], nodes_W)) for s in SIDES}
 
 
-def holding_targets(grasp: "Grasp", nodes_W: np.ndarray, held: dict, X_WE: dict) -> np.ndarray:
+def holding_targets(grasp: "Grasp", nodes_W: np.ndarray, held: dict, X_WG_now: dict) -> np.ndarray:
     """Where the held nodes go (left's then right's, stacked) when each
-    gripper moves rigidly from its grasp pose to X_WE[side]."""
+    gripper moves rigidly from its grasp pose to X_WG_now[side]."""
     out = []
     for s in SIDES:
-        rel = X_WE[s] @ grasp.X_WG[s].inverse()
+        rel = X_WG_now[s] @ grasp.X_WG[s].inverse()
         out.append(nodes_W[held[s]] @ rel.rotation().matrix().T + rel.translation())
     return np.vstack(out)
 

@@ -234,10 +234,10 @@ def _is_jump(T: np.ndarray, p: IcpParams) -> bool:
     return bool(np.linalg.norm(T[:3, 3]) > p.max_translation or angle > p.max_rotation_deg)
 
 
-Predictor = Callable[..., np.ndarray]  # (X_WE, correction[, x0]) -> tet positions (n, 3)
+Predictor = Callable[..., np.ndarray]  # (X_WG, correction[, x0]) -> tet positions (n, 3)
 
 
-def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, holding: dict,
+def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMesh, holding: dict,
                   sampler: SurfaceSampler, predict: Predictor, p: IcpParams,
                   memory: CorrectionMemory | None = None) -> IcpResult:
     """The ICP alignment and correction loop (see the module doc). `memory`:
@@ -263,14 +263,14 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
     used = False
     if memory is not None and not memory.empty and len(memory.nodes) <= p.max_memory_fraction * len(x_pred):
         try:
-            x_m = predict(X_WE, memory.correction(x_pred))
+            x_m = predict(X_WG, memory.correction(x_pred))
             pts_m, nrm_m = sampler.points_normals(mesh.visual_positions(x_m))
             fit_m = fitness(cloud, pts_m, T, p.fitness_distance)
             if fit_m >= fit:  # the kept corrections still agree with what the camera sees
                 x, corr, fit, pts, nrm, used = x_m, memory.correction(x_pred), fit_m, pts_m, nrm_m, True
         except FemError:
             pass
-    axis = X_WE["left"].translation() - X_WE["right"].translation()
+    axis = X_WG["left"].translation() - X_WG["right"].translation()
     while fit < p.fitness_threshold and n_corr < p.max_corrections:
         aligned = cloud @ T[:3, :3].T + T[:3, 3]
         vis = mesh.visual_positions(x)
@@ -292,7 +292,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
         else:
             step = ShapeCorrection.translated_slice(sl, x, gap)
         try:
-            x_new = predict(X_WE, corr.combined(step))
+            x_new = predict(X_WG, corr.combined(step))
         except FemError:  # the model has no equilibrium with this correction: keep the last good one
             failed = True
             break
@@ -320,7 +320,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: Objec
                      CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used, cloud=cloud)
 
 
-def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
+def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
               fitter: CloudFit, predict, fem_for, p: IcpParams, state: FitState | None = None,
               prediction_corrected: bool = False) -> IcpResult:
     """The default correction: the whole-cloud least-squares fit through the
@@ -357,12 +357,12 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WE: dict, mesh: ObjectMes
     elif not corr.empty:
         try:
             # from the last corrected shape: only the grippers' step is new
-            x = predict(X_WE, corr, state.x_last if state.x_last is not None else x_pred)
+            x = predict(X_WG, corr, state.x_last if state.x_last is not None else x_pred)
             used = True
         except FemError:
             state = FitState.initial(p.fit.stations, fitter.nu_reference)
     try:
-        res = fitter.fit(x, cloud, X_WE, state, fem_for, predict)
+        res = fitter.fit(x, cloud, X_WG, state, fem_for, predict)
     except FemError:
         return IcpResult(x, X_MC, first, first, 0, IcpStatus.CORRECTION_FAILED, state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
@@ -504,7 +504,7 @@ class IcpCorrection(LeafSystem):
             return
         if self.params.correction == "least_squares":
             state = memory if isinstance(memory, FitState) else None
-            predict = lambda X_WE, c, x0: self._predict(X_WE, c, x0)  # noqa: E731
+            predict = lambda X_WG, c, x0: self._predict(X_WG, c, x0)  # noqa: E731
             corrected = self._prediction_corrected and state is not None
             if corrected and self._applied.HasValue(context) and self._applied.Eval(context)[0] < 0.5:
                 state = None  # the estimator dropped it: start the fit afresh from the plain prediction
@@ -514,7 +514,7 @@ class IcpCorrection(LeafSystem):
         else:
             mem = memory if isinstance(memory, CorrectionMemory) else None
             r = correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
-                              lambda X_WE, c: self._predict(X_WE, c, x), self.params, mem)
+                              lambda X_WG, c: self._predict(X_WG, c, x), self.params, mem)
             if len(r.cloud) >= self.params.min_points and np.isfinite(r.corrected).all():
                 r = dataclasses.replace(r, explained=self.fitter.explains(r.corrected, r.cloud)[0])
             value.set_value(r)

@@ -133,7 +133,7 @@ def sample_poses(X0: dict, count: int, rng: np.random.Generator, translation: fl
                      f"of the grasp in {max_tries} tries; raise controller.sample_max_stretch")
 
 
-Predictor = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # X_WE -> (nodes (n, 3), von Mises per node)
+Predictor = Callable[[dict], tuple[np.ndarray, np.ndarray]]  # X_WG -> (nodes (n, 3), von Mises per node)
 
 
 def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.random.Generator,

@@ -50,7 +50,7 @@ class DrakeEquilibrium:
     settled: bool
 
 
-def blended_start(mesh_W: ObjectMesh, grasp: Grasp, X_WE: dict) -> np.ndarray:
+def blended_start(mesh_W: ObjectMesh, grasp: Grasp, X_WG_now: dict) -> np.ndarray:
     """Each node moved by a rigid motion interpolated between the two
     grippers' motions (screw-free: rotation by a fraction of the relative
     angle-axis, translation linearly) with the fraction growing along the
@@ -59,7 +59,7 @@ def blended_start(mesh_W: ObjectMesh, grasp: Grasp, X_WE: dict) -> np.ndarray:
     c = {s: grasp.X_WG[s].translation() for s in SIDES}
     axis = c["right"] - c["left"]
     w = np.clip((mesh_W.nodes - c["left"]) @ axis / (axis @ axis), 0.0, 1.0)
-    rel = {s: X_WE[s] @ grasp.X_WG[s].inverse() for s in SIDES}
+    rel = {s: X_WG_now[s] @ grasp.X_WG[s].inverse() for s in SIDES}
     R_l = rel["left"].rotation()
     aa = AngleAxis((R_l.inverse() @ rel["right"].rotation()).matrix())
     # R_l exp(w theta [k]x) p for every node at once (Rodrigues' formula)
@@ -71,7 +71,7 @@ def blended_start(mesh_W: ObjectMesh, grasp: Grasp, X_WE: dict) -> np.ndarray:
     x = (q @ R_l.matrix().T + (1 - w)[:, None] * rel["left"].translation()
          + w[:, None] * rel["right"].translation())
     held = holding_nodes(grasp, mesh_W.nodes)
-    x[np.concatenate([held[s] for s in SIDES])] = holding_targets(grasp, mesh_W.nodes, held, X_WE)
+    x[np.concatenate([held[s] for s in SIDES])] = holding_targets(grasp, mesh_W.nodes, held, X_WG_now)
     return x
 
 
@@ -79,7 +79,7 @@ def drake_equilibrium(
     mesh_W: ObjectMesh,
     grasp: Grasp,
     material: MaterialConfig,
-    X_WE: dict,
+    X_WG_now: dict,
     gravity: bool = False,
     material_model: str = "linear_corotated",
     time_step: float = 0.01,
@@ -89,7 +89,7 @@ def drake_equilibrium(
     max_time_s: float = 10.0,
 ) -> DrakeEquilibrium:
     """Drake's deformable solution for the object `mesh_W` (world frame, at
-    rest at the grasp) with each gripper moved to X_WE[side]."""
+    rest at the grasp) with each gripper moved to X_WG_now[side]."""
     if material_model not in MATERIAL_MODELS:
         raise ValueError(f"unknown material_model '{material_model}'; choose one of {sorted(MATERIAL_MODELS)}")
     from shaping.station import deformable_config  # one place maps MaterialConfig to Drake
@@ -116,7 +116,7 @@ def drake_equilibrium(
         # well under a micrometre.
         inst = plant.AddModelInstance(f"gripper_{s}")
         body = plant.AddRigidBody(f"gripper_{s}", inst, SpatialInertia.SolidBoxWithMass(0.5, 0.05, 0.05, 0.05))
-        parent = plant.AddFrame(FixedOffsetFrame(f"hold_{s}", plant.world_frame(), X_WE[s]))
+        parent = plant.AddFrame(FixedOffsetFrame(f"hold_{s}", plant.world_frame(), X_WG_now[s]))
         joint = plant.AddJoint(PrismaticJoint(f"hold_{s}", parent, body.body_frame(), [1.0, 0.0, 0.0]))
         act = plant.AddJointActuator(f"hold_{s}", joint)
         act.set_controller_gains(PdControllerGains(p=1e8, d=1e5))
@@ -133,7 +133,7 @@ def drake_equilibrium(
     for inst in instances:
         plant.get_desired_state_input_port(inst).FixValue(pctx, np.zeros(2))
         plant.get_actuation_input_port(inst).FixValue(pctx, np.zeros(1))
-    dm.SetPositions(pctx, body_id, np.asfortranarray(blended_start(mesh_W, grasp, X_WE).T))
+    dm.SetPositions(pctx, body_id, np.asfortranarray(blended_start(mesh_W, grasp, X_WG_now).T))
     sim.Initialize()
 
     def positions():
