@@ -4,9 +4,16 @@
 # rho = 10). The camera has D435-like depth noise and dropout. Targets are
 # gripper displacements from the grasp (world frame; the left gripper holds
 # the +y end). Run them all with `python benchmarks/vision_tasks.py`.
+#
+# Every plant here has 400 vertices, not the default 135: with nu = 0.45 a
+# coarse linear-tet plant locks, and behaves unlike the continuum that a real
+# foam is (benchmarks/reachability.py: camera off, sponge_2 ends at true e
+# 0.168 m on a 135-vertex plant, 0.094 on 400, where the continuum model with
+# the plant's material reaches 0.031 at the target poses).
 
 sponge_1_bending:
   object: {kind: sponge}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -15,6 +22,7 @@ sponge_1_bending:
 
 sponge_2_compression_rotation:
   object: {kind: sponge}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -23,6 +31,7 @@ sponge_2_compression_rotation:
 
 sponge_3_torsion:
   object: {kind: sponge}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -31,6 +40,7 @@ sponge_3_torsion:
 
 sponge_4_bending_y:
   object: {kind: sponge}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -39,6 +49,7 @@ sponge_4_bending_y:
 
 sponge_5_bending_rotation:
   object: {kind: sponge}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -47,7 +58,7 @@ sponge_5_bending_rotation:
 
 thin_convoluted_foam_1_bending_rotation:
   object: {kind: thin_convoluted_foam}
-  plant_mesh: {target_nodes: 400}  # the egg-crate face needs it: at 135 nodes the rendered foam is too coarse to match (fitness 0.57 at rest)
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -56,7 +67,7 @@ thin_convoluted_foam_1_bending_rotation:
 
 thin_convoluted_foam_2_stretching:
   object: {kind: thin_convoluted_foam}
-  plant_mesh: {target_nodes: 400}  # the egg-crate face needs it: at 135 nodes the rendered foam is too coarse to match (fitness 0.57 at rest)
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -65,7 +76,7 @@ thin_convoluted_foam_2_stretching:
 
 convoluted_foam_1_bending_spinning:
   object: {kind: convoluted_foam}
-  plant_mesh: {target_nodes: 400}  # the egg-crate face needs it: at 135 nodes the rendered foam is too coarse to match (fitness 0.57 at rest)
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -74,7 +85,7 @@ convoluted_foam_1_bending_spinning:
 
 convoluted_foam_2_torsion:
   object: {kind: convoluted_foam}
-  plant_mesh: {target_nodes: 400}  # the egg-crate face needs it: at 135 nodes the rendered foam is too coarse to match (fitness 0.57 at rest)
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -83,6 +94,7 @@ convoluted_foam_2_torsion:
 
 foam_noodle_1_out_of_plane:
   object: {kind: foam_noodle}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   target:
@@ -93,6 +105,7 @@ foam_noodle_1_out_of_plane:
 # noodle, which the camera correction has to find.
 foam_noodle_2_out_of_plane_rotation:
   object: {kind: foam_noodle}
+  plant_mesh: {target_nodes: 400}  # see the top of this file
   plant_material: {youngs_modulus: 1.0e5, poissons_ratio: 0.45, mass_density: 30.0, mass_damping: 5.0, stiffness_damping: 0.01}
   camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}
   model_offset: {translation: [0.0, 0.0, 0.005]}

@@ -260,8 +260,35 @@ def sim_object_mesh(scenario: Scenario) -> ObjectMesh:
     if key not in _SIM_MESHES:
         if len(_SIM_MESHES) >= 8:
             _SIM_MESHES.pop(next(iter(_SIM_MESHES)))
-        _SIM_MESHES[key] = enclose_visual_surface(objects.scenario_mesh(scenario.object, scenario.plant_mesh))
+        _SIM_MESHES[key] = enclose_visual_surface(_plant_mesh(scenario))
     return _SIM_MESHES[key]
+
+
+WAVY = ("thin_convoluted_foam", "convoluted_foam")
+
+
+def _plant_mesh(scenario: Scenario) -> ObjectMesh:
+    """The catalogue mesh at the plant's resolution. A convoluted foam's
+    tets fill the slab up to its crests (thickness t + a, the egg-crate's
+    envelope), with the egg-crate as the embedded visual surface: a coarse
+    tet mesh that follows the wave samples it too sparsely, and the crests
+    between its nodes, which the renderer can only draw from inside the
+    tets, were flattened by up to 12 mm (1.9 mm RMS over the surface), so the
+    camera saw a flatter foam than the object. The filled troughs make the
+    plant stiffer in bending (by up to (1 + a/t)^3), a material the
+    controller does not know anyway."""
+    obj = scenario.object
+    mesh = objects.scenario_mesh(obj, scenario.plant_mesh)
+    if obj.kind not in WAVY or obj.mesh_file:
+        return mesh
+    size = objects.resolve_size(obj.kind, obj.size())
+    a = size["wave_amplitude"]
+    slab = objects.make_object_mesh(
+        "sponge", {"length": size["length"], "width": size["width"], "thickness": size["thickness"] + a},
+        target_nodes=scenario.plant_mesh.target_nodes, element_size=scenario.plant_mesh.element_size,
+        visual_refinement=1.0)
+    nodes = slab.nodes + np.array([0.0, 0.0, a / 2.0])
+    return ObjectMesh.from_arrays(nodes, slab.tets, mesh.visual_nodes, mesh.visual_tris, kind=mesh.kind)
 
 
 def held_vertices(arms_plant: MultibodyPlant, plan: GraspPlan, plant_mesh_W: ObjectMesh) -> dict:
