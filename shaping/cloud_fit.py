@@ -237,6 +237,7 @@ class CloudFit:
         v = np.cross(a, u)
         best_x, best_state, best_cost = x, state, self._cost(r, p)
         cur_x, cur_state = x, state
+        res_cur = (r, k, nrm)  # the residuals at cur_x
         nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
         accepted = False
         for it in range(p.iterations):
@@ -246,9 +247,10 @@ class CloudFit:
             # jointly, smooth loads on the seen faces absorb a nu mismatch and
             # leave the hidden side wrong.
             material_stage = p.identify_material and it % 2 == 0
+            if res_cur is None:  # cur_x moved: its correspondences anew (one KNN search per shape)
+                res_cur = self.residuals(cur_x, cloud)
             if not material_stage and it > 0:
-                r_cur, _, _ = self.residuals(cur_x, cloud)
-                if systematic_residual(cloud, r_cur, p.neighbours, idx=nb)[1] <= p.fire_level:
+                if systematic_residual(cloud, res_cur[0], p.neighbours, idx=nb)[1] <= p.fire_level:
                     break  # the material explains what the camera sees: no loads needed
             fem = fem_for(cur_state.correction())
             B = load_basis(cur_x, self.s, fem._node_vol / 4.0, p.stations, a)
@@ -282,7 +284,7 @@ class CloudFit:
                 G[:, nl + 4] *= (1.0 - nu_at_x) ** 2
                 scale[nl + 4] = 0.01
             Gs = G * scale
-            r, k, nrm = self.residuals(cur_x, cloud)
+            r, k, nrm = res_cur
             Sk = self.S[k]
             Gn = Gs.reshape(n, 3, -1)
             J = -sum(nrm[:, d, None] * (Sk @ Gn[:, d, :]) for d in range(3))
@@ -342,10 +344,11 @@ class CloudFit:
                 if cost < best_cost:
                     best_x, best_state, best_cost, accepted, improved = x_new, cand, cost, True, True
                     cur_x, cur_state, nu_at_x = x_new, cand, cand.nu_estimate
+                    res_cur = None
                     break
             if not improved:
                 break
-        r_best, _, _ = self.residuals(best_x, cloud)
+        r_best = res_cur[0] if (res_cur is not None and best_x is cur_x) else self.residuals(best_x, cloud)[0]
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,

@@ -168,8 +168,7 @@ def test_the_camera_sees_the_fine_visual_surface():
     from shaping.config import load_scenario
     from shaping.mesh import barycentric_coordinates, boundary_triangles
     from shaping.images import depth_array
-    from shaping.objects import scenario_mesh
-    from shaping.station import embedded_surface
+    from shaping.station import embedded_surface, sim_object_mesh
 
     from conftest import make_sim_cell
 
@@ -194,14 +193,18 @@ def test_the_camera_sees_the_fine_visual_surface():
         return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # = z, as dirs_C has z = 1
 
     pm = st.plant_mesh
-    fine = cast(embedded_surface(pm), pm.visual_tris)  # the visual surface, inside the tets
+    fine = cast(pm.visual_nodes, pm.visual_tris)  # the object's own egg-crate surface
     coarse = cast(pm.nodes, boundary_triangles(pm.tets, pm.nodes))
     seen = d[v, u].ravel()
     assert np.isfinite(seen).all() and np.isfinite(fine).all()
     err_fine = np.sqrt(np.mean((seen - fine) ** 2))
     err_coarse = np.sqrt(np.mean((seen - coarse) ** 2))
+    # whole, crests included (they used to be flattened onto a coarse tet surface by up to 12 mm)
     assert err_fine < 0.0005 and err_coarse > 3 * err_fine, (err_fine, err_coarse)
-    # the embedded surface lies inside the plant's tets (Drake's requirement)
-    pm_O = scenario_mesh(sc.object, sc.plant_mesh)
-    _, wts = barycentric_coordinates(pm_O.nodes, pm_O.tets, embedded_surface(pm_O))
+    # the plant's tets contain the whole visual surface, so embedding it (Drake's requirement: inside
+    # the tets) moves no vertex by more than a hundredth of a mm
+    pm_O = sim_object_mesh(sc)
+    emb = embedded_surface(pm_O)
+    assert np.abs(emb - pm_O.visual_nodes).max() < 5e-5
+    _, wts = barycentric_coordinates(pm_O.nodes, pm_O.tets, emb)
     assert wts.min() > -1e-9
