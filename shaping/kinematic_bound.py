@@ -13,6 +13,8 @@ can take no less; `task_time_ratio` = the run's sim time over this bound.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.math import RigidTransform
@@ -63,7 +65,16 @@ def kinematic_bound(plant: MultibodyPlant, q_start: np.ndarray, X_target: dict, 
     toppra = Toppra(path, plant, grid)
     toppra.AddJointVelocityLimit(-v_max, v_max)
     toppra.AddJointAccelerationLimit(-a_max, a_max)
-    timing = toppra.SolvePathParameterization()
+    # Toppra says why it failed on Drake's logger, as an ERROR line in the
+    # middle of a run that goes on without the bound: the reason is ours to
+    # report (the report's kinematic_bound_s is then empty), not a log line
+    drake_log = logging.getLogger("drake")
+    level = drake_log.level
+    drake_log.setLevel(logging.CRITICAL)
+    try:
+        timing = toppra.SolvePathParameterization()
+    finally:
+        drake_log.setLevel(level)
     if timing is None:
         raise UnreachableError("no time parameterisation of the straight path meets the joint limits")
     return float(timing.end_time() - timing.start_time())
