@@ -12,8 +12,10 @@ Each task draws:
 * the plant's material: E in [3e4, 3e5] Pa (log-uniform), nu in
   [0.2, 0.45], density in [10, 60] kg/m^3; the controller's model keeps
   its defaults (E = 2.5e6, nu = 0.3, rho = 10): the material is unknown;
-* D435-like depth noise and dropout; the foams' plant mesh at 400 nodes
-  (its egg-crate face needs them to be rendered, as in diagrams/table4.yaml).
+* D435-like depth noise and dropout; every plant mesh at 400 vertices, as
+  in diagrams/table4.yaml: at the default 135, linear tets lock at the high
+  end of nu (0.40-0.45) and the plant stops behaving like a continuum (the
+  three failures of the 135-vertex run all had nu >= 0.40).
 
     python benchmarks/heldout.py [--count 30] [--first 0]
 
@@ -88,7 +90,7 @@ def task(i: int, attempt: int) -> tuple[str, dict]:
     rho = float(rng.uniform(10, 60))
     tg = _target(kind, obj, rng)
     # the foams' egg-crate face needs a finer plant mesh to be rendered (as in diagrams/table4.yaml)
-    plant_nodes = 400 if "foam" in obj and obj != "foam_noodle" else 135
+    plant_nodes = 400
     text = (f"{{object: {{kind: {obj}}}, plant_mesh: {{target_nodes: {plant_nodes}}}, "
             f"plant_material: {{youngs_modulus: {E:.6g}, poissons_ratio: {nu:.4f}, mass_density: {rho:.3f}, "
             f"mass_damping: 5.0, stiffness_damping: 0.01}}, "

@@ -216,6 +216,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
                       fit=FitParams(stations=v.fit_stations, point_noise=max(noise, 5e-4),
                                     identify_material=v.identify_material)),
             fem_for=estimator.fem_for, nu_reference=scenario.estimator_material.poissons_ratio,
+            models_built=lambda: estimator.models_built,
             stress=lambda x, c: estimator.fem_for(c).stress(x)[0],
             prediction_corrected=v.correction == "least_squares", sampler=sampler))
         observed = builder.AddSystem(ObservedShapeError(view))
@@ -497,10 +498,17 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     # CTRL the rest of an iteration (servo, QP, the arms' motion and settling).
     sim = _stats(s.estimator.solve_ms)["median"] or 0.0
     improc = _stats(s.perception.process_ms)["median"] if s.perception else 0.0
-    correc = _stats(s.icp.correct_ms)["median"] if s.icp else 0.0
+    # CORREC without the passes that built a new material's model (a refactorisation: counted apart)
+    plain = [t for t, r in zip(s.icp.correct_ms, s.icp.correct_refactorised) if not r] if s.icp else []
+    correc = _stats(plain)["median"] if s.icp else 0.0
     it = report["timing_ms"]["iteration"]["median"]
     report["stages_s"] = {"SIM": sim / 1e3, "IMPROC": (improc or 0.0) / 1e3, "CORREC": (correc or 0.0) / 1e3,
                           "CTRL": (it - sim - (improc or 0.0) - (correc or 0.0)) / 1e3 if it else None}
+    if s.icp:  # the passes that built a new material's model, apart (their median cost too)
+        rebuilt = [t for t, r in zip(s.icp.correct_ms, s.icp.correct_refactorised) if r]
+        report["correction_passes"] = len(s.icp.correct_ms)
+        report["correction_refactorisations"] = len(rebuilt)
+        report["correction_refactorisation_ms_median"] = _stats(rebuilt)["median"] if rebuilt else None
     if s.estimator.last_error:
         report["estimator_error"] = s.estimator.last_error
     if camera_png is not None:

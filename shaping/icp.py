@@ -430,7 +430,7 @@ class IcpCorrection(LeafSystem):
 
     def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams(),
                  fem_for=None, nu_reference: float = 0.3, stress=None, prediction_corrected: bool = False,
-                 sampler: SurfaceSampler | None = None):
+                 sampler: SurfaceSampler | None = None, models_built=None):
         super().__init__()
         if params.correction not in CORRECTIONS:
             raise ValueError(f"unknown correction '{params.correction}' ({' or '.join(CORRECTIONS)})")
@@ -474,7 +474,12 @@ class IcpCorrection(LeafSystem):
         self.DeclareVectorOutputPort(
             "von_mises_element", mesh.num_tets, lambda c, o: o.SetFromVector(self._von_mises(c)),
             prerequisites_of_calc={self._result.ticket()})
-        self.correct_ms: list[float] = []  # instrumentation: time per correction pass
+        # instrumentation: time per correction pass, and whether the pass built
+        # the FEM model of a new material (a refactorisation: `models_built`,
+        # a counter, says when; issue 9 counts those apart)
+        self.correct_ms: list[float] = []
+        self.correct_refactorised: list[bool] = []
+        self._models_built = models_built
 
     @staticmethod
     def _quality(r: IcpResult) -> ShapeQuality:
@@ -498,6 +503,7 @@ class IcpCorrection(LeafSystem):
         cloud = np.asarray(self._pc.Eval(context))
         memory = self._mem.Eval(context) if (self._mem.HasValue(context) and self.params.keep_corrections) else None
         t0 = time.perf_counter()
+        built0 = self._models_built() if self._models_built else 0
         if not np.isfinite(x).all():  # no model shape: nothing to correct
             value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD,
                                       ShapeCorrection()))
@@ -519,3 +525,4 @@ class IcpCorrection(LeafSystem):
                 r = dataclasses.replace(r, explained=self.fitter.explains(r.corrected, r.cloud)[0])
             value.set_value(r)
         self.correct_ms.append(1e3 * (time.perf_counter() - t0))
+        self.correct_refactorised.append(bool(self._models_built and self._models_built() != built0))
