@@ -203,26 +203,37 @@ class CloudFit:
         sys_r = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))[1]
         return bool(sys_r <= p.max_unexplained), sys_r
 
-    def residuals(self, x: np.ndarray, cloud: np.ndarray):
+    def residuals(self, x: np.ndarray, cloud: np.ndarray, surface=None):
         """Point-to-plane residuals of the cloud against the surface at x,
-        and each point's sample index and normal."""
-        pts, nrm = self.sampler.points_normals(self.mesh.visual_positions(x))
-        k = knn(pts, cloud, 1)[0][:, 0]
+        and each point's sample index and normal. `surface`: (samples,
+        normals, each cloud point's nearest sample) at x when the caller has
+        them (no second search)."""
+        if surface is not None:
+            pts, nrm, k = surface
+        else:
+            pts, nrm = self.sampler.points_normals(self.mesh.visual_positions(x))
+            k = knn(pts, cloud, 1)[0][:, 0]
         r = np.einsum("ij,ij->i", nrm[k], cloud - pts[k])
         return r, k, nrm[k]
 
     def fit(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
             fem_for: Callable[[ShapeCorrection], CorotatedFem],
-            predict: Callable[[dict, ShapeCorrection, np.ndarray], np.ndarray], force: bool = False) -> FitResult:
+            predict: Callable[[dict, ShapeCorrection, np.ndarray], np.ndarray], force: bool = False,
+            surface=None) -> FitResult:
         """One fit at the measured poses X_WG, starting from x (the model's
         prediction with `state`'s correction applied); `fem_for` gives the
         FEM model a correction is solved with, `predict(X_WG, correction,
-        x0)` re-solves with a new correction starting from x0."""
+        x0)` re-solves with a new correction starting from x0. `surface`:
+        (samples, normals, each cloud point's nearest sample) at x, when the
+        caller has searched them already."""
         p = self.params
         if len(cloud) > p.max_points:  # a fixed subset: the same points every pass of this fit
-            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+            sel = np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)
+            cloud = cloud[sel]
+            if surface is not None:
+                surface = (surface[0], surface[1], surface[2][sel])
         nb = neighbours(cloud, p.neighbours)
-        r, k, nrm = self.residuals(x, cloud)
+        r, k, nrm = self.residuals(x, cloud, surface)
         before, systematic, _ = systematic_residual(cloud, r, p.neighbours, idx=nb)
         if not force and systematic <= p.fire_level:
             return FitResult(x, state, False, before, before, False)

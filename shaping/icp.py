@@ -334,9 +334,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
-    d, _ = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
+    d, nearest = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
     keep = np.isfinite(d)
-    cloud = cloud[keep]
+    cloud, nearest = cloud[keep], nearest[keep]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
     few = cloud if len(cloud) <= p.report_icp_points else \
@@ -362,7 +362,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         except FemError:
             state = FitState.initial(p.fit.stations, fitter.nu_reference)
     try:
-        res = fitter.fit(x, cloud, X_WG, state, fem_for, predict)
+        # the surface and the correspondences just found hold for x when it is x_pred (no second search)
+        res = fitter.fit(x, cloud, X_WG, state, fem_for, predict,
+                         surface=(pts, nrm, nearest) if x is x_pred else None)
     except FemError:
         return IcpResult(x, X_MC, first, first, 0, IcpStatus.CORRECTION_FAILED, state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
