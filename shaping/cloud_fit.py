@@ -107,6 +107,8 @@ class FitResult:
     residual_rms_before: float
     accepted: bool
     explained: bool = True  # the fit's systematic residual is under max_unexplained
+    # each fitted cloud point's distance to the nearest surface sample at x (the fitness, eq. 10, from them)
+    nearest_distance: np.ndarray | None = None
 
 
 def surface_map(mesh: ObjectMesh, tri_of: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
@@ -199,22 +201,24 @@ class CloudFit:
         p = self.params
         if len(cloud) > p.max_points:
             cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
-        r, _, _ = self.residuals(x, cloud)
+        r = self.residuals(x, cloud)[0]
         sys_r = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))[1]
         return bool(sys_r <= p.max_unexplained), sys_r
 
     def residuals(self, x: np.ndarray, cloud: np.ndarray, surface=None):
         """Point-to-plane residuals of the cloud against the surface at x,
         and each point's sample index and normal. `surface`: (samples,
-        normals, each cloud point's nearest sample) at x when the caller has
-        them (no second search)."""
+        normals, each cloud point's nearest sample and its distance) at x when
+        the caller has them (no second search). Returns (r, sample index,
+        normal, distance to the sample) per cloud point."""
         if surface is not None:
-            pts, nrm, k = surface
+            pts, nrm, k, dist = surface
         else:
             pts, nrm = self.sampler.points_normals(self.mesh.visual_positions(x))
-            k = knn(pts, cloud, 1)[0][:, 0]
+            idx, d = knn(pts, cloud, 1)
+            k, dist = idx[:, 0], d[:, 0]
         r = np.einsum("ij,ij->i", nrm[k], cloud - pts[k])
-        return r, k, nrm[k]
+        return r, k, nrm[k], dist
 
     def fit(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
             fem_for: Callable[[ShapeCorrection], CorotatedFem],
@@ -224,19 +228,19 @@ class CloudFit:
         prediction with `state`'s correction applied); `fem_for` gives the
         FEM model a correction is solved with, `predict(X_WG, correction,
         x0)` re-solves with a new correction starting from x0. `surface`:
-        (samples, normals, each cloud point's nearest sample) at x, when the
-        caller has searched them already."""
+        (samples, normals, each cloud point's nearest sample and its
+        distance) at x, when the caller has searched them already."""
         p = self.params
         if len(cloud) > p.max_points:  # a fixed subset: the same points every pass of this fit
             sel = np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)
             cloud = cloud[sel]
             if surface is not None:
-                surface = (surface[0], surface[1], surface[2][sel])
+                surface = (surface[0], surface[1], surface[2][sel], surface[3][sel])
         nb = neighbours(cloud, p.neighbours)
-        r, k, nrm = self.residuals(x, cloud, surface)
+        r, k, nrm, dist = self.residuals(x, cloud, surface)
         before, systematic, _ = systematic_residual(cloud, r, p.neighbours, idx=nb)
         if not force and systematic <= p.fire_level:
-            return FitResult(x, state, False, before, before, False)
+            return FitResult(x, state, False, before, before, False, nearest_distance=dist)
         n = self.mesh.num_nodes
         axis = X_WG["left"].translation() - X_WG["right"].translation()
         a = axis / np.linalg.norm(axis)
@@ -248,7 +252,7 @@ class CloudFit:
         v = np.cross(a, u)
         best_x, best_state, best_cost = x, state, self._cost(r, p)
         cur_x, cur_state = x, state
-        res_cur = (r, k, nrm)  # the residuals at cur_x
+        res_cur = (r, k, nrm, dist)  # the residuals at cur_x
         nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
         accepted = False
         for it in range(p.iterations):
@@ -295,7 +299,7 @@ class CloudFit:
                 G[:, nl + 4] *= (1.0 - nu_at_x) ** 2
                 scale[nl + 4] = 0.01
             Gs = G * scale
-            r, k, nrm = res_cur
+            r, k, nrm, _ = res_cur
             Sk = self.S[k]
             Gn = Gs.reshape(n, 3, -1)
             J = -sum(nrm[:, d, None] * (Sk @ Gn[:, d, :]) for d in range(3))
@@ -359,11 +363,13 @@ class CloudFit:
                     break
             if not improved:
                 break
-        r_best = res_cur[0] if (res_cur is not None and best_x is cur_x) else self.residuals(best_x, cloud)[0]
+        if res_cur is None or best_x is not cur_x:
+            res_cur = self.residuals(best_x, cloud)
+        r_best, d_best = res_cur[0], res_cur[3]
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
-                         explained=systematic_after <= p.max_unexplained)
+                         explained=systematic_after <= p.max_unexplained, nearest_distance=d_best)
 
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,

@@ -336,7 +336,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     d, nearest = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
     keep = np.isfinite(d)
-    cloud, nearest = cloud[keep], nearest[keep]
+    cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
     few = cloud if len(cloud) <= p.report_icp_points else \
@@ -364,7 +364,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     try:
         # the surface and the correspondences just found hold for x when it is x_pred (no second search)
         res = fitter.fit(x, cloud, X_WG, state, fem_for, predict,
-                         surface=(pts, nrm, nearest) if x is x_pred else None)
+                         surface=(pts, nrm, nearest, d_kept) if x is x_pred else None)
     except FemError:
         return IcpResult(x, X_MC, first, first, 0, IcpStatus.CORRECTION_FAILED, state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
@@ -378,10 +378,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     x = res.x
     if x is x_pred or np.array_equal(x, x_pred):
         fit_after = first
-    else:
-        d_after, _ = cKDTree(sampler.points_normals(mesh.visual_positions(x))[0]).query(
-            cloud, distance_upper_bound=p.fitness_distance)
-        fit_after = float(np.mean(np.isfinite(d_after)))
+    else:  # the fit's own last search at x (its subset of the points): no new search for a number to report
+        fit_after = float(np.mean(res.nearest_distance <= p.fitness_distance))
     status = IcpStatus.FITTED if res.accepted else (IcpStatus.KEPT if used else IcpStatus.ALIGNED)
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
