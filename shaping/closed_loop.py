@@ -175,7 +175,19 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
                           image_size=(scenario.camera.width, scenario.camera.height), intrinsics=cell.camera_info)
         obs_threshold = cfg.observed_error_threshold or default_threshold(
             cfg.error_threshold, mesh.num_nodes, v.expected_depth_noise_at_1m, view.depth, view.params.neighbours)
-    servo = builder.AddSystem(PcaServo(m_star, window, cfg, predict=estimator.predict, stop_reason=target_check,
+    servo_cfg = cfg
+    if hardware and v.enabled:
+        # A real camera's newest frame is up to a frame period old when it
+        # arrives: settling lasts at least two periods, so that the shape is
+        # measured on a frame taken after the arms came to rest (the
+        # simulated camera renders at the instant it is asked). Measured over
+        # LCM beside a busy process: the settle of 0.03 s measured frames of
+        # the object still moving, and runs ended at true e 0.027-0.041 m
+        # against the in-process 0.031.
+        least = 2.0 / scenario.camera.fps
+        servo_cfg = dataclasses.replace(cfg, settle_time=max(cfg.settle_time, least),
+                                        max_settle_time=max(cfg.max_settle_time, least))
+    servo = builder.AddSystem(PcaServo(m_star, window, servo_cfg, predict=estimator.predict, stop_reason=target_check,
                                        error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets,
                                        observe=v.enabled, observed_threshold=obs_threshold,
                                        min_coverage=v.min_coverage, max_blind=v.max_blind_iterations))

@@ -130,6 +130,7 @@ class CameraSettings:
     source: str = "auto"
     lcm_channel: str = "CAMERA_IMAGES"
     lcm_bus: str = "default"
+    fps: float = 30.0  # the real camera's frame rate (hardware: settling lasts at least two frames)
     realsense_serial: str = ""
 
 
@@ -782,6 +783,8 @@ def validate_scenario(s: Scenario) -> None:
         if not np.isfinite(X.GetAsMatrix4()).all():
             raise ScenarioError("camera.X_WC must be finite")
     _check_drivers(s)
+    if not 1.0 <= c.fps <= 120.0:
+        raise ScenarioError(f"camera.fps must be in [1, 120] frames per second, got {c.fps}")
     if c.source not in ("auto", "sim", "lcm", "realsense"):
         raise ScenarioError(f"camera.source must be auto, sim, lcm or realsense, got '{c.source}'")
     h = s.hardware

@@ -371,7 +371,8 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     elif cam.source == "realsense":
         from shaping.realsense import RealSenseCamera
 
-        rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial))
+        rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial,
+                                                     int(round(cam.fps))))
         rs.set_name("realsense")
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
         clocks["realsense"] = clock

@@ -1,6 +1,6 @@
 """A RealSense D435 as the station's camera (`camera.source: realsense`),
 through pyrealsense2: colour (RGB8) and depth (Z16) at the scenario's
-resolution and 30 Hz, depth aligned to colour (`rs.align`), scaled by the
+resolution and `camera.fps` (30 Hz), depth aligned to colour (`rs.align`), scaled by the
 device's depth scale; the intrinsics are the device's colour stream's
 (OpenCV convention, as the controller uses them).
 
@@ -43,7 +43,7 @@ class FrameClock:
         return time.monotonic() - self.last
 
 
-def _start(rs, width: int, height: int, serial: str):
+def _start(rs, width: int, height: int, serial: str, fps: int = 30):
     devices = {d.get_info(rs.camera_info.serial_number): d for d in rs.context().query_devices()}
     if not devices:
         raise HardwareError("camera.source realsense: no RealSense camera found (is it plugged into a USB 3 port, "
@@ -54,12 +54,12 @@ def _start(rs, width: int, height: int, serial: str):
     if serial not in _PIPELINES:
         pipeline, config = rs.pipeline(), rs.config()
         config.enable_device(serial)
-        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, 30)
-        config.enable_stream(rs.stream.depth, width, height, rs.format.z16, 30)
+        config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+        config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
         try:
             profile = pipeline.start(config)
         except RuntimeError as e:
-            raise HardwareError(f"the RealSense {serial} cannot stream {width}x{height} colour and depth at 30 Hz: "
+            raise HardwareError(f"the RealSense {serial} cannot stream {width}x{height} colour and depth at {fps} Hz: "
                                 f"{e}") from e
         scale = profile.get_device().first_depth_sensor().get_depth_scale()
         intr = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
@@ -79,18 +79,18 @@ class RealSenseCamera(LeafSystem):
         - depth_image
     """
 
-    def __init__(self, width: int, height: int, serial: str = ""):
+    def __init__(self, width: int, height: int, serial: str = "", fps: int = 30):
         super().__init__()
         try:
             import pyrealsense2 as rs
         except ImportError as e:
             raise HardwareError("camera.source realsense needs pyrealsense2: pip install pyrealsense2") from e
         self._rs = rs
-        self._pipeline, self._align, self._scale, self.info = _start(rs, width, height, serial)
+        self._pipeline, self._align, self._scale, self.info = _start(rs, width, height, serial, fps)
         self.clock = FrameClock(self)
         self._rgb, self._depth = ImageRgba8U(width, height), ImageDepth32F(width, height)
         self._frame = self.DeclareAbstractState(AbstractValue.Make((self._rgb, self._depth)))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / 60.0, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(0.5 / fps, 0.0, self._update)  # twice the frame rate
         self.DeclareAbstractOutputPort("rgb_image", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
                                        lambda c, o: o.set_value(c.get_abstract_state(self._frame).get_value()[0]))
         self.DeclareAbstractOutputPort("depth_image", lambda: AbstractValue.Make(ImageDepth32F(width, height)),

@@ -95,7 +95,7 @@ def main(mode: str, out_path: str) -> int:
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
     else:
-        ctl = controller(report)
+        ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))
     event_at = None
     if mode in ("server_killed", "interrupt"):
         # mid-run: once the controller is commanding the arms
