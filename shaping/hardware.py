@@ -442,14 +442,22 @@ class HardwareLink:
         to t_final or until a monitor stops it. While the robot is silent
         past `hardware.status_timeout_s` the controller's time goes on with
         the wall clock, so that the command gates see the silence, stop
-        publishing and the servo stops (robot_status_timeout)."""
+        publishing and the servo stops (robot_status_timeout).
+
+        The controller's time never runs faster than the wall clock (its
+        commands could otherwise sweep faster than the joint velocity
+        limits in real time), and a jump of the robot's clock (backwards, or
+        ahead by more than the wall time passed plus 0.5 s: a driver
+        restart, a clock resync) re-anchors it instead of stalling the
+        controller or fast-forwarding it."""
         from pydrake.systems.analysis import SimulatorStatus
 
         clock: RobotClock = station._robot_clock
         timeout = self.scenario.hardware.status_timeout_s
         ctx = simulator.get_context()
         clock.pump()
-        start_utime, start_t = clock.utime, ctx.get_time()
+        start_utime, start_t, prev_utime = clock.utime, ctx.get_time(), clock.utime
+        self.clock_jumps = 0
         wall = time.monotonic()
         while ctx.get_time() < t_final:
             clock.pump(1)
@@ -457,9 +465,13 @@ class HardwareLink:
             if clock.utime is None or now - clock.arrived > timeout:
                 target = ctx.get_time() + (now - wall)  # silent: wall-clock time, so the gates judge it
             else:
-                if start_utime is None:
+                jumped = prev_utime is not None and (
+                    clock.utime < prev_utime or 1e-6 * (clock.utime - prev_utime) > (now - wall) + 0.5)
+                if start_utime is None or jumped:
+                    self.clock_jumps += int(jumped)
                     start_utime, start_t = clock.utime, ctx.get_time()
-                target = start_t + 1e-6 * (clock.utime - start_utime)
+                prev_utime = clock.utime
+                target = min(start_t + 1e-6 * (clock.utime - start_utime), ctx.get_time() + (now - wall) + 0.005)
             wall = now
             if target <= ctx.get_time() + 1e-9:
                 continue

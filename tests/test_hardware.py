@@ -372,3 +372,43 @@ def test_a_hold_sends_the_last_command_not_the_measured_joints():
     for m in held:
         np.testing.assert_allclose(m.joint_position, last)
     assert np.abs(last - 0.29).max() > 0.005
+
+
+def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_controller():
+    """A driver restart or a clock resync makes the status utime jump: back
+    (the controller must not wait for the old time to come again) or ahead
+    (it must not sweep through the jump faster than real time)."""
+    import threading
+    import types
+
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from shaping.hardware import HardwareLink, RobotClock
+
+    lcm = DrakeLcm("memq://")
+    robot = _Robot(lcm, np.zeros(7))
+    clock = RobotClock(lcm, "STATUS")
+    b = DiagramBuilder()
+    b.AddSystem(ConstantVectorSource([0.0]))
+    sim = Simulator(b.Build())
+    sim.Initialize()
+    scenario = load_scenario(scenario_text="{hardware: {status_timeout_s: 0.1}}")
+    link = HardwareLink(None, None, scenario)
+    station = types.SimpleNamespace(_robot_clock=clock)
+
+    def robot_loop(jump_at: float, jump: float, stop_at: float):  # a real-time robot whose clock jumps once
+        t0 = time.monotonic()
+        while (t := time.monotonic() - t0) < stop_at:
+            robot.status(50.0 + t + (jump if t >= jump_at else 0.0))
+            time.sleep(0.005)
+
+    for jump in (+100.0, -40.0):
+        thread = threading.Thread(target=robot_loop, args=(0.2, jump, 0.8))
+        thread.start()
+        t_start, t0 = sim.get_context().get_time(), time.monotonic()
+        link.advance(sim, station, t_start + 0.5)
+        wall = time.monotonic() - t0
+        thread.join()
+        assert sim.get_context().get_time() == pytest.approx(t_start + 0.5)
+        assert 0.45 <= wall <= 0.75, (jump, wall)  # on the wall clock's pace through the jump
+        assert link.clock_jumps == 1
