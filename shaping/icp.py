@@ -91,6 +91,7 @@ class IcpParams:
     max_cloud_points: int = 3000  # the least-squares mode works on at most this many points (a fixed random subset)
     report_icp_iterations: int = 15  # its ICP is for the report only (a moved camera shows in X_MC)
     report_icp_points: int = 1000  # ... on at most this many of the points (a 6-dof transform needs few)
+    report_icp_targets: int = 4000  # ... onto at most about this many surface samples (every k-th)
     fit: FitParams = FitParams()
 
 
@@ -341,8 +342,11 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
     few = cloud if len(cloud) <= p.report_icp_points else \
         cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
-    T, _, _ = robust_align(few, pts, nrm, dataclasses.replace(p, icp_iterations=p.report_icp_iterations),
-                           evaluate=False)
+    # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every
+    # fourth of them a quarter of that, for a transform that is only reported
+    every = max(1, -(-len(pts) // p.report_icp_targets))
+    T, _, _ = robust_align(few, pts[::every], nrm[::every],
+                           dataclasses.replace(p, icp_iterations=p.report_icp_iterations), evaluate=False)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
     # nearest-sample distances within fitness_distance
