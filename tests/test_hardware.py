@@ -301,12 +301,9 @@ def test_a_realsense_camera_that_is_not_there_is_a_clear_error():
         MakeHardwareStation(sc, lcm=DrakeLcm("memq://"))
 
 
-def test_the_controller_follows_the_robots_clock():
-    """HardwareLink.advance: the controller's time is the robot's status
-    utime (here a robot at half of real time), and runs on with the wall
-    clock once the robot is silent past status_timeout_s (so the gates can
-    see it)."""
-    import threading
+def _clocked_controller(status_timeout: float = 0.1):
+    """A fake arm on an in-process LCM, a trivial controller simulator, and
+    the HardwareLink that paces it on the arm's RobotClock."""
     import types
 
     from pydrake.systems.primitives import ConstantVectorSource
@@ -315,11 +312,23 @@ def test_the_controller_follows_the_robots_clock():
 
     lcm = DrakeLcm("memq://")
     robot = _Robot(lcm, np.zeros(7))
-    clock = RobotClock(lcm, "STATUS")
+    station = types.SimpleNamespace(_robot_clock=RobotClock(lcm, "STATUS"))
     b = DiagramBuilder()
     b.AddSystem(ConstantVectorSource([0.0]))
     sim = Simulator(b.Build())
     sim.Initialize()
+    link = HardwareLink(None, None, load_scenario(scenario_text="{hardware: {status_timeout_s: %g}}" % status_timeout))
+    return robot, sim, link, station
+
+
+def test_the_controller_follows_the_robots_clock():
+    """HardwareLink.advance: the controller's time is the robot's status
+    utime (here a robot at half of real time), and runs on with the wall
+    clock once the robot is silent past status_timeout_s (so the gates can
+    see it)."""
+    import threading
+
+    robot, sim, link, station = _clocked_controller()
     stop_at, t_robot = [1.0], [0.0]
 
     def robot_loop():  # status every 5 ms of wall time, its clock at half speed, silent after stop_at[0] s
@@ -329,9 +338,6 @@ def test_the_controller_follows_the_robots_clock():
             robot.status(100.0 + t_robot[0])  # the robot's clock does not start at zero
             time.sleep(0.005)
 
-    scenario = load_scenario(scenario_text="{hardware: {status_timeout_s: 0.1}}")
-    link = HardwareLink(None, None, scenario)
-    station = types.SimpleNamespace(_robot_clock=clock)
     thread = threading.Thread(target=robot_loop)
     thread.start()
     t0 = time.monotonic()
@@ -379,22 +385,8 @@ def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_control
     (the controller must not wait for the old time to come again) or ahead
     (it must not sweep through the jump faster than real time)."""
     import threading
-    import types
 
-    from pydrake.systems.primitives import ConstantVectorSource
-
-    from shaping.hardware import HardwareLink, RobotClock
-
-    lcm = DrakeLcm("memq://")
-    robot = _Robot(lcm, np.zeros(7))
-    clock = RobotClock(lcm, "STATUS")
-    b = DiagramBuilder()
-    b.AddSystem(ConstantVectorSource([0.0]))
-    sim = Simulator(b.Build())
-    sim.Initialize()
-    scenario = load_scenario(scenario_text="{hardware: {status_timeout_s: 0.1}}")
-    link = HardwareLink(None, None, scenario)
-    station = types.SimpleNamespace(_robot_clock=clock)
+    robot, sim, link, station = _clocked_controller()
 
     def robot_loop(jump_at: float, jump: float, stop_at: float):  # a real-time robot whose clock jumps once
         t0 = time.monotonic()
