@@ -493,11 +493,9 @@ def _check_keys(raw, schema, path: str) -> None:
                 f"unknown scenario key '{where}'; valid keys{' under ' + path if path else ''}: "
                 + ", ".join(names)
             )
-        sub = _schema_of(hints[key])
-        if isinstance(value, _Tagged) and not (isinstance(sub, tuple) and sub[0] == "variant"):
-            raise ScenarioError(f"{where}: a tag ('{value.tag}') is only for a choice of types (e.g. rotation: !Rpy)")
-        _check_type(value, hints[key], where)
-        _check_keys(value, sub, where)
+        if not isinstance(value, _Tagged):  # a tag is judged by _check_keys (a variant's, or refused)
+            _check_type(value, hints[key], where)
+        _check_keys(value, _schema_of(hints[key]), where)
 
 
 def _leaf_type(tp):

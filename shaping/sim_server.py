@@ -161,15 +161,23 @@ def _target_shape(scenario: Scenario):
     return est.predict(X)[0]
 
 
+def server_buses(scenario: Scenario, lcm=None):
+    """The LCM buses the simulated cell serves: the arms' and the camera's
+    (the server always publishes frames), one DrakeLcm each, or `lcm` for all."""
+    from shaping.hardware import LcmBusSet
+
+    if isinstance(lcm, LcmBusSet):
+        return lcm
+    return LcmBusSet(dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, source="lcm")), lcm)
+
+
 def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None):
     """The simulated station wired to LCM (module doc); returns the diagram.
     `lcm`: a `shaping.hardware.LcmBusSet` or one DrakeLcm for every bus."""
-    from shaping.hardware import LcmBusSet, arm_bus
+    from shaping.hardware import arm_bus
 
     h = scenario.hardware
-    if not isinstance(lcm, LcmBusSet):
-        lcm = LcmBusSet(dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, source="lcm")), lcm)
-    buses = lcm
+    buses = server_buses(scenario, lcm)
     builder = DiagramBuilder()
     station = builder.AddSystem(MakeStation(scenario, hardware=False))
     for i, bus_lcm in enumerate(buses.unique()):
@@ -246,9 +254,7 @@ def main(argv=None) -> int:
         return 2
     if args.lcm_url is not None:
         scenario = scenario.with_lcm_url(args.lcm_url)
-    from shaping.hardware import LcmBusSet
-
-    lcm = LcmBusSet(dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, source="lcm")))
+    lcm = server_buses(scenario)
     diagram, truth = build_sim_server(scenario, lcm, Path(args.truth_report) if args.truth_report else None)
     simulator = Simulator(diagram)
     simulator.set_target_realtime_rate(1.0)
