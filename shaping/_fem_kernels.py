@@ -19,11 +19,17 @@ _OPTS = dict(cache=True)
 @nb.njit(**_OPTS)
 def _polar(F, R, tol, max_iterations):
     """Rotation of F into R (3x3) by the scaled Newton iteration
-    X <- (g X + X^-T / g) / 2 (Higham). Returns False if det F <= 0."""
+    X <- (g X + X^-T / g) / 2 (Higham). Newton converges quadratically, so
+    an update that changed X by c leaves an error of about c^2: the loop
+    stops there (not one confirming iteration later), and the scaling g,
+    which only speeds up the first iterations, is dropped (its cube root is
+    the costliest step) once updates are below 1e-2. Returns False if
+    det F <= 0."""
     for i in range(3):
         for j in range(3):
             R[i, j] = F[i, j]
     C = np.empty((3, 3))
+    scale = True
     for _ in range(max_iterations):
         # cofactor matrix (= det * X^-T)
         C[0, 0] = R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]
@@ -38,15 +44,18 @@ def _polar(F, R, tol, max_iterations):
         det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
         if det <= 1e-300:
             return False
-        g = det ** (-1.0 / 3.0)
+        g = det ** (-1.0 / 3.0) if scale else 1.0
+        a = 0.5 * g
+        b = 0.5 / (g * det)
         change = 0.0
         for i in range(3):
             for j in range(3):
-                v = 0.5 * (g * R[i, j] + C[i, j] / (g * det))
+                v = a * R[i, j] + b * C[i, j]
                 change = max(change, abs(v - R[i, j]))
                 R[i, j] = v
-        if change < tol:
+        if change * change < tol:
             break
+        scale = change > 1e-2
     return True
 
 
@@ -191,3 +200,90 @@ def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exac
                 T[i, j] = OmSig[i, j] + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
         _mul(R[e], T, dP, False)
         _scatter_nodal(dP, grads, vol[e], tets, e, out)
+
+
+@nb.njit(**_OPTS)
+def warped_stiffness(R, Ke, where, data):
+    """data[where[e, i, j]] += (Rb Ke_e Rb^T)[i, j] for every element e,
+    Rb = blockdiag(R_e x4): the warped stiffness sum R K R^T scattered
+    straight into the values of a fixed sparse pattern (where < 0: a
+    fixed dof's entry, dropped)."""
+    data[:] = 0.0
+    m = Ke.shape[0]
+    T = np.empty((3, 3))
+    for e in range(m):
+        for a in range(4):
+            for b in range(4):
+                # T = Ke[a, b] R^T, then R T
+                for i in range(3):
+                    for j in range(3):
+                        s = 0.0
+                        for k in range(3):
+                            s += Ke[e, 3 * a + i, 3 * b + k] * R[e, j, k]
+                        T[i, j] = s
+                for i in range(3):
+                    r = 3 * a + i
+                    for j in range(3):
+                        c = 3 * b + j
+                        w = where[e, r, c]
+                        if w >= 0:
+                            s = 0.0
+                            for k in range(3):
+                                s += R[e, i, k] * T[k, j]
+                            data[w] += s
+
+
+@nb.njit(**_OPTS)
+def hessian_vectors(V, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, out):
+    """out[:, p] = H V[:, p] for every column p (V, out: (3n, P)), H the
+    exact tangent as in `hessian_vector`: one pass over the elements, each
+    element's state read once for all the columns (a fit's sensitivities
+    have 20-30 of them)."""
+    m = tets.shape[0]
+    P = V.shape[1]
+    out[:, :] = 0.0
+    dF = np.empty((3, 3))
+    Y = np.empty((3, 3))
+    Om = np.empty((3, 3))
+    dS = np.empty((3, 3))
+    T = np.empty((3, 3))
+    dP = np.empty((3, 3))
+    OmS = np.empty((3, 3))
+    OmSig = np.empty((3, 3))
+    for e in range(m):
+        a0 = tets[e, 0]
+        for p in range(P):
+            for i in range(3):
+                d1 = V[3 * tets[e, 1] + i, p] - V[3 * a0 + i, p]
+                d2 = V[3 * tets[e, 2] + i, p] - V[3 * a0 + i, p]
+                d3 = V[3 * tets[e, 3] + i, p] - V[3 * a0 + i, p]
+                for j in range(3):
+                    dF[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
+            _mul(R[e], dF, Y, True)
+            w0 = Y[2, 1] - Y[1, 2]
+            w1 = Y[0, 2] - Y[2, 0]
+            w2 = Y[1, 0] - Y[0, 1]
+            o0 = Ainv[e, 0, 0] * w0 + Ainv[e, 0, 1] * w1 + Ainv[e, 0, 2] * w2
+            o1 = Ainv[e, 1, 0] * w0 + Ainv[e, 1, 1] * w1 + Ainv[e, 1, 2] * w2
+            o2 = Ainv[e, 2, 0] * w0 + Ainv[e, 2, 1] * w1 + Ainv[e, 2, 2] * w2
+            Om[0, 0], Om[0, 1], Om[0, 2] = 0.0, -o2, o1
+            Om[1, 0], Om[1, 1], Om[1, 2] = o2, 0.0, -o0
+            Om[2, 0], Om[2, 1], Om[2, 2] = -o1, o0, 0.0
+            _mul(Om, S[e], OmS, False)
+            _mul(Om, sigma[e], OmSig, False)
+            for i in range(3):
+                for j in range(3):
+                    dS[i, j] = Y[i, j] - OmS[i, j]
+            tr = dS[0, 0] + dS[1, 1] + dS[2, 2]
+            for i in range(3):
+                for j in range(3):
+                    sym = 0.5 * (dS[i, j] + dS[j, i])
+                    T[i, j] = OmSig[i, j] + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
+            _mul(R[e], T, dP, False)
+            for a in range(4):
+                node = tets[e, a]
+                for i in range(3):
+                    s = 0.0
+                    for j in range(3):
+                        s += dP[i, j] * grads[e, a, j]
+                    out[3 * node + i, p] += vol[e] * s

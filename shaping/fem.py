@@ -7,8 +7,8 @@ correction), the other nodes settle to static equilibrium.
 
 Why written here: Drake's FEM is dynamic only (no quasi-static solve is
 exposed in pydrake; ``shaping.validation`` runs it to equilibrium to check
-this one) and scikit-fem has no corotated model; scipy gives the sparse LU
-and CG, numba compiles the element loops (``shaping._fem_kernels``). What is
+this one) and scikit-fem has no corotated model; CHOLMOD (cholespy) gives
+the sparse Cholesky, scipy the CG, numba compiles the element loops (``shaping._fem_kernels``). What is
 ours is the element math and the solve:
 
 * isotropic linear elasticity in each element's rotated frame
@@ -23,9 +23,10 @@ ours is the element math and the solve:
   commute the force is the gradient of the corotated energy, so the tangent
   is a symmetric Hessian (checked against finite differences in the tests);
 * the solve: Newton, each step by conjugate gradients applied matrix-free,
-  preconditioned by a sparse LU of the warped stiffness sum R K R^T at an
-  earlier solution (kept between calls, refreshed when CG needs more than 8
-  iterations). A warm start's first step is a tangent predictor at the last
+  preconditioned by a sparse Cholesky factor (CHOLMOD) of the warped
+  stiffness sum R K R^T at an earlier solution (kept between calls,
+  scattered into a fixed pattern by a compiled loop, and refreshed once the
+  extra CG iterations it costs have cost as much as a new factor). A warm start's first step is a tangent predictor at the last
   solution with the prescribed motion on the right-hand side; a cold start
   begins from the rigid motion that best fits the prescribed nodes and uses
   the (always positive definite) warped tangent until steps are small. An
@@ -38,7 +39,10 @@ the volume-weighted mean of its elements.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
+import time
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -94,28 +98,77 @@ def von_mises(sigma: np.ndarray) -> np.ndarray:
     )
 
 
+_FACTORS: "weakref.WeakSet[SpdFactor]" = weakref.WeakSet()
+
+
+@atexit.register
+def _release_factors() -> None:
+    """Frees the CHOLMOD factors still held at exit (in caches, in systems of
+    a diagram still referenced): nanobind, under cholespy, prints a "leaked
+    instances" warning for every one alive when the interpreter ends."""
+    for f in list(_FACTORS):
+        f._f = None
+
+
 class SpdFactor:
     """A factorisation of a symmetric positive definite matrix (CSC) with
-    `solve(b)` for a vector or the columns of a matrix: QDLDL's LDL^T with
-    an AMD ordering (OSQP's), which stores only the lower triangle and
-    solves in about 60 % of SuperLU's time at 565 nodes and half of it at
-    5000 (measured); SuperLU when the matrix is not quasi-definite."""
+    `solve(b)` for a vector or the columns of a matrix: CHOLMOD's supernodal
+    Cholesky (SuiteSparse, through cholespy, with METIS/AMD orderings and a
+    single-threaded reference BLAS). Against QDLDL's AMD-ordered LDL^T, which
+    it replaced, one solve takes 0.06 vs 0.11 ms at 565 nodes and 2.3 vs
+    6.8 ms at 4969 (the fill), a factorisation 433 vs 606 ms there, and 16
+    right-hand sides at once 0.6 ms instead of 16 solves (measured,
+    /tmp-style script at 1 thread). SuperLU when the matrix is not positive
+    definite."""
 
     def __init__(self, K):
-        try:
-            import qdldl
+        import cholespy
 
-            self._f, self._ldl = qdldl.Solver(K), True
-        except Exception:  # not quasi-definite, or QDLDL missing: the general LU
-            self._f, self._ldl = spla.splu(K), False
+        t0 = time.perf_counter()
+        K = sp.csc_matrix(K)
+        self.n = K.shape[0]
+        try:
+            self._f = cholespy.CholeskySolverD(self.n, K.indptr.astype(np.int32), K.indices.astype(np.int32),
+                                               np.ascontiguousarray(K.data, float), cholespy.MatrixType.CSC)
+            self._chol = True
+        except ValueError:  # not positive definite: the general LU
+            self._f, self._chol = spla.splu(K), False
+        # as a preconditioner: what it cost, the fewest CG iterations it has
+        # needed, and the time its drift from later tangents has cost since
+        self.seconds = time.perf_counter() - t0
+        _FACTORS.add(self)
+        self._best: int | None = None
+        self._drift_s = 0.0
+
+    at: np.ndarray | None = None  # the node positions whose tangent it is (None: not a solution's)
+
+    def near(self, x: np.ndarray, distance: float) -> bool:
+        """Whether it was made at node positions within `distance` of x."""
+        return self.at is not None and float(np.abs(self.at - np.asarray(x).reshape(-1, 3)).max()) < distance
+
+    def drifted(self, iterations: int, cg_seconds: float) -> bool:
+        """Accounts one CG solve it preconditioned; True when the iterations
+        above its best so far have cost more time than factorising anew
+        (the ski-rental rule: a refresh is worth it once the drift has paid
+        for it). A factor not made at a solution (the rest stiffness: `best`
+        0) counts all its iterations. A fixed count (refresh above 8
+        iterations) refreshed too late at 565 nodes, where a refresh costs
+        about 25 iterations, and every step at 5000, where it costs about
+        90 and a fresh factor needs 7."""
+        if self._best is None or iterations < self._best:
+            self._best = iterations
+        self._drift_s += (iterations - self._best) * cg_seconds / max(iterations, 1)
+        return self._drift_s > self.seconds
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        if not self._ldl:
+        b = np.ascontiguousarray(b, float)
+        if not self._chol:
             return self._f.solve(b)
-        b = np.asarray(b, float)
-        if b.ndim == 1:
-            return self._f.solve(b)
-        return np.column_stack([self._f.solve(np.ascontiguousarray(b[:, j])) for j in range(b.shape[1])])
+        if b.shape[0] != self.n:
+            raise ValueError(f"right-hand side has {b.shape[0]} rows, the matrix {self.n}")
+        x = np.empty_like(b)
+        self._f.solve(b, x)
+        return x
 
 
 class CorotatedFem:
@@ -155,7 +208,7 @@ class CorotatedFem:
         rows = np.repeat(self.dofs, 12, axis=1).ravel()
         cols = np.tile(self.dofs, (1, 12)).ravel()
         self._rows, self._cols = rows, cols
-        self.K0 = sp.csr_matrix((self.Ke.ravel(), (rows, cols)), shape=(3 * self.n, 3 * self.n))
+        self._patterns: dict = {}
         # Lumped gravity load (rho g V / 4 per node of each element).
         self.f_ext = np.zeros(3 * self.n)
         if gravity is not None:
@@ -171,16 +224,42 @@ class CorotatedFem:
         return -forces
 
     # -- the solve ------------------------------------------------------------
-    def _lu(self, fixed_dofs: np.ndarray):
+    def _pattern(self, fixed_dofs: np.ndarray):
+        """The free dofs and the CSC pattern of the stiffness on them, with
+        each element entry's place in its values (-1 where a row or column
+        is fixed): a warped tangent is then one compiled scatter, not a
+        COO assembly, a sort and two slicings (16 ms of a 22 ms refresh at
+        565 nodes, measured)."""
         key = fixed_dofs.tobytes()
-        lu = self._lu_cache.get(key)
-        if lu is None:
+        pat = self._patterns.get(key)
+        if pat is None:
             free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
             if len(free) == 0:
                 raise FemError("every node is prescribed: nothing to solve")
-            K = self.K0[free][:, free].tocsc()
+            loc = np.full(3 * self.n, -1, np.int64)
+            loc[free] = np.arange(len(free))
+            r, c = loc[self._rows], loc[self._cols]
+            inside = (r >= 0) & (c >= 0)
+            uniq, inv = np.unique(c[inside] * len(free) + r[inside], return_inverse=True)
+            where = np.full(len(r), -1, np.int64)
+            where[inside] = inv
+            cols = uniq // len(free)
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=len(free)))]).astype(np.int32)
+            pat = (free, indptr, (uniq % len(free)).astype(np.int32), where.reshape(-1, 12, 12))
+            if len(self._patterns) > 32:
+                self._patterns.pop(next(iter(self._patterns)))
+            self._patterns[key] = pat
+        return pat
+
+    def _lu(self, fixed_dofs: np.ndarray):
+        """The free dofs and the factor of the rest stiffness on them (cached per fixed set)."""
+        key = fixed_dofs.tobytes()
+        lu = self._lu_cache.get(key)
+        if lu is None:
+            free = self._pattern(fixed_dofs)[0]
             try:
-                lu = (free, SpdFactor(K))
+                lu = (free, self._tangent_lu(np.broadcast_to(np.eye(3), (len(self.tets), 3, 3)), fixed_dofs))
+                lu[1]._best = 0  # not a tangent at any solution: every CG iteration it needs is drift
             except RuntimeError as e:
                 raise FemError(f"the stiffness is singular for this set of fixed nodes ({e})") from e
             if len(self._lu_cache) > 32:
@@ -188,15 +267,15 @@ class CorotatedFem:
             self._lu_cache[key] = lu
         return lu
 
-    def _tangent_lu(self, R: np.ndarray, free: np.ndarray):
-        """LU of the warped tangent sum R K R^T on the free dofs."""
-        m = len(R)
-        Rb = np.zeros((m, 12, 12))
-        for a in range(4):
-            Rb[:, 3 * a:3 * a + 3, 3 * a:3 * a + 3] = R
-        Kr = Rb @ self.Ke @ Rb.transpose(0, 2, 1)
-        K = sp.csr_matrix((Kr.ravel(), (self._rows, self._cols)), shape=(3 * self.n, 3 * self.n))
-        return SpdFactor(K[free][:, free].tocsc())
+    def _tangent_lu(self, R: np.ndarray, fixed_dofs: np.ndarray, at: np.ndarray | None = None):
+        """Factor of the warped tangent sum R K R^T on the free dofs, with
+        the rotations R of the positions `at` (None: the rest stiffness)."""
+        free, indptr, indices, where = self._pattern(fixed_dofs)
+        data = np.empty(len(indices))
+        _k.warped_stiffness(np.ascontiguousarray(R), self.Ke, where, data)
+        f = SpdFactor(sp.csc_matrix((data, indices, indptr), shape=(len(free), len(free))))
+        f.at = None if at is None else np.array(at, float).reshape(-1, 3)
+        return f
 
     def _element_state(self, xf: np.ndarray):
         """Per element R, S = sym(R^T F), sigma and (tr(S) I - S)^-1, and the
@@ -321,14 +400,16 @@ class CorotatedFem:
                 return self._hessian_vector(state, full, hv, exact)[free]
 
             count = [0]
+            t_cg = time.perf_counter()
             delta, _ = spla.cg(
                 spla.LinearOperator((nf, nf), matvec=matvec), -rF, x0=d0, rtol=rtol, atol=0.0, maxiter=200,
                 M=spla.LinearOperator((nf, nf), matvec=lu.solve),
                 callback=lambda _: count.__setitem__(0, count[0] + 1),
             )
             cg_total += count[0]
-            if count[0] > 8:  # the preconditioner has drifted from the tangent: refresh it
-                lu = self._tangent_lu(state[0], free)
+            # drifted from the tangent: refresh it (judged on the tight solves; a loose one from d0 takes 1-2)
+            if d0 is None and lu.drifted(count[0], time.perf_counter() - t_cg):
+                lu = self._tangent_lu(state[0], fixed_dofs, at=xf)
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
                 raise FemError("the FEM solve produced non-finite positions (inverted elements?)")
@@ -375,37 +456,38 @@ class CorotatedFem:
           the Lame parameters), so dx = -H^-1 (f_lambda dlambda + f_mu dmu).
 
         H is the exact tangent at x, applied matrix-free. All columns are
-        solved at once with the warped-tangent LU of the last solve (or a new
-        one at x), then refined `refinements` times against the exact
-        tangent: a fit needs directions, not digits (its steps are checked
-        on the nonlinear solve)."""
+        solved at once by `refinements` + 1 iterations of conjugate
+        gradients preconditioned by a warped-tangent factor made near x (the
+        last solve's, or a new one): a fit needs directions, not digits (its
+        steps are checked on the nonlinear solve)."""
         x = np.asarray(x, float)
         fixed_nodes = np.sort(np.asarray(fixed_nodes, np.int64).ravel())
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
         free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
         state, _ = self._element_state(x.ravel())
         key = fixed_dofs.tobytes()
-        # a warped-tangent LU already at hand: the solves' own (kept while it
-        # preconditions well), or the last one made here while the shape stays
-        # within 2 cm of where it was factorised; the refinement takes up the
-        # difference
-        cached = getattr(self, "_sens_lu", None)
-        pre = getattr(self, "_pre", None)
-        if pre is not None and pre[0] == key:
-            lu = pre[1]
-        elif cached is not None and cached[0] == key and np.abs(cached[1] - x).max() < 2e-2:
-            lu = cached[2]
-        else:
-            lu = self._tangent_lu(state[0], free)
-            self._sens_lu = (key, x.copy(), lu)
-        hv = np.empty(3 * self.n)
+        # a warped-tangent factor already at hand, made within 2 cm of x: the
+        # solves' own or the last one made here; the refinement takes up the
+        # difference. (The solves keep theirs until its drift has paid for a
+        # new one, so it may have been made far from x: a refinement from
+        # there diverged, 10x off in a test.)
+        lu = None
+        for held in (getattr(self, "_pre", None), getattr(self, "_sens_lu", None)):
+            if held is not None and held[0] == key and held[1].near(x, 2e-2):
+                lu = held[1]
+                break
+        if lu is None:
+            lu = self._tangent_lu(state[0], fixed_dofs, at=x)
+            self._sens_lu = (key, lu)
         rhs = []
         B = np.zeros((3 * self.n, 0)) if load_basis is None else np.asarray(load_basis, float)
         for j in range(B.shape[1]):
             rhs.append(B[free, j])
-        D = np.zeros((3 * self.n, 0)) if prescribed is None else np.asarray(prescribed, float)
-        for j in range(D.shape[1]):
-            rhs.append(-self._hessian_vector(state, D[:, j].copy(), hv, True)[free].copy())
+        D = np.zeros((3 * self.n, 0)) if prescribed is None else np.ascontiguousarray(prescribed, float)
+        if D.shape[1]:
+            HD = np.empty_like(D)
+            _k.hessian_vectors(D, self.tets, self.Dm_inv, self.vol, self.grads, self.lam, self.mu, *state, HD)
+            rhs.extend(-HD[free].T)
         if material:
             E = 2 * self.mu * (1 + self._nu)
             f_lam = self._force_per_lame(x, 1.0, 0.0)
@@ -418,19 +500,45 @@ class CorotatedFem:
         if not rhs:
             return np.zeros((3 * self.n, 0))
         R = np.column_stack(rhs)
-        sol = np.atleast_2d(lu.solve(R).T).T
-        full = np.zeros(3 * self.n)
-        for _ in range(refinements):  # iterative refinement against the exact tangent
-            res = np.empty_like(R)
-            for j in range(R.shape[1]):
-                full[free] = sol[:, j]
-                res[:, j] = R[:, j] - self._hessian_vector(state, full, hv, True)[free]
-            sol += np.atleast_2d(lu.solve(res).T).T
+        sol = self._block_pcg(state, free, R, lu, refinements + 1)
         out = np.zeros((3 * self.n, R.shape[1]))
         out[free] = sol
         for j in range(D.shape[1]):
             out[fixed_dofs, B.shape[1] + j] = D[fixed_dofs, j]
         return out
+
+    def _block_pcg(self, state, free: np.ndarray, R: np.ndarray, lu: "SpdFactor", iterations: int) -> np.ndarray:
+        """H_ff X = R for the columns of R (nf, P): conjugate gradients per
+        column, from zero, preconditioned by `lu`, for a fixed number of
+        iterations, the columns' products in one pass (`hessian_vectors`)
+        and their preconditioner solves in one call. It replaced iterative
+        refinement (x += M^-1 (r - H x)), whose iterate lies in the same
+        Krylov space, so CG is never worse there; from a factor made 1.5 cm
+        away, 4 refinements left the nu column 23 % off, 5 CG iterations
+        0.1 %."""
+        X = np.zeros_like(R)
+        Rr = R.copy()
+        Z = lu.solve(Rr)
+        Pd = Z.copy()
+        rz = np.einsum("ij,ij->j", Rr, Z)
+        full = np.zeros((3 * self.n, R.shape[1]))
+        HP = np.empty_like(full)
+        for it in range(iterations):
+            full[free] = Pd
+            _k.hessian_vectors(full, self.tets, self.Dm_inv, self.vol, self.grads, self.lam, self.mu, *state, HP)
+            Hp = HP[free]
+            pHp = np.einsum("ij,ij->j", Pd, Hp)
+            alpha = np.divide(rz, pHp, out=np.zeros_like(rz), where=pHp > 0)  # converged (or not PD): no step
+            X += alpha * Pd
+            if it == iterations - 1:
+                break
+            Rr -= alpha * Hp
+            Z = lu.solve(Rr)
+            rz_new = np.einsum("ij,ij->j", Rr, Z)
+            beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+            Pd = Z + beta * Pd
+            rz = rz_new
+        return X
 
     def _force_per_lame(self, x: np.ndarray, lam: float, mu: float) -> np.ndarray:
         """The elastic force field (3n) at x for Lame parameters (lam, mu)."""

@@ -53,7 +53,6 @@ from typing import Callable
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem, ValueProducer
@@ -62,6 +61,7 @@ from shaping.cloud_fit import CloudFit, FitParams, FitState
 from shaping.estimator import ShapeCorrection
 from shaping.fem import FemError
 from shaping.grasp import SIDES
+from shaping.knn import knn
 from shaping.mesh import ObjectMesh
 from shaping.signals import IcpStatus, ShapeQuality
 
@@ -335,8 +335,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
-    d, nearest = cKDTree(pts).query(cloud, distance_upper_bound=p.outlier_distance)
-    keep = np.isfinite(d)
+    nearest, d = (a[:, 0] for a in knn(pts, cloud, 1))
+    keep = d <= p.outlier_distance
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)

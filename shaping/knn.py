@@ -13,13 +13,26 @@ import numpy as np
 import open3d as o3d
 
 
+class Neighbours:
+    """An Open3D k-NN index of a point set, built once and asked many
+    times (building it is most of a small query's cost)."""
+
+    def __init__(self, points: np.ndarray):
+        self.n = len(points)
+        self._nns = o3d.core.nns.NearestNeighborSearch(
+            o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
+        self._nns.knn_index()
+
+    def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (q, k) of each query's k nearest points, and their
+        distances (q, k), nearest first."""
+        queries = np.ascontiguousarray(queries, dtype=np.float64)
+        k = int(min(k, self.n))
+        idx, d2 = self._nns.knn_search(o3d.core.Tensor(queries), k)
+        return idx.numpy().astype(np.int64).reshape(len(queries), k), np.sqrt(d2.numpy().reshape(len(queries), k))
+
+
 def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices (q, k) into `points` of each query's k nearest points, and
     their distances (q, k), nearest first."""
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    queries = np.ascontiguousarray(queries, dtype=np.float64)
-    k = int(min(k, len(points)))
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
-    nns.knn_index()
-    idx, d2 = nns.knn_search(o3d.core.Tensor(queries), k)
-    return idx.numpy().astype(np.int64).reshape(len(queries), k), np.sqrt(d2.numpy().reshape(len(queries), k))
+    return Neighbours(points).query(queries, k)

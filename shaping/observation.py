@@ -35,7 +35,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from scipy.spatial import cKDTree
 
-from shaping.knn import knn
+from shaping.knn import Neighbours
 from shaping.mesh import ObjectMesh
 
 
@@ -127,18 +127,17 @@ class TargetView:
         closest = ans["points"].numpy().astype(float)
         normals = ans["primitive_normals"].numpy().astype(float)
         r = np.einsum("ij,ij->i", normals, cloud - closest)
-        tree = cKDTree(cloud)
+        index = Neighbours(cloud)  # one index for the smoothing and the coverage
         k = min(p.neighbours, len(cloud))
         # the smoothed residual at a fixed random subset of the points (their neighbours from the whole
         # cloud): the RMS of a few hundred smoothed values is as good, the k-NN pass a third of the cost
         at = np.arange(len(cloud))
         if len(cloud) > p.max_evaluated:
             at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
-        idx = knn(cloud, cloud[at], k)[0]
+        idx = index.query(cloud[at], k)[0]
         rms = float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
         if len(self.visible):
-            d, _ = tree.query(self.visible, distance_upper_bound=p.coverage_distance)
-            coverage = float(np.mean(np.isfinite(d)))
+            coverage = float(np.mean(index.query(self.visible, 1)[1][:, 0] <= p.coverage_distance))
         else:
             coverage = 0.0
         return ObservedError(rms, coverage, n_seen)

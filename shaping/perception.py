@@ -64,8 +64,9 @@ class PerceptionError(ValueError):
 
 
 def hsv_of(rgb: np.ndarray) -> np.ndarray:
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise PerceptionError(f"expected an (h, w, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    """HSV of an RGB or RGBA (the camera's; alpha ignored) uint8 image."""
+    if rgb.ndim != 3 or rgb.shape[2] not in (3, 4) or rgb.dtype != np.uint8:
+        raise PerceptionError(f"expected an (h, w, 3) RGB or (h, w, 4) RGBA uint8 image, got {rgb.shape} {rgb.dtype}")
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
 
 
@@ -79,12 +80,21 @@ def between_grippers(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams) -
     """Pixels inside the convex hull of the gripper pixels, minus the
     (dilated) grippers, with a valid depth no deeper than the nearest
     gripper pixel + margin. Empty if no gripper is seen."""
-    h, w = grip.shape
+    out = np.zeros_like(grip)
+    found = _between_grippers_box(grip, depth, p)
+    if found is not None:
+        out[found[0]] = found[1]
+    return out
+
+
+def _between_grippers_box(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams):
+    """`between_grippers` inside the hull's bounding box (a third of the image
+    or less): the box's slices and its mask, or None when it is empty. A
+    frame's later steps work on the box only."""
     ys, xs = np.nonzero(grip)
     if len(xs) < 10:
-        return np.zeros_like(grip)
+        return None
     hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32))
-    # everything below happens inside the hull's bounding box (a third of the image or less)
     u0, v0, bw, bh = cv2.boundingRect(hull)
     sl = (slice(v0, v0 + bh), slice(u0, u0 + bw))
     region = np.zeros((bh, bw), np.uint8)
@@ -94,11 +104,9 @@ def between_grippers(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams) -
     d = depth[sl]
     valid = np.isfinite(d) & (d > 0)
     gd = d[grip[sl] & valid]
-    out = np.zeros_like(grip)
     if gd.size == 0:
-        return out
-    out[sl] = (region > 0) & ~grown & valid & (d <= gd.min() + p.depth_margin)
-    return out
+        return None
+    return sl, (region > 0) & ~grown & valid & (d <= gd.min() + p.depth_margin)
 
 
 def _hue_angle(h: np.ndarray) -> np.ndarray:
@@ -182,11 +190,13 @@ def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: Percepti
     return out
 
 
-def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo) -> np.ndarray:
+def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo, offset: tuple = (0, 0)) -> np.ndarray:
     """Camera-frame points (k, 3) of the masked pixels (Drake's camera frame:
-    z forward, x right, y down), pinhole model."""
+    z forward, x right, y down), pinhole model. `depth` and `mask` may be a
+    box of the image whose top-left pixel is `offset` (row, column)."""
     v, u = np.nonzero(mask)
     z = depth[v, u].astype(float)
+    v, u = v + offset[0], u + offset[1]
     x = (u - info.center_x()) * z / info.focal_x()
     y = (v - info.center_y()) * z / info.focal_y()
     return np.column_stack([x, y, z])
@@ -215,10 +225,14 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
                               f"{info.width()}x{info.height()}")
     hsv = hsv_of(rgb)
     grip = gripper_mask(hsv, p)
-    region = between_grippers(grip, depth, p)
-    if hue is None:
+    if hue is None:  # the first frame: the colour is found on the whole region
+        region = between_grippers(grip, depth, p)
         hue = dominant_hue(hsv, region, p, near=near_gripper_line(grip, depth, region, info, p))
-    pts_C = back_project(depth, object_mask(hsv, region, hue, p), info)
+    box = _between_grippers_box(grip, depth, p)
+    if box is None:
+        return np.zeros((0, 3)), hue
+    sl, region = box
+    pts_C = back_project(depth[sl], object_mask(hsv[sl], region, hue, p), info, (sl[0].start, sl[1].start))
     pts_W = pts_C @ X_WC.rotation().matrix().T + X_WC.translation()
     return voxel_downsample(pts_W, p.voxel_size), hue
 
@@ -253,9 +267,9 @@ class CameraPerception(LeafSystem):
         self.process_ms: list[float] = []  # instrumentation: time per processed frame
 
     def _images(self, context):
-        rgb = np.array(self._rgb.Eval(context).data, copy=False)[:, :, :3]
+        rgba = np.array(self._rgb.Eval(context).data, copy=False)  # OpenCV reads RGBA as RGB: no copy
         depth = np.array(self._depth.Eval(context).data, copy=False)[:, :, 0]
-        return np.ascontiguousarray(rgb), depth
+        return rgba, depth
 
     def _first_frame(self, context, state):
         rgb, depth = self._images(context)

@@ -94,6 +94,10 @@ def main(mode: str, out_path: str) -> int:
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
+    elif mode in ("server_killed", "interrupt"):
+        # a target it cannot meet and no stall stop: the event always comes mid-run (a faster
+        # controller had converged the default task within the 1.5 s before a SIGINT)
+        ctl = controller(report, other="controller: {error_threshold: 0.001, stall_iterations: 0}")
     else:
         ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))
     event_at = None

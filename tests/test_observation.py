@@ -85,11 +85,14 @@ def test_the_fem_sensitivities_match_finite_differences(cell):
     B = np.zeros((3 * n, 1))
     B[3 * free + 2, 0] = 0.02
     G = est.fem.sensitivities(x, held, B, None, material=True, refinements=4)
-    for col, corr in ((0, ShapeCorrection(loads=B[:, 0].reshape(n, 3))), (1, ShapeCorrection(poissons_ratio=0.301))):
-        dx = (est.predict(X, corr, x0=x)[0] - x).ravel()
-        lin = G[:, col] * (1.0 if col == 0 else 0.001)
-        # loads to 2 %, nu to 15 %: the solves are refined LU solves, directions for a fit
-        assert np.linalg.norm(dx - lin) < (0.02 if col == 0 else 0.15) * np.linalg.norm(dx)
+    dx = (est.predict(X, ShapeCorrection(loads=B[:, 0].reshape(n, 3)), x0=x)[0] - x).ravel()
+    # the solves are a few preconditioned CG iterations, directions for a fit: to 2 %
+    assert np.linalg.norm(dx - G[:, 0]) < 0.02 * np.linalg.norm(dx)
+    # nu by a central difference of +-0.01 (second order; a one-sided 0.001 moved the nodes by about
+    # the solve's own 1e-5 m tolerance, and its result hung on the solver's state): to 5 %
+    up, down = (est.predict(X, ShapeCorrection(poissons_ratio=0.3 + h), x0=x)[0] for h in (0.01, -0.01))
+    dx = 0.5 * (up - down).ravel()
+    assert np.linalg.norm(dx - 0.01 * G[:, 1]) < 0.05 * np.linalg.norm(dx)
 
 
 def test_the_fit_identifies_nu_and_brings_the_model_to_the_object(cell):
