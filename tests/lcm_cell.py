@@ -107,6 +107,8 @@ def main(mode: str, out_path: str) -> int:
             time.sleep(0.05)
         time.sleep(1.5)
         event_at = time.monotonic()
+        first = listener.times["IIWA_COMMAND_LEFT"]
+        result["event_after_first_command_s"] = event_at - first[0] if first else None
         if mode == "server_killed":
             srv.kill()
         else:

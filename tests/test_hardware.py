@@ -244,8 +244,8 @@ def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
 
 def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
     r = _rehearse("interrupt", tmp_path)
-    assert r["controller_rc"] == 0, (r["controller_stderr"], r["report"] and
-                                     (r["report"]["stop_reason"], r["report"]["stop_detail"]))
+    assert r["controller_rc"] == 0, (r["controller_stderr"], r["event_after_first_command_s"], r["commands"],
+                                     r["report"] and (r["report"]["stop_reason"], r["report"]["iterations"]))
     assert r["report"]["stop_reason"] == "interrupted"
     after = r["commands_after_event"]
     assert 2 <= len(after) <= 30 and max(after) < 1.0  # the hold commands, then silence

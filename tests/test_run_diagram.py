@@ -87,7 +87,10 @@ def test_ctrl_c_holds_and_keeps_the_report(tmp_path):
 
     report = tmp_path / "r.json"
     p = subprocess.Popen([sys.executable, str(ROOT / "run_diagram.py"), "--no-meshcat", "--report", str(report),
-                          "--camera_png", "", "--realtime_rate", "0.2"],
+                          "--camera_png", "", "--realtime_rate", "0.2",
+                          # a target it cannot meet and no stall stop: the SIGINT always comes mid-run (the
+                          # default task had converged within the 12 s once the controller got faster)
+                          "--scenario_text", "{controller: {error_threshold: 0.001, stall_iterations: 0}}"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(12.0)  # built (a few seconds), then running at a fifth of real time: mid-run
     assert p.poll() is None
