@@ -235,55 +235,76 @@ def warped_stiffness(R, Ke, where, data):
 
 @nb.njit(**_OPTS)
 def hessian_vectors(V, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, out):
-    """out[:, p] = H V[:, p] for every column p (V, out: (3n, P)), H the
-    exact tangent as in `hessian_vector`: one pass over the elements, each
-    element's state read once for all the columns (a fit's sensitivities
-    have 20-30 of them)."""
+    """out[:, p] = H V[:, p] for every column p (V, out: (3n, P), C order),
+    H the exact tangent as in `hessian_vector`. One pass over the elements;
+    within an element each step of the formula runs over all the columns
+    at once (the innermost loops are over p, contiguous in V, out and the
+    (3, 3, P) temporaries), which the compiler vectorises: a fit's
+    sensitivities have 20-30 columns."""
     m = tets.shape[0]
     P = V.shape[1]
     out[:, :] = 0.0
-    dF = np.empty((3, 3))
-    Y = np.empty((3, 3))
-    Om = np.empty((3, 3))
-    dS = np.empty((3, 3))
-    T = np.empty((3, 3))
-    dP = np.empty((3, 3))
-    OmS = np.empty((3, 3))
-    OmSig = np.empty((3, 3))
+    dF = np.empty((3, 3, P))
+    Y = np.empty((3, 3, P))
+    Om = np.zeros((3, 3, P))
+    dS = np.empty((3, 3, P))
+    T = np.empty((3, 3, P))
+    w = np.empty((3, P))
+    o = np.empty((3, P))
+    tr = np.empty(P)
     for e in range(m):
-        a0 = tets[e, 0]
+        n0, n1, n2, n3 = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
+        for i in range(3):
+            for j in range(3):
+                D0, D1, D2 = Dm_inv[e, 0, j], Dm_inv[e, 1, j], Dm_inv[e, 2, j]
+                for p in range(P):
+                    v0 = V[3 * n0 + i, p]
+                    dF[i, j, p] = (V[3 * n1 + i, p] - v0) * D0 + (V[3 * n2 + i, p] - v0) * D1 \
+                        + (V[3 * n3 + i, p] - v0) * D2
+        for i in range(3):  # Y = R^T dF
+            for j in range(3):
+                r0, r1, r2 = R[e, 0, i], R[e, 1, i], R[e, 2, i]
+                for p in range(P):
+                    Y[i, j, p] = r0 * dF[0, j, p] + r1 * dF[1, j, p] + r2 * dF[2, j, p]
         for p in range(P):
+            w[0, p] = Y[2, 1, p] - Y[1, 2, p]
+            w[1, p] = Y[0, 2, p] - Y[2, 0, p]
+            w[2, p] = Y[1, 0, p] - Y[0, 1, p]
+        for i in range(3):
+            a0, a1, a2 = Ainv[e, i, 0], Ainv[e, i, 1], Ainv[e, i, 2]
+            for p in range(P):
+                o[i, p] = a0 * w[0, p] + a1 * w[1, p] + a2 * w[2, p]
+        for p in range(P):
+            Om[0, 1, p] = -o[2, p]
+            Om[0, 2, p] = o[1, p]
+            Om[1, 0, p] = o[2, p]
+            Om[1, 2, p] = -o[0, p]
+            Om[2, 0, p] = -o[1, p]
+            Om[2, 1, p] = o[0, p]
+        for i in range(3):  # dS = Y - Om S (unsymmetrised), T = Om sigma
+            for j in range(3):
+                s0, s1, s2 = S[e, 0, j], S[e, 1, j], S[e, 2, j]
+                g0, g1, g2 = sigma[e, 0, j], sigma[e, 1, j], sigma[e, 2, j]
+                for p in range(P):
+                    dS[i, j, p] = Y[i, j, p] - (Om[i, 0, p] * s0 + Om[i, 1, p] * s1 + Om[i, 2, p] * s2)
+                    T[i, j, p] = Om[i, 0, p] * g0 + Om[i, 1, p] * g1 + Om[i, 2, p] * g2
+        for p in range(P):
+            tr[p] = dS[0, 0, p] + dS[1, 1, p] + dS[2, 2, p]
+        for i in range(3):  # T += 2 mu sym(dS) + lam tr(dS) I
+            for j in range(3):
+                diag = lam if i == j else 0.0
+                for p in range(P):
+                    T[i, j, p] += mu * (dS[i, j, p] + dS[j, i, p]) + diag * tr[p]
+        for i in range(3):  # dP = R T (into dF), then the nodal forces
+            for j in range(3):
+                r0, r1, r2 = R[e, i, 0], R[e, i, 1], R[e, i, 2]
+                for p in range(P):
+                    dF[i, j, p] = r0 * T[0, j, p] + r1 * T[1, j, p] + r2 * T[2, j, p]
+        V_e = vol[e]
+        for a in range(4):
+            node = tets[e, a]
+            ga0, ga1, ga2 = V_e * grads[e, a, 0], V_e * grads[e, a, 1], V_e * grads[e, a, 2]
             for i in range(3):
-                d1 = V[3 * tets[e, 1] + i, p] - V[3 * a0 + i, p]
-                d2 = V[3 * tets[e, 2] + i, p] - V[3 * a0 + i, p]
-                d3 = V[3 * tets[e, 3] + i, p] - V[3 * a0 + i, p]
-                for j in range(3):
-                    dF[i, j] = d1 * Dm_inv[e, 0, j] + d2 * Dm_inv[e, 1, j] + d3 * Dm_inv[e, 2, j]
-            _mul(R[e], dF, Y, True)
-            w0 = Y[2, 1] - Y[1, 2]
-            w1 = Y[0, 2] - Y[2, 0]
-            w2 = Y[1, 0] - Y[0, 1]
-            o0 = Ainv[e, 0, 0] * w0 + Ainv[e, 0, 1] * w1 + Ainv[e, 0, 2] * w2
-            o1 = Ainv[e, 1, 0] * w0 + Ainv[e, 1, 1] * w1 + Ainv[e, 1, 2] * w2
-            o2 = Ainv[e, 2, 0] * w0 + Ainv[e, 2, 1] * w1 + Ainv[e, 2, 2] * w2
-            Om[0, 0], Om[0, 1], Om[0, 2] = 0.0, -o2, o1
-            Om[1, 0], Om[1, 1], Om[1, 2] = o2, 0.0, -o0
-            Om[2, 0], Om[2, 1], Om[2, 2] = -o1, o0, 0.0
-            _mul(Om, S[e], OmS, False)
-            _mul(Om, sigma[e], OmSig, False)
-            for i in range(3):
-                for j in range(3):
-                    dS[i, j] = Y[i, j] - OmS[i, j]
-            tr = dS[0, 0] + dS[1, 1] + dS[2, 2]
-            for i in range(3):
-                for j in range(3):
-                    sym = 0.5 * (dS[i, j] + dS[j, i])
-                    T[i, j] = OmSig[i, j] + 2.0 * mu * sym + (lam * tr if i == j else 0.0)
-            _mul(R[e], T, dP, False)
-            for a in range(4):
-                node = tets[e, a]
-                for i in range(3):
-                    s = 0.0
-                    for j in range(3):
-                        s += dP[i, j] * grads[e, a, j]
-                    out[3 * node + i, p] += vol[e] * s
+                row = 3 * node + i
+                for p in range(P):
+                    out[row, p] += dF[i, 0, p] * ga0 + dF[i, 1, p] * ga1 + dF[i, 2, p] * ga2

@@ -74,6 +74,10 @@ class FitParams:
     huber: float = 2.0  # Huber threshold in noise units
     max_points: int = 1500  # the fit uses at most this many cloud points (a fixed random subset)
     iterations: int = 2  # Gauss-Newton passes (alternating material+offsets, then loads)
+    # CG iterations of the FEM's sensitivities (the Jacobian). Measured on diagrams/table4.yaml (camera on,
+    # least squares): 3 gave 10 of 11 tasks at true e <= 0.05 and no false success; 2 gave 9 and one
+    # false success (0.055 claimed), as did the iterative refinement they replaced
+    sensitivity_iterations: int = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,10 +283,12 @@ class CloudFit:
             # only the columns this pass frees (the frozen ones stay zero)
             nl = B.shape[1]
             if material_stage:
-                Gd = fem.sensitivities(cur_x, self.fixed, None, D, material=True)
+                Gd = fem.sensitivities(cur_x, self.fixed, None, D, material=True,
+                                       iterations=p.sensitivity_iterations)
                 G = np.hstack([np.zeros((3 * n, nl)), Gd])
             else:
-                Gd = fem.sensitivities(cur_x, self.fixed, B, D, material=False)
+                Gd = fem.sensitivities(cur_x, self.fixed, B, D, material=False,
+                                       iterations=p.sensitivity_iterations)
                 G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material else Gd
             if material:
                 G = G[:, :-1]  # the d/d ln E column: E is not fitted (module doc)

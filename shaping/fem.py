@@ -133,12 +133,12 @@ class SpdFactor:
             self._chol = True
         except ValueError:  # not positive definite: the general LU
             self._f, self._chol = spla.splu(K), False
-        # as a preconditioner: what it cost, the fewest CG iterations it has
-        # needed, and the time its drift from later tangents has cost since
-        self.seconds = time.perf_counter() - t0
+        # as a preconditioner: the fewest CG iterations it has needed, and the
+        # iterations its drift from later tangents has cost since
+        self.seconds = time.perf_counter() - t0  # instrumentation
         _FACTORS.add(self)
         self._best: int | None = None
-        self._drift_s = 0.0
+        self._drift = 0
 
     at: np.ndarray | None = None  # the node positions whose tangent it is (None: not a solution's)
 
@@ -146,19 +146,24 @@ class SpdFactor:
         """Whether it was made at node positions within `distance` of x."""
         return self.at is not None and float(np.abs(self.at - np.asarray(x).reshape(-1, 3)).max()) < distance
 
-    def drifted(self, iterations: int, cg_seconds: float) -> bool:
+    def drifted(self, iterations: int) -> bool:
         """Accounts one CG solve it preconditioned; True when the iterations
-        above its best so far have cost more time than factorising anew
-        (the ski-rental rule: a refresh is worth it once the drift has paid
-        for it). A factor not made at a solution (the rest stiffness: `best`
-        0) counts all its iterations. A fixed count (refresh above 8
-        iterations) refreshed too late at 565 nodes, where a refresh costs
-        about 25 iterations, and every step at 5000, where it costs about
-        90 and a fresh factor needs 7."""
+        above its best so far add up to what factorising anew costs (the
+        ski-rental rule: a refresh is worth it once the drift has paid for
+        it). A factor not made at a solution (the rest stiffness: `best` 0)
+        counts all its iterations. The cost of a factor, in CG iterations,
+        is a model, not a timing, so that a run repeats exactly: 20 + n/180
+        iterations for n dofs (measured on 2 cores, one thread, factor time
+        over one Hessian product and solve: 23, 20, 24, 28, 45, 93 at 270,
+        774, 1251, 2139, 4470, 11 283 dofs; a timed rule had made the
+        results of whole runs differ from one run to the next). A fixed
+        count (refresh above 8 iterations) refreshed too late at 565 nodes
+        and would refresh every step at 5000 nodes, where a fresh factor
+        needs 7."""
         if self._best is None or iterations < self._best:
             self._best = iterations
-        self._drift_s += (iterations - self._best) * cg_seconds / max(iterations, 1)
-        return self._drift_s > self.seconds
+        self._drift += iterations - self._best
+        return self._drift > 20 + self.n / 180
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(b, float)
@@ -400,7 +405,6 @@ class CorotatedFem:
                 return self._hessian_vector(state, full, hv, exact)[free]
 
             count = [0]
-            t_cg = time.perf_counter()
             delta, _ = spla.cg(
                 spla.LinearOperator((nf, nf), matvec=matvec), -rF, x0=d0, rtol=rtol, atol=0.0, maxiter=200,
                 M=spla.LinearOperator((nf, nf), matvec=lu.solve),
@@ -408,7 +412,7 @@ class CorotatedFem:
             )
             cg_total += count[0]
             # drifted from the tangent: refresh it (judged on the tight solves; a loose one from d0 takes 1-2)
-            if d0 is None and lu.drifted(count[0], time.perf_counter() - t_cg):
+            if d0 is None and lu.drifted(count[0]):
                 lu = self._tangent_lu(state[0], fixed_dofs, at=xf)
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
@@ -443,7 +447,7 @@ class CorotatedFem:
     # -- sensitivities (for fitting the model to what the camera sees) --------
     def sensitivities(self, x: np.ndarray, fixed_nodes: np.ndarray, load_basis: np.ndarray,
                       prescribed: np.ndarray | None = None, material: bool = False,
-                      refinements: int = 1) -> np.ndarray:
+                      iterations: int = 3) -> np.ndarray:
         """How the equilibrium x (n, 3) moves, to first order, per unit of
         each parameter: columns (3n, P) for
 
@@ -456,7 +460,7 @@ class CorotatedFem:
           the Lame parameters), so dx = -H^-1 (f_lambda dlambda + f_mu dmu).
 
         H is the exact tangent at x, applied matrix-free. All columns are
-        solved at once by `refinements` + 1 iterations of conjugate
+        solved at once by `iterations` of conjugate
         gradients preconditioned by a warped-tangent factor made near x (the
         last solve's, or a new one): a fit needs directions, not digits (its
         steps are checked on the nonlinear solve)."""
@@ -500,7 +504,7 @@ class CorotatedFem:
         if not rhs:
             return np.zeros((3 * self.n, 0))
         R = np.column_stack(rhs)
-        sol = self._block_pcg(state, free, R, lu, refinements + 1)
+        sol = self._block_pcg(state, free, R, lu, iterations)
         out = np.zeros((3 * self.n, R.shape[1]))
         out[free] = sol
         for j in range(D.shape[1]):

@@ -57,6 +57,59 @@ def test_tangent_is_the_symmetric_derivative_of_the_forces(sponge):
     assert np.abs(warped - hv).max() > 1e-3 * np.abs(hv).max()  # the rotation term is not negligible here
 
 
+def test_the_batched_tangent_products_are_the_single_ones(sponge):
+    """hessian_vectors (all columns in one pass, vectorised over them) gives
+    each column's hessian_vector."""
+    from shaping import _fem_kernels as k
+
+    m, _, _ = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rng = np.random.default_rng(2)
+    x = (m.nodes @ RollPitchYaw(0.5, -0.2, 0.1).ToRotationMatrix().matrix().T
+         + 0.002 * rng.standard_normal(m.nodes.shape)).ravel()
+    state, _ = fem._element_state(x)
+    V = rng.standard_normal((x.size, 7))
+    out = np.empty_like(V)
+    k.hessian_vectors(V, fem.tets, fem.Dm_inv, fem.vol, fem.grads, fem.lam, fem.mu, *state, out)
+    for j in range(V.shape[1]):
+        single = fem._hessian_vector(state, V[:, j].copy(), np.empty(x.size))
+        assert np.abs(out[:, j] - single).max() < 1e-12 * np.abs(single).max()
+
+
+def test_a_sequence_of_solves_repeats_exactly(sponge):
+    """The preconditioner's refresh follows an iteration count, not a clock:
+    the same solves on two fresh models give the same bits (a timed rule had
+    made whole shaping runs differ from one run to the next)."""
+    m, g, H = sponge
+    Xr = g.X_WG["right"]
+    runs = []
+    for _ in range(2):
+        fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+        x, out = None, []
+        for i in range(12):  # far enough for the preconditioner to be refreshed
+            X = RigidTransform(RollPitchYaw(0.02 * i, 0.01 * i, 0).ToRotationMatrix() @ Xr.rotation(),
+                               Xr.translation() + [0.004 * i, 0.002 * i, 0])
+            x, info = fem.solve(*_targets(m, g, H, g.X_WG["left"], X), x0=x)
+            out.append((x.copy(), info.cg_iterations))
+        runs.append(out)
+    assert getattr(fem, "_pre", None) is not None  # a refresh happened
+    for (xa, ca), (xb, cb) in zip(*runs):
+        assert ca == cb and np.array_equal(xa, xb)
+
+
+def test_a_preconditioner_is_refreshed_once_its_drift_pays_for_it():
+    import scipy.sparse as sp
+
+    from shaping.fem import SpdFactor
+
+    f = SpdFactor(sp.identity(1800, format="csc") * 2.0)
+    assert np.allclose(f.solve(np.ones(1800)), 0.5)
+    budget = 20 + 1800 / 180  # a new factor's cost, in CG iterations
+    assert not f.drifted(4)  # its best so far: no drift
+    assert not any(f.drifted(4 + 3) for _ in range(int(budget // 3)))
+    assert f.drifted(4 + 3)  # 3 extra iterations a solve, past the budget
+
+
 def test_rigid_fit_recovers_a_rigid_motion():
     rng = np.random.default_rng(3)
     A = rng.standard_normal((20, 3))

@@ -84,7 +84,7 @@ def test_the_fem_sensitivities_match_finite_differences(cell):
     free = np.setdiff1d(np.arange(n), held)
     B = np.zeros((3 * n, 1))
     B[3 * free + 2, 0] = 0.02
-    G = est.fem.sensitivities(x, held, B, None, material=True, refinements=4)
+    G = est.fem.sensitivities(x, held, B, None, material=True, iterations=5)
     dx = (est.predict(X, ShapeCorrection(loads=B[:, 0].reshape(n, 3)), x0=x)[0] - x).ravel()
     # the solves are a few preconditioned CG iterations, directions for a fit: to 2 %
     assert np.linalg.norm(dx - G[:, 0]) < 0.02 * np.linalg.norm(dx)
