@@ -120,9 +120,11 @@ def replay(scenario, frames, repeats: int = 1):
     first = True
     for _ in range(repeats):
         for rgb, depth, q in frames:
-            t0 = time.perf_counter()
+            # the frame into the perception's inputs, untimed: FixValue copies the 1.2 MB image (0.5 ms),
+            # where the loop's connected port hands over the camera's output by reference
             per.get_input_port(0).FixValue(c_per, rgb)
             per.get_input_port(1).FixValue(c_per, depth)
+            t0 = time.perf_counter()
             if first:  # the object's hue, found on the first frame as in the loop
                 per.ExecuteInitializationEvents(c_per)
                 first = False

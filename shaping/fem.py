@@ -311,7 +311,7 @@ class CorotatedFem:
         warm start) or the rest shape. Returns the node positions (n, 3) and
         solve statistics.
 
-        The inner solves are preconditioned by the LU of the warped tangent
+        The inner solves are preconditioned by a factor of the warped tangent
         at an earlier solution (kept between calls and refreshed when it
         stops being a good approximation), so a small warm-started step needs
         only a few matrix-free products."""
@@ -385,7 +385,7 @@ class CorotatedFem:
                 rF = rF + self._hessian_vector(state, jump, hv, True)[free]
 
             if not predictor and not cold:
-                # a cheap convergence check: the preconditioner's step (one LU solve) bounds the Newton step
+                # a cheap convergence check: the preconditioner's step (one factor solve) bounds the Newton step
                 # within the warped tangent's spread from the exact one; far below xtol, take it and stop
                 # (the second iteration of a control step was a whole CG solve that moved the nodes by less
                 # than a micrometre)
