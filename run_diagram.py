@@ -51,6 +51,21 @@ def _check_writable(path: Path) -> None:
         path.unlink()
 
 
+def _stop_on_signals() -> None:
+    """Ctrl-C (SIGINT) and a process manager's stop (SIGTERM) both end a run
+    as Ctrl-C does: the arms hold and the report of what ran is kept.
+    Installed explicitly: Python keeps SIGINT ignored when the process was
+    started with it ignored (a background job of a non-interactive shell,
+    some launchers), and a run then went on to its end through a SIGINT."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def main(argv=None) -> int:
     """Exit status: 0 the object reached the target (success) or the user
     interrupted the run; 3 the run ended without success (any other stop
@@ -84,6 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pick_target", action="store_true",
                     help="choose the target with Meshcat sliders (stress-coloured preview), then shape it")
     args = ap.parse_args(argv)
+    _stop_on_signals()
 
     from shaping import threads
 

@@ -95,8 +95,8 @@ def main(mode: str, out_path: str) -> int:
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
     elif mode in ("server_killed", "interrupt"):
-        # a target it cannot meet and no stall stop: the event always comes mid-run (a faster
-        # controller had converged the default task within the 1.5 s before a SIGINT)
+        # a target it cannot meet and no stall stop: the event comes mid-run however fast the
+        # controller is
         ctl = controller(report, other="controller: {error_threshold: 0.001, stall_iterations: 0}")
     else:
         ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -81,20 +83,25 @@ def test_exit_status_and_report_path_are_checked_first(tmp_path):
     assert data["stop_reason"] == "model_converged" and not data["success"]
 
 
-def test_ctrl_c_holds_and_keeps_the_report(tmp_path):
+@pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_holds_and_keeps_the_report(tmp_path, signum):
+    """Ctrl-C, or a process manager's SIGTERM, mid-run: the report of what
+    ran is kept, even when the process was started with SIGINT ignored (a
+    background job of a non-interactive shell)."""
     import signal
     import time
 
     report = tmp_path / "r.json"
     p = subprocess.Popen([sys.executable, str(ROOT / "run_diagram.py"), "--no-meshcat", "--report", str(report),
                           "--camera_png", "", "--realtime_rate", "0.2",
-                          # a target it cannot meet and no stall stop: the SIGINT always comes mid-run (the
-                          # default task had converged within the 12 s once the controller got faster)
+                          # a target it cannot meet and no stall stop: the signal comes mid-run however fast
+                          # the controller is
                           "--scenario_text", "{controller: {error_threshold: 0.001, stall_iterations: 0}}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     time.sleep(12.0)  # built (a few seconds), then running at a fifth of real time: mid-run
     assert p.poll() is None
-    p.send_signal(signal.SIGINT)
+    p.send_signal(getattr(signal, signum))
     out, err = p.communicate(timeout=120)
     assert p.returncode == 0, err
     assert "Traceback" not in err
