@@ -8,8 +8,8 @@ correction), the other nodes settle to static equilibrium.
 Why written here: Drake's FEM is dynamic only (no quasi-static solve is
 exposed in pydrake; ``shaping.validation`` runs it to equilibrium to check
 this one) and scikit-fem has no corotated model; CHOLMOD (cholespy) gives
-the sparse Cholesky, scipy the CG, numba compiles the element loops (``shaping._fem_kernels``). What is
-ours is the element math and the solve:
+the sparse Cholesky, scipy the CG, numba compiles the element loops
+(``shaping._fem_kernels``). What is ours is the element math and the solve:
 
 * isotropic linear elasticity in each element's rotated frame
   (corotation, Mueller & Gross 2004): F = Ds Dm^-1 = R S (polar
@@ -25,8 +25,10 @@ ours is the element math and the solve:
 * the solve: Newton, each step by conjugate gradients applied matrix-free,
   preconditioned by a sparse Cholesky factor (CHOLMOD) of the warped
   stiffness sum R K R^T at an earlier solution (kept between calls,
-  scattered into a fixed pattern by a compiled loop, and refreshed once the
-  extra CG iterations it costs have cost as much as a new factor). A warm start's first step is a tangent predictor at the last
+  scattered into a fixed pattern by a compiled loop, and refreshed once
+  the extra CG iterations it causes add up to a new factor's cost, in a
+  model of iterations, not a clock). A warm start's first step is a
+  tangent predictor at the last
   solution with the prescribed motion on the right-hand side; a cold start
   begins from the rigid motion that best fits the prescribed nodes and uses
   the (always positive definite) warped tangent until steps are small. An
@@ -41,7 +43,6 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
-import time
 import weakref
 
 import numpy as np
@@ -117,14 +118,12 @@ class SpdFactor:
     single-threaded reference BLAS). Against QDLDL's AMD-ordered LDL^T, which
     it replaced, one solve takes 0.06 vs 0.11 ms at 565 nodes and 2.3 vs
     6.8 ms at 4969 (the fill), a factorisation 433 vs 606 ms there, and 16
-    right-hand sides at once 0.6 ms instead of 16 solves (measured,
-    /tmp-style script at 1 thread). SuperLU when the matrix is not positive
-    definite."""
+    right-hand sides at once 0.6 ms instead of 16 solves (measured at one
+    thread). SuperLU when the matrix is not positive definite."""
 
     def __init__(self, K):
         import cholespy
 
-        t0 = time.perf_counter()
         K = sp.csc_matrix(K)
         self.n = K.shape[0]
         try:
@@ -135,7 +134,6 @@ class SpdFactor:
             self._f, self._chol = spla.splu(K), False
         # as a preconditioner: the fewest CG iterations it has needed, and the
         # iterations its drift from later tangents has cost since
-        self.seconds = time.perf_counter() - t0  # instrumentation
         _FACTORS.add(self)
         self._best: int | None = None
         self._drift = 0
@@ -220,7 +218,7 @@ class CorotatedFem:
             w = mass_density * np.abs(self.vol) / 4.0
             nodal = np.bincount(tets.ravel(), weights=np.repeat(w, 4), minlength=self.n)
             self.f_ext = (nodal[:, None] * np.asarray(gravity, float)[None, :]).ravel()
-        self._lu_cache: dict = {}
+        self._rest_factors: dict = {}
         self._node_vol = np.bincount(tets.ravel(), weights=np.repeat(np.abs(self.vol), 4), minlength=self.n)
 
     def internal_forces(self, x: np.ndarray) -> np.ndarray:
@@ -256,23 +254,23 @@ class CorotatedFem:
             self._patterns[key] = pat
         return pat
 
-    def _lu(self, fixed_dofs: np.ndarray):
+    def _rest_factor(self, fixed_dofs: np.ndarray):
         """The free dofs and the factor of the rest stiffness on them (cached per fixed set)."""
         key = fixed_dofs.tobytes()
-        lu = self._lu_cache.get(key)
+        lu = self._rest_factors.get(key)
         if lu is None:
             free = self._pattern(fixed_dofs)[0]
             try:
-                lu = (free, self._tangent_lu(np.broadcast_to(np.eye(3), (len(self.tets), 3, 3)), fixed_dofs))
+                lu = (free, self._tangent_factor(np.broadcast_to(np.eye(3), (len(self.tets), 3, 3)), fixed_dofs))
                 lu[1]._best = 0  # not a tangent at any solution: every CG iteration it needs is drift
             except RuntimeError as e:
                 raise FemError(f"the stiffness is singular for this set of fixed nodes ({e})") from e
-            if len(self._lu_cache) > 32:
-                self._lu_cache.pop(next(iter(self._lu_cache)))
-            self._lu_cache[key] = lu
+            if len(self._rest_factors) > 32:
+                self._rest_factors.pop(next(iter(self._rest_factors)))
+            self._rest_factors[key] = lu
         return lu
 
-    def _tangent_lu(self, R: np.ndarray, fixed_dofs: np.ndarray, at: np.ndarray | None = None):
+    def _tangent_factor(self, R: np.ndarray, fixed_dofs: np.ndarray, at: np.ndarray | None = None):
         """Factor of the warped tangent sum R K R^T on the free dofs, with
         the rotations R of the positions `at` (None: the rest stiffness)."""
         free, indptr, indices, where = self._pattern(fixed_dofs)
@@ -336,7 +334,7 @@ class CorotatedFem:
         order = np.argsort(fixed_nodes)
         fixed_nodes, fixed_positions = fixed_nodes[order], fixed_positions[order]
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
-        free, lu0 = self._lu(fixed_dofs)
+        free, lu0 = self._rest_factor(fixed_dofs)
         key = fixed_dofs.tobytes()
         cold = x0 is None
         x = (self.X if cold else np.asarray(x0, float)).copy()
@@ -413,7 +411,7 @@ class CorotatedFem:
             cg_total += count[0]
             # drifted from the tangent: refresh it (judged on the tight solves; a loose one from d0 takes 1-2)
             if d0 is None and lu.drifted(count[0]):
-                lu = self._tangent_lu(state[0], fixed_dofs, at=xf)
+                lu = self._tangent_factor(state[0], fixed_dofs, at=xf)
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
                 raise FemError("the FEM solve produced non-finite positions (inverted elements?)")
@@ -460,10 +458,10 @@ class CorotatedFem:
           the Lame parameters), so dx = -H^-1 (f_lambda dlambda + f_mu dmu).
 
         H is the exact tangent at x, applied matrix-free. All columns are
-        solved at once by `iterations` of conjugate
-        gradients preconditioned by a warped-tangent factor made near x (the
-        last solve's, or a new one): a fit needs directions, not digits (its
-        steps are checked on the nonlinear solve)."""
+        solved at once by `iterations` of conjugate gradients preconditioned
+        by a warped-tangent factor made near x (the last solve's, or a new
+        one): a fit needs directions, not digits (its steps are checked on
+        the nonlinear solve)."""
         x = np.asarray(x, float)
         fixed_nodes = np.sort(np.asarray(fixed_nodes, np.int64).ravel())
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
@@ -471,18 +469,18 @@ class CorotatedFem:
         state, _ = self._element_state(x.ravel())
         key = fixed_dofs.tobytes()
         # a warped-tangent factor already at hand, made within 2 cm of x: the
-        # solves' own or the last one made here; the refinement takes up the
-        # difference. (The solves keep theirs until its drift has paid for a
-        # new one, so it may have been made far from x: a refinement from
-        # there diverged, 10x off in a test.)
+        # solves' own or the last one made here; CG takes up the difference.
+        # (The solves keep theirs until its drift has paid for a new one, so
+        # it may have been made far from x: an iterative refinement from
+        # there was 10x off in a test.)
         lu = None
-        for held in (getattr(self, "_pre", None), getattr(self, "_sens_lu", None)):
+        for held in (getattr(self, "_pre", None), getattr(self, "_sens_factor", None)):
             if held is not None and held[0] == key and held[1].near(x, 2e-2):
                 lu = held[1]
                 break
         if lu is None:
-            lu = self._tangent_lu(state[0], fixed_dofs, at=x)
-            self._sens_lu = (key, lu)
+            lu = self._tangent_factor(state[0], fixed_dofs, at=x)
+            self._sens_factor = (key, lu)
         rhs = []
         B = np.zeros((3 * self.n, 0)) if load_basis is None else np.asarray(load_basis, float)
         for j in range(B.shape[1]):
