@@ -225,10 +225,12 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
                               f"{info.width()}x{info.height()}")
     hsv = hsv_of(rgb)
     grip = gripper_mask(hsv, p)
-    if hue is None:  # the first frame: the colour is found on the whole region
-        region = between_grippers(grip, depth, p)
-        hue = dominant_hue(hsv, region, p, near=near_gripper_line(grip, depth, region, info, p))
     box = _between_grippers_box(grip, depth, p)
+    if hue is None:  # the first frame: the colour is found on the region (as a whole-image mask)
+        region = np.zeros_like(grip)
+        if box is not None:
+            region[box[0]] = box[1]
+        hue = dominant_hue(hsv, region, p, near=near_gripper_line(grip, depth, region, info, p))
     if box is None:
         return np.zeros((0, 3)), hue
     sl, region = box
