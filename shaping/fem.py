@@ -121,7 +121,11 @@ class SpdFactor:
     right-hand sides at once 0.6 ms instead of 16 solves (measured at one
     thread). SuperLU when the matrix is not positive definite."""
 
-    def __init__(self, K):
+    def __init__(self, K, at: np.ndarray | None = None, best: int | None = None):
+        """`at`: the node positions whose tangent K is (None: not a
+        solution's); `best`: the fewest CG iterations it is known to need as
+        a preconditioner (None: learnt from its first solve; 0 for a matrix
+        not made at any solution, whose every iteration is drift)."""
         import cholespy
 
         K = sp.csc_matrix(K)
@@ -132,13 +136,12 @@ class SpdFactor:
             self._chol = True
         except ValueError:  # not positive definite: the general LU
             self._f, self._chol = spla.splu(K), False
+        _FACTORS.add(self)
+        self.at = None if at is None else np.array(at, float).reshape(-1, 3)
         # as a preconditioner: the fewest CG iterations it has needed, and the
         # iterations its drift from later tangents has cost since
-        _FACTORS.add(self)
-        self._best: int | None = None
+        self._best = best
         self._drift = 0
-
-    at: np.ndarray | None = None  # the node positions whose tangent it is (None: not a solution's)
 
     def near(self, x: np.ndarray, distance: float) -> bool:
         """Whether it was made at node positions within `distance` of x."""
@@ -262,7 +265,6 @@ class CorotatedFem:
             free = self._pattern(fixed_dofs)[0]
             try:
                 lu = (free, self._tangent_factor(np.broadcast_to(np.eye(3), (len(self.tets), 3, 3)), fixed_dofs))
-                lu[1]._best = 0  # not a tangent at any solution: every CG iteration it needs is drift
             except RuntimeError as e:
                 raise FemError(f"the stiffness is singular for this set of fixed nodes ({e})") from e
             if len(self._rest_factors) > 32:
@@ -276,9 +278,9 @@ class CorotatedFem:
         free, indptr, indices, where = self._pattern(fixed_dofs)
         data = np.empty(len(indices))
         _k.warped_stiffness(np.ascontiguousarray(R), self.Ke, where, data)
-        f = SpdFactor(sp.csc_matrix((data, indices, indptr), shape=(len(free), len(free))))
-        f.at = None if at is None else np.array(at, float).reshape(-1, 3)
-        return f
+        # the rest stiffness is no solution's tangent: every CG iteration it needs is drift
+        return SpdFactor(sp.csc_matrix((data, indices, indptr), shape=(len(free), len(free))), at=at,
+                         best=0 if at is None else None)
 
     def _element_state(self, xf: np.ndarray):
         """Per element R, S = sym(R^T F), sigma and (tr(S) I - S)^-1, and the
