@@ -144,7 +144,8 @@ def main() -> None:
     ap.add_argument("--count", type=int, default=30)
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--overlay", default="", help="a YAML overlay on every task (e.g. the camera off)")
-    ap.add_argument("--out", default="heldout")
+    ap.add_argument("--out", default="heldout",
+                    help="a name under benchmarks/results/ (.json added), or a path ending in .json")
     args = ap.parse_args()
     from shaping.run import strict_json
 
@@ -176,9 +177,9 @@ def main() -> None:
     out = {"benchmark": "heldout", "date": time.strftime("%Y-%m-%d"), "overlay": args.overlay,
            "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
            "summary": summary, "rows": rows}
-    path = ROOT / "benchmarks" / "results" / f"{args.out}.json"
+    path = Path(args.out) if args.out.endswith(".json") else ROOT / "benchmarks" / "results" / f"{args.out}.json"
     path.write_text(json.dumps(strict_json(out), indent=2) + "\n")
-    print(f"wrote {path.relative_to(ROOT)}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

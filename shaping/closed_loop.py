@@ -465,6 +465,8 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         "final_observed_error_m": log.observed_error_m[-1] if log.observed_error_m else None,
         "iterations_blind": int(sum(log.blind)),
         "model_explained": log.model_explained,
+        # the fit switched the model's Poisson ratio at this iteration (no convergence on such an iteration)
+        "material_changed": log.material_changed,
         "nu_estimate": log.nu_estimate,
         "fit_residual_m": log.fit_residual_m,
         "correction": scenario.vision.correction if s.icp is not None else None,

@@ -137,6 +137,7 @@ class IcpResult:
     # the corrected model explains the cloud (systematic residual under the fit's
     # max_unexplained): without that its e says nothing of the object
     explained: bool = False
+    material_changed: bool = False  # the fit switched the model's nu this iteration
 
 
 class SurfaceSampler:
@@ -387,7 +388,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     status = IcpStatus.FITTED if res.accepted else (IcpStatus.KEPT if used else IcpStatus.ALIGNED)
     return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
-                     explained=res.explained)
+                     explained=res.explained, material_changed=res.state.nu_model != state.nu_model)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -488,7 +489,7 @@ class IcpCorrection(LeafSystem):
     @staticmethod
     def _quality(r: IcpResult) -> ShapeQuality:
         return ShapeQuality(float(r.fitness), int(r.corrections), IcpStatus(r.status), float(r.nu_estimate),
-                            float(r.residual_rms), bool(r.explained))
+                            float(r.residual_rms), bool(r.explained), bool(r.material_changed))
 
     def _von_mises(self, context) -> np.ndarray:
         """Element von Mises stress of the corrected model (the stress limit

@@ -197,6 +197,7 @@ class ServoLog:
     fit_residual_m: list = dataclasses.field(default_factory=list)  # the fit's smoothed cloud residual
     blind: list = dataclasses.field(default_factory=list)  # the camera saw nothing this iteration
     model_explained: list = dataclasses.field(default_factory=list)  # the corrected model explains the cloud
+    material_changed: list = dataclasses.field(default_factory=list)  # the fit switched the model's nu here
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
@@ -266,7 +267,9 @@ class PcaServo(LeafSystem):
     only when e < (1 - convergence_margin) error_threshold AND rms <=
     observed_threshold with coverage >= min_coverage AND the corrected model
     explains the cloud (shape_quality's `explained`: a model the camera
-    contradicts says nothing with its e); an iteration without a cloud cannot converge,
+    contradicts says nothing with its e) AND the model's material was not
+    re-identified at this measurement (shape_quality's `material_changed`:
+    the claim waits one step for a settled model); an iteration without a cloud cannot converge,
     and `max_blind` of them in a row stop it (`no_observation`). Without
     `observe` (camera off) e under the threshold stops it as
     `model_converged`, never `converged`. With the
@@ -448,7 +451,14 @@ class PcaServo(LeafSystem):
         # it, the observation alone decides)
         explained = True if q.explained is None else q.explained
         st.log.model_explained.append(explained)
-        observed_ok = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
+        st.log.material_changed.append(bool(q.material_changed))
+        # A model whose material was re-identified on this very measurement has
+        # not yet been tested by a step: an adaptive loop claims convergence on
+        # a settled estimate. (Table 4's sponge_5 stopped at true e 0.040 on the
+        # iteration its nu went 0.365 -> 0.415, its e 6 mm optimistic; one step
+        # later the object was at 0.029.)
+        observed_ok = (seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
+                       and not q.material_changed)
         if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
             if not self._observe:
                 return self._stop(st, StopReason.MODEL_CONVERGED, X)

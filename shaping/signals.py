@@ -79,3 +79,6 @@ class ShapeQuality:
     nu_estimate: float = math.nan  # the whole-cloud fit's Poisson ratio (NaN: none)
     residual_rms: float = math.nan  # the fit's smoothed cloud residual after correcting [m]
     explained: bool | None = None  # the corrected model explains the cloud (None: nothing to judge)
+    # this iteration's fit changed the model's material (its nu was switched): the
+    # model that says e was identified on this very measurement
+    material_changed: bool = False

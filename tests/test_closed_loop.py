@@ -126,6 +126,9 @@ def test_the_poissons_ratio_is_identified_in_the_loop():
     assert nu and abs(nu[-1] - 0.45) < 0.05, nu
     assert all(abs(v - 0.45) < 0.05 for v in nu[-8:]), nu  # it stays identified
     assert r["model_refactorisations"] >= 1
+    # the iterations that switched the model's nu are marked, and none of them is a convergence
+    assert 1 <= sum(r["material_changed"]) and len(r["material_changed"]) == len(r["nu_estimate"])
+    assert not (r["stop_reason"] == "converged" and r["material_changed"][-1])
     # the correction passes that built those models are counted apart from CORREC's median
     assert 1 <= r["correction_refactorisations"] <= r["model_refactorisations"]
     assert r["correction_passes"] > r["correction_refactorisations"]

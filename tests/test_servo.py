@@ -316,6 +316,28 @@ def test_no_success_while_the_camera_contradicts_the_model():
     assert st.stop_reason == "converged" and st.log.model_explained == [False, True]
 
 
+def test_no_success_on_the_measurement_that_re_identified_the_material():
+    """The model's e and the camera both say the target is met, but the fit
+    switched the model's nu on this measurement: the claim waits for a
+    model that has settled (the next measurement, unchanged)."""
+    from shaping.diffik import REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)  # already at the target: e = 0
+    for changed in (True, True, False):
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
+        servo.GetInputPort("shape_quality").FixValue(ctx, AbstractValue.Make(ShapeQuality(
+            1.0, 0, IcpStatus.FITTED, 0.4, 0.0005, True, changed)))
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        assert (st.phase == "stopped") == (not changed), (changed, st.phase, st.stop_reason)
+    assert st.stop_reason == "converged" and st.log.material_changed == [True, True, False]
+
+
 def test_the_shape_is_measured_once_the_grippers_have_come_to_rest():
     """After a step the servo waits at least settle_time, then until the
     measured grippers move slower than settle_speed (at most
