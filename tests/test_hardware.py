@@ -223,8 +223,16 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     # measured: 0.030-0.031 over LCM (after the final hold, the arms on the robot's clock) vs 0.031 in process;
     # 0.038-0.041 while the controller ran on the wall clock and held the measured joints at the end
     history = r["truth"]["history"]  # the server's truth every 0.2 s of sim time
-    assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.10 * inproc["final_true_error_m"], (
-        history[-8:], rep["measured_at_s"], rep["estimated_error_m"], rep["observed_error_m"])
+    why = (history[-8:], rep["measured_at_s"], rep["estimated_error_m"], rep["observed_error_m"],
+           rep["material_changed"], inproc["iterations"])
+    if rep["iterations"] == inproc["iterations"]:
+        assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.10 * inproc["final_true_error_m"], why
+    else:
+        # The one way the runs may part: the fit switched the model's nu on the measurement where the
+        # in-process run converged (the cloud over LCM is taken a camera frame later, the estimate
+        # crosses the switch threshold a little apart), so the claim waited one step: never worse
+        assert rep["iterations"] == inproc["iterations"] + 1 and rep["material_changed"][-2], why
+        assert e_lcm <= 1.10 * inproc["final_true_error_m"], why
     # the hold at the end does not move the object
     assert abs(history[-1][1] - history[-3][1]) < 0.003
 
