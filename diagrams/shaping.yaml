@@ -58,6 +58,10 @@ sponge_stretch:
 # and such a target is refused.)
 noodle_out_of_plane:
   object: {kind: foam_noodle}
+  # 400 plant vertices: at the default 135 the plant's linear tets lock at its nu = 0.4 and its
+  # hidden side is no continuum's (the model-only and camera runs then differ from it by 15-20 mm
+  # that no camera sees; at 400 the corrected model is within 2 mm of it), as in diagrams/table4.yaml
+  plant_mesh: {target_nodes: 400}
   target:
     left: {translation: [0.0, 0.0, 0.04], rpy_deg: [0.0, 0.0, 15.0]}
     right: {translation: [0.0, 0.0, -0.04], rpy_deg: [0.0, 0.0, 15.0]}

@@ -221,10 +221,14 @@ class ControllerConfig:
     # e < (1 - convergence_margin) * error_threshold.
     convergence_margin: float = 0.2
     gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
-    # n = 2 halves the feature error each iteration: against n = 5 (and a 0.1 s settle) on the shaping.yaml
-    # tasks, the median task time over the kinematic bound fell from 5.9 to 2.8 and the median true error
-    # from 0.045 to 0.042 m (benchmarks/task_time.py); the step bounds below still cap each step
-    interpolation_steps: int = 2
+    # n = 1: each step aims at the target itself (a Gauss-Newton step in the features), capped by the
+    # step bounds below. Against n = 2 (which halves the feature error each iteration; n = 5 before
+    # that), measured with the settled-material stop rule: shaping.yaml's median task time over the
+    # kinematic bound 3.14 -> 2.66, median true e 0.032 -> 0.030 m (benchmarks/task_time.py); Table 4
+    # (least squares) 10/11 at true e <= 0.05 with 10 claimed against 8, none worse than camera off
+    # (benchmarks/vision_tasks.py); held-out 29/30 against 28/30, no false success either way
+    # (benchmarks/heldout.py)
+    interpolation_steps: int = 1
     error_threshold: float = 0.05
     max_iterations: int = 200
     stall_iterations: int = 20
