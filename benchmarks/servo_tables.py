@@ -61,7 +61,9 @@ def table2(samples, seeds, max_iterations):
                                                  f"controller: {{num_samples: {D}, max_iterations: {max_iterations}}}}}")
                 t0 = time.perf_counter()
                 r = run_shaping(sc, f"D{D}_target{tid}_seed{seed}")
-                runs.append({"seed": seed, "success": r["success"], "stop_reason": r["stop_reason"],
+                # camera off, a run never claims success: the table's success is the object's (ground truth)
+                runs.append({"seed": seed, "success": r["success"], "true_success": r["true_success"],
+                             "stop_reason": r["stop_reason"],
                              "iterations": r["iterations"], "sim_time_s": r["sim_time_s"],
                              "wall_time_s": time.perf_counter() - t0,
                              "iteration_ms_median": r["timing_ms"]["iteration"]["median"],
@@ -109,11 +111,12 @@ def main() -> None:
         rows = table2(args.samples, args.seeds, args.max_iterations)
         out["table2"] = rows
         out["paper_table2"] = {str(k): {str(t): v for t, v in d.items()} for k, d in PAPER_TABLE2.items()}
-        print("\nTable 2: success per seed, median sim / wall time per task, median ms per iteration, true error")
-        print(f"{'D':>3} {'target':>6} {'success':>16} {'sim s':>6} {'wall s':>7} {'ms/it':>6} {'true e m':>9} {'rms mm':>7} | "
+        print("\nTable 2: true success (ground truth e <= threshold; camera off, no run claims success) per seed, "
+              "median sim / wall time per task, median ms per iteration, true error")
+        print(f"{'D':>3} {'target':>6} {'true success':>16} {'sim s':>6} {'wall s':>7} {'ms/it':>6} {'true e m':>9} {'rms mm':>7} | "
               f"{'paper s':>7} {'paper success':>14}")
         for r in rows:
-            ok = ", ".join("yes" if x["success"] else "no" for x in r["runs"])
+            ok = ", ".join("yes" if x["true_success"] else "no" for x in r["runs"])
             med = lambda key: float(np.median([x[key] for x in r["runs"] if x[key] is not None]))  # noqa: E731
             p = PAPER_TABLE2.get(r["D"], {}).get(r["target"], (None, "-"))
             print(f"{r['D']:3d} {r['target']:6d} {ok:>16} {med('sim_time_s'):6.1f} {med('wall_time_s'):7.1f} "
