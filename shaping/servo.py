@@ -454,9 +454,9 @@ class PcaServo(LeafSystem):
         st.log.material_changed.append(bool(q.material_changed))
         # A model whose material was re-identified on this very measurement has
         # not yet been tested by a step: an adaptive loop claims convergence on
-        # a settled estimate. (Table 4's sponge_5 stopped at true e 0.040 on the
-        # iteration its nu went 0.365 -> 0.415, its e 6 mm optimistic; one step
-        # later the object was at 0.029.)
+        # a settled estimate. (Table 4's sponge_5, with interpolation_steps 2,
+        # stopped at true e 0.040 on the iteration its nu went 0.365 -> 0.415,
+        # its e 6 mm optimistic; one step later the object was at 0.029.)
         observed_ok = (seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
                        and not q.material_changed)
         if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
