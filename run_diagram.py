@@ -101,12 +101,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     _stop_on_signals()
 
-    from shaping import threads
+    from shaping.controller import threads
 
     threads.configure()  # single-threaded numerics: see shaping/threads.py
-    from shaping.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError, load_scenario
     from shaping.closed_loop import run_shaping
-    from shaping.run import make_meshcat, run_scripted, write_report
+    from shaping.report import write_report
+    from shaping.scripted import run_scripted
+    from shaping.viewer import make_meshcat
 
     scenario_file = args.scenario_file
     scenario_name = args.scenario_name
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
             scenario = dataclasses.replace(scenario, hardware=dataclasses.replace(scenario.hardware, enabled=True))
             if args.lcm_url is not None:
                 scenario = scenario.with_lcm_url(args.lcm_url)
-            from shaping.config import validate_scenario
+            from shaping.cell.config import validate_scenario
 
             validate_scenario(scenario)
     except ScenarioError as e:
@@ -146,14 +148,14 @@ def main(argv=None) -> int:
             return 2
         scenario = pick_target(scenario, meshcat)
     png = Path(args.camera_png) if args.camera_png else None
-    from shaping.reconstruction import ReconstructionError
+    from shaping.controller.reconstruction import ReconstructionError
 
     if args.reconstruct:
         return reconstruct_only(scenario, scenario_name or "", meshcat, args.report)
     try:
         if scenario.target is not None:
             if meshcat is not None:
-                from shaping.closed_loop import frame_meshcat_view
+                from shaping.viewer import frame_meshcat_view
 
                 frame_meshcat_view(meshcat, scenario)
             report = run_shaping(scenario, scenario_name or "", meshcat, args.duration, rate, camera_png=png,
@@ -182,7 +184,7 @@ def main(argv=None) -> int:
         summary = {k: report[k] for k in ("scenario", "object", "sim_time_s", "wall_time_s", "realtime_factor",
                                           "arm_tracking_error_max_rad", "grasp_tracking_error_max_m",
                                           "object_max_displacement_m")}
-    from shaping.run import strict_json
+    from shaping.report import strict_json
 
     print(json.dumps(strict_json(summary), indent=1))
     if "camera_png" in report:
@@ -195,7 +197,7 @@ def main(argv=None) -> int:
         if plots is None:
             plots = str(Path(args.report).with_suffix(".png")) if args.report else "out/errors.png"
         if plots:
-            from shaping.closed_loop import save_plots
+            from shaping.plots import save_plots
 
             print(f"plots: {save_plots(report, plots)}")
     keep_open = args.keep_open
@@ -218,10 +220,10 @@ def reconstruct_only(scenario, scenario_name: str, meshcat, report_path) -> int:
     """--reconstruct: the object's model from the station's first frame;
     prints and reports `reconstruction` (with the errors against the
     scenario's object: simulation only)."""
-    from shaping.camera_model import reconstruct_at_station, reconstruction_report
-    from shaping.reconstruction import ReconstructionError
-    from shaping.run import strict_json, write_report
-    from shaping.cell_model import MakeCellModel
+    from shaping.controller.camera_model import reconstruct_at_station, reconstruction_report
+    from shaping.controller.reconstruction import ReconstructionError
+    from shaping.report import strict_json, write_report
+    from shaping.cell.model import MakeCellModel
     from shaping.station import MakeStation
 
     t0 = time.perf_counter()
@@ -245,8 +247,8 @@ def pick_target(scenario, meshcat):
     predicted shape coloured by stress; returns the scenario with that target."""
     import dataclasses
 
-    from shaping.estimator import FemShapeEstimator
-    from shaping.cell_model import MakeCellModel
+    from shaping.controller.estimator import FemShapeEstimator
+    from shaping.cell.model import MakeCellModel
     from shaping.target_picker import BUTTON, TargetPicker
 
     cell = MakeCellModel(scenario)

@@ -69,7 +69,7 @@ def record(scenario, max_frames: int):
     from pydrake.systems.framework import EventStatus
 
     from shaping.closed_loop import build_shaping_diagram
-    from shaping.grasp import SIDES
+    from shaping.cell.poses import SIDES
 
     s = build_shaping_diagram(scenario)
     sim = Simulator(s.diagram)
@@ -102,14 +102,13 @@ def replay(scenario, frames, repeats: int = 1):
     import numpy as np
 
     from shaping.closed_loop import build_shaping_diagram
-    from shaping.grasp import SIDES
-    from shaping.poses import apply_pose_step, bound_step
-    from shaping.servo import control_step
+    from shaping.cell.poses import SIDES, apply_pose_step, bound_step
+    from shaping.controller.servo import control_step
 
     s = build_shaping_diagram(scenario)
     cfg = scenario.controller
     poses, est, icp, per, obs = None, s.estimator, s.icp, s.perception, s.observed
-    from shaping.estimator import GripperPoses
+    from shaping.controller.estimator import GripperPoses
 
     poses = GripperPoses(s.cell.arms_plant)
     c_per, c_pose, c_est, c_icp, c_obs = (x.CreateDefaultContext() for x in (per, poses, est, icp, obs))
@@ -220,8 +219,8 @@ def main():
 def worker(args):
     import numpy as np
 
-    from shaping import threads
-    from shaping.config import load_scenario
+    from shaping.controller import threads
+    from shaping.cell.config import load_scenario
 
     threads.configure()
     n = args.nodes[0]

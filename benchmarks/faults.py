@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def main() -> None:
     from shaping.faults import FAULTS, run_fault
-    from shaping.run import strict_json
+    from shaping.report import strict_json
 
     rows = []
     for name in FAULTS:

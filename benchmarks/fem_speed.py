@@ -41,11 +41,11 @@ def main() -> None:
 
     from pydrake.math import RigidTransform, RollPitchYaw
 
-    from shaping import objects
-    from shaping.config import GraspConfig, MaterialConfig
-    from shaping.fem import CorotatedFem
-    from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
-    from shaping.validation import drake_equilibrium
+    from shaping.cell import objects
+    from shaping.cell.config import GraspConfig, MaterialConfig
+    from shaping.controller.fem import CorotatedFem
+    from shaping.cell.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
+    from shaping.sim.validation import drake_equilibrium
 
     # Compile the element loops once (numba caches them on disk) so the
     # first size's timings are not the compiler's.

@@ -102,7 +102,7 @@ def task(i: int, attempt: int) -> tuple[str, dict]:
 
 def run_task(i: int, overlay: str = "") -> dict:
     from shaping.closed_loop import build_shaping_diagram, run_shaping
-    from shaping.config import load_scenario
+    from shaping.cell.config import load_scenario
 
     for attempt in range(20):
         text, meta = task(i, attempt)
@@ -147,7 +147,7 @@ def main() -> None:
     ap.add_argument("--out", default="heldout",
                     help="a name under benchmarks/results/ (.json added), or a path ending in .json")
     args = ap.parse_args()
-    from shaping.run import strict_json
+    from shaping.report import strict_json
 
     rows = []
     for i in range(args.first, args.first + args.count):

@@ -44,10 +44,10 @@ def main() -> None:
     ap.add_argument("--density", type=float, default=10.0)
     args = ap.parse_args()
 
-    from shaping import objects
-    from shaping.config import GraspConfig, GripperDisplacement
-    from shaping.fem import CorotatedFem
-    from shaping.grasp import compute_grasp, displaced_pose, holding_nodes, holding_targets, object_pose
+    from shaping.cell import objects
+    from shaping.cell.config import GraspConfig, GripperDisplacement
+    from shaping.controller.fem import CorotatedFem
+    from shaping.cell.grasp import compute_grasp, displaced_pose, holding_nodes, holding_targets, object_pose
 
     m = objects.make_object_mesh("sponge", target_nodes=args.nodes)
     g = compute_grasp(m, object_pose([0, 0, 0], [0, 0, 0]), GraspConfig())

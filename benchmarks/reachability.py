@@ -41,16 +41,17 @@ def main():
     ap.add_argument("--plant_nodes", type=int, nargs="+", default=[135, 400])
     ap.add_argument("--out", default=str(HERE / "results" / "reachability.json"))
     args = ap.parse_args()
-    from shaping import threads
+    from shaping.controller import threads
 
     threads.configure()
     from scipy.optimize import least_squares
 
-    from shaping.closed_loop import run_shaping, target_poses
-    from shaping.config import load_scenario, scenario_names
-    from shaping.estimator import FemShapeEstimator
-    from shaping.poses import apply_pose_step
-    from shaping.cell_model import MakeCellModel
+    from shaping.cell.grasp import target_poses
+    from shaping.closed_loop import run_shaping
+    from shaping.cell.config import load_scenario, scenario_names
+    from shaping.controller.estimator import FemShapeEstimator
+    from shaping.cell.poses import apply_pose_step
+    from shaping.cell.model import MakeCellModel
 
     path = HERE.parent / "diagrams" / "table4.yaml"
     tasks = args.tasks or scenario_names(path)
@@ -60,7 +61,7 @@ def main():
         st = MakeCellModel(sc)
         model = FemShapeEstimator(st.model_mesh, st.grasp, sc.estimator_material, gravity=sc.estimator.gravity)
         real = FemShapeEstimator(st.model_mesh, st.grasp, sc.plant_material, gravity=sc.station.gravity)
-        Xt = target_poses(st, sc)
+        Xt = target_poses(st.grasp, sc.target)
         m_star = model.predict(Xt)[0]
         at_target = float(np.linalg.norm(real.predict(Xt)[0] - m_star))
         w = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)  # rotations weighed at 0.1 m per rad

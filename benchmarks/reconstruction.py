@@ -37,12 +37,12 @@ sys.path.insert(0, str(HERE.parent))
 
 from pydrake.math import RigidTransform, RollPitchYaw  # noqa: E402
 
-from shaping import objects  # noqa: E402
-from shaping.config import GraspConfig, Scenario  # noqa: E402
-from shaping.grasp import compute_grasp  # noqa: E402
-from shaping.sim_camera import DepthNoiseParams  # noqa: E402
-from shaping.reconstruction import ReconstructionError, align_rod, reconstruct  # noqa: E402
-from shaping.synthetic_view import arc_centreline, grasps_on_curve, render, tube_surface  # noqa: E402
+from shaping.cell import objects  # noqa: E402
+from shaping.cell.config import GraspConfig, Scenario  # noqa: E402
+from shaping.cell.grasp import compute_grasp  # noqa: E402
+from shaping.sim.camera import DepthNoiseParams  # noqa: E402
+from shaping.controller.reconstruction import ReconstructionError, align_rod, reconstruct  # noqa: E402
+from shaping.sim.synthetic_view import arc_centreline, grasps_on_curve, render, tube_surface  # noqa: E402
 
 CENTRE = np.array([0.6, 0.0, 0.35])
 VIEW_DIR = np.array([0.55, 0.0, 0.60]) / np.linalg.norm([0.55, 0.0, 0.60])  # from the object to the camera
@@ -145,7 +145,7 @@ def run_block(case, seed):
 
 def closed_loop():
     from shaping.closed_loop import run_shaping
-    from shaping.config import load_scenario
+    from shaping.cell.config import load_scenario
 
     import yaml
 

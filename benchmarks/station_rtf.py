@@ -36,8 +36,8 @@ def main() -> None:
 
     from pydrake.systems.analysis import Simulator
 
-    from shaping.config import load_scenario
-    from shaping.run import build_scripted_diagram
+    from shaping.cell.config import load_scenario
+    from shaping.scripted import build_scripted_diagram
 
     rows = []
     for n in args.nodes:
@@ -45,7 +45,7 @@ def main() -> None:
                                  f"{{plant_mesh: {{target_nodes: {n}}}}}")
         t0 = time.perf_counter()
         diagram, _, st, _, _ = build_scripted_diagram(scenario)
-        from shaping.sim_scoring import SimScoring
+        from shaping.sim.scoring import SimScoring
 
         plant_mesh = SimScoring(scenario).plant_mesh
         build = time.perf_counter() - t0

@@ -33,12 +33,12 @@ def main():
     ap.add_argument("--tasks", nargs="+", default=None)
     ap.add_argument("--out", default=str(HERE / "results" / "task_time.json"))
     args = ap.parse_args()
-    from shaping import threads
+    from shaping.controller import threads
 
     threads.configure()
 
     from shaping.closed_loop import run_shaping
-    from shaping.config import load_scenario, scenario_names
+    from shaping.cell.config import load_scenario, scenario_names
 
     path = HERE.parent / "diagrams" / "shaping.yaml"
     tasks = args.tasks or scenario_names(path)

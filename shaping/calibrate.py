@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping.config import GripperDisplacement, Keyframe, Scenario, ScriptedMotion
-from shaping.poses import SIDES, camera_pose
+from shaping.cell.config import GripperDisplacement, Keyframe, Scenario, ScriptedMotion
+from shaping.cell.poses import SIDES, camera_pose
 
 # (translation [m], roll-pitch-yaw [deg] about the grippers' midpoint), world frame: the held pair moves rigidly.
 # Turns matter: seen from one side only, the faces along the grippers' approach axis are few and small, and a
@@ -59,7 +59,7 @@ def gripper_boxes(directives_file: str) -> dict:
     from pydrake.geometry import Box, Role, SceneGraph
     from pydrake.multibody.plant import MultibodyPlant
 
-    from shaping.grasp import GRIPPER, load_arms
+    from shaping.cell.grasp import GRIPPER, load_arms
 
     plant = MultibodyPlant(0.0)
     sg = SceneGraph()
@@ -107,7 +107,7 @@ def green_points_C(rgb: np.ndarray, depth: np.ndarray, info) -> np.ndarray:
     depths), pixels without depth dropped."""
     import cv2
 
-    from shaping.perception import PerceptionParams, back_project, gripper_mask, hsv_of
+    from shaping.controller.perception import PerceptionParams, back_project, gripper_mask, hsv_of
 
     mask = gripper_mask(hsv_of(np.ascontiguousarray(rgb)), PerceptionParams())
     mask = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -179,16 +179,16 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import Demultiplexer, TrajectorySource
 
-    from shaping.cell_model import MakeCellModel
-    from shaping.grasp import forward_kinematics, grasp_frame
-    from shaping.images import depth_array, rgb_array
+    from shaping.cell.model import MakeCellModel
+    from shaping.cell.grasp import forward_kinematics, grasp_frame
+    from shaping.cell.images import depth_array, rgb_array
     from shaping.scripted_motion import make_joint_trajectory
     from shaping.station import MakeStation
 
     hardware = scenario.hardware.enabled if hardware is None else hardware
     link = None
     if hardware:
-        from shaping.hardware import HardwareLink
+        from shaping.hardware.lcm_station import HardwareLink
 
         link = HardwareLink.connect(scenario, lcm)
         cell = MakeCellModel(scenario, q_measured=link.first.q)
@@ -214,7 +214,7 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     # the gripper body frames from the grasp frames: X_WB = X_WG X_GB
     plant = cell.arms_plant
     pctx = plant.CreateDefaultContext()
-    from shaping.grasp import GRIPPER
+    from shaping.cell.grasp import GRIPPER
 
     X_GB = {}
     for side in SIDES:
@@ -258,10 +258,10 @@ def main(argv=None) -> int:
     ap.add_argument("--lcm_url", default=None)
     ap.add_argument("--out", default="camera_overlay.yaml", help="the scenario overlay written (YAML)")
     args = ap.parse_args(argv)
-    from shaping import threads
+    from shaping.controller import threads
 
     threads.configure()
-    from shaping.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)

@@ -20,9 +20,9 @@ import json
 import numpy as np
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
-from shaping.config import ScenarioError, load_scenario
-from shaping.run import strict_json
-from shaping.servo import STOP_REASONS
+from shaping.cell.config import ScenarioError, load_scenario
+from shaping.report import strict_json
+from shaping.controller.servo import STOP_REASONS
 
 SMALL = ("target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "
          "right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -10]}}, "

@@ -22,7 +22,8 @@ from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.trajectories import PiecewisePolynomial
 
-from shaping.grasp import SIDES, UnreachableError, solve_ik
+from shaping.cell.grasp import UnreachableError, solve_ik
+from shaping.cell.poses import SIDES
 
 
 def straight_poses(X0: dict, X1: dict, s: float) -> dict:
@@ -47,7 +48,7 @@ def kinematic_bound(plant: MultibodyPlant, q_start: np.ndarray, X_target: dict, 
     """The least time [s] for both grippers to go straight from where
     q_start puts them to X_target within |qdot| <= v_max, |qddot| <= a_max.
     Raises UnreachableError when the straight path leaves the joint limits."""
-    from shaping.grasp import forward_kinematics
+    from shaping.cell.grasp import forward_kinematics
 
     ctx = plant.CreateDefaultContext()
     X0 = forward_kinematics(plant, ctx, q_start)

@@ -14,8 +14,8 @@ import numpy as np
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.trajectories import PiecewisePolynomial
 
-from shaping.config import ScriptedMotion
-from shaping.grasp import Grasp, UnreachableError, displaced_pose, solve_ik
+from shaping.cell.config import ScriptedMotion
+from shaping.cell.grasp import Grasp, UnreachableError, displaced_pose, solve_ik
 
 
 class MotionError(ValueError):

@@ -13,10 +13,11 @@ import time
 import numpy as np
 from pydrake.geometry import Meshcat
 
-from shaping.config import GripperDisplacement, TargetConfig
-from shaping.estimator import FemShapeEstimator
-from shaping.fem import FemError
-from shaping.grasp import SIDES, Grasp, displaced_pose
+from shaping.cell.config import GripperDisplacement, TargetConfig
+from shaping.controller.estimator import FemShapeEstimator
+from shaping.controller.fem import FemError
+from shaping.cell.grasp import Grasp, target_poses
+from shaping.cell.poses import SIDES
 
 AXES = (("x", "translation", 0), ("y", "translation", 1), ("z", "translation", 2),
         ("roll", "rpy_deg", 0), ("pitch", "rpy_deg", 1), ("yaw", "rpy_deg", 2))
@@ -74,7 +75,7 @@ class TargetPicker:
         equilibrium there (the message says why). The message gives the
         element peak, which is what the stress limit is checked on."""
         t = self.target()
-        X = {s: displaced_pose(self.grasp.X_WG[s], getattr(t, s)) for s in SIDES}
+        X = target_poses(self.grasp, t)
         try:
             x, vm_element = self.estimator.predict(X)
         except FemError as e:

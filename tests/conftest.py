@@ -31,8 +31,8 @@ class SimCell:
 
 
 def make_sim_cell(scenario) -> SimCell:
-    from shaping.cell_model import MakeCellModel
-    from shaping.sim_scoring import SimScoring
+    from shaping.cell.model import MakeCellModel
+    from shaping.sim.scoring import SimScoring
     from shaping.station import MakeStation
 
     return SimCell(MakeStation(scenario), MakeCellModel(scenario), SimScoring(scenario))
@@ -40,6 +40,6 @@ def make_sim_cell(scenario) -> SimCell:
 
 @pytest.fixture(scope="session")
 def default_station():
-    from shaping.config import Scenario
+    from shaping.cell.config import Scenario
 
     return make_sim_cell(Scenario())

@@ -4,7 +4,7 @@ import textwrap
 
 import pytest
 
-from shaping.config import Scenario, ScenarioError, load_scenario
+from shaping.cell.config import Scenario, ScenarioError, load_scenario
 
 
 def _write(tmp_path, text):
@@ -103,7 +103,7 @@ def test_malformed_files_name_the_file_and_the_line(tmp_path):
 
 
 def test_settle_keys_are_checked():
-    from shaping.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError, load_scenario
 
     with pytest.raises(ScenarioError, match="settle_speed"):
         load_scenario(None, None, "{controller: {settle_speed: 0.0}}")
@@ -118,7 +118,7 @@ def test_drake_config_types_and_yaml_tags_from_a_file(tmp_path):
     import numpy as np
     from pydrake.math import RollPitchYaw
 
-    from shaping.poses import camera_pose
+    from shaping.cell.poses import camera_pose
 
     p = _write(tmp_path, """
         tagged:

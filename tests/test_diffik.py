@@ -5,10 +5,11 @@ import pytest
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
-from shaping.config import Scenario
-from shaping.diffik import FAULT, REACHED, STUCK, DiffIkLimits, DualArmDiffIk
-from shaping.grasp import SIDES, forward_kinematics, make_arms_plant
-from shaping.poses import apply_pose_step, pose_step
+from shaping.cell.config import Scenario
+from shaping.controller.diffik import FAULT, REACHED, STUCK, DiffIkLimits, DualArmDiffIk
+from shaping.cell.grasp import forward_kinematics, make_arms_plant
+from shaping.cell.poses import SIDES
+from shaping.cell.poses import apply_pose_step, pose_step
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +105,8 @@ def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms
 
 
 def test_no_setting_widens_the_hard_limits():
-    from shaping.diffik import HARD_ACCELERATION, DiffIkLimits
-    from shaping.grasp import make_arms_plant
+    from shaping.controller.diffik import HARD_ACCELERATION, DiffIkLimits
+    from shaping.cell.grasp import make_arms_plant
 
     plant = make_arms_plant("package://shaping_models/two_iiwa_green_grippers.dmd.yaml")
     lim = DiffIkLimits.from_plant(plant, velocity_fraction=3.0, acceleration=100.0, position_margin=-0.5)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping.config import Scenario
-from shaping.estimator import FemShapeEstimator, GripperPoses, ShapeCorrection
-from shaping.grasp import SIDES, make_arms_plant
+from shaping.cell.config import Scenario
+from shaping.controller.estimator import FemShapeEstimator, GripperPoses, ShapeCorrection
+from shaping.cell.grasp import make_arms_plant
+from shaping.cell.poses import SIDES
 
 
 @pytest.fixture(scope="module")

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping import objects
-from shaping.config import GraspConfig
-from shaping.fem import CorotatedFem, FemError, rigid_fit
-from shaping.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
-from shaping.mesh import MeshError, tet_signed_volumes
+from shaping.cell import objects
+from shaping.cell.config import GraspConfig
+from shaping.controller.fem import CorotatedFem, FemError, rigid_fit
+from shaping.cell.grasp import compute_grasp, holding_nodes, holding_targets, object_pose
+from shaping.cell.mesh import MeshError, tet_signed_volumes
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,7 @@ def test_tangent_is_the_symmetric_derivative_of_the_forces(sponge):
 def test_the_batched_tangent_products_are_the_single_ones(sponge):
     """hessian_vectors (all columns in one pass, vectorised over them) gives
     each column's hessian_vector."""
-    from shaping import _fem_kernels as k
+    from shaping.controller import _fem_kernels as k
 
     m, _, _ = sponge
     fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
@@ -100,7 +100,7 @@ def test_a_sequence_of_solves_repeats_exactly(sponge):
 def test_a_preconditioner_is_refreshed_once_its_drift_pays_for_it():
     import scipy.sparse as sp
 
-    from shaping.fem import SpdFactor
+    from shaping.controller.fem import SpdFactor
 
     f = SpdFactor(sp.identity(1800, format="csc") * 2.0)
     assert np.allclose(f.solve(np.ones(1800)), 0.5)

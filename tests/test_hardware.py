@@ -17,16 +17,16 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
-from shaping.config import Scenario, ScenarioError, load_scenario
-from shaping.hardware import ArrivalClock, FrameGate, IiwaCommandGate, MakeHardwareStation
-from shaping.signals import MotionStatus, RobotFault
+from shaping.cell.config import Scenario, ScenarioError, load_scenario
+from shaping.hardware.lcm_station import ArrivalClock, FrameGate, IiwaCommandGate, MakeLcmStation
+from shaping.cell.signals import MotionStatus, RobotFault
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_hardware_and_simulated_stations_export_the_same_ports(default_station):
     sim = default_station.diagram
-    hw = MakeHardwareStation(Scenario(), lcm=DrakeLcm("memq://"))
+    hw = MakeLcmStation(Scenario(), lcm=DrakeLcm("memq://"))
 
     def ports(d, out):
         n = d.num_output_ports() if out else d.num_input_ports()
@@ -75,6 +75,7 @@ def _gate_sim(timeout=0.05):
     b.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
     b.ExportInput(gate.GetInputPort("position"), "position")
     b.ExportOutput(gate.GetOutputPort("fault"), "fault")
+    b.ExportOutput(gate.GetOutputPort("fault_detail"), "fault_detail")
     d = b.Build()
     return lcm, d, gate
 
@@ -109,15 +110,16 @@ def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops()
     assert n_alive > 20
     assert robot.commands[-1].utime >= int(0.18 * 1e6)  # commands echo the status time
     np.testing.assert_allclose(robot.commands[-1].joint_position, 0.3)
-    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.NONE
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.NONE
     sim.AdvanceTo(t + 0.3)  # the robot is silent
-    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.STATUS_TIMEOUT
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.STATUS_TIMEOUT
     # nothing after the timeout: at most the ticks within 0.05 s (+ one step)
     assert len(robot.commands) - n_alive <= 12
     n = len(robot.commands)
     sim.AdvanceTo(t + 0.5)
     assert len(robot.commands) == n
-    assert "IIWA" not in gate.fault_detail and "no status on STATUS" in gate.fault_detail
+    detail = d.GetOutputPort("fault_detail").Eval(ctx)
+    assert "IIWA" not in detail and "no status on STATUS" in detail
 
 
 def test_the_gate_holds_the_last_safe_command_on_a_jump():
@@ -137,11 +139,11 @@ def test_the_gate_holds_the_last_safe_command_on_a_jump():
         robot.status(t)
         t += 0.01
         sim.AdvanceTo(t)
-    assert d.GetOutputPort("fault").Eval(ctx)[0] == RobotFault.UNSAFE_COMMAND
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.UNSAFE_COMMAND
     sent = np.array([c.joint_position for c in robot.commands])
     assert sent.max() <= 0.05 + 1e-12  # the jump never left the controller
     np.testing.assert_allclose(sent[-1], 0.05)  # holding
-    assert "velocity limit" in gate.fault_detail
+    assert "velocity limit" in d.GetOutputPort("fault_detail").Eval(ctx)
 
 
 def test_a_stale_camera_frame_goes_on_without_depth():
@@ -173,7 +175,7 @@ def test_the_servo_stops_on_a_robot_fault():
     s.servo.GetInputPort("motion_status").FixValue(ctx, AbstractValue.Make(MotionStatus.MOVING))
     for side in ("left", "right"):
         s.servo.GetInputPort(f"X_WG_{side}").FixValue(ctx, s.cell.grasp.X_WG[side])
-    s.servo.GetInputPort("robot_fault").FixValue(ctx, [float(RobotFault.STATUS_TIMEOUT)])
+    s.servo.GetInputPort("robot_fault").FixValue(ctx, AbstractValue.Make(RobotFault.STATUS_TIMEOUT))
     s.servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
     st = s.servo.GetOutputPort("servo_state").Eval(ctx)
     assert (st.phase, st.stop_reason) == ("stopped", "robot_status_timeout")
@@ -262,7 +264,9 @@ def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
 def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
     r = _rehearse("no_robot", tmp_path)
     assert r["controller_rc"] == 1 and r["report"] is None
-    assert "nothing received within hardware.connect_timeout_s = 1 s on IIWA_STATUS_LEFT" in r["controller_stderr"]
+    err = r["controller_stderr"]
+    assert "nothing received within hardware.connect_timeout_s = 1 s on iiwa_left status on IIWA_STATUS_LEFT" in err
+    assert "iiwa_right status on IIWA_STATUS_RIGHT" in err and "camera frames on" in err  # each one missing, named
     assert "Traceback" not in r["controller_stderr"]
 
 
@@ -279,7 +283,7 @@ def test_calibration_recovers_a_camera_moved_2_cm_and_2_degrees():
     from pydrake.math import RigidTransform, RollPitchYaw
 
     from shaping.calibrate import calibrate, overlay_yaml
-    from shaping.poses import camera_pose
+    from shaping.cell.poses import camera_pose
 
     noise = "camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}"
     believed = load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z", "{%s}" % noise)
@@ -303,31 +307,30 @@ def test_calibration_recovers_a_camera_moved_2_cm_and_2_degrees():
 
 
 def test_a_realsense_camera_that_is_not_there_is_a_clear_error():
-    from shaping.hardware import HardwareError
+    from shaping.hardware.lcm_station import HardwareError
 
     sc = load_scenario(scenario_text="{hardware: true, camera: {source: realsense}}")
     with pytest.raises(HardwareError, match="no RealSense camera found|pip install pyrealsense2"):
-        MakeHardwareStation(sc, lcm=DrakeLcm("memq://"))
+        MakeLcmStation(sc, lcm=DrakeLcm("memq://"))
 
 
 def _clocked_controller(status_timeout: float = 0.1):
     """A fake arm on an in-process LCM, a trivial controller simulator, and
     the HardwareLink that paces it on the arm's RobotClock."""
-    import types
 
     from pydrake.systems.primitives import ConstantVectorSource
 
-    from shaping.hardware import HardwareLink, RobotClock
+    from shaping.hardware.lcm_station import HardwareLink, RobotClock
 
     lcm = DrakeLcm("memq://")
     robot = _Robot(lcm, np.zeros(7))
-    station = types.SimpleNamespace(_robot_clock=RobotClock(lcm, "STATUS"))
     b = DiagramBuilder()
     b.AddSystem(ConstantVectorSource([0.0]))
     sim = Simulator(b.Build())
     sim.Initialize()
-    link = HardwareLink(None, None, load_scenario(scenario_text="{hardware: {status_timeout_s: %g}}" % status_timeout))
-    return robot, sim, link, station
+    link = HardwareLink(None, None, load_scenario(scenario_text="{hardware: {status_timeout_s: %g}}" % status_timeout),
+                        RobotClock(lcm, "STATUS"))
+    return robot, sim, link
 
 
 def test_the_controller_follows_the_robots_clock():
@@ -337,7 +340,7 @@ def test_the_controller_follows_the_robots_clock():
     see it)."""
     import threading
 
-    robot, sim, link, station = _clocked_controller()
+    robot, sim, link = _clocked_controller()
     stop_at, t_robot = [1.0], [0.0]
 
     def robot_loop():  # status every 5 ms of wall time, its clock at half speed, silent after stop_at[0] s
@@ -350,14 +353,14 @@ def test_the_controller_follows_the_robots_clock():
     thread = threading.Thread(target=robot_loop)
     thread.start()
     t0 = time.monotonic()
-    link.advance(sim, station, 0.3)
+    link.advance(sim, 0.3)
     wall = time.monotonic() - t0
     assert sim.get_context().get_time() == pytest.approx(0.3)
     assert 0.55 <= wall <= 0.9  # 0.3 s of the robot's time at half speed (less the first status's wait)
     thread.join()
     # the robot is silent now: the controller's time goes on with the wall clock
     t0 = time.monotonic()
-    link.advance(sim, station, 0.6)
+    link.advance(sim, 0.6)
     wall = time.monotonic() - t0
     assert sim.get_context().get_time() == pytest.approx(0.6)
     assert 0.25 <= wall <= 0.6
@@ -395,7 +398,7 @@ def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_control
     (it must not sweep through the jump faster than real time)."""
     import threading
 
-    robot, sim, link, station = _clocked_controller()
+    robot, sim, link = _clocked_controller()
 
     def robot_loop(jump_at: float, jump: float, stop_at: float):  # a real-time robot whose clock jumps once
         t0 = time.monotonic()
@@ -407,7 +410,7 @@ def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_control
         thread = threading.Thread(target=robot_loop, args=(0.2, jump, 0.8))
         thread.start()
         t_start, t0 = sim.get_context().get_time(), time.monotonic()
-        link.advance(sim, station, t_start + 0.5)
+        link.advance(sim, t_start + 0.5)
         wall = time.monotonic() - t0
         thread.join()
         assert sim.get_context().get_time() == pytest.approx(t_start + 0.5)

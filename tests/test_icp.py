@@ -5,12 +5,14 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping.config import Scenario
-from shaping.estimator import FemShapeEstimator, ShapeCorrection
-from shaping.grasp import SIDES, forward_kinematics
-from shaping.icp import IcpCorrection, IcpParams, SurfaceSampler, correct_shape, icp_align
-from shaping.poses import apply_pose_step
-from shaping.signals import IcpStatus
+from shaping.cell.config import Scenario
+from shaping.controller.estimator import FemShapeEstimator, ShapeCorrection
+from shaping.cell.grasp import forward_kinematics
+from shaping.cell.poses import SIDES
+from shaping.cell.registration import SurfaceSampler, icp_align
+from shaping.controller.correction import IcpCorrection, IcpParams, correct_shape
+from shaping.cell.poses import apply_pose_step
+from shaping.cell.signals import IcpStatus
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def test_icp_recovers_a_known_rigid_offset(model):
     off = RigidTransform(RollPitchYaw(0.02, -0.015, 0.03), [0.006, -0.004, 0.005])
     cloud = _seen_cloud(st, sampler, x, noise=0.001)
     cloud = cloud @ off.rotation().matrix().T + off.translation()
-    T, fit = icp_align(cloud, pts, nrm, IcpParams())
+    T, fit = icp_align(cloud, pts, nrm, IcpParams().align)
     residual = RigidTransform(T) @ off
     assert np.linalg.norm(residual.translation()) < 0.002
     assert residual.rotation().ToAngleAxis().angle() < np.radians(0.5)
@@ -114,8 +116,8 @@ def test_no_cloud_keeps_the_prediction(model):
 def test_a_jumping_icp_is_rejected(model):
     """The rendered flat sponge: point-to-plane ICP is singular along the
     faces and flies off; the jump is not applied."""
-    from shaping.perception import object_cloud
-    from shaping.images import depth_array, rgb_array
+    from shaping.controller.perception import object_cloud
+    from shaping.cell.images import depth_array, rgb_array
 
     st, est, X0, sampler = model
     ctx = st.diagram.CreateDefaultContext()
@@ -126,7 +128,7 @@ def test_a_jumping_icp_is_rejected(model):
                             None)
     x0, _ = est.predict(X0)
     pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x0))
-    T, _ = icp_align(cloud, pts, nrm, IcpParams(method="point_to_plane", max_translation=0.01))
+    T, _ = icp_align(cloud, pts, nrm, IcpParams(method="point_to_plane", max_translation=0.01).align)
     r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
                       IcpParams(use_transform=True))
     assert np.linalg.norm(r.X_MC.translation()) < 0.01  # whatever the raw ICP did, no jump came out

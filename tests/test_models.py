@@ -5,9 +5,10 @@ import os
 import numpy as np
 import pytest
 
-from shaping import objects
-from shaping.config import GraspConfig, StationConfig
-from shaping.grasp import (SIDES, UnreachableError, compute_grasp, forward_kinematics, make_arms_plant,
+from shaping.cell import objects
+from shaping.cell.config import GraspConfig, StationConfig
+from shaping.cell.poses import SIDES
+from shaping.cell.grasp import (UnreachableError, compute_grasp, forward_kinematics, make_arms_plant,
                            object_pose, solve_ik)
 
 DIRECTIVES = StationConfig().directives_file

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from shaping import objects
-from shaping.mesh import MeshError, ObjectMesh, read_vtk, write_vtk
+from shaping.cell import objects
+from shaping.cell.mesh import MeshError, ObjectMesh, read_vtk, write_vtk
 
 
 @pytest.mark.parametrize("target", [100, 374, 579])

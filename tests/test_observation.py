@@ -5,13 +5,14 @@ known answers."""
 import numpy as np
 import pytest
 
-from shaping.cloud_fit import CloudFit, FitParams, FitState, systematic_residual
-from shaping.config import MaterialConfig, Scenario
-from shaping.estimator import FemShapeEstimator, ShapeCorrection
-from shaping.grasp import SIDES, forward_kinematics
-from shaping.icp import SurfaceSampler
-from shaping.observation import TargetView, default_threshold
-from shaping.poses import apply_pose_step
+from shaping.controller.cloud_fit import CloudFit, FitParams, FitState, systematic_residual
+from shaping.cell.config import MaterialConfig, Scenario
+from shaping.controller.estimator import FemShapeEstimator, ShapeCorrection
+from shaping.cell.grasp import forward_kinematics
+from shaping.cell.poses import SIDES
+from shaping.cell.registration import SurfaceSampler
+from shaping.controller.observation import TargetView, default_threshold
+from shaping.cell.poses import apply_pose_step
 
 COMPRESS = np.r_[0, -0.02, 0, np.radians(15), 0, 0, 0, 0.02, 0, -np.radians(15), 0, 0]
 

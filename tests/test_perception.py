@@ -8,9 +8,9 @@ import pytest
 from pydrake.math import RigidTransform
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
-from shaping.grasp import SIDES
-from shaping.mesh import boundary_triangles
-from shaping.perception import (
+from shaping.cell.poses import SIDES
+from shaping.cell.mesh import boundary_triangles
+from shaping.controller.perception import (
     CameraPerception,
     PerceptionError,
     PerceptionParams,
@@ -18,8 +18,8 @@ from shaping.perception import (
     hsv_of,
     object_cloud,
 )
-from shaping.sim_camera import DepthNoise, DepthNoiseParams, noisy_depth
-from shaping.images import depth_array, rgb_array
+from shaping.sim.camera import DepthNoise, DepthNoiseParams, noisy_depth
+from shaping.cell.images import depth_array, rgb_array
 
 DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
 
@@ -133,7 +133,7 @@ def test_depth_noise_is_d435_like_and_repeatable():
 def test_a_thin_object_wins_over_the_table_behind_it():
     """The PLA piece covers fewer pixels between the grippers than the brown
     table under it; the colour is judged near the line between the grippers."""
-    from shaping.config import load_scenario
+    from shaping.cell.config import load_scenario
     from conftest import make_sim_cell
 
     st = make_sim_cell(load_scenario(DIAGRAMS / "station.yaml", "pla_hold"))

@@ -11,18 +11,18 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping import objects
-from shaping.config import GraspConfig, Scenario, ScenarioError, load_scenario
-from shaping.grasp import compute_grasp
-from shaping.sim_camera import DepthNoiseParams
-from shaping.reconstruction import (
+from shaping.cell import objects
+from shaping.cell.config import GraspConfig, Scenario, ScenarioError, load_scenario
+from shaping.cell.grasp import compute_grasp
+from shaping.sim.camera import DepthNoiseParams
+from shaping.controller.reconstruction import (
     ReconstructionError,
     align_rod,
     object_frame,
     reconstruct,
     skeleton_path,
 )
-from shaping.synthetic_view import arc_centreline, grasps_on_curve, render, tube_surface
+from shaping.sim.synthetic_view import arc_centreline, grasps_on_curve, render, tube_surface
 
 ROOT = Path(__file__).resolve().parents[1]
 CENTRE = np.array([0.6, 0.0, 0.35])
@@ -215,7 +215,7 @@ def test_sim_camera_back_projection_lands_on_the_rendered_surface():
     """The station's intrinsics are in the pixel-centre convention that
     perception back-projects with (Drake's VTK renders half a pixel off the
     principal point it is given): a box's top face comes back at its height."""
-    from shaping.perception import back_project
+    from shaping.controller.perception import back_project
 
     mesh = objects.make_object_mesh("sponge", {}, target_nodes=300)
     g = compute_grasp(mesh, RigidTransform(CENTRE), GraspConfig())
@@ -230,7 +230,7 @@ def test_sim_camera_back_projection_lands_on_the_rendered_surface():
 
 
 def test_a_rod_held_bent_is_refused_as_the_loop_s_model():
-    from shaping.camera_model import controller_model
+    from shaping.controller.camera_model import controller_model
 
     view, _ = _rod_view(0.015, 0.5, bend_deg=70.0, towards=IMAGE_UP)
     rec = _rec(view)
@@ -243,7 +243,7 @@ def test_a_rod_held_bent_is_refused_as_the_loop_s_model():
     lo, hi = mesh_O.extent()
     assert hi[1] - lo[1] == pytest.approx(rec.length, rel=0.01)
     # the model's ends sit in the measured grippers: its holding boxes hold nodes on both sides
-    from shaping.grasp import holding_nodes
+    from shaping.cell.grasp import holding_nodes
 
     held = holding_nodes(grasp, mesh_W.nodes)
     assert len(held["left"]) > 5 and len(held["right"]) > 5

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import yaml
 
-from shaping.config import load_scenario
+from shaping.cell.config import load_scenario
 from shaping.closed_loop import run_shaping
-from shaping.run import run_scripted
+from shaping.scripted import run_scripted
 
 DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
 CASES = [(f.name, name) for f in sorted(DIAGRAMS.glob("*.yaml")) for name in yaml.safe_load(f.read_text())]

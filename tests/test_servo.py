@@ -5,11 +5,11 @@ import pytest
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from shaping.config import ControllerConfig
-from shaping.grasp import SIDES
-from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
-from shaping.signals import IcpStatus, MotionStatus, ShapeQuality
-from shaping.servo import (
+from shaping.cell.config import ControllerConfig
+from shaping.cell.poses import SIDES
+from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
+from shaping.cell.signals import IcpStatus, MotionStatus, ShapeQuality
+from shaping.controller.servo import (
     DataWindow,
     PcaServo,
     control_step,
@@ -175,7 +175,7 @@ def _tick(servo, ctx):
 def _run_servo(observed=None, max_blind=10, iterations=40):
     """Drives a servo over the fake model; `observed(i)` gives the observed
     error vector fed at measurement i (None: the camera is off)."""
-    from shaping.diffik import MOVING, REACHED
+    from shaping.controller.diffik import MOVING, REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     predict = _fake_predictor()
@@ -223,7 +223,7 @@ def test_success_needs_the_camera_to_see_the_object_at_the_target():
 
 
 def test_servo_system_steps_toward_the_target_and_stops_converged():
-    from shaping.diffik import MOVING, REACHED
+    from shaping.controller.diffik import MOVING, REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     predict = _fake_predictor()
@@ -251,7 +251,7 @@ def test_servo_system_steps_toward_the_target_and_stops_converged():
 
 
 def test_servo_stops_on_stress_fault_and_budget():
-    from shaping.diffik import REACHED
+    from shaping.controller.diffik import REACHED
 
     predict = _fake_predictor(stress_scale=1e4)
     target_dr = np.r_[0.02, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
@@ -298,7 +298,7 @@ def test_no_success_while_the_camera_contradicts_the_model():
     """The observed error is under its threshold but the shape source says
     its corrected model does not explain the cloud (a fit rejected): the
     model's e is not evidence, so the run does not converge."""
-    from shaping.diffik import REACHED
+    from shaping.controller.diffik import REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     predict = _fake_predictor()
@@ -320,7 +320,7 @@ def test_no_success_on_the_measurement_that_re_identified_the_material():
     """The model's e and the camera both say the target is met, but the fit
     switched the model's nu on this measurement: the claim waits for a
     model that has settled (the next measurement, unchanged)."""
-    from shaping.diffik import REACHED
+    from shaping.controller.diffik import REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     predict = _fake_predictor()
@@ -342,7 +342,7 @@ def test_the_shape_is_measured_once_the_grippers_have_come_to_rest():
     """After a step the servo waits at least settle_time, then until the
     measured grippers move slower than settle_speed (at most
     max_settle_time): a gripper still swinging is not measured."""
-    from shaping.diffik import MOVING, REACHED
+    from shaping.controller.diffik import MOVING, REACHED
 
     cfg = ControllerConfig(num_samples=15, settle_time=0.02, settle_speed=0.002, max_settle_time=0.2)
     predict = _fake_predictor()

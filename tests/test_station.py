@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from shaping.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
-from shaping.grasp import SIDES, forward_kinematics
-from shaping.images import depth_array, rgb_array
-from shaping.run import build_scripted_diagram
-from shaping.poses import look_at
+from shaping.cell.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
+from shaping.cell.grasp import forward_kinematics
+from shaping.cell.poses import SIDES
+from shaping.cell.images import depth_array, rgb_array
+from shaping.scripted import build_scripted_diagram
+from shaping.cell.poses import look_at
 from shaping.station import MakeStation
 
 HARDWARE_PORTS = [
@@ -55,7 +56,7 @@ def test_held_at_rest_and_plant_mesh_differs_from_model(default_station):
 def test_a_commanded_stretch_moves_the_held_vertices_with_the_grippers():
     scenario = load_scenario("diagrams/station.yaml", "sponge_stretch")
     diagram, cell, st, logs, _ = build_scripted_diagram(scenario)
-    from shaping.sim_scoring import SimScoring
+    from shaping.sim.scoring import SimScoring
 
     scoring = SimScoring(scenario)
     sim = Simulator(diagram)
@@ -130,7 +131,7 @@ def test_look_at_builds_a_drake_camera_frame():
 
 
 def test_meshcat_shows_the_deformed_object():
-    from shaping.run import make_meshcat
+    from shaping.viewer import make_meshcat
 
     meshcat = make_meshcat()
     assert meshcat.web_url().startswith("http://localhost")
@@ -165,10 +166,10 @@ def test_the_camera_sees_the_fine_visual_surface():
     import open3d as o3d
     from pydrake.systems.analysis import Simulator
 
-    from shaping.config import load_scenario
-    from shaping.mesh import barycentric_coordinates, boundary_triangles
-    from shaping.images import depth_array
-    from shaping.station import embedded_surface, sim_object_mesh
+    from shaping.cell.config import load_scenario
+    from shaping.cell.mesh import barycentric_coordinates, boundary_triangles
+    from shaping.cell.images import depth_array
+    from shaping.sim.station import embedded_surface, sim_object_mesh
 
     from conftest import make_sim_cell
 

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 from pydrake.geometry import Meshcat, MeshcatParams
 
-from shaping.config import Scenario
-from shaping.estimator import FemShapeEstimator
-from shaping.grasp import SIDES, displaced_pose
+from shaping.cell.config import Scenario
+from shaping.controller.estimator import FemShapeEstimator
+from shaping.cell.grasp import displaced_pose
+from shaping.cell.poses import SIDES
 from shaping.target_picker import TargetPicker, slider_name, stress_colors
 
 

@@ -13,11 +13,12 @@ the last test shows this check would catch.
 import numpy as np
 import pytest
 
-from shaping import objects
-from shaping.config import GraspConfig, GripperDisplacement, MaterialConfig
-from shaping.fem import CorotatedFem
-from shaping.grasp import SIDES, compute_grasp, displaced_pose, holding_nodes, holding_targets, object_pose
-from shaping.validation import blended_start, drake_equilibrium
+from shaping.cell import objects
+from shaping.cell.config import GraspConfig, GripperDisplacement, MaterialConfig
+from shaping.controller.fem import CorotatedFem
+from shaping.cell.grasp import compute_grasp, displaced_pose, holding_nodes, holding_targets, object_pose
+from shaping.cell.poses import SIDES
+from shaping.sim.validation import blended_start, drake_equilibrium
 
 TOL_M = 2e-4
 CASES = {

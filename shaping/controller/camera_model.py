@@ -16,19 +16,19 @@ import dataclasses
 import numpy as np
 from pydrake.math import RigidTransform
 
-from shaping import objects
-from shaping.cell_model import CellModel
-from shaping.config import Scenario
-from shaping.grasp import SIDES, Grasp, compute_grasp, forward_kinematics
-from shaping.mesh import ObjectMesh
-from shaping.reconstruction import (
+from shaping.cell import objects
+from shaping.cell.model import CellModel
+from shaping.cell.config import Scenario
+from shaping.cell.grasp import Grasp, compute_grasp, forward_kinematics
+from shaping.cell.poses import SIDES
+from shaping.cell.mesh import ObjectMesh
+from shaping.controller.reconstruction import (
     Reconstruction,
     ReconstructionError,
     ReconstructionParams,
-    expected_class,
     reconstruct,
 )
-from shaping.images import depth_array, rgb_array
+from shaping.cell.images import depth_array, rgb_array
 
 
 def first_frame(station, cell: CellModel, context=None):
@@ -52,13 +52,13 @@ def reconstruct_at_station(station, cell: CellModel, scenario: Scenario, frame=N
     """The reconstruction of the station's first frame (`frame`, from
     `first_frame`, when the caller has it already: rendering it costs)."""
     kind = scenario.object.kind
-    if expected_class(kind) is None:
+    if objects.expected_class(kind) is None:
         raise ReconstructionError(f"the camera builds models of rods (foam_noodle, rope) and blocks (sponge, "
                                   f"thin_convoluted_foam, convoluted_foam), not of a {kind}")
     rgb, depth, X_WG = frame if frame is not None else first_frame(station, cell)
     params = ReconstructionParams(depth_noise_at_1m=scenario.vision.expected_depth_noise_at_1m)
     return reconstruct(rgb, depth, cell.camera_info, cell.X_WC, X_WG, scenario.grasp.depth,
-                       expect=expected_class(scenario.object.kind), wave=_wave(scenario), params=params)
+                       expect=objects.expected_class(scenario.object.kind), wave=_wave(scenario), params=params)
 
 
 def model_size(rec: Reconstruction, scenario: Scenario) -> dict:

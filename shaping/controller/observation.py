@@ -35,8 +35,8 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from scipy.spatial import cKDTree
 
-from shaping.knn import Neighbours
-from shaping.mesh import ObjectMesh
+from shaping.controller.knn import Neighbours
+from shaping.cell.mesh import ObjectMesh
 
 
 @dataclasses.dataclass(frozen=True)

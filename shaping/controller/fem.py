@@ -49,8 +49,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from shaping import _fem_kernels as _k
-from shaping.mesh import tet_signed_volumes, validate_tet_mesh
+from shaping.controller import _fem_kernels as _k
+from shaping.cell.mesh import tet_signed_volumes, validate_tet_mesh
 
 
 class FemError(RuntimeError):

@@ -19,7 +19,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
-from shaping.hardware import HardwareError
+from shaping.hardware.errors import HardwareError
 
 _PIPELINES: dict = {}
 

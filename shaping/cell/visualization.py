@@ -6,7 +6,7 @@ from __future__ import annotations
 from pydrake.geometry import Meshcat, Rgba
 from pydrake.systems.framework import LeafSystem
 
-from shaping.mesh import ObjectMesh
+from shaping.cell.mesh import ObjectMesh
 
 
 class DeformableMeshcatVisualizer(LeafSystem):

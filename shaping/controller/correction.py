@@ -57,13 +57,14 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from shaping.cloud_fit import CloudFit, FitParams, FitState
-from shaping.estimator import ShapeCorrection
-from shaping.fem import FemError
-from shaping.grasp import SIDES
-from shaping.knn import knn
-from shaping.mesh import ObjectMesh
-from shaping.signals import IcpStatus, ShapeQuality
+from shaping.controller.cloud_fit import CloudFit, FitParams, FitState
+from shaping.controller.estimator import NO_MEMORY, ShapeCorrection, ShapeMemory
+from shaping.controller.fem import FemError
+from shaping.cell.poses import SIDES
+from shaping.controller.knn import knn
+from shaping.cell.mesh import ObjectMesh
+from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
+from shaping.cell.signals import IcpStatus, ShapeQuality
 
 STATUS = tuple(IcpStatus)  # the statuses, in a fixed order (benchmark tables)
 CORRECTIONS = ("least_squares", "paper")
@@ -80,7 +81,7 @@ class IcpParams:
     max_translation: float = 0.03  # larger ICP motions are rejected [m]
     max_rotation_deg: float = 10.0
     min_points: int = 50
-    surface_spacing: float = 0.004  # model surface sampled about this densely [m]
+    surface_spacing: float = SURFACE_SPACING  # model surface sampled about this densely [m]
     method: str = "point_to_plane"  # the paper's; "point_to_point" is the fallback (module doc)
     use_transform: bool = False  # correct against the ICP-aligned cloud (the paper) or the cloud as seen
     outlier_distance: float = 0.05  # cloud points farther than this from the model are not the object [m]
@@ -94,9 +95,15 @@ class IcpParams:
     report_icp_targets: int = 4000  # ... onto at most about this many surface samples (every k-th)
     fit: FitParams = FitParams()
 
+    @property
+    def align(self) -> AlignParams:
+        """The rigid alignment's part of these settings."""
+        return AlignParams(self.fitness_distance, self.icp_distance, self.icp_iterations, self.max_translation,
+                           self.max_rotation_deg, self.method)
+
 
 @dataclasses.dataclass(frozen=True)
-class CorrectionMemory:
+class CorrectionMemory(ShapeMemory):
     """Corrections kept from one iteration to the next, relative to the
     model's uncorrected prediction: node offsets (k, 3) and the grippers'
     holding offsets (2, 3). What the camera taught the model about a
@@ -129,7 +136,7 @@ class IcpResult:
     status: IcpStatus
     correction: ShapeCorrection
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
-    memory: object = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
+    memory: ShapeMemory = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
     memory_used: bool = False  # the last iteration's corrections were kept
     cloud: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # the object's points used
     nu_estimate: float = float("nan")  # the whole-cloud fit's Poisson ratio
@@ -140,87 +147,12 @@ class IcpResult:
     material_changed: bool = False  # the fit switched the model's nu this iteration
 
 
-class SurfaceSampler:
-    """Fixed points on the visual mesh's triangles (about one per
-    spacing^2, at least one per triangle), moving with the mesh through
-    their barycentric coordinates; normals are the triangles'."""
-
-    def __init__(self, mesh: ObjectMesh, spacing: float, seed: int = 0):
-        self.mesh = mesh
-        tri = mesh.visual_tris
-        v = mesh.visual_nodes
-        area = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
-        counts = np.maximum(1, np.round(area / spacing ** 2)).astype(int)
-        rng = np.random.default_rng(seed)
-        self.tri_of = np.repeat(np.arange(len(tri)), counts)
-        r1, r2 = rng.random((2, len(self.tri_of)))
-        s = np.sqrt(r1)
-        self.w = np.column_stack([1 - s, s * (1 - r2), s * r2])
-
-    def points_normals(self, visual_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        v = visual_positions[self.mesh.visual_tris]  # (t, 3, 3)
-        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
-        vt = v[self.tri_of]
-        return np.einsum("kj,kji->ki", self.w, vt), n[self.tri_of]
-
-
-def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
-    if normals is not None:
-        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
-    return pc
-
-
-def icp_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: IcpParams,
-              init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float]:
-    """Point-to-plane ICP of the cloud onto the model surface: the 4x4
-    transform cloud -> model and the fitness at `fitness_distance` (NaN
-    unless `evaluate`: a caller that judges the fitness itself skips a
-    second nearest-neighbour pass)."""
-    reg = o3d.pipelines.registration
-    src, dst = _cloud(cloud), _cloud(surf_pts, surf_normals)
-    init = np.eye(4) if init is None else init
-    if p.method == "point_to_plane":
-        est = reg.TransformationEstimationPointToPlane()
-    elif p.method == "point_to_point":
-        est = reg.TransformationEstimationPointToPoint()
-
-    else:
-        raise ValueError(f"unknown ICP method '{p.method}' (point_to_plane or point_to_point)")
-    res = reg.registration_icp(src, dst, p.icp_distance, init, est,
-                               reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations))
-    if not evaluate:
-        return np.asarray(res.transformation), float("nan")
-    ev = reg.evaluate_registration(src, dst, p.fitness_distance, res.transformation)
-    return np.asarray(res.transformation), float(ev.fitness)
-
-
-def robust_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: IcpParams,
-                 init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float, bool]:
-    """ICP with the configured method; if that jumps, point-to-point; if that
-    jumps too, the identity (rejected). Returns (T, fitness at T, rejected);
-    the fitness is NaN unless `evaluate`."""
-    T, fit = icp_align(cloud, surf_pts, surf_normals, p, init, evaluate)
-    if _is_jump(T, p) and p.method != "point_to_point":
-        T, fit = icp_align(cloud, surf_pts, surf_normals, dataclasses.replace(p, method="point_to_point"), init,
-                           evaluate)
-    if _is_jump(T, p) or not np.isfinite(T).all():
-        return np.eye(4), (fitness(cloud, surf_pts, np.eye(4), p.fitness_distance) if evaluate else float("nan")), True
-    return T, fit, False
-
-
-def fitness(cloud: np.ndarray, surf_pts: np.ndarray, T: np.ndarray, distance: float) -> float:
-    reg = o3d.pipelines.registration
-    return float(reg.evaluate_registration(_cloud(cloud), _cloud(surf_pts), distance, T).fitness)
-
-
 def farthest_pair(cloud: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, int, float]:
     """Eq. 11: pair each cloud point with its nearest visual node; the pair
     farthest apart. Returns (p*, index of n*, distance)."""
-    d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(nodes)))
+    d = np.asarray(open3d_cloud(cloud).compute_point_cloud_distance(open3d_cloud(nodes)))
     k = int(np.argmax(d))
-    tree = o3d.geometry.KDTreeFlann(_cloud(nodes))
+    tree = o3d.geometry.KDTreeFlann(open3d_cloud(nodes))
     _, idx, _ = tree.search_knn_vector_3d(cloud[k], 1)
     return cloud[k], int(idx[0]), float(d[k])
 
@@ -229,11 +161,6 @@ def correction_slice(x: np.ndarray, n_star: np.ndarray, axis: np.ndarray, halfwi
     """Eq. 12: tet nodes within halfwidth of the plane through n* normal to the axis."""
     a = np.asarray(axis, float) / np.linalg.norm(axis)
     return np.flatnonzero(np.abs((x - n_star) @ a) <= halfwidth)
-
-
-def _is_jump(T: np.ndarray, p: IcpParams) -> bool:
-    angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
-    return bool(np.linalg.norm(T[:3, 3]) > p.max_translation or angle > p.max_rotation_deg)
 
 
 Predictor = Callable[..., np.ndarray]  # (X_WG, correction[, x0]) -> tet positions (n, 3)
@@ -251,11 +178,11 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     # The grippers are measured, so the object is near the model: a point far
     # from it is something else (a surface of the object's colour behind it).
-    d = np.asarray(_cloud(cloud).compute_point_cloud_distance(_cloud(pts)))
+    d = np.asarray(open3d_cloud(cloud).compute_point_cloud_distance(open3d_cloud(pts)))
     cloud = cloud[d <= p.outlier_distance]
     if len(cloud) < p.min_points:
         return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none)
-    T, fit, rejected = robust_align(cloud, pts, nrm, p)
+    T, fit, rejected = robust_align(cloud, pts, nrm, p.align)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
     if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
         T, rejected = np.eye(4), True
@@ -304,7 +231,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
         if rejected:  # a distrusted alignment stays off: judge the corrected model in place
             fit = fitness(cloud, pts, T, p.fitness_distance)
         else:
-            T, fit, rejected = robust_align(cloud, pts, nrm, p, init=T)
+            T, fit, rejected = robust_align(cloud, pts, nrm, p.align, init=T)
     if p.use_transform:
         X_MC = RigidTransform(_rotation(T), T[:3, 3])
     if failed:
@@ -347,7 +274,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     # fourth of them a quarter of that, for a transform that is only reported
     every = max(1, -(-len(pts) // p.report_icp_targets))
     T, _, _ = robust_align(few, pts[::every], nrm[::every],
-                           dataclasses.replace(p, icp_iterations=p.report_icp_iterations), evaluate=False)
+                           dataclasses.replace(p.align, icp_iterations=p.report_icp_iterations), evaluate=False)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
     # nearest-sample distances within fitness_distance
@@ -453,7 +380,7 @@ class IcpCorrection(LeafSystem):
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
-        self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(object()))
+        self._mem = self.DeclareAbstractInputPort("memory", AbstractValue.Make(NO_MEMORY))
         # the estimator's correction_applied: with prediction_corrected, 0 means the kept
         # correction could not be solved with and tet_positions is the plain prediction
         self._applied = self.DeclareVectorInputPort("correction_applied", 1)
@@ -467,7 +394,7 @@ class IcpCorrection(LeafSystem):
         self.DeclareAbstractOutputPort("X_MC", lambda: AbstractValue.Make(RigidTransform()),
                                        lambda c, o: o.set_value(self._get(c).X_MC),
                                        prerequisites_of_calc={self._result.ticket()})
-        self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(object()),
+        self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(NO_MEMORY),
                                        lambda c, o: o.set_value(self._get(c).memory),
                                        prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort(

@@ -25,7 +25,7 @@ from pydrake.common.schema import Transform
 from pydrake.lcm import DrakeLcmParams
 from pydrake.manipulation import IiwaDriver
 
-from shaping import objects
+from shaping.cell import objects
 
 
 class ScenarioError(ValueError):
@@ -697,11 +697,9 @@ def validate_scenario(s: Scenario) -> None:
         raise ScenarioError("plant_mesh.from_camera: only the controller's model (model_mesh) can come from the "
                             "camera; the simulated object is what `object` says")
     if s.model_mesh.from_camera:
-        from shaping.reconstruction import expected_class
-
         if any(s.model_offset.translation) or any(s.model_offset.rpy_deg):
             raise ScenarioError("model_offset does not apply with model_mesh.from_camera: the camera places the model")
-        if expected_class(s.object.kind) is None:
+        if objects.expected_class(s.object.kind) is None:
             raise ScenarioError(f"model_mesh.from_camera builds rods (foam_noodle, rope) and blocks (sponge, "
                                 f"thin_convoluted_foam, convoluted_foam), not a {s.object.kind}")
     for name in ("plant_material", "estimator_material"):

@@ -11,6 +11,7 @@ object whose frame O has its long axis along +y, the left gripper holds the
 from __future__ import annotations
 
 import dataclasses
+import functools
 from importlib import resources
 from pathlib import Path
 
@@ -22,9 +23,9 @@ from pydrake.multibody.parsing import LoadModelDirectives, Parser, ProcessModelD
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.solvers import Solve
 
-from shaping.config import GraspConfig, GripperDisplacement
-from shaping.mesh import ObjectMesh
-from shaping.poses import SIDES
+from shaping.cell.config import GraspConfig, GripperDisplacement
+from shaping.cell.mesh import ObjectMesh
+from shaping.cell.poses import SIDES
 
 ARM = {"left": "iiwa_left", "right": "iiwa_right"}
 GRIPPER = {"left": "gripper_left", "right": "gripper_right"}
@@ -72,9 +73,12 @@ def load_arms(plant: MultibodyPlant, directives_file: str):
     return ProcessModelDirectives(LoadModelDirectives(path), plant, parser)
 
 
+@functools.lru_cache(maxsize=4)
 def make_arms_plant(directives_file: str) -> MultibodyPlant:
     """A finalized kinematic plant of arms + grippers + table, no object: the
-    controller's view of the robot (forward kinematics, Jacobians, IK)."""
+    controller's view of the robot (forward kinematics, Jacobians, IK).
+    Parsed once per directives file and shared: a finalized plant does not
+    change, and each user makes its own contexts."""
     plant = MultibodyPlant(0.0)
     load_arms(plant, directives_file)
     plant.Finalize()
@@ -128,8 +132,12 @@ class Grasp:
 
 def compute_grasp(mesh_O: ObjectMesh, X_WO: RigidTransform, cfg: GraspConfig) -> Grasp:
     """Grasp frames at `depth`/2 from each end of the object's long (y) axis,
-    holding boxes covering the last `depth` metres and the whole section."""
-    lo, hi = mesh_O.extent()
+    holding boxes covering the last `depth` metres and the whole section.
+    The ends and the section are the object's surface (the mesh's visual
+    surface), not its tets: a coarse rod's tets are shorter than the rod by
+    a millimetre or more, and the grasp must not move with the resolution
+    of whichever mesh plans it."""
+    lo, hi = mesh_O.visual_nodes.min(axis=0), mesh_O.visual_nodes.max(axis=0)
     length = hi[1] - lo[1]
     if cfg.depth * 2 >= length:
         raise ValueError(
@@ -160,13 +168,18 @@ class GraspPlan:
     q_grasp: np.ndarray  # (14,)
 
 
-def plan_grasp(scenario, arms_plant: MultibodyPlant) -> GraspPlan:
+def plan_grasp(scenario, arms_plant: MultibodyPlant | None = None) -> GraspPlan:
     """The scenario's grasp: the catalogue object at `object.position` /
-    `rpy_deg`, held `grasp.depth` from each end, reached by IK."""
-    from shaping.objects import scenario_mesh
+    `rpy_deg`, held `grasp.depth` from each end, reached by IK. It is the
+    simulated world's (the object as the plant meshes it; the grasp comes
+    from its surface, the same at any resolution) and is planned once per
+    run: the station, the controller's cell model and the scoring are each
+    handed it. On hardware the measured joints take its place."""
+    from shaping.cell.objects import scenario_mesh
 
+    arms_plant = arms_plant or make_arms_plant(scenario.station.directives_file)
     X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
-    grasp = compute_grasp(scenario_mesh(scenario.object, scenario.model_mesh), X_WO, scenario.grasp)
+    grasp = compute_grasp(scenario_mesh(scenario.object, scenario.plant_mesh), X_WO, scenario.grasp)
     q = solve_ik(arms_plant, grasp.X_WG, joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
                  position_tolerance=1e-6, angle_tolerance=1e-5)
     return GraspPlan(X_WO, grasp, q)
@@ -177,6 +190,12 @@ def displaced_pose(X_WG0: RigidTransform, d: GripperDisplacement) -> RigidTransf
     about the grasp point (roll-pitch-yaw in degrees, world axes)."""
     R = RollPitchYaw(np.radians(d.rpy_deg)).ToRotationMatrix()
     return RigidTransform(R @ X_WG0.rotation(), X_WG0.translation() + np.asarray(d.translation, float))
+
+
+def target_poses(grasp: Grasp, target) -> dict:
+    """Both grippers' poses at a target of gripper displacements (a
+    `TargetConfig`: `left` and `right`) from the grasp."""
+    return {s: displaced_pose(grasp.X_WG[s], getattr(target, s)) for s in SIDES}
 
 
 # A comfortable elbow-up posture reaching forward and inward; IK starts here.

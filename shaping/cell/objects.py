@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shaping.mesh import MeshError, ObjectMesh, read_vtk
+from shaping.cell.mesh import MeshError, ObjectMesh, read_vtk
 
 CATALOGUE_VERSION = 4
 
@@ -211,7 +211,7 @@ def _mesh_at(kind: str, s: dict[str, float], h: float, visual_h: float | None):
 
 
 def _orient_positive(nodes, tets):
-    from shaping.mesh import tet_signed_volumes
+    from shaping.cell.mesh import tet_signed_volumes
 
     vol = tet_signed_volumes(nodes, tets)
     tets = tets.copy()
@@ -382,3 +382,16 @@ def _search_size(kind: str, s: dict[str, float], target: int):
             "choose another target_nodes or an element_size"
         )
     return nodes, tets, h
+
+
+ROD_KINDS = ("foam_noodle", "rope")  # what the camera can model as a rod
+BLOCK_KINDS = ("sponge", "thin_convoluted_foam", "convoluted_foam")  # ... as a block
+
+
+def expected_class(kind: str) -> str | None:
+    """The reconstruction class of a catalogue kind; None for kinds it cannot build."""
+    if kind in ROD_KINDS:
+        return "rod"
+    if kind in BLOCK_KINDS:
+        return "block"
+    return None

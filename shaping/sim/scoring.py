@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from shaping.config import Scenario
-from shaping.grasp import forward_kinematics, make_arms_plant, object_pose, plan_grasp
-from shaping.mesh import ObjectMesh, barycentric_coordinates
-from shaping.objects import scenario_mesh
-from shaping.poses import SIDES
-from shaping.station import held_vertices, sim_object_mesh
+from shaping.cell.config import Scenario
+from shaping.cell.grasp import GraspPlan, forward_kinematics, make_arms_plant, object_pose, plan_grasp
+from shaping.cell.mesh import ObjectMesh, barycentric_coordinates
+from shaping.cell.objects import scenario_mesh
+from shaping.cell.poses import SIDES
+from shaping.sim.station import held_vertices, sim_object_mesh
 
 GROUND_TRUTH_PORT = "object.sim_ground_truth_positions"
 
@@ -35,9 +35,11 @@ class SimScoring:
     the object's frame; default the catalogue model mesh's nodes (the model
     is the catalogue object; `model_offset` is the controller's belief, not
     the object's). A model from the camera passes its nodes scaled to the
-    real size (`shaping.camera_model`)."""
+    real size (`shaping.controller.camera_model`). `grasp_plan`: the run's
+    grasp (default: planned from the scenario)."""
 
-    def __init__(self, scenario: Scenario, model_points_O: np.ndarray | None = None):
+    def __init__(self, scenario: Scenario, model_points_O: np.ndarray | None = None,
+                 grasp_plan: GraspPlan | None = None):
         X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
         R, p = X_WO.rotation().matrix(), X_WO.translation()
         self.plant_mesh: ObjectMesh = sim_object_mesh(scenario).transformed(R, p)
@@ -47,7 +49,7 @@ class SimScoring:
         self._tet, self._w = barycentric_coordinates(self.plant_mesh.nodes, self.plant_mesh.tets,
                                                      self.model_material_points)
         self._arms_plant = make_arms_plant(scenario.station.directives_file)
-        self.plan = plan_grasp(scenario, self._arms_plant)
+        self.plan = grasp_plan or plan_grasp(scenario, self._arms_plant)
         self.held_vertices = held_vertices(self._arms_plant, self.plan, self.plant_mesh)
 
     def truth_at_model_nodes(self, ground_truth_positions: np.ndarray) -> np.ndarray:
@@ -78,3 +80,30 @@ class SimScoring:
             expect = self.plant_mesh.nodes[idx] @ X_rel.rotation().matrix().T + X_rel.translation()
             worst = max(worst, float(np.linalg.norm(truth[idx] - expect, axis=1).max()))
         return worst
+
+
+class GroundTruthMonitor:
+    """The simulation's side of a run's scoring: at each of the
+    controller's measurements the runner hands over the model's shape, and
+    this reads the plant's ground truth (`object.sim_ground_truth_positions`)
+    at that instant and records the true error against m* (eq. 28), its RMS
+    per node and how far the controller's (corrected) model is from the
+    object. Nothing of the controller reads it."""
+
+    def __init__(self, scoring: SimScoring, station, m_star: np.ndarray):
+        self.scoring = scoring
+        self._port = station.GetOutputPort(GROUND_TRUTH_PORT)
+        self._m_star = np.asarray(m_star, float).ravel()
+        self.true_error_m: list[float] = []
+        self.true_rms_m: list[float] = []
+        self.model_vs_truth_m: list[float] = []
+
+    def record(self, station_context, model_shape: np.ndarray) -> float:
+        """Scores one measurement; returns its true error [m]."""
+        gt = self._port.Eval(station_context)
+        e, rms = self.scoring.true_error(gt, self._m_star)
+        self.true_error_m.append(e)
+        self.true_rms_m.append(rms)
+        truth = self.scoring.truth_at_model_nodes(gt).ravel()
+        self.model_vs_truth_m.append(float(np.linalg.norm(truth - np.ravel(model_shape))))
+        return e

@@ -35,9 +35,10 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import LeafSystem
 
-from shaping.grasp import SIDES, grasp_frame
-from shaping.poses import pose_error
-from shaping.signals import MotionStatus
+from shaping.cell.grasp import grasp_frame
+from shaping.cell.poses import SIDES
+from shaping.cell.poses import pose_error
+from shaping.cell.signals import MotionStatus
 
 MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, MotionStatus.STUCK, MotionStatus.FAULT)
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;

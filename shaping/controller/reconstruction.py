@@ -66,8 +66,9 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo
 
-from shaping.grasp import R_OG, SIDES
-from shaping.perception import (
+from shaping.cell.grasp import R_OG
+from shaping.cell.poses import SIDES
+from shaping.controller.perception import (
     PerceptionParams,
     between_grippers,
     dominant_hue,
@@ -77,8 +78,6 @@ from shaping.perception import (
     object_mask,
 )
 
-ROD_KINDS = ("foam_noodle", "rope")
-BLOCK_KINDS = ("sponge", "thin_convoluted_foam", "convoluted_foam")
 
 
 class ReconstructionError(ValueError):
@@ -654,7 +653,7 @@ def align_rod(mesh_O, rec: Reconstruction, youngs_modulus: float = 2.5e6, poisso
     positions (world), the RMS over the nodes of their distance from the
     observed centreline less their distance from the rest axis [m], and whether the FEM converged (if not, the
     nodes are where the particles' frames carry them, unrelaxed)."""
-    from shaping.fem import CorotatedFem, FemError
+    from shaping.controller.fem import CorotatedFem, FemError
 
     c = rec.centreline_W
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
@@ -706,12 +705,3 @@ def align_rod(mesh_O, rec: Reconstruction, youngs_modulus: float = 2.5e6, poisso
     d, _ = cKDTree(c).query(x)
     d = d - np.hypot(mesh_O.nodes[:, 0], mesh_O.nodes[:, 2])
     return x, float(np.sqrt(np.mean(d ** 2))), converged
-
-
-def expected_class(kind: str) -> str | None:
-    """The reconstruction class of a catalogue kind; None for kinds it cannot build."""
-    if kind in ROD_KINDS:
-        return "rod"
-    if kind in BLOCK_KINDS:
-        return "block"
-    return None

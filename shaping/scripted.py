@@ -1,43 +1,45 @@
-"""Running a scenario: the station driven by the scenario's scripted motion,
-logged, scored and reported. ``run_diagram.py`` is a thin CLI over this.
+"""Running a scripted motion (a scenario's `scripted_motion` keyframes, no
+target): the station driven open-loop through the keyframes, logged,
+scored on ground truth in simulation and reported. ``run_diagram.py``
+runs this when a scenario has no target, and the shaping loop
+(`shaping.closed_loop`) when it has one.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
-from pydrake.geometry import Meshcat, MeshcatParams
+from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, LogVectorOutput, TrajectorySource
 
-from shaping.config import Scenario
-from shaping.images import rgb_array, save_png
-from shaping.cell_model import MakeCellModel
-from shaping.grasp import SIDES
+from shaping.cell.config import Scenario
+from shaping.cell.images import rgb_array, save_png
+from shaping.cell.grasp import GraspPlan, plan_grasp
+from shaping.cell.model import MakeCellModel
+from shaping.cell.poses import SIDES
 from shaping.scripted_motion import make_joint_trajectory
-from shaping.sim_scoring import SimScoring
+from shaping.sim.scoring import SimScoring
 from shaping.station import MakeStation
+from shaping.viewer import advance_recorded
 
 
-def make_meshcat() -> Meshcat:
-    """Meshcat bound to localhost only."""
-    return Meshcat(MeshcatParams(host="localhost"))
-
-
-def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, log_period: float = 0.05):
+def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, log_period: float = 0.05,
+                           grasp_plan: GraspPlan | None = None):
     """Station + joint-trajectory source + loggers, as one diagram; returns
-    (diagram, cell, station, logs, trajectory)."""
-    cell = MakeCellModel(scenario)
+    (diagram, cell, station, logs, trajectory). The grasp (`grasp_plan`,
+    default planned here) is handed to the station and the cell model."""
+    grasp = grasp_plan or plan_grasp(scenario)
+    cell = MakeCellModel(scenario, grasp_plan=grasp)
     traj = make_joint_trajectory(
         cell.arms_plant, cell.grasp, cell.q_grasp, scenario.scripted_motion,
         joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
     )
     builder = DiagramBuilder()
-    st = builder.AddSystem(MakeStation(scenario, meshcat))
+    st = builder.AddSystem(MakeStation(scenario, meshcat, hardware=False, grasp_plan=grasp))
     source = builder.AddSystem(TrajectorySource(traj))
     demux = builder.AddSystem(Demultiplexer([7, 7]))
     builder.Connect(source.get_output_port(), demux.get_input_port())
@@ -51,21 +53,6 @@ def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, l
     return diagram, cell, st, logs, traj
 
 
-def advance_recorded(simulator: Simulator, meshcat: Meshcat | None, t_final: float, advance=None) -> float:
-    """Simulates to t_final (`advance(simulator, t_final)`, default
-    AdvanceTo), recording to Meshcat when there is one (the replay stays in
-    the page); returns the wall time [s]."""
-    if meshcat is not None:
-        meshcat.StartRecording(set_visualizations_while_recording=True)
-    t0 = time.perf_counter()
-    (advance or Simulator.AdvanceTo)(simulator, t_final)
-    wall = time.perf_counter() - t0
-    if meshcat is not None:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
-    return wall
-
-
 def run_scripted(
     scenario: Scenario,
     scenario_name: str = "",
@@ -76,8 +63,9 @@ def run_scripted(
 ) -> dict:
     """Simulates the scripted motion; returns the report (a JSON-able dict)."""
     t_build = time.perf_counter()
-    diagram, cell, st, logs, traj = build_scripted_diagram(scenario, meshcat)
-    scoring = SimScoring(scenario)
+    grasp = plan_grasp(scenario)  # once: the station, the cell model and the scoring take it
+    diagram, cell, st, logs, traj = build_scripted_diagram(scenario, meshcat, grasp_plan=grasp)
+    scoring = SimScoring(scenario, grasp_plan=grasp)
     build_s = time.perf_counter() - t_build
     duration = scenario.simulation_duration if duration is None else duration
     if not duration > 0:
@@ -120,27 +108,3 @@ def run_scripted(
         save_png(camera_png, rgb)
         report["camera_png"] = str(camera_png)
     return report
-
-
-def strict_json(value):
-    """The report with every non-finite float (a missing value: no cloud,
-    no previous step) as None, so that it is strict JSON (null)."""
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [strict_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return strict_json(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    return value
-
-
-def write_report(path: Path, report: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n")

@@ -16,14 +16,32 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from shaping.config import MaterialConfig
-from shaping.fem import CorotatedFem, FemError
-from shaping.grasp import SIDES, Grasp, forward_kinematics, holding_nodes, holding_targets
-from shaping.mesh import ObjectMesh
+from shaping.cell.config import MaterialConfig
+from shaping.controller.fem import CorotatedFem, FemError
+from shaping.cell.grasp import Grasp, forward_kinematics, holding_nodes, holding_targets
+from shaping.cell.poses import SIDES
+from shaping.cell.mesh import ObjectMesh
+
+
+class ShapeMemory:
+    """What a shape correction keeps from one measurement to the next: the
+    one type that the loop's memory ports carry (the correction's `memory`
+    out, the servo's `shape_memory` in and out, the estimator's
+    `correction` in). The servo holds it in its state and hands it back,
+    since a system's outputs cannot write its own state. `correction`
+    gives the model's correction it stands for; this base is the empty
+    memory (`NO_MEMORY`): no correction."""
+
+    @property
+    def empty(self) -> bool:
+        return True
+
+    def correction(self, x_pred: np.ndarray | None = None) -> "ShapeCorrection":
+        return ShapeCorrection()
 
 
 @dataclasses.dataclass(frozen=True)
-class ShapeCorrection:
+class ShapeCorrection(ShapeMemory):
     """Extra Dirichlet sets for the FEM model: tet nodes `nodes` (k,) placed
     at world positions `positions` (k, 3); and `holding_offsets` (2, 3), a
     translation of each gripper's holding nodes (left, right) from where
@@ -88,20 +106,26 @@ class ShapeCorrection:
         return (len(self.nodes) == 0 and not self.holding_offsets.any() and (self.loads is None or not self.loads.any())
                 and not np.isfinite(self.poissons_ratio) and not np.isfinite(self.youngs_modulus))
 
+    def correction(self, x_pred: np.ndarray | None = None) -> "ShapeCorrection":
+        return self  # a fixed correction stands for itself
+
     def key(self) -> bytes:
         return (self.nodes.tobytes() + self.positions.tobytes() + self.holding_offsets.tobytes()
                 + (b"" if self.loads is None else self.loads.tobytes())
                 + np.array([self.poissons_ratio, self.youngs_modulus]).tobytes())
 
 
-def as_correction(value) -> "ShapeCorrection":
-    """A ShapeCorrection from what a correction port carries (a
-    ShapeCorrection, an object with .correction(), or None)."""
-    if isinstance(value, ShapeCorrection):
-        return value
-    if value is not None and hasattr(value, "correction"):
-        return value.correction()
-    return ShapeCorrection()
+NO_MEMORY = ShapeMemory()
+
+
+def as_correction(value: ShapeMemory | None) -> "ShapeCorrection":
+    """The ShapeCorrection a memory port's value stands for (a fixed
+    ShapeCorrection stands for itself)."""
+    if value is None:
+        return ShapeCorrection()
+    if not isinstance(value, ShapeMemory):
+        raise TypeError(f"a correction port carries a ShapeMemory, not a {type(value).__name__}")
+    return value.correction()
 
 
 class GripperPoses(LeafSystem):
@@ -153,7 +177,7 @@ class GripperPoses(LeafSystem):
             return float("nan")
         from pydrake.multibody.tree import JacobianWrtVariable
 
-        from shaping.grasp import grasp_frame, set_arm_positions
+        from shaping.cell.grasp import grasp_frame, set_arm_positions
 
         set_arm_positions(self._plant, self._ctx, q)
         w = np.r_[np.full(3, 0.1), np.ones(3)]  # Drake's [angular; linear]
@@ -242,7 +266,7 @@ class FemShapeEstimator(LeafSystem):
         # a ShapeCorrection, or what the camera correction keeps between
         # iterations (a FitState: anything with .correction()), so that the
         # estimator solves the corrected model directly
-        self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(object()))
+        self._correction = self.DeclareAbstractInputPort("correction", AbstractValue.Make(NO_MEMORY))
         n, v, m = mesh.num_nodes, len(mesh.visual_nodes), mesh.num_tets
         self._warm = self.DeclareVectorInputPort("warm_start", 3 * n)
         blank = FemSolution(mesh.nodes.copy(), np.zeros(m), np.zeros(n), True)

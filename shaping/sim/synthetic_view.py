@@ -21,10 +21,11 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import RgbdSensor
 
-from shaping.config import Scenario
-from shaping.grasp import R_OG, SIDES, add_models_package, resolve_url
-from shaping.mesh import write_obj
-from shaping.sim_camera import DepthNoiseParams, noisy_depth
+from shaping.cell.config import Scenario
+from shaping.cell.grasp import R_OG, add_models_package, resolve_url
+from shaping.cell.poses import SIDES
+from shaping.cell.mesh import write_obj
+from shaping.sim.camera import DepthNoiseParams, noisy_depth
 
 GRASP_Z_IN_BODY = 0.08  # the grasp frame in the gripper body (models/green_gripper.sdf)
 
@@ -122,9 +123,9 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
            noise: DepthNoiseParams | None = DepthNoiseParams(), table: bool = True) -> View:
     """Renders the surface (world frame) with the grippers at X_WG from the
     scenario's camera (default: the default scenario's)."""
-    from shaping.cell_model import camera_intrinsics
-    from shaping.poses import camera_pose
-    from shaping.station import camera_config
+    from shaping.cell.model import camera_intrinsics
+    from shaping.cell.poses import camera_pose
+    from shaping.sim.station import camera_config
 
     scenario = scenario or Scenario()
     builder = DiagramBuilder()

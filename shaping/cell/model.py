@@ -32,11 +32,12 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.sensors import CameraInfo
 
-from shaping.config import CameraSettings, Scenario
-from shaping.grasp import Grasp, compute_grasp, forward_kinematics, make_arms_plant, object_pose, plan_grasp
-from shaping.mesh import ObjectMesh
-from shaping.objects import scenario_mesh
-from shaping.poses import camera_pose
+from shaping.cell.config import CameraSettings, Scenario
+from shaping.cell.grasp import Grasp, GraspPlan, compute_grasp, forward_kinematics, make_arms_plant, object_pose, plan_grasp
+from shaping.cell.mesh import ObjectMesh
+from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, robust_align
+from shaping.cell.objects import scenario_mesh
+from shaping.cell.poses import camera_pose
 
 
 class CellModelError(ValueError):
@@ -76,17 +77,18 @@ def _offset(scenario: Scenario, X_WO: RigidTransform) -> tuple[np.ndarray, np.nd
     return R, c - R @ c + np.asarray(off.translation, float)
 
 
-def MakeCellModel(scenario: Scenario, *, q_measured: np.ndarray | None = None,
+def MakeCellModel(scenario: Scenario, *, grasp_plan: GraspPlan | None = None, q_measured: np.ndarray | None = None,
                   cloud_W: np.ndarray | None = None, camera_info: CameraInfo | None = None) -> CellModel:
     """The controller's cell (module doc): from the scenario, or on hardware
     from the measured joints (and the first cloud of the object);
     `camera_info`: the device's own intrinsics (a RealSense's), else the
-    scenario's."""
+    scenario's. In simulation the grasp is `grasp_plan`, the run's (default:
+    planned from the scenario)."""
     arms_plant = make_arms_plant(scenario.station.directives_file)
     mesh_O = scenario_mesh(scenario.object, scenario.model_mesh)
     info, X_WC = camera_info or camera_intrinsics(scenario.camera), camera_pose(scenario.camera)
     if q_measured is None:
-        plan = plan_grasp(scenario, arms_plant)
+        plan = grasp_plan or plan_grasp(scenario, arms_plant)
         X = plan.X_WO
         R0, p0 = X.rotation().matrix(), X.translation()
         mesh_W = mesh_O.transformed(R0, p0)
@@ -118,7 +120,7 @@ def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: flo
                    max_rotation: float, min_translation: float = 0.002,
                    min_rotation: float = np.radians(1.0)) -> tuple[ObjectMesh, dict]:
     """The rest mesh moved rigidly onto a cloud of the object by
-    point-to-plane ICP (Open3D, through `shaping.icp`); a motion beyond the
+    point-to-plane ICP (Open3D, through `shaping.cell.registration`); a motion beyond the
     bounds is refused with the reason (the cloud is not of this object, or
     the object is not held as the scenario says). A motion under
     `min_translation` and `min_rotation` is not applied: on an object held
@@ -126,15 +128,13 @@ def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: flo
     partial view move it 0.35 mm and 0.03 deg, which over 579 nodes is
     0.008 m of e, and the loop's own correction (holding offsets) takes
     care of a few mm."""
-    from shaping.icp import IcpParams, SurfaceSampler, robust_align
-
     cloud = np.asarray(cloud_W, float).reshape(-1, 3)
     cloud = cloud[np.isfinite(cloud).all(axis=1)]
     if len(cloud) < 50:
         raise CellModelError(f"the first camera frame gives {len(cloud)} points of the object (at least 50 are "
                              f"needed to place the model): is the object in view, between the grippers?")
-    p = IcpParams(max_translation=max_translation, max_rotation_deg=np.degrees(max_rotation))
-    sampler = SurfaceSampler(mesh_W, p.surface_spacing)
+    p = AlignParams(max_translation=max_translation, max_rotation_deg=np.degrees(max_rotation))
+    sampler = SurfaceSampler(mesh_W, SURFACE_SPACING)
     pts, normals = sampler.points_normals(mesh_W.visual_positions(mesh_W.nodes))
     T, fit, rejected = robust_align(cloud, pts, normals, p)
     if rejected:

@@ -25,11 +25,12 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from shaping.config import ControllerConfig
-from shaping.signals import MotionStatus, RobotFault, ShapeQuality, StopReason
-from shaping.fem import FemError
-from shaping.grasp import SIDES
-from shaping.poses import apply_pose_step, bound_step, gripper_distance, pose_step
+from shaping.cell.config import ControllerConfig
+from shaping.cell.signals import MotionStatus, RobotFault, ShapeQuality, StopReason
+from shaping.controller.estimator import NO_MEMORY, ShapeMemory
+from shaping.controller.fem import FemError
+from shaping.cell.poses import SIDES
+from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
 
 # -- features and the inverse interaction matrix -------------------------------
 
@@ -221,7 +222,7 @@ class ServoState:
     t_phase: float = 0.0
     stop_reason: StopReason | None = None
     blind_run: int = 0  # iterations in a row without an observation
-    shape_memory: object = None  # what the shape source asked to keep (IcpCorrection's CorrectionMemory)
+    shape_memory: ShapeMemory = NO_MEMORY  # what the shape source asked to keep (the correction's memory)
     settle_last: dict | None = None  # the measured grippers at the last tick while settling
     motion_reached: bool = False  # the QP reported the last step made (not stuck, not timed out)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
@@ -286,6 +287,11 @@ class PcaServo(LeafSystem):
     the stop reason and the log (a ServoState).
     """
 
+    @property
+    def observed_threshold(self) -> float:
+        """The observed error's threshold [m] (infinite with the camera off)."""
+        return self._obs_thr
+
     def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
                  predict: Predictor | None = None, stop_reason: StopReason | None = None, error_in_cloud_frame: bool = False,
                  num_stress_values: int | None = None, observe: bool = False, observed_threshold: float = np.inf,
@@ -314,8 +320,8 @@ class PcaServo(LeafSystem):
         self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
         self._quality = self.DeclareAbstractInputPort("shape_quality", AbstractValue.Make(ShapeQuality()))
         self._observed = self.DeclareVectorInputPort("observed_error", 3)
-        self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(object()))
-        self._fault = self.DeclareVectorInputPort("robot_fault", 1)
+        self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(NO_MEMORY))
+        self._fault = self.DeclareAbstractInputPort("robot_fault", AbstractValue.Make(RobotFault.NONE))
         self._speed = self.DeclareVectorInputPort("gripper_speed", 1)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
@@ -331,7 +337,7 @@ class PcaServo(LeafSystem):
             "last_shape", n3, lambda c, o: o.SetFromVector(c.get_abstract_state(self._state).get_value().window.M[:, -1]),
             prerequisites_of_calc={self.abstract_state_ticket(self._state)})
         self.DeclareAbstractOutputPort(
-            "shape_memory", lambda: AbstractValue.Make(object()),
+            "shape_memory", lambda: AbstractValue.Make(NO_MEMORY),
             lambda c, o: o.set_value(c.get_abstract_state(self._state).get_value().shape_memory),
             prerequisites_of_calc={self.abstract_state_ticket(self._state)})
         self.DeclareAbstractOutputPort(
@@ -346,7 +352,7 @@ class PcaServo(LeafSystem):
         if st.phase == "stopped":
             return
         if self._fault.HasValue(context):
-            fault = RobotFault(int(self._fault.Eval(context)[0]))
+            fault = RobotFault(self._fault.Eval(context))
             if fault != RobotFault.NONE:
                 self._stop(st, fault.stop_reason, self._measured_poses(context))
                 state.get_mutable_abstract_state(self._state).set_value(st)

@@ -29,9 +29,10 @@ from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, Prismati
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from shaping.config import MaterialConfig
-from shaping.grasp import SIDES, Grasp, holding_nodes, holding_targets
-from shaping.mesh import ObjectMesh, write_vtk
+from shaping.cell.config import MaterialConfig
+from shaping.cell.grasp import Grasp, holding_nodes, holding_targets
+from shaping.cell.poses import SIDES
+from shaping.cell.mesh import ObjectMesh, write_vtk
 
 MATERIAL_MODELS = {
     "linear_corotated": MaterialModel.kLinearCorotated,
@@ -92,7 +93,7 @@ def drake_equilibrium(
     rest at the grasp) with each gripper moved to X_WG_now[side]."""
     if material_model not in MATERIAL_MODELS:
         raise ValueError(f"unknown material_model '{material_model}'; choose one of {sorted(MATERIAL_MODELS)}")
-    from shaping.station import deformable_config  # one place maps MaterialConfig to Drake
+    from shaping.sim.station import deformable_config  # one place maps MaterialConfig to Drake
 
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=time_step, discrete_contact_approximation="sap"),

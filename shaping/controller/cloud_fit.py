@@ -48,11 +48,11 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from shaping.estimator import ShapeCorrection
-from shaping.fem import CorotatedFem, FemError
-from shaping.grasp import SIDES
-from shaping.knn import knn
-from shaping.mesh import ObjectMesh
+from shaping.controller.estimator import ShapeCorrection, ShapeMemory
+from shaping.controller.fem import CorotatedFem, FemError
+from shaping.cell.poses import SIDES
+from shaping.controller.knn import knn
+from shaping.cell.mesh import ObjectMesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +81,7 @@ class FitParams:
 
 
 @dataclasses.dataclass(frozen=True)
-class FitState:
+class FitState(ShapeMemory):
     """What the fit keeps between iterations: the load coefficients (in the
     basis of ``load_basis``) and their nodal loads, the holding offsets, the
     Poisson ratio (the running estimate and the one the model is solved
@@ -94,7 +94,11 @@ class FitState:
     nu_model: float
     x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
 
-    def correction(self) -> ShapeCorrection:
+    @property
+    def empty(self) -> bool:
+        return False  # a fit's state always stands for a model (its material, at least)
+
+    def correction(self, x_pred: np.ndarray | None = None) -> ShapeCorrection:
         return ShapeCorrection(holding_offsets=self.holding_offsets, loads=self.loads, poissons_ratio=self.nu_model)
 
     @staticmethod

@@ -36,59 +36,18 @@ import drake
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
-from pydrake.lcm import DrakeLcm
 from pydrake.manipulation import IiwaStatusReceiver, kIiwaLcmStatusPeriod
-from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmImageArrayToImages
 
-from shaping.config import Scenario
-from shaping.grasp import ARM, make_arms_plant
-from shaping.poses import SIDES
-from shaping.signals import ARM_SIGNALS, RobotFault
+from shaping.cell.buses import LcmBusSet, arm_bus
+from shaping.cell.config import Scenario
+from shaping.cell.grasp import ARM, make_arms_plant
+from shaping.cell.poses import SIDES
+from shaping.cell.signals import ARM_SIGNALS, RobotFault
+from shaping.hardware.errors import HardwareError
 
-
-
-class HardwareError(RuntimeError):
-    """The robot or the camera cannot be reached, or gave nothing usable."""
-
-
-class LcmBusSet:
-    """The scenario's LCM buses that the cell uses (Drake's `lcm_buses`,
-    `DrakeLcmParams` each): bus name -> DrakeLcm, one per bus, or one given
-    DrakeLcm for all (tests, a caller that owns the LCM). Built here, not by
-    Drake's `ApplyLcmBusConfig`, because the connection outlives one diagram:
-    `HardwareLink.connect` listens on it before the station that runs is
-    built, so nothing the robot sent in between is lost."""
-
-    def __init__(self, scenario: Scenario, lcm=None):
-        self.users = scenario.used_buses()
-        if lcm is not None:
-            self.by_bus = {bus: lcm for bus in self.users}
-        else:
-            self.by_bus = {bus: DrakeLcm(scenario.lcm_buses[bus]) for bus in self.users}
-
-    def __getitem__(self, bus: str):
-        return self.by_bus[bus]
-
-    def unique(self) -> list:
-        out = []
-        for lcm in self.by_bus.values():
-            if all(lcm is not o for o in out):
-                out.append(lcm)
-        return out
-
-    def pump(self, timeout_ms: int) -> None:
-        lcms = self.unique()
-        for i, lcm in enumerate(lcms):
-            lcm.HandleSubscriptions(timeout_ms if i == 0 else 0)
-
-    def describe(self) -> str:
-        return ", ".join(f"{bus} {lcm.get_lcm_url()}" for bus, lcm in self.by_bus.items())
-
-
-def arm_bus(scenario: Scenario, side: str) -> str:
-    return scenario.model_drivers[ARM[side]].lcm_bus
 
 
 class ArrivalClock:
@@ -152,8 +111,10 @@ class IiwaCommandGate(LeafSystem):
         - time_measured
         output_ports:
         - fault
+        - fault_detail
 
-    State: [q_last (7), t_change, fault, started]. Before the first
+    State: [q_last (7), t_change, fault, started] and the fault's words
+    (`fault_detail`, for the report). Before the first
     status nothing is published; then q_last starts at the measured joints.
     A step of |dq| is allowed when |dq| <= v_max * min(t - t_change,
     `max_step_time`) * 1.05 per joint (t_change: when the published command
@@ -171,12 +132,22 @@ class IiwaCommandGate(LeafSystem):
         self._meas = self.DeclareVectorInputPort("position_measured", 7)
         self._time = self.DeclareVectorInputPort("time_measured", 1)
         self._state = self.DeclareDiscreteState(10)
-        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self._detail = self.DeclareAbstractState(AbstractValue.Make(""))  # what the fault was, for the report
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
-        self.DeclareVectorOutputPort("fault", 1, lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._state)[8]),
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.published = 0  # messages sent (instrumentation for tests)
-        self.fault_detail = ""  # what the fault was, for the report
+        self.DeclareAbstractOutputPort(
+            "fault", lambda: AbstractValue.Make(RobotFault.NONE),
+            lambda c, o: o.set_value(RobotFault(int(c.get_discrete_state(self._state)[8]))),
+            prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareAbstractOutputPort(
+            "fault_detail", lambda: AbstractValue.Make(""),
+            lambda c, o: o.set_value(c.get_abstract_state(self._detail).get_value()),
+            prerequisites_of_calc={self.xa_ticket()})
+
+    @property
+    def status_clock(self) -> "ArrivalClock":
+        """When this arm's status last arrived (the connect check waits on it)."""
+        return self._clock
 
     def check(self, q_cmd: np.ndarray, q_last: np.ndarray, dt: float) -> str:
         """'' when q_cmd may follow q_last after dt seconds, else why not."""
@@ -193,12 +164,13 @@ class IiwaCommandGate(LeafSystem):
                     f"velocity limit {self._v[j]:.3f} rad/s")
         return ""
 
-    def _update(self, context, discrete_state):
+    def _update(self, context, state):
         x = np.array(context.get_discrete_state(self._state).value())
+        detail = ""
         t = context.get_time()
         if x[8] == RobotFault.NONE and x[9] and self._clock.age() > self._timeout:
             x[8] = RobotFault.STATUS_TIMEOUT
-            self.fault_detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
+            detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
         if x[8] == RobotFault.NONE:
             if not x[9]:
                 if self._clock.count > 0:  # the first status: start from where the arm is
@@ -208,10 +180,12 @@ class IiwaCommandGate(LeafSystem):
                 why = self.check(q, x[:7], t - x[7])
                 if why:
                     x[8] = RobotFault.UNSAFE_COMMAND  # hold the last published command
-                    self.fault_detail = f"refused on {self._channel}: {why}"
+                    detail = f"refused on {self._channel}: {why}"
                 elif np.any(q != x[:7]):
                     x[:7], x[7] = q, t
-        discrete_state.get_mutable_vector(self._state).SetFromVector(x)
+        state.get_mutable_discrete_state(self._state).SetFromVector(x)
+        if detail:
+            state.get_mutable_abstract_state(self._detail).set_value(detail)
 
     def _send(self, q: np.ndarray, status_time_s: float) -> None:
         msg = self._msg_type()
@@ -221,7 +195,6 @@ class IiwaCommandGate(LeafSystem):
         msg.num_torques = 0
         msg.joint_torque = []
         self._lcm.Publish(self._channel, msg.encode())
-        self.published += 1
 
     def _publish(self, context):
         x = context.get_discrete_state(self._state).value()
@@ -262,13 +235,14 @@ class WorstFault(LeafSystem):
 
     def __init__(self, n: int = 2):
         super().__init__()
-        self._ins = [self.DeclareVectorInputPort(f"fault_{i}", 1) for i in range(n)]
+        self._ins = [self.DeclareAbstractInputPort(f"fault_{i}", AbstractValue.Make(RobotFault.NONE))
+                     for i in range(n)]
 
-        def calc(context, out: BasicVector):
-            codes = [int(p.Eval(context)[0]) for p in self._ins]
-            out.SetAtIndex(0, float(next((c for c in codes if c != RobotFault.NONE), RobotFault.NONE)))
+        def calc(context, out):
+            faults = [p.Eval(context) for p in self._ins]
+            out.set_value(next((f for f in faults if f != RobotFault.NONE), RobotFault.NONE))
 
-        self.DeclareVectorOutputPort("fault", 1, calc)
+        self.DeclareAbstractOutputPort("fault", lambda: AbstractValue.Make(RobotFault.NONE), calc)
 
 
 class FrameGate(LeafSystem):
@@ -303,6 +277,11 @@ class FrameGate(LeafSystem):
         self.DeclareAbstractOutputPort("depth_image", lambda: AbstractValue.Make(ImageDepth32F(width, height)), depth,
                                        prerequisites_of_calc={self.time_ticket(), self.all_input_ports_ticket()})
 
+    @property
+    def clock(self):
+        """When the last frame arrived (the connect check waits on it)."""
+        return self._clock
+
     def fresh(self) -> bool:
         return self._clock.age() <= self._timeout
 
@@ -315,7 +294,7 @@ class FirstMeasurements:
     camera_info: CameraInfo | None = None  # the device's own intrinsics (RealSense), else None: the scenario's
 
 
-def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=None) -> Diagram:
+def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=None) -> Diagram:
     """The station over LCM (module doc), with the simulated station's ports
     (less the simulation's ground truth). `lcm`: an `LcmBusSet`, one
     DrakeLcm for every bus, or None (the scenario's `lcm_buses`)."""
@@ -328,13 +307,9 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     lo, hi, vmax = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
     worst = builder.AddSystem(WorstFault(len(SIDES)))
     worst.set_name("robot_fault")
-    clocks, gates = {}, {}
-    robot_clock = None
     for i, side in enumerate(SIDES):
         cmd_ch, status_ch = h.channels(side)
         lcm = buses[arm_bus(scenario, side)]
-        if robot_clock is None:
-            robot_clock = RobotClock(lcm, status_ch)
         # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
         sub = builder.AddSystem(LcmSubscriberSystem.Make(
             status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
@@ -345,12 +320,10 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
         builder.Connect(sub.get_output_port(), rec.get_input_port())
         for signal in ARM_SIGNALS:
             builder.ExportOutput(rec.GetOutputPort(signal), f"{ARM[side]}.{signal}")
-        clocks[status_ch] = ArrivalClock(lcm, status_ch)
         sl = slice(7 * i, 7 * i + 7)
-        gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, clocks[status_ch], lo[sl], hi[sl], vmax[sl],
-                                                 h.status_timeout_s, scenario.controller.diffik_period))
+        gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, ArrivalClock(lcm, status_ch), lo[sl], hi[sl],
+                                                 vmax[sl], h.status_timeout_s, scenario.controller.diffik_period))
         gate.set_name(f"{ARM[side]}_command_gate")
-        gates[side] = gate
         builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
         builder.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
         builder.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
@@ -366,16 +339,14 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
         images = builder.AddSystem(LcmImageArrayToImages())
         builder.Connect(sub.get_output_port(), images.GetInputPort("image_array_t"))
         rgb_port, depth_port = images.GetOutputPort("color_image"), images.GetOutputPort("depth_image")
-        clocks[cam.lcm_channel] = ArrivalClock(lcm, cam.lcm_channel)
-        clock = clocks[cam.lcm_channel]
+        clock = ArrivalClock(lcm, cam.lcm_channel)
     elif cam.source == "realsense":
-        from shaping.realsense import RealSenseCamera
+        from shaping.hardware.realsense import RealSenseCamera
 
         rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial,
                                                      int(round(cam.fps))))
         rs.set_name("realsense")
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
-        clocks["realsense"] = clock
     else:
         raise HardwareError(f"camera.source '{cam.source}' is the simulation's; on hardware use lcm or realsense")
     gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height))
@@ -386,27 +357,43 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     builder.ExportOutput(gate.GetOutputPort("depth_image"), f"{cam.name}.depth_image")
     diagram = builder.Build()
     diagram.set_name("station")
-    diagram._clocks, diagram._gates, diagram._lcm = clocks, gates, buses
-    diagram._robot_clock = robot_clock
     return diagram
+
+
+def command_gates(station: Diagram) -> list:
+    """The arms' command gates of an LCM station, found by name."""
+    return [station.GetSubsystemByName(f"{ARM[s]}_command_gate") for s in SIDES]
+
+
+def arrival_clocks(station: Diagram) -> dict:
+    """What the connect check waits for -> when it last arrived: each arm's
+    status and the camera's frames, from the station's gates (named by arm
+    and channel: two arms may share a channel name on two buses)."""
+    clocks = {f"{ARM[s]} status on {g.status_clock.channel}": g.status_clock
+              for s, g in zip(SIDES, command_gates(station))}
+    frames = station.GetSubsystemByName("camera_frame_gate").clock
+    clocks[f"camera frames on {getattr(frames, 'channel', 'the RealSense')}"] = frames
+    return clocks
 
 
 class HardwareLink:
     """The controller's connection to the real cell: the LCM, the first
     measurements, and the arms' command gates (to hold on Ctrl-C)."""
 
-    def __init__(self, lcm, first: FirstMeasurements, scenario: Scenario):
+    def __init__(self, lcm, first: FirstMeasurements, scenario: Scenario, robot_clock: "RobotClock"):
         self.lcm, self.first, self.scenario = lcm, first, scenario
+        self.robot_clock = robot_clock  # the left arm's status time: the controller's clock
 
     @staticmethod
     def connect(scenario: Scenario, lcm=None) -> "HardwareLink":
         """Waits for both arms' status and a camera frame (module doc). `lcm`
-        as MakeHardwareStation's."""
+        as MakeLcmStation's."""
         lcm = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
-        probe = MakeHardwareStation(scenario, lcm=lcm)
+        robot_clock = RobotClock(lcm[arm_bus(scenario, SIDES[0])], scenario.hardware.channels(SIDES[0])[1])
+        probe = MakeLcmStation(scenario, lcm=lcm)
         timeout = scenario.hardware.connect_timeout_s
         deadline = time.monotonic() + timeout
-        clocks = probe._clocks
+        clocks = arrival_clocks(probe)
         while time.monotonic() < deadline and not all(c.count for c in clocks.values()):
             lcm.pump(10)
             for c in clocks.values():
@@ -435,9 +422,9 @@ class HardwareLink:
             raise HardwareError(f"the camera sends {rgb.shape[1]}x{rgb.shape[0]} colour and "
                                 f"{depth.shape[1] if depth.ndim == 2 else '?'}x{depth.shape[0]} depth; the scenario "
                                 f"says camera {c.width}x{c.height}")
-        return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info), scenario)
+        return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info), scenario, robot_clock)
 
-    def advance(self, simulator, station: Diagram, t_final: float) -> None:
+    def advance(self, simulator, t_final: float) -> None:
         """Runs the controller's simulator on the robot's clock (RobotClock)
         to t_final or until a monitor stops it. While the robot is silent
         past `hardware.status_timeout_s` the controller's time goes on with
@@ -452,7 +439,7 @@ class HardwareLink:
         controller or fast-forwarding it."""
         from pydrake.systems.analysis import SimulatorStatus
 
-        clock: RobotClock = station._robot_clock
+        clock = self.robot_clock
         timeout = self.scenario.hardware.status_timeout_s
         ctx = simulator.get_context()
         clock.pump()
@@ -479,10 +466,17 @@ class HardwareLink:
             if status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition:
                 return
 
-    def fault_detail(self, station: Diagram) -> str:
-        return "; ".join(g.fault_detail for g in station._gates.values() if g.fault_detail)
+    @staticmethod
+    def fault_detail(station: Diagram, station_context) -> str:
+        """What the command gates refused or missed, in words (the report's
+        `stop_detail` for a robot fault)."""
+        words = [g.GetOutputPort("fault_detail").Eval(station.GetSubsystemContext(g, station_context))
+                 for g in command_gates(station)]
+        return "; ".join(w for w in words if w)
 
-    def hold(self, station: Diagram, station_context) -> None:
-        """The arms hold where they are measured (Ctrl-C, an error)."""
-        for gate in station._gates.values():
+    @staticmethod
+    def hold(station: Diagram, station_context) -> None:
+        """The arms hold (Ctrl-C, the end of a run): each gate publishes its
+        last command again."""
+        for gate in command_gates(station):
             gate.hold(station.GetSubsystemContext(gate, station_context))

@@ -1,0 +1,112 @@
+"""Rigid registration of a cloud onto a mesh's surface, which both sides
+use: the cell model places its mesh on the first cloud, and the
+controller's correction reports the ICP transform of every frame.
+
+Point-to-plane ICP (Open3D) is singular along flat faces and its step can
+fly off (11 m in a test): `robust_align` falls back to point-to-point, and
+if that jumps too, to the identity (rejected).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import open3d as o3d
+
+from shaping.cell.mesh import ObjectMesh
+
+SURFACE_SPACING = 0.004  # a model surface is sampled about this densely [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignParams:
+    """What an alignment needs: the ICP's correspondence distance and
+    iterations, the fitness distance, and the largest motion believed."""
+
+    fitness_distance: float = 0.005  # a cloud point closer than this to the surface is an inlier [m]
+    icp_distance: float = 0.02  # correspondence distance while aligning [m]
+    icp_iterations: int = 30
+    max_translation: float = 0.03  # larger ICP motions are rejected [m]
+    max_rotation_deg: float = 10.0
+    method: str = "point_to_plane"  # or "point_to_point" (the fallback)
+
+
+class SurfaceSampler:
+    """Fixed points on the visual mesh's triangles (about one per
+    spacing^2, at least one per triangle), moving with the mesh through
+    their barycentric coordinates; normals are the triangles'."""
+
+    def __init__(self, mesh: ObjectMesh, spacing: float, seed: int = 0):
+        self.mesh = mesh
+        tri = mesh.visual_tris
+        v = mesh.visual_nodes
+        area = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
+        counts = np.maximum(1, np.round(area / spacing ** 2)).astype(int)
+        rng = np.random.default_rng(seed)
+        self.tri_of = np.repeat(np.arange(len(tri)), counts)
+        r1, r2 = rng.random((2, len(self.tri_of)))
+        s = np.sqrt(r1)
+        self.w = np.column_stack([1 - s, s * (1 - r2), s * r2])
+
+    def points_normals(self, visual_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v = visual_positions[self.mesh.visual_tris]  # (t, 3, 3)
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
+        vt = v[self.tri_of]
+        return np.einsum("kj,kji->ki", self.w, vt), n[self.tri_of]
+
+
+def open3d_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
+    return pc
+
+
+def icp_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: AlignParams,
+              init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float]:
+    """Point-to-plane ICP of the cloud onto the model surface: the 4x4
+    transform cloud -> model and the fitness at `fitness_distance` (NaN
+    unless `evaluate`: a caller that judges the fitness itself skips a
+    second nearest-neighbour pass)."""
+    reg = o3d.pipelines.registration
+    src, dst = open3d_cloud(cloud), open3d_cloud(surf_pts, surf_normals)
+    init = np.eye(4) if init is None else init
+    if p.method == "point_to_plane":
+        est = reg.TransformationEstimationPointToPlane()
+    elif p.method == "point_to_point":
+        est = reg.TransformationEstimationPointToPoint()
+
+    else:
+        raise ValueError(f"unknown ICP method '{p.method}' (point_to_plane or point_to_point)")
+    res = reg.registration_icp(src, dst, p.icp_distance, init, est,
+                               reg.ICPConvergenceCriteria(max_iteration=p.icp_iterations))
+    if not evaluate:
+        return np.asarray(res.transformation), float("nan")
+    ev = reg.evaluate_registration(src, dst, p.fitness_distance, res.transformation)
+    return np.asarray(res.transformation), float(ev.fitness)
+
+
+def robust_align(cloud: np.ndarray, surf_pts: np.ndarray, surf_normals: np.ndarray, p: AlignParams,
+                 init: np.ndarray | None = None, evaluate: bool = True) -> tuple[np.ndarray, float, bool]:
+    """ICP with the configured method; if that jumps, point-to-point; if that
+    jumps too, the identity (rejected). Returns (T, fitness at T, rejected);
+    the fitness is NaN unless `evaluate`."""
+    T, fit = icp_align(cloud, surf_pts, surf_normals, p, init, evaluate)
+    if _is_jump(T, p) and p.method != "point_to_point":
+        T, fit = icp_align(cloud, surf_pts, surf_normals, dataclasses.replace(p, method="point_to_point"), init,
+                           evaluate)
+    if _is_jump(T, p) or not np.isfinite(T).all():
+        return np.eye(4), (fitness(cloud, surf_pts, np.eye(4), p.fitness_distance) if evaluate else float("nan")), True
+    return T, fit, False
+
+
+def fitness(cloud: np.ndarray, surf_pts: np.ndarray, T: np.ndarray, distance: float) -> float:
+    reg = o3d.pipelines.registration
+    return float(reg.evaluate_registration(open3d_cloud(cloud), open3d_cloud(surf_pts), distance, T).fitness)
+
+
+def _is_jump(T: np.ndarray, p: AlignParams) -> bool:
+    angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    return bool(np.linalg.norm(T[:3, 3]) > p.max_translation or angle > p.max_rotation_deg)

@@ -1,0 +1,168 @@
+"""A shaping run's report: one typed record, serialised strictly.
+
+`ShapingReport` holds every key a run reports (README: The report). It is
+read by key as well as by attribute (`report["success"]`), so a script
+that loaded the JSON and one that holds the record read it the same way;
+an unknown key is a KeyError, not a silent None. `to_dict` keeps the
+fields' order; `strict_json` turns every non-finite float (a missing value:
+no cloud, no previous step) into None, so the file is strict JSON (null);
+`write_report` writes it atomically (a temporary file, then a rename), so a
+reader never sees half a report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+class _Unset:
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+UNSET = _Unset()  # a key that does not apply to a run (left out of its JSON)
+
+
+@dataclasses.dataclass
+class ShapingReport:
+    scenario: str
+    object: str
+    model_nodes: int
+    plant_nodes: int | None  # simulation only
+    hardware: bool
+    model_placement: dict
+    success: bool  # a claim about the object: the model AND the camera say it is there
+    true_success: bool | None  # simulation only: the plant's ground truth meets the threshold
+    stop_reason: str
+    stop_detail: str
+    iterations: int
+    error_threshold_m: float
+    observed_error_threshold_m: float | None  # None with the camera off
+    estimated_error_m: list
+    measured_at_s: list  # sim time of each iteration's measurement
+    observed_error_m: list
+    observed_coverage: list
+    final_observed_error_m: float | None
+    iterations_blind: int
+    model_explained: list
+    material_changed: list  # the fit switched the model's nu at this iteration (no convergence there)
+    nu_estimate: list
+    fit_residual_m: list
+    correction: str | None
+    reconstruction: dict | None  # model_mesh.from_camera: what the camera measured
+    model_refactorisations: int  # the model re-built with an identified material (a new factorisation each)
+    true_error_m: list  # simulation only: the plant against m*, per iteration (eq. 28)
+    true_rms_m: list
+    model_vs_truth_m: list  # simulation only: the corrected model against the object
+    final_estimated_error_m: float | None
+    final_true_error_m: float | None
+    final_true_rms_m: float | None
+    max_von_mises_pa: float | None
+    target_max_von_mises_pa: float
+    von_mises_limit_pa: float | None
+    min_joint_limit_margin_rad: float
+    explained_variance_k: list
+    step_fraction: list
+    discarded_initial_samples: int
+    sim_time_s: float
+    kinematic_bound_s: float | None  # the least time the arms could take (Toppra at the QP's limits)
+    task_time_ratio: float | None
+    wall_time_s: float
+    build_time_s: float
+    vision: bool
+    icp_fitness: list
+    corrections: list
+    total_corrections: int
+    vision_status: list
+    icp_translation_m: list
+    icp_rotation_deg: list
+    iterations_without_cloud: int
+    timing_ms: dict  # median, p95 and count of reading the shape, the servo, a QP tick, a whole iteration
+    stages_s: dict  # the paper's Table 5 stages (SIM, IMPROC, CORREC, CTRL), medians per iteration
+    # the keys below are in a report only where they apply (UNSET: left out)
+    correction_passes: int = UNSET  # with the camera on: correction passes run
+    correction_refactorisations: int = UNSET  # ... of which built a new material's model
+    correction_refactorisation_ms_median: float | None = UNSET  # ... and their median cost
+    estimator_error: str = UNSET  # the FEM's last failure, if there was one
+    camera_png: str = UNSET  # where the camera's last frame was saved
+
+    def __getitem__(self, key: str):
+        if key not in self:
+            raise KeyError(f"a shaping report has no key '{key}'")
+        return getattr(self, key)
+
+    def get(self, key: str, default=None):
+        return getattr(self, key) if key in self else default
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.__dataclass_fields__ and getattr(self, key) is not UNSET
+
+    def keys(self):
+        return [k for k in self.__dataclass_fields__ if k in self]
+
+    def to_dict(self) -> dict:
+        """The report as JSON-able data: the fields in order, those that do
+        not apply to this run left out."""
+        return {k: getattr(self, k) for k in self.keys()}
+
+
+def progress_line(log, i: int, true_error: float | None, sim_time: float) -> str:
+    """One iteration of a run as a line of text."""
+    parts = [f"iteration {i:3d}", f"e {log.estimated_error_m[i]:.4f} m"]
+    if i < len(log.observed_error_m) and log.observed_error_m[i] is not None and np.isfinite(log.observed_error_m[i]):
+        parts.append(f"observed {1e3 * log.observed_error_m[i]:.2f} mm")
+    if i < len(log.icp_fitness) and np.isfinite(log.icp_fitness[i]):
+        parts.append(f"fitness {log.icp_fitness[i]:.2f}")
+    if i < len(log.corrections):
+        parts.append(f"corrections {int(log.corrections[i])}")
+    if true_error is not None:
+        parts.append(f"(sim truth e {true_error:.4f} m)")
+    parts.append(f"t {sim_time:.1f} s")
+    return "  ".join(parts)
+
+
+def stats(values) -> dict:
+    """Median, 95th percentile and count of the finite values."""
+    a = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
+    if a.size == 0:
+        return {"median": None, "p95": None, "n": 0}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def strict_json(value):
+    """`value` with every non-finite float as None and numpy scalars and
+    arrays as Python ones, so that it is strict JSON."""
+    if isinstance(value, ShapingReport):
+        return strict_json(value.to_dict())
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return strict_json(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def write_report(path: Path, report) -> None:
+    """Writes a report (a `ShapingReport` or a dict) as strict JSON,
+    atomically: a reader sees the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
