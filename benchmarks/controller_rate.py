@@ -36,11 +36,12 @@ import argparse
 import json
 import multiprocessing
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -209,7 +210,7 @@ def main():
     finally:
         if busy:
             busy.terminate()
-    res = {"machine": f"{platform.node()} {os.cpu_count()} cores", "command": " ".join(sys.argv),
+    res = {**provenance(),
            "task": "sponge_bend_z with depth noise 0.0026 z^2", "goal_ms": 33.0, "stretch_ms": 20.0, "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))

@@ -14,10 +14,10 @@ benchmarks/results/faults.json.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,7 +42,7 @@ def main() -> None:
               f"{str(r['success']):>7} {str(r.get('true_success', '-')):>7} "
               f"{(f'{te:.3f}' if te is not None else '-'):>8} {str(r['ok']):>4}")
     out = {"benchmark": "faults", "date": time.strftime("%Y-%m-%d"),
-           "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+           **provenance(),
            "rows": rows, "all_ok": all(r["ok"] for r in rows)}
     path = ROOT / "benchmarks" / "results" / "faults.json"
     path.write_text(json.dumps(strict_json(out), indent=2) + "\n")

@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -105,7 +105,7 @@ def main() -> None:
     out = ROOT / "benchmarks" / "results" / "fem_speed.json"
     out.write_text(json.dumps({
         "benchmark": "fem_speed", "date": time.strftime("%Y-%m-%d"),
-        "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        **provenance(),
         "growth_exponent": slope, "rows": rows}, indent=2) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")
 

@@ -28,10 +28,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -175,7 +175,7 @@ def main() -> None:
           f"{summary['median_sim_time_s']:.1f} s, median CORREC {summary['median_correc_ms']:.0f} ms")
     print("  " + ", ".join(f"{k}: {v}" for k, v in by.items()))
     out = {"benchmark": "heldout", "date": time.strftime("%Y-%m-%d"), "overlay": args.overlay,
-           "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+           **provenance(),
            "summary": summary, "rows": rows}
     path = Path(args.out) if args.out.endswith(".json") else ROOT / "benchmarks" / "results" / f"{args.out}.json"
     path.write_text(json.dumps(strict_json(out), indent=2) + "\n")

@@ -26,10 +26,10 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -89,7 +89,7 @@ def main() -> None:
     out.write_text(json.dumps({
         "benchmark": "material_study", "date": time.strftime("%Y-%m-%d"), "nodes": n, "gravity": args.gravity,
         "density": args.density,
-        "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        **provenance(),
         "paper": PAPER, "result": result}, indent=2) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")
 

@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -84,7 +84,7 @@ def main():
         print(f"{name:40s} at target {at_target:.3f}  best {best:.3f}  camera off: "
               + "  ".join(f"plant {n}: {row[f'camera_off_true_e_m_plant_{n}']:.3f}" for n in args.plant_nodes),
               flush=True)
-    out = {"machine": f"{platform.node()} {os.cpu_count()} cores", "command": " ".join(sys.argv), "rows": rows}
+    out = {**provenance(), "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     print(f"wrote {args.out}")

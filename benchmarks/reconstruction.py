@@ -23,10 +23,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -214,7 +215,7 @@ def main():
     }
     print(json.dumps(summary, indent=1))
     loop = [] if args.no_loop else closed_loop()
-    out = {"machine": f"{platform.node()} {platform.processor()} {os.cpu_count()} cores",
+    out = {**provenance(),
            "command": "python benchmarks/reconstruction.py", "summary": summary, "rods": rods, "blocks": blocks,
            "closed_loop": loop}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -104,7 +104,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=4)
     args = ap.parse_args()
     out = {"benchmark": "servo_tables", "date": time.strftime("%Y-%m-%d"),
-           "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+           **provenance(),
            "targets": TARGETS}
     if 2 in args.table:
         print("Table 2 runs:")

@@ -13,19 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def machine() -> dict:
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "python": platform.python_version(), "platform": platform.platform()}
 
 
 def main() -> None:
@@ -77,7 +72,7 @@ def main() -> None:
               f"{r['camera_frame_ms_median']:9.1f} {r['build_s']:8.2f}")
     out = ROOT / "benchmarks" / "results" / "station_rtf.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "station_rtf", "machine": machine(),
+    out.write_text(json.dumps({"benchmark": "station_rtf", **provenance(),
                                "date": time.strftime("%Y-%m-%d"), "rows": rows}, indent=2) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")
 

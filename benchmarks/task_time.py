@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 
@@ -66,7 +66,7 @@ def main():
                        false_successes=sum(x["success"] and not x["true_success"] for x in rows))
         print(json.dumps(summary), flush=True)
         sets.append(dict(summary=summary, rows=rows))
-    out = {"machine": f"{platform.node()} {os.cpu_count()} cores", "command": " ".join(sys.argv), "sets": sets}
+    out = {**provenance(), "sets": sets}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     print(f"wrote {args.out}")

@@ -26,10 +26,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 import numpy as np
 import yaml
@@ -71,7 +71,7 @@ def main() -> None:
     args = ap.parse_args()
     names = args.tasks or list(yaml.safe_load(TASKS.read_text()))
     out = {"benchmark": "vision_tasks", "date": time.strftime("%Y-%m-%d"),
-           "machine": {"cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+           **provenance(),
            "paper_table5_s": PAPER_TABLE5}
     modes = {"off": "{vision: {enabled: false}}", "paper": "{vision: {correction: paper}}",
              "least_squares": "{vision: {correction: least_squares}}"}

@@ -1,0 +1,57 @@
+"""Where a benchmark's figures came from: the machine (CPU model, cores),
+the software (Python, Drake), the commit (and whether the tree had
+uncommitted changes) and the exact command line. Every benchmark JSON
+carries it, so a figure quoted anywhere can be traced to what made it."""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def provenance() -> dict:
+    """`machine`, `software`, `commit`, `dirty` and `command` for a results JSON."""
+    try:
+        import pydrake
+
+        drake = getattr(pydrake, "__version__", "") or _drake_version()
+    except ImportError:
+        drake = ""
+    return {
+        "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()},
+        "software": {"python": platform.python_version(), "drake": drake},
+        "commit": _git("rev-parse", "HEAD"),
+        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+    }
+
+
+def _drake_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("drake")
+    except PackageNotFoundError:
+        return ""
