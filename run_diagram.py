@@ -103,7 +103,7 @@ def main(argv=None) -> int:
 
     from shaping.controller import threads
 
-    threads.configure()  # single-threaded numerics: see shaping/threads.py
+    threads.configure()  # single-threaded numerics: see shaping/controller/threads.py
     from shaping.cell.config import ScenarioError, load_scenario
     from shaping.closed_loop import run_shaping
     from shaping.report import write_report

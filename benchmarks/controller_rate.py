@@ -1,4 +1,4 @@
-"""The whole controller iteration against the camera's 33 ms (issue 12).
+"""The whole controller iteration against the camera's 33 ms.
 
 A shaping task (default: diagrams/shaping.yaml sponge_bend_z, with D435-like
 depth noise) is simulated once and, at every measurement of the servo, the
@@ -12,14 +12,14 @@ estimator and correction):
 |---|---|
 | perception | `CameraPerception`: segmentation, back-projection, voxel grid |
 | fem | `GripperPoses` + `FemShapeEstimator`: the corrected model at the measured poses |
-| correction | `IcpCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
+| correction | `CloudCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
 | servo | PCA of the window, L^-1, the pose step (`servo.control_step`) |
 | qp | one `DualArmDiffIk` tick toward the new goal |
 
 at models of about 135, 367, 579 and 1000 nodes. Rendering and the plant are
 not the controller's and are not timed. Each configuration runs with one
 busy process beside it (a robot PC is never idle) and with the thread
-counts of `shaping.threads` (`--threads 1`, the controller's setting) or
+counts of `shaping.controller.threads` (`--threads 1`, the controller's setting) or
 the libraries' defaults (`--threads 0`).
 
     python benchmarks/controller_rate.py                  # both thread settings, all sizes
@@ -108,7 +108,7 @@ def replay(scenario, frames, repeats: int = 1):
 
     s = build_shaping_diagram(scenario)
     cfg = scenario.controller
-    poses, est, icp, per, obs = None, s.estimator, s.icp, s.perception, s.observed
+    poses, est, icp, per, obs = None, s.estimator, s.correction, s.perception, s.observed
     from shaping.controller.estimator import GripperPoses
 
     poses = GripperPoses(s.cell.arms_plant)
@@ -172,7 +172,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--nodes", type=int, nargs="+", default=[135, 367, 579, 1000])
     ap.add_argument("--threads", type=int, nargs="+", default=[0, 1],
-                    help="numeric threads (shaping.threads): 0 the libraries' defaults, 1 the controller's")
+                    help="numeric threads (shaping.controller.threads): 0 the libraries' defaults, 1 the controller's")
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--no-busy", action="store_true", help="no busy process beside the controller")

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The fault-injection table (issue 13): every fault of shaping.faults run
+"""The fault-injection table: every fault of shaping.faults run
 through the loop, with what was checked.
 
     python benchmarks/faults.py

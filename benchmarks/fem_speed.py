@@ -8,7 +8,7 @@ the previous solution; the median control-step time is the budget number
 (10 ms at 579 nodes). The growth exponent is fitted on log(time) vs log(n).
 
 In the same run, for meshes up to --drake_max_nodes, Drake's dynamic
-deformable simulation (shaping.validation) is run from rest to the same
+deformable simulation (shaping.sim.validation) is run from rest to the same
 Fig. 4 equilibrium: its wall time against our cold solve is the ratio, and
 the largest node deviation between the two is printed too.
 

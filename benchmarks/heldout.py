@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A held-out task set (issue 9): tasks no scenario file names, generated
+"""A held-out task set: tasks no scenario file names, generated
 with fixed seeds, run with the default controller and the camera in the
 loop, scored on ground truth.
 

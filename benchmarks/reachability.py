@@ -1,5 +1,5 @@
 """Is a Table 4 target reachable for the real material, and how far is the
-simulated object from the continuum? (issue 9's open cases)
+simulated object from the continuum?
 
 For each task of diagrams/table4.yaml:
 

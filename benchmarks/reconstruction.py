@@ -1,6 +1,6 @@
-"""Table 1: the object's model from one RGB-D frame (shaping.reconstruction).
+"""Table 1: the object's model from one RGB-D frame (shaping.controller.reconstruction).
 
-Rendered views with known answers (shaping.synthetic_view: the surface
+Rendered views with known answers (shaping.sim.synthetic_view: the surface
 rigid, both green grippers where they hold it, the table behind, D435-like
 depth noise and dropout): rods of radius 3-40 mm and length 0.3-0.8 m,
 straight, bent in the image plane and bent out of it, each placed with a

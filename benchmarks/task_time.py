@@ -1,4 +1,4 @@
-"""Task time against the arms' kinematic bound (issue 12).
+"""Task time against the arms' kinematic bound.
 
 Runs every shaping task of diagrams/shaping.yaml (camera on) and reports
 the run's sim time, the kinematic bound (`shaping.kinematic_bound`: both

@@ -6,7 +6,7 @@
 # A target is the pair of gripper displacements from the grasp poses
 # (world frame; rotations rpy_deg about the grasp point, world axes); the
 # target mesh is the model's prediction there. The left gripper holds the
-# +y end of the object. Unset keys take the defaults of shaping/config.py
+# +y end of the object. Unset keys take the defaults of shaping/cell/config.py
 # (controller: D = 17 samples, k = 12 features, e < 0.05 m, 200 iterations;
 # plant material E = 1e5 Pa, nu = 0.4; estimator material E = 2.5e6, nu = 0.3).
 

@@ -1,6 +1,6 @@
 # Station scenarios: scripted gripper motions (no controller yet) that show
 # the object deforming. Each top-level key is one scenario; unset keys take
-# the defaults of shaping/config.py. Displacements are in the world frame
+# the defaults of shaping/cell/config.py. Displacements are in the world frame
 # from each gripper's grasp pose; rotations (rpy_deg) are about the grasp
 # point. The left gripper holds the +y end.
 

@@ -27,8 +27,9 @@ from shaping.cell.images import rgb_array, save_png
 from shaping.cell.grasp import plan_grasp
 from shaping.cell.model import CellModel
 from shaping.cell.poses import SIDES
-from shaping.cell.signals import IcpStatus, StopReason
+from shaping.cell.signals import VisionStatus, StopReason
 from shaping.cell.visualization import DeformableMeshcatVisualizer
+from shaping.controller.diagnostics import medians
 from shaping.controller.diagram import MakeController, MakeEstimator
 from shaping.controller.servo import ServoState, initial_window
 from shaping.controller.target import TargetPlan, plan_target
@@ -70,7 +71,7 @@ class ShapingSetup:
     estimator = property(lambda self: self.subsystem("estimator"))
     diffik = property(lambda self: self.subsystem("diffik"))
     perception = property(lambda self: self.subsystem("perception"))
-    icp = property(lambda self: self.subsystem("correction"))
+    correction = property(lambda self: self.subsystem("correction"))
     observed = property(lambda self: self.subsystem("observed_error"))
     target_mesh = property(lambda self: self.plan.m_star)
     X_target = property(lambda self: self.plan.X_WG)
@@ -260,7 +261,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         s.hardware.hold(station, st_ctx)
     state: ServoState = servo.GetOutputPort("servo_state").Eval(servo_ctx)
     stop = StopReason.INTERRUPTED if interrupted else (state.stop_reason or StopReason.SIM_TIME_LIMIT)
-    detail = _stop_detail(s, stop, st_ctx)
+    detail = _stop_detail(s, state, stop, st_ctx)
     report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, float(root.get_time()),
                      wall, build_s)
     if camera_png is not None:
@@ -291,26 +292,33 @@ class _JointMargin:
         self.least = min(self.least, float(np.min(np.minimum(q - self._lo, self._hi - q))))
 
 
-def _stop_detail(s: ShapingSetup, stop: StopReason, station_context) -> str:
+def _stop_detail(s: ShapingSetup, state: ServoState, stop: StopReason, station_context) -> str:
     """Why the run stopped, in words: the target plan's refusal, the FEM's
     failure, or what the robot's command gates refused or missed."""
     if s.plan.detail:
         return s.plan.detail
-    if stop == StopReason.FAULT and s.estimator.last_error:
-        return s.estimator.last_error
+    if stop == StopReason.FAULT and _fem_error(state):
+        return _fem_error(state)
     return s.hardware.fault_detail(s.station_system, station_context) if s.hardware is not None else ""
+
+
+def _fem_error(state: ServoState) -> str:
+    """The FEM's last words over the run (a failed solve, a dropped
+    correction), from the servo's log; '' when it never failed."""
+    return next((d.fem_error for d in reversed(state.log.diagnostics) if d.fem_error), "")
 
 
 def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, stop: StopReason, detail: str,
             truth, least_margin: float, sim_time: float, wall: float, build_s: float) -> ShapingReport:
     cfg, log = scenario.controller, state.log
+    stage = medians(log.diagnostics)
     true_err = truth.true_error_m if truth is not None else []
     final_true = true_err[-1] if true_err else None
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     timing = {
         "shape": stats(log.shape_ms),  # the servo reading its shape: FEM, and with the camera, cloud and fit
         "servo": stats(log.servo_ms),
-        "diffik_tick": stats(1e3 * np.asarray(s.diffik.solve_times_s)),
+        "diffik_tick": stats(log.qp_ms),
         "iteration": stats(iter_wall),
     }
     return ShapingReport(
@@ -325,7 +333,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         final_observed_error_m=log.observed_error_m[-1] if log.observed_error_m else None,
         iterations_blind=int(sum(log.blind)), model_explained=log.model_explained,
         material_changed=log.material_changed, nu_estimate=log.nu_estimate, fit_residual_m=log.fit_residual_m,
-        correction=scenario.vision.correction if s.icp is not None else None, reconstruction=s.reconstruction,
+        correction=scenario.vision.correction if s.correction is not None else None, reconstruction=s.reconstruction,
         model_refactorisations=s.estimator.models_built, true_error_m=true_err,
         true_rms_m=truth.true_rms_m if truth is not None else [],
         model_vs_truth_m=truth.model_vs_truth_m if truth is not None else [None] * len(log.estimated_error_m),
@@ -338,35 +346,32 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         step_fraction=log.step_fraction, discarded_initial_samples=s.discarded_samples, sim_time_s=sim_time,
         kinematic_bound_s=s.kinematic_bound_s,
         task_time_ratio=sim_time / s.kinematic_bound_s if s.kinematic_bound_s else None,
-        wall_time_s=wall, build_time_s=build_s, vision=s.icp is not None, icp_fitness=log.icp_fitness,
+        wall_time_s=wall, build_time_s=build_s, vision=s.correction is not None, icp_fitness=log.icp_fitness,
         corrections=log.corrections, total_corrections=int(np.sum(log.corrections)),
         vision_status=[str(k) if k is not None else "none" for k in log.vision_status],
         icp_translation_m=log.icp_translation_m, icp_rotation_deg=log.icp_rotation_deg,
-        iterations_without_cloud=sum(1 for k in log.vision_status if k == IcpStatus.NO_CLOUD),
-        timing_ms=timing, stages_s=_stages(s, timing["iteration"]["median"]),
-        **_correction_passes(s), **({"estimator_error": s.estimator.last_error} if s.estimator.last_error else {}))
+        iterations_without_cloud=sum(1 for k in log.vision_status if k == VisionStatus.NO_CLOUD),
+        timing_ms=timing, stages_s=_stages(stage, timing["iteration"]["median"]),
+        **_correction_passes(stage, s.correction is not None),
+        **({"estimator_error": _fem_error(state)} if _fem_error(state) else {}))
 
 
-def _stages(s: ShapingSetup, iteration_ms: float | None) -> dict:
+def _stages(stage: dict, iteration_ms: float | None) -> dict:
     """The paper's Table 5 stages, per iteration (medians, seconds): SIM the
     FEM solve, IMPROC the cloud (render included), CORREC the correction
     without the passes that built a new material's model (a refactorisation,
     counted apart), CTRL the rest of an iteration (servo, QP, the arms'
     motion and settling)."""
-    sim = stats(s.estimator.solve_ms)["median"] or 0.0
-    improc = (stats(s.perception.process_ms)["median"] or 0.0) if s.perception else 0.0
-    plain = [t for t, r in zip(s.icp.correct_ms, s.icp.correct_refactorised) if not r] if s.icp else []
-    correc = (stats(plain)["median"] or 0.0) if s.icp else 0.0
+    sim, improc, correc = (stage[k] or 0.0 for k in ("fem_ms", "perception_ms", "correction_ms"))
     return {"SIM": sim / 1e3, "IMPROC": improc / 1e3, "CORREC": correc / 1e3,
             "CTRL": (iteration_ms - sim - improc - correc) / 1e3 if iteration_ms else None}
 
 
-def _correction_passes(s: ShapingSetup) -> dict:
-    if not s.icp:
+def _correction_passes(stage: dict, vision: bool) -> dict:
+    if not vision:
         return {}
-    rebuilt = [t for t, r in zip(s.icp.correct_ms, s.icp.correct_refactorised) if r]
-    return {"correction_passes": len(s.icp.correct_ms), "correction_refactorisations": len(rebuilt),
-            "correction_refactorisation_ms_median": stats(rebuilt)["median"] if rebuilt else None}
+    return {"correction_passes": stage["correction_passes"], "correction_refactorisations": stage["rebuilt"],
+            "correction_refactorisation_ms_median": stage["rebuilt_ms"]}
 
 
 def _save_camera_png(s: ShapingSetup, scenario: Scenario, root, path) -> None:

@@ -1,4 +1,4 @@
-"""Fault injection for the shaping loop (issue 13): each fault is a
+"""Fault injection for the shaping loop: each fault is a
 scenario overlay; `run_fault` runs the loop under it and checks what a
 user relies on whatever goes wrong:
 

@@ -1,4 +1,4 @@
-"""The arms' kinematic bound on a task's time (issue 12): the least time in
+"""The arms' kinematic bound on a task's time : the least time in
 which both grippers could move straight from their start poses to the
 target poses under the controller's own joint velocity and acceleration
 limits.

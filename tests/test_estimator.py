@@ -122,8 +122,11 @@ def test_the_estimators_state_is_in_the_context(estimator):
         est.GetInputPort(f"X_WG_{s}").FixValue(c, X_bent[s])
     np.testing.assert_allclose(est.GetOutputPort("tet_positions").Eval(c), bent, atol=1e-4)
     # a warm start from the shape itself: the same shape, with (almost) no work
-    n_solves = len(est.solve_ms)
+    solution_a, solution_c = est.solution(a), est.solution(c)
     est.GetInputPort("warm_start").FixValue(c, bent)
     np.testing.assert_allclose(est.GetOutputPort("tet_positions").Eval(c), bent, atol=1e-4)
-    assert len(est.solve_ms) == n_solves + 1  # the new input is a new solve, in this context only
+    # the new input is a new solve (timed in the Context's cache entry), in this context only
+    assert est.solution(c) is not solution_c and np.isfinite(est.solution(c).solve_ms)
+    assert est.solution(a) is solution_a
+    assert est.GetOutputPort("solution").Eval(c).solve_ms == est.solution(c).solve_ms
     np.testing.assert_allclose(est.predict(X_bent)[0].ravel(), bent, atol=1e-4)  # predict: a pure function

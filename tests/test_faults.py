@@ -1,4 +1,4 @@
-"""Fault injection (issue 13): whatever the fault, no NaN or out-of-limit
+"""Fault injection: whatever the fault, no NaN or out-of-limit
 command, a named stop reason, success only where the object met the
 target, a strict-JSON report (shaping.faults)."""
 

@@ -1,4 +1,4 @@
-"""IcpCorrection: alignment, correction of a wrong model, and the cases a
+"""CloudCorrection: alignment, correction of a wrong model, and the cases a
 real camera produces (no cloud, a jump)."""
 
 import numpy as np
@@ -10,9 +10,9 @@ from shaping.controller.estimator import FemShapeEstimator, ShapeCorrection
 from shaping.cell.grasp import forward_kinematics
 from shaping.cell.poses import SIDES
 from shaping.cell.registration import SurfaceSampler, icp_align
-from shaping.controller.correction import IcpCorrection, IcpParams, correct_shape
+from shaping.controller.correction import CloudCorrection, CorrectionParams, correct_shape
 from shaping.cell.poses import apply_pose_step
-from shaping.cell.signals import IcpStatus
+from shaping.cell.signals import VisionStatus
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +20,7 @@ def model(default_station):
     st = default_station
     est = FemShapeEstimator(st.model_mesh, st.grasp, Scenario().estimator_material)
     X0 = forward_kinematics(st.arms_plant, st.arms_plant.CreateDefaultContext(), st.q_grasp)
-    sampler = SurfaceSampler(st.model_mesh, IcpParams().surface_spacing)
+    sampler = SurfaceSampler(st.model_mesh, CorrectionParams().surface_spacing)
     return st, est, X0, sampler
 
 
@@ -46,7 +46,7 @@ def test_icp_recovers_a_known_rigid_offset(model):
     off = RigidTransform(RollPitchYaw(0.02, -0.015, 0.03), [0.006, -0.004, 0.005])
     cloud = _seen_cloud(st, sampler, x, noise=0.001)
     cloud = cloud @ off.rotation().matrix().T + off.translation()
-    T, fit = icp_align(cloud, pts, nrm, IcpParams().align)
+    T, fit = icp_align(cloud, pts, nrm, CorrectionParams().align)
     residual = RigidTransform(T) @ off
     assert np.linalg.norm(residual.translation()) < 0.002
     assert residual.rotation().ToAngleAxis().angle() < np.radians(0.5)
@@ -65,7 +65,7 @@ def test_a_correction_brings_a_wrong_model_toward_the_truth(model):
     st, est, X0, sampler = model
     x0, truth = _sagged(st, est, X0)
     cloud = _seen_cloud(st, sampler, truth)
-    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+    r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), CorrectionParams())
     assert r.status == "corrected" and r.corrections >= 1
     assert r.initial_fitness < 0.8 <= r.fitness
     before = np.linalg.norm(x0 - truth, axis=1)
@@ -80,7 +80,7 @@ def test_the_papers_scheme_corrects_in_the_aligned_frame(model):
     x0, truth = _sagged(st, est, X0)
     cloud = _seen_cloud(st, sampler, truth)
     r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
-                      IcpParams(use_transform=True, fitness_threshold=0.9))
+                      CorrectionParams(use_transform=True, fitness_threshold=0.9))
     assert r.corrections >= 1 and r.fitness >= 0.9
     back = r.X_MC.inverse()
     in_cloud = r.corrected @ back.rotation().matrix().T + back.translation()
@@ -98,7 +98,7 @@ def test_a_slice_at_a_gripper_moves_that_grippers_particle(model):
     truth, _ = est.predict(X0, ShapeCorrection(holding_offsets=off))
     cloud = _seen_cloud(st, sampler, truth)
     r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
-                      IcpParams(fitness_threshold=0.95))
+                      CorrectionParams(fitness_threshold=0.95))
     assert r.corrections >= 1
     assert np.linalg.norm(r.correction.holding_offsets[0]) > 0.005
     assert np.allclose(r.correction.holding_offsets[1], 0)
@@ -108,7 +108,7 @@ def test_no_cloud_keeps_the_prediction(model):
     st, est, X0, sampler = model
     x0, _ = est.predict(X0)
     for cloud in (np.zeros((0, 3)), np.random.default_rng(0).random((10, 3))):
-        r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+        r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), CorrectionParams())
         assert r.status == "no_cloud" and r.corrections == 0
         assert r.corrected is x0 and r.X_MC.IsExactlyEqualTo(RigidTransform())
 
@@ -128,9 +128,9 @@ def test_a_jumping_icp_is_rejected(model):
                             None)
     x0, _ = est.predict(X0)
     pts, nrm = sampler.points_normals(st.model_mesh.visual_positions(x0))
-    T, _ = icp_align(cloud, pts, nrm, IcpParams(method="point_to_plane", max_translation=0.01).align)
+    T, _ = icp_align(cloud, pts, nrm, CorrectionParams(method="point_to_plane", max_translation=0.01).align)
     r = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est),
-                      IcpParams(use_transform=True))
+                      CorrectionParams(use_transform=True))
     assert np.linalg.norm(r.X_MC.translation()) < 0.01  # whatever the raw ICP did, no jump came out
     if np.linalg.norm(T[:3, 3]) > 0.03:  # it did jump here (it does on this frame with Open3D 0.20)
         assert r.icp_rejected or r.status == "aligned"
@@ -139,7 +139,7 @@ def test_a_jumping_icp_is_rejected(model):
     # model is corrected against the cloud where the camera put it.
     lifted = _seen_cloud(st, sampler, x0) + [0.0, 0.0, 0.015]
     r = correct_shape(x0, lifted, X0, st.model_mesh, est.holding, sampler, _predict(est),
-                      IcpParams(max_translation=0.01, use_transform=True))
+                      CorrectionParams(max_translation=0.01, use_transform=True))
     assert r.icp_rejected and r.X_MC.IsExactlyEqualTo(RigidTransform())
     assert r.corrections >= 1 and (r.corrected[:, 2] - x0[:, 2]).max() > 0.005
 
@@ -147,7 +147,7 @@ def test_a_jumping_icp_is_rejected(model):
 def test_the_system_outputs(model):
     st, est, X0, sampler = model
     x0, _ = est.predict(X0)
-    sys = IcpCorrection(st.model_mesh, est.holding, lambda X, c, x0=None: est.predict(X, c, x0=x0)[0],
+    sys = CloudCorrection(st.model_mesh, est.holding, lambda X, c, x0=None: est.predict(X, c, x0=x0)[0],
                         fem_for=est.fem_for, nu_reference=0.3, stress=lambda x, c: est.fem_for(c).stress(x)[0])
     ctx = sys.CreateDefaultContext()
     sys.GetInputPort("tet_positions").FixValue(ctx, x0.ravel())
@@ -155,7 +155,7 @@ def test_the_system_outputs(model):
         sys.GetInputPort(f"X_WG_{s}").FixValue(ctx, X0[s])
     sys.GetInputPort("point_cloud_W").FixValue(ctx, _seen_cloud(st, sampler, x0))
     q = sys.GetOutputPort("quality").Eval(ctx)
-    assert q.fitness > 0.95 and q.corrections == 0 and isinstance(q.status, IcpStatus) and q.explained
+    assert q.fitness > 0.95 and q.corrections == 0 and isinstance(q.status, VisionStatus) and q.explained
     np.testing.assert_allclose(sys.GetOutputPort("corrected_positions").Eval(ctx), x0.ravel(), atol=1e-4)
     vm = sys.GetOutputPort("von_mises_element").Eval(ctx)
     assert vm.shape == (st.model_mesh.num_tets,) and np.isfinite(vm).all()
@@ -166,14 +166,14 @@ def test_kept_corrections_are_tried_first_and_dropped_when_wrong(model):
     st, est, X0, sampler = model
     x0, truth = _sagged(st, est, X0)
     cloud = _seen_cloud(st, sampler, truth)
-    first = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams())
+    first = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), CorrectionParams())
     assert first.corrections >= 1 and not first.memory.empty
     # next iteration, same scene: the memory alone explains the cloud
-    again = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), IcpParams(),
+    again = correct_shape(x0, cloud, X0, st.model_mesh, est.holding, sampler, _predict(est), CorrectionParams(),
                           memory=first.memory)
     assert again.memory_used and again.corrections == 0 and again.status == "kept"
     np.testing.assert_allclose(again.corrected, first.corrected, atol=1e-4)
     # the sag is gone (the cloud now shows the straight model): the memory is dropped
     straight = correct_shape(x0, _seen_cloud(st, sampler, x0), X0, st.model_mesh, est.holding, sampler,
-                             _predict(est), IcpParams(), memory=first.memory)
+                             _predict(est), CorrectionParams(), memory=first.memory)
     assert not straight.memory_used and straight.corrected is x0

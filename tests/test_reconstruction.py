@@ -1,4 +1,4 @@
-"""The object's model from one RGB-D frame (shaping.reconstruction): each
+"""The object's model from one RGB-D frame (shaping.controller.reconstruction): each
 step on rendered views with known answers, the station flag, the CLI and
 the bad inputs."""
 

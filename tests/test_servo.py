@@ -8,7 +8,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from shaping.cell.config import ControllerConfig
 from shaping.cell.poses import SIDES
 from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
-from shaping.cell.signals import IcpStatus, MotionStatus, ShapeQuality
+from shaping.cell.signals import VisionStatus, MotionStatus, ShapeQuality
 from shaping.controller.servo import (
     DataWindow,
     PcaServo,
@@ -309,7 +309,7 @@ def test_no_success_while_the_camera_contradicts_the_model():
         _fix(servo, ctx, m, vm, X0, REACHED)
         servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
         servo.GetInputPort("shape_quality").FixValue(ctx, AbstractValue.Make(ShapeQuality(
-            1.0, 0, IcpStatus.FITTED, 0.3, 0.0005, bool(explained))))
+            1.0, 0, VisionStatus.FITTED, 0.3, 0.0005, bool(explained))))
         _tick(servo, ctx)
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         assert (st.phase == "stopped") == (expect == "stopped"), (explained, st.phase, st.stop_reason)
@@ -331,7 +331,7 @@ def test_no_success_on_the_measurement_that_re_identified_the_material():
         _fix(servo, ctx, m, vm, X0, REACHED)
         servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
         servo.GetInputPort("shape_quality").FixValue(ctx, AbstractValue.Make(ShapeQuality(
-            1.0, 0, IcpStatus.FITTED, 0.4, 0.0005, True, changed)))
+            1.0, 0, VisionStatus.FITTED, 0.4, 0.0005, True, changed)))
         _tick(servo, ctx)
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         assert (st.phase == "stopped") == (not changed), (changed, st.phase, st.stop_reason)

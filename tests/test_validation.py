@@ -1,6 +1,6 @@
 """The controller's FEM against an independent one: Drake's dynamic
 deformable simulation of the same tet mesh, material and gripper motion,
-run to quasi-equilibrium (shaping.validation).
+run to quasi-equilibrium (shaping.sim.validation).
 
 Tolerance: 0.2 mm on a 30 cm sponge whose nodes move up to 5 cm. Both
 sides solve the same linear corotated law on the same P1 mesh, so what is

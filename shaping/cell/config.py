@@ -50,7 +50,7 @@ class MeshConfig:
     size [m]; the visual mesh is `visual_refinement` times finer.
 
     `from_camera` (the controller's model only): the model's size is
-    measured on the camera's first frame (shaping.reconstruction: a rod's
+    measured on the camera's first frame (shaping.controller.reconstruction: a rod's
     radius and length, a block's width, thickness and length) instead of
     taken from the object's catalogue entry; the simulated object stays
     what `object` says."""
@@ -63,7 +63,7 @@ class MeshConfig:
 
 @dataclasses.dataclass
 class ObjectConfig:
-    """The held object: a catalogue kind (see shaping.objects) and its size;
+    """The held object: a catalogue kind (see shaping.cell.objects) and its size;
     unset sizes take the kind's defaults. `position`/`rpy_deg` place the
     object's frame (long axis +y) in the world at the grasp."""
 
@@ -211,7 +211,7 @@ class ControllerConfig:
 
     num_samples: int = 17
     num_features: int = 12
-    # The camera's cloud against the target's visible surface (shaping.observation)
+    # The camera's cloud against the target's visible surface (shaping.controller.observation)
     # must be under this [m] for `converged`; unset: derived from error_threshold,
     # the model's node count and the camera's noise model (observation.default_threshold).
     observed_error_threshold: Optional[float] = None
@@ -278,7 +278,7 @@ class VisionConfig:
     # partial view) that at 579 nodes is an error floor of ~0.05-0.07 m.
     use_icp_transform: bool = False
     # The correction: "least_squares" fits the model's visible surface to the
-    # whole cloud through the FEM (loads, grasp offsets, nu; shaping.cloud_fit),
+    # whole cloud through the FEM (loads, grasp offsets, nu; shaping.controller.cloud_fit),
     # "paper" the paper's farthest-point slices (eq. 11-12).
     correction: str = "least_squares"
     identify_material: bool = True  # the least-squares fit also estimates nu

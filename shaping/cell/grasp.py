@@ -93,10 +93,6 @@ def grasp_frame(plant: MultibodyPlant, side: str):
     return plant.GetFrameByName("grasp", plant.GetModelInstanceByName(GRIPPER[side]))
 
 
-def arm_positions(plant: MultibodyPlant, context, side: str) -> np.ndarray:
-    return plant.GetPositions(context, plant.GetModelInstanceByName(ARM[side]))
-
-
 def set_arm_positions(plant: MultibodyPlant, context, q14: np.ndarray) -> None:
     for i, side in enumerate(SIDES):
         plant.SetPositions(context, plant.GetModelInstanceByName(ARM[side]), q14[7 * i : 7 * i + 7])

@@ -1,6 +1,6 @@
 """Pose maths of the two grippers, shared by the servo, the QP and the
-correction (issue 10: it used to live in servo.py, which diffik.py imported
-back through a deferred import).
+correction (in a module of its own, so that none of them imports another
+for it).
 
 A gripper pose pair is a dict {"left": X_WG, "right": X_WG}; a pose step
 delta_r (12) is [p_l, rho_l, p_r, rho_r] (paper eq. 7, rho an angle-axis

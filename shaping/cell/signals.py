@@ -53,7 +53,7 @@ class RobotFault(enum.IntEnum):
                 RobotFault.UNSAFE_COMMAND: StopReason.UNSAFE_COMMAND}[self]
 
 
-class IcpStatus(enum.StrEnum):
+class VisionStatus(enum.StrEnum):
     """What the camera correction did with an iteration's cloud (the
     report's `vision_status`)."""
 
@@ -70,12 +70,12 @@ class IcpStatus(enum.StrEnum):
 
 @dataclasses.dataclass(frozen=True)
 class ShapeQuality:
-    """The camera correction's judgement of one iteration (IcpCorrection's
+    """The camera correction's judgement of one iteration (CloudCorrection's
     `quality` port, the servo's `shape_quality`)."""
 
     fitness: float = math.nan  # eq. 10, after the last correction (NaN: no cloud)
     corrections: int = 0
-    status: IcpStatus | None = None
+    status: VisionStatus | None = None
     nu_estimate: float = math.nan  # the whole-cloud fit's Poisson ratio (NaN: none)
     residual_rms: float = math.nan  # the fit's smoothed cloud residual after correcting [m]
     explained: bool | None = None  # the corrected model explains the cloud (None: nothing to judge)

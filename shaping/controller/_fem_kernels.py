@@ -4,7 +4,7 @@ The element math is 3x3 algebra repeated over thousands of tets; as numpy
 it is dozens of small batched calls per product, each paying its own
 overhead, so a control-step solve at 579 nodes took 25-30 ms. The same
 loops compiled with numba run in well under a millisecond. Only the loops
-live here; ``shaping.fem`` owns the method and says where each formula
+live here; ``shaping.controller.fem`` owns the method and says where each formula
 comes from.
 """
 

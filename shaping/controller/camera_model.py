@@ -1,7 +1,7 @@
 """The controller's model from the camera (`model_mesh: {from_camera: true}`).
 
 The station's first frame and the measured joints (as a real cell gives
-them) go to `shaping.reconstruction`; its size becomes a catalogue mesh of
+them) go to `shaping.controller.reconstruction`; its size becomes a catalogue mesh of
 the scenario's kind (a rod's gmsh cylinder, a block's gmsh box; a foam
 keeps its catalogue egg-crate), placed between the measured grasp frames,
 and held by holding boxes sized for the measured section. The simulated

@@ -3,7 +3,7 @@
 cloud by regularised Gauss-Newton *through the FEM*, so the occluded part
 of the object follows the seen part the way an elastic body does.
 
-The paper's correction (eq. 11-12, ``shaping.icp``) moves one slice toward
+The paper's correction (eq. 11-12, ``shaping.controller.correction``) moves one slice toward
 the single farthest cloud point, and only when the ICP fitness at 5 mm
 falls under a threshold: a 2-3 mm RMS mismatch over the whole object (a
 softer material, a different nu, a sag) never fires it. Here every cloud

@@ -64,14 +64,14 @@ from shaping.cell.poses import SIDES
 from shaping.controller.knn import knn
 from shaping.cell.mesh import ObjectMesh
 from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
-from shaping.cell.signals import IcpStatus, ShapeQuality
+from shaping.cell.signals import VisionStatus, ShapeQuality
 
-STATUS = tuple(IcpStatus)  # the statuses, in a fixed order (benchmark tables)
+STATUS = tuple(VisionStatus)  # the statuses, in a fixed order (benchmark tables)
 CORRECTIONS = ("least_squares", "paper")
 
 
 @dataclasses.dataclass(frozen=True)
-class IcpParams:
+class CorrectionParams:
     fitness_threshold: float = 0.8
     fitness_distance: float = 0.005  # a cloud point closer than this to the model surface is an inlier [m]
     icp_distance: float = 0.02  # correspondence distance while aligning [m]
@@ -88,7 +88,7 @@ class IcpParams:
     max_gap: float = 0.02  # a single correction moves its nodes at most this far [m]
     keep_corrections: bool = True  # carry corrections to the next iteration (CorrectionMemory)
     max_memory_fraction: float = 0.3  # a memory pinning more of the nodes than this is dropped
-    correction: str = "least_squares"  # the whole-cloud fit (shaping.cloud_fit), or "paper" (eq. 11-12)
+    correction: str = "least_squares"  # the whole-cloud fit (shaping.controller.cloud_fit), or "paper" (eq. 11-12)
     max_cloud_points: int = 3000  # the least-squares mode works on at most this many points (a fixed random subset)
     report_icp_iterations: int = 15  # its ICP is for the report only (a moved camera shows in X_MC)
     report_icp_points: int = 1000  # ... on at most this many of the points (a 6-dof transform needs few)
@@ -127,13 +127,13 @@ class CorrectionMemory(ShapeMemory):
 
 
 @dataclasses.dataclass
-class IcpResult:
+class CorrectionResult:
     corrected: np.ndarray  # (n, 3) tet node positions
     X_MC: RigidTransform  # ICP transform T: cloud -> model (eq. 10's T_i)
     fitness: float  # after the last correction
     initial_fitness: float
     corrections: int
-    status: IcpStatus
+    status: VisionStatus
     correction: ShapeCorrection
     icp_rejected: bool = False  # the alignment jumped and was replaced by the identity
     memory: ShapeMemory = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
@@ -145,6 +145,8 @@ class IcpResult:
     # max_unexplained): without that its e says nothing of the object
     explained: bool = False
     material_changed: bool = False  # the fit switched the model's nu this iteration
+    correct_ms: float = float("nan")  # instrumentation: what the pass took (no computation reads it)
+    model_rebuilt: bool = False  # ... and whether it built the FEM model of a new material (a refactorisation)
 
 
 def farthest_pair(cloud: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, int, float]:
@@ -167,21 +169,21 @@ Predictor = Callable[..., np.ndarray]  # (X_WG, correction[, x0]) -> tet positio
 
 
 def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMesh, holding: dict,
-                  sampler: SurfaceSampler, predict: Predictor, p: IcpParams,
-                  memory: CorrectionMemory | None = None) -> IcpResult:
+                  sampler: SurfaceSampler, predict: Predictor, p: CorrectionParams,
+                  memory: CorrectionMemory | None = None) -> CorrectionResult:
     """The ICP alignment and correction loop (see the module doc). `memory`:
     the corrections kept from the last iteration, tried first and dropped
     if the cloud agrees better without them."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     # The grippers are measured, so the object is near the model: a point far
     # from it is something else (a surface of the object's colour behind it).
     d = np.asarray(open3d_cloud(cloud).compute_point_cloud_distance(open3d_cloud(pts)))
     cloud = cloud[d <= p.outlier_distance]
     if len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
     T, fit, rejected = robust_align(cloud, pts, nrm, p.align)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
     if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
@@ -235,31 +237,31 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
     if p.use_transform:
         X_MC = RigidTransform(_rotation(T), T[:3, 3])
     if failed:
-        status = IcpStatus.CORRECTION_FAILED
+        status = VisionStatus.CORRECTION_FAILED
     elif used and n_corr == 0:
-        status = IcpStatus.KEPT
+        status = VisionStatus.KEPT
     elif rejected and p.use_transform and n_corr == 0:
-        status = IcpStatus.ICP_REJECTED
+        status = VisionStatus.ICP_REJECTED
     elif n_corr == 0:
-        status = IcpStatus.ALIGNED
+        status = VisionStatus.ALIGNED
     else:
-        status = IcpStatus.CORRECTED if fit >= p.fitness_threshold else IcpStatus.MAX_CORRECTIONS
+        status = VisionStatus.CORRECTED if fit >= p.fitness_threshold else VisionStatus.MAX_CORRECTIONS
     changed = n_corr > 0 or used
-    return IcpResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
+    return CorrectionResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
                      CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used, cloud=cloud)
 
 
 def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMesh, sampler: SurfaceSampler,
-              fitter: CloudFit, predict, fem_for, p: IcpParams, state: FitState | None = None,
-              prediction_corrected: bool = False) -> IcpResult:
+              fitter: CloudFit, predict, fem_for, p: CorrectionParams, state: FitState | None = None,
+              prediction_corrected: bool = False) -> CorrectionResult:
     """The default correction: the whole-cloud least-squares fit through the
-    FEM (``shaping.cloud_fit``), started from the last iteration's fit
+    FEM (``shaping.controller.cloud_fit``), started from the last iteration's fit
     (`state`); ICP runs for its report only (X_MC: a moved camera shows
     there). With `prediction_corrected`, x_pred was solved with `state`'s
     correction already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state)
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
@@ -267,7 +269,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     keep = d <= p.outlier_distance
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
-        return IcpResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD, none, memory=state)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state)
     few = cloud if len(cloud) <= p.report_icp_points else \
         cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
     # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every
@@ -298,13 +300,13 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         res = fitter.fit(x, cloud, X_WG, state, fem_for, predict,
                          surface=(pts, nrm, nearest, d_kept) if x is x_pred else None)
     except FemError:
-        return IcpResult(x, X_MC, first, first, 0, IcpStatus.CORRECTION_FAILED, state.correction(), memory=state,
+        return CorrectionResult(x, X_MC, first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(), memory=state,
                          memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
     if not res.explained:
         # the model cannot explain what the camera sees: its corrections are not
         # trusted; the loop goes on with the plain model (and the observed error)
         fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
-        return IcpResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, IcpStatus.FIT_REJECTED,
+        return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=kept, explained=False)
     x = res.x
@@ -312,8 +314,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         fit_after = first
     else:  # the fit's own last search at x (its subset of the points): no new search for a number to report
         fit_after = float(np.mean(res.nearest_distance <= p.fitness_distance))
-    status = IcpStatus.FITTED if res.accepted else (IcpStatus.KEPT if used else IcpStatus.ALIGNED)
-    return IcpResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
+    status = VisionStatus.FITTED if res.accepted else (VisionStatus.KEPT if used else VisionStatus.ALIGNED)
+    return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
                      explained=res.explained, material_changed=res.state.nu_model != state.nu_model)
 
@@ -323,14 +325,14 @@ def _rotation(T: np.ndarray) -> RotationMatrix:
     return RotationMatrix(U @ Vt)
 
 
-class IcpCorrection(LeafSystem):
+class CloudCorrection(LeafSystem):
     """The model's predicted mesh corrected by the camera's cloud (see the
     module doc). `predict` solves the FEM model at the measured gripper
     poses with a correction (the estimator's `predict`).
 
     .. pydrake_system::
 
-        name: IcpCorrection
+        name: CloudCorrection
         input_ports:
         - tet_positions
         - X_WG_left
@@ -345,14 +347,16 @@ class IcpCorrection(LeafSystem):
         - quality
         - object_cloud_W
         - von_mises_element
+        - result
 
-    `object_cloud_W` is the cloud without the points farther than
+    `result` is the whole pass (a CorrectionResult, with what it took),
+    for the controller's diagnostics. `object_cloud_W` is the cloud without the points farther than
     `outlier_distance` from the model (something else of the object's
     colour: a table under a noodle), what the correction and the observed
     error both judge; `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
-    quality is a `shaping.signals.ShapeQuality` (fitness, corrections, the
-    IcpStatus, the nu estimate, the fit residual, and whether the corrected
+    quality is a `shaping.cell.signals.ShapeQuality` (fitness, corrections, the
+    VisionStatus, the nu estimate, the fit residual, and whether the corrected
     model explains the cloud to within the fit's max_unexplained, whichever
     the correction). `memory` out
     is what to keep for the next iteration; the servo holds it in its state
@@ -360,7 +364,7 @@ class IcpCorrection(LeafSystem):
     own state, and the correction runs inside the servo's measurement).
     """
 
-    def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: IcpParams = IcpParams(),
+    def __init__(self, mesh: ObjectMesh, holding: dict, predict: Predictor, params: CorrectionParams = CorrectionParams(),
                  fem_for=None, nu_reference: float = 0.3, stress=None, prediction_corrected: bool = False,
                  sampler: SurfaceSampler | None = None, models_built=None):
         super().__init__()
@@ -384,9 +388,9 @@ class IcpCorrection(LeafSystem):
         # the estimator's correction_applied: with prediction_corrected, 0 means the kept
         # correction could not be solved with and tet_positions is the plain prediction
         self._applied = self.DeclareVectorInputPort("correction_applied", 1)
-        blank = IcpResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, IcpStatus.ALIGNED, ShapeCorrection())
+        blank = CorrectionResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, VisionStatus.ALIGNED, ShapeCorrection())
         self._result = self.DeclareCacheEntry(
-            "icp_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
+            "correction_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
             prerequisites_of_calc={self.all_input_ports_ticket()})
         self.DeclareVectorOutputPort("corrected_positions", 3 * n,
                                      lambda c, o: o.SetFromVector(self._get(c).corrected.ravel()),
@@ -406,16 +410,16 @@ class IcpCorrection(LeafSystem):
         self.DeclareVectorOutputPort(
             "von_mises_element", mesh.num_tets, lambda c, o: o.SetFromVector(self._von_mises(c)),
             prerequisites_of_calc={self._result.ticket()})
-        # instrumentation: time per correction pass, and whether the pass built
-        # the FEM model of a new material (a refactorisation: `models_built`,
-        # a counter, says when; issue 9 counts those apart)
-        self.correct_ms: list[float] = []
-        self.correct_refactorised: list[bool] = []
+        self.DeclareAbstractOutputPort("result", lambda: AbstractValue.Make(blank),
+                                       lambda c, o: o.set_value(self._get(c)),
+                                       prerequisites_of_calc={self._result.ticket()})
+        # the FEM models' cache misses: a pass that built a new material's model
+        # (a refactorisation) is marked, and the report counts those apart
         self._models_built = models_built
 
     @staticmethod
-    def _quality(r: IcpResult) -> ShapeQuality:
-        return ShapeQuality(float(r.fitness), int(r.corrections), IcpStatus(r.status), float(r.nu_estimate),
+    def _quality(r: CorrectionResult) -> ShapeQuality:
+        return ShapeQuality(float(r.fitness), int(r.corrections), VisionStatus(r.status), float(r.nu_estimate),
                             float(r.residual_rms), bool(r.explained), bool(r.material_changed))
 
     def _von_mises(self, context) -> np.ndarray:
@@ -426,7 +430,7 @@ class IcpCorrection(LeafSystem):
             return np.full(self.mesh.num_tets, np.nan)
         return self._stress(r.corrected, r.correction)
 
-    def _get(self, context) -> IcpResult:
+    def _get(self, context) -> CorrectionResult:
         return self._result.Eval(context)
 
     def _calc(self, context, value):
@@ -437,8 +441,8 @@ class IcpCorrection(LeafSystem):
         t0 = time.perf_counter()
         built0 = self._models_built() if self._models_built else 0
         if not np.isfinite(x).all():  # no model shape: nothing to correct
-            value.set_value(IcpResult(x, RigidTransform(), float("nan"), float("nan"), 0, IcpStatus.NO_CLOUD,
-                                      ShapeCorrection()))
+            value.set_value(CorrectionResult(x, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD,
+                                             ShapeCorrection()))
             return
         if self.params.correction == "least_squares":
             state = memory if isinstance(memory, FitState) else None
@@ -447,14 +451,13 @@ class IcpCorrection(LeafSystem):
             if corrected and self._applied.HasValue(context) and self._applied.Eval(context)[0] < 0.5:
                 state = None  # the estimator dropped it: start the fit afresh from the plain prediction
                 corrected = False
-            value.set_value(fit_shape(x, cloud, X, self.mesh, self.sampler, self.fitter, predict, self._fem_for,
-                                      self.params, state, corrected))
+            r = fit_shape(x, cloud, X, self.mesh, self.sampler, self.fitter, predict, self._fem_for, self.params,
+                          state, corrected)
         else:
             mem = memory if isinstance(memory, CorrectionMemory) else None
             r = correct_shape(x, cloud, X, self.mesh, self.holding, self.sampler,
                               lambda X_WG, c: self._predict(X_WG, c, x), self.params, mem)
             if len(r.cloud) >= self.params.min_points and np.isfinite(r.corrected).all():
                 r = dataclasses.replace(r, explained=self.fitter.explains(r.corrected, r.cloud)[0])
-            value.set_value(r)
-        self.correct_ms.append(1e3 * (time.perf_counter() - t0))
-        self.correct_refactorised.append(bool(self._models_built and self._models_built() != built0))
+        value.set_value(dataclasses.replace(r, correct_ms=1e3 * (time.perf_counter() - t0),
+                                            model_rebuilt=bool(self._models_built and self._models_built() != built0)))

@@ -25,8 +25,11 @@ inputs, so the shaping diagram connects the two by name, and the same
 controller runs against the simulated cell and the real one. It reads
 nothing else of the cell: what it knows is the `CellModel` and the
 `TargetPlan`. Its subsystems are named (`gripper_poses`, `estimator`,
-`perception`, `correction`, `observed_error`, `servo`, `diffik`) so that a
-runner or a benchmark finds them with `GetSubsystemByName`.
+`perception`, `correction`, `observed_error`, `servo`, `diffik`,
+`diagnostics`) so that a runner or a benchmark finds them with
+`GetSubsystemByName`. What each stage took is logged by the servo with
+each measurement (`shaping.controller.diagnostics`), not kept on the
+systems.
 With `vision.enabled: false` the servo reads the FEM estimate alone, as in
 the paper's simulated experiments.
 """
@@ -43,7 +46,8 @@ from shaping.cell.model import CellModel
 from shaping.cell.poses import SIDES
 from shaping.cell.registration import SurfaceSampler
 from shaping.controller.cloud_fit import FitParams
-from shaping.controller.correction import IcpCorrection, IcpParams
+from shaping.controller.correction import CloudCorrection, CorrectionParams
+from shaping.controller.diagnostics import StageDiagnostics
 from shaping.controller.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.controller.estimator import FemShapeEstimator, GripperPoses
 from shaping.controller.observation import ObservedShapeError, TargetView, default_threshold
@@ -93,7 +97,7 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
     initial data window (`servo.initial_window`)."""
     builder = DiagramBuilder()
     v, cfg, mesh = scenario.vision, scenario.controller, cell.model_mesh
-    sampler = SurfaceSampler(mesh, IcpParams().surface_spacing)
+    sampler = SurfaceSampler(mesh, CorrectionParams().surface_spacing)
     view, obs_threshold = target_view(scenario, cell, estimator, plan, sampler) if v.enabled else (None, np.inf)
     estimator = builder.AddNamedSystem("estimator", estimator)
     poses = builder.AddNamedSystem("gripper_poses", GripperPoses(cell.arms_plant))
@@ -107,11 +111,18 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
     diffik = builder.AddNamedSystem("diffik", DualArmDiffIk(cell.arms_plant, limits, period=cfg.diffik_period,
                                                             max_speed=cfg.max_gripper_speed, q_nominal=cell.q_grasp))
     _ConnectArms(builder, poses, estimator, servo, diffik)
+    diagnostics = builder.AddNamedSystem("diagnostics", StageDiagnostics())
+    builder.Connect(estimator.GetOutputPort("solution"), diagnostics.GetInputPort("fem_solution"))
+    builder.Connect(diagnostics.GetOutputPort("diagnostics"), servo.GetInputPort("diagnostics"))
+    builder.Connect(diffik.GetOutputPort("solve_ms"), servo.GetInputPort("qp_solve_ms"))
     shape_port, vm_port = estimator.GetOutputPort("tet_positions"), estimator.GetOutputPort("von_mises_element")
     if v.enabled:
         correction = _AddVision(builder, scenario, cell, estimator, poses, servo, sampler, view)
         shape_port, vm_port = correction.GetOutputPort("corrected_positions"), correction.GetOutputPort(
             "von_mises_element")
+        builder.Connect(builder.GetSubsystemByName("perception").GetOutputPort("frame"),
+                        diagnostics.GetInputPort("perceived_frame"))
+        builder.Connect(correction.GetOutputPort("result"), diagnostics.GetInputPort("correction_result"))
     builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(vm_port, servo.GetInputPort("von_mises"))
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))
@@ -149,9 +160,9 @@ def _AddVision(builder: DiagramBuilder, scenario: Scenario, cell: CellModel, est
     perception = builder.AddNamedSystem("perception", CameraPerception(
         cell.camera_info, cell.X_WC, PerceptionParams(depth_margin=v.depth_margin)))
     noise = v.expected_depth_noise_at_1m * view.depth ** 2
-    correction = builder.AddNamedSystem("correction", IcpCorrection(
+    correction = builder.AddNamedSystem("correction", CloudCorrection(
         mesh, estimator.holding, lambda X, c, x0=None: estimator.predict(X, c, x0=x0)[0],
-        IcpParams(fitness_threshold=v.fitness_threshold, fitness_distance=v.fitness_distance,
+        CorrectionParams(fitness_threshold=v.fitness_threshold, fitness_distance=v.fitness_distance,
                   max_corrections=v.max_corrections, method=v.icp_method, max_translation=v.max_icp_translation,
                   max_rotation_deg=v.max_icp_rotation_deg, use_transform=v.use_icp_transform, correction=v.correction,
                   fit=FitParams(stations=v.fit_stations, point_noise=max(noise, 5e-4),

@@ -44,7 +44,6 @@ MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, Moti
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
 # no scenario may ask the QP for more.
 HARD_ACCELERATION = 10.0
-STATUS_NAMES = {MOVING: "moving", REACHED: "reached", STUCK: "stuck", FAULT: "fault"}
 
 
 @dataclasses.dataclass
@@ -107,8 +106,10 @@ class DualArmDiffIk(LeafSystem):
         - iiwa_left.position
         - iiwa_right.position
         - motion_status
+        - solve_ms
 
-    motion_status: 0 moving, 1 reached (within `position_tolerance` [m] and
+    `solve_ms` is what the last tick's QP took (instrumentation, logged by
+    the servo). motion_status: 0 moving, 1 reached (within `position_tolerance` [m] and
     `angle_tolerance` [rad]), 2 stuck (the limits allow no progress), 3
     fault (a non-finite goal; the arms hold). The tolerances (0.1 mm, 1
     mrad) sit under what the arms hold under load (about 0.5 mm off their
@@ -142,8 +143,9 @@ class DualArmDiffIk(LeafSystem):
         self._goals = [self.DeclareAbstractInputPort(f"X_WG_goal_{s}", AbstractValue.Make(RigidTransform()))
                        for s in SIDES]
         self._q_meas = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
-        # state: q_cmd (14), v_cmd (14), status, stuck ticks
-        self._state = self.DeclareDiscreteState(2 * nq + 2)
+        # state: q_cmd (14), v_cmd (14), status, stuck ticks, and the last QP's solve time [ms]
+        # (instrumentation: no computation reads it)
+        self._state = self.DeclareDiscreteState(2 * nq + 3)
         self.DeclareInitializationDiscreteUpdateEvent(self._initialise)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         for i, s in enumerate(SIDES):
@@ -156,11 +158,14 @@ class DualArmDiffIk(LeafSystem):
             "motion_status", lambda: AbstractValue.Make(MotionStatus.MOVING),
             lambda c, o: o.set_value(MotionStatus(int(c.get_discrete_state(self._state).value()[2 * nq]))),
             prerequisites_of_calc={self.xd_ticket()})
-        self.solve_times_s: list[float] = []
+        self.DeclareVectorOutputPort(
+            "solve_ms", 1, lambda c, o: o.SetAtIndex(0, c.get_discrete_state(self._state).value()[2 * nq + 2]),
+            prerequisites_of_calc={self.xd_ticket()})
 
     def _initialise(self, context, state):
         q = np.concatenate([p.Eval(context) for p in self._q_meas])
-        x = np.zeros(2 * len(q) + 2)
+        x = np.zeros(2 * len(q) + 3)
+        x[-1] = np.nan  # no QP solved yet
         x[:len(q)] = np.clip(q, self.limits.q_lower, self.limits.q_upper)
         x[2 * len(q)] = REACHED
         state.get_mutable_vector(self._state).SetFromVector(x)
@@ -172,7 +177,7 @@ class DualArmDiffIk(LeafSystem):
         goal = {s: p.Eval(context) for s, p in zip(SIDES, self._goals)}
         t0 = time.perf_counter()
         v_next, status, stuck = self.step(q, v, goal, int(x[2 * nq + 1]))
-        self.solve_times_s.append(time.perf_counter() - t0)
+        x[2 * nq + 2] = 1e3 * (time.perf_counter() - t0)
         q_next = np.clip(q + v_next * self.period, self.limits.q_lower, self.limits.q_upper)
         lo, hi, vmax = self._hard
         q_next = np.clip(q_next, lo, hi)

@@ -1,7 +1,7 @@
 """The controller's shape estimator: gripper poses from measured joints, and
 the FEM prediction of the whole object from the two gripper poses.
 
-Thin LeafSystems over ``shaping.fem`` and the arms' kinematic plant; they
+Thin LeafSystems over ``shaping.controller.fem`` and the arms' kinematic plant; they
 read only what a real cell gives (measured joint positions).
 """
 
@@ -53,7 +53,7 @@ class ShapeCorrection(ShapeMemory):
     nodes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     holding_offsets: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((2, 3)))
-    # The whole-cloud fit's parts (shaping.cloud_fit): extra nodal loads
+    # The whole-cloud fit's parts (shaping.controller.cloud_fit): extra nodal loads
     # (n, 3) [N] or none, and the material the model is solved with (NaN:
     # the estimator's own).
     loads: np.ndarray | None = None
@@ -209,6 +209,7 @@ class FemSolution:
     von_mises_node: np.ndarray  # (n,)
     correction_applied: bool
     error: str = ""  # why the correction was dropped, or why there is no shape
+    solve_ms: float = float("nan")  # instrumentation: what this solve took (no computation reads it)
 
 
 class FemShapeEstimator(LeafSystem):
@@ -232,7 +233,10 @@ class FemShapeEstimator(LeafSystem):
         - von_mises_node
         - von_mises_element
         - correction_applied
+        - solution
 
+    `solution` is the whole solve (a FemSolution: the shape, its stress,
+    the failure's words, what it took), for the controller's diagnostics.
     The system keeps nothing between evaluations on itself: the solve is a
     cache entry of the Context (per context, recomputed when an input
     changes), and the Newton solve starts from `warm_start` (the servo's
@@ -253,7 +257,7 @@ class FemShapeEstimator(LeafSystem):
         # FEM models of other materials (a correction's identified one), by
         # material: a cache of what does not change, each with its own LUs
         self._fems = {(material.youngs_modulus, material.poissons_ratio): self.fem}
-        self.models_built = 0  # instrumentation: models of another material (a refactorisation each)
+        self._misses = 0
         self.holding = holding_nodes(grasp, mesh.nodes)
         for s in SIDES:
             if len(self.holding[s]) == 0:
@@ -288,10 +292,15 @@ class FemShapeEstimator(LeafSystem):
         self.DeclareVectorOutputPort("correction_applied", 1,
                                      lambda c, o: o.SetAtIndex(0, 1.0 if self.solution(c).correction_applied else 0.0),
                                      prerequisites_of_calc=dep)
-        # instrumentation, never read by a computation: the time of each solve of
-        # the system's own output, and the last solve's error (for the report)
-        self.solve_ms: list[float] = []
-        self.last_error = ""
+        self.DeclareAbstractOutputPort("solution", lambda: AbstractValue.Make(blank),
+                                       lambda c, o: o.set_value(self.solution(c)), prerequisites_of_calc=dep)
+
+    @property
+    def models_built(self) -> int:
+        """FEM models built for materials other than the estimator's own (an
+        identified material: a new factorisation each): the model cache's
+        misses, which the report counts."""
+        return self._misses
 
     def solution(self, context) -> FemSolution:
         """The solve at this context's inputs (cached in the context)."""
@@ -320,15 +329,12 @@ class FemShapeEstimator(LeafSystem):
             except FemError as e2:
                 # No shape for these poses (e.g. a buckling load): say so with
                 # NaN outputs, which the servo treats as a fault and stops on.
-                self.last_error = str(e2)
                 value.set_value(FemSolution(np.full_like(self.mesh.nodes, np.nan), np.full(self.mesh.num_tets, np.nan),
-                                            np.full(self.mesh.num_nodes, np.nan), False, str(e2)))
+                                            np.full(self.mesh.num_nodes, np.nan), False, str(e2),
+                                            1e3 * (time.perf_counter() - t0)))
                 return
-        if error:
-            self.last_error = error
         vm_e, vm_n = fem.stress(x)
-        value.set_value(FemSolution(x, vm_e, vm_n, applied, error))
-        self.solve_ms.append(1e3 * (time.perf_counter() - t0))
+        value.set_value(FemSolution(x, vm_e, vm_n, applied, error, 1e3 * (time.perf_counter() - t0)))
 
     def _solve_with(self, X: dict, corr: ShapeCorrection, x0: np.ndarray | None):
         nodes, pos = self.dirichlet(X, corr)
@@ -362,7 +368,7 @@ class FemShapeEstimator(LeafSystem):
             fem = CorotatedFem(self.mesh.nodes, self.mesh.tets, E, nu, self.material.mass_density,
                                gravity=[0, 0, -9.81] if self.gravity else None)
             self._fems[(E, nu)] = fem
-            self.models_built += 1
+            self._misses += 1
         return fem
 
     def dirichlet(self, X_WG: dict, correction: ShapeCorrection) -> tuple[np.ndarray, np.ndarray]:

@@ -6,10 +6,10 @@ rigidly with each gripper, and any extra Dirichlet sets such as an ICP
 correction), the other nodes settle to static equilibrium.
 
 Why written here: Drake's FEM is dynamic only (no quasi-static solve is
-exposed in pydrake; ``shaping.validation`` runs it to equilibrium to check
+exposed in pydrake; ``shaping.sim.validation`` runs it to equilibrium to check
 this one) and scikit-fem has no corotated model; CHOLMOD (cholespy) gives
 the sparse Cholesky, scipy the CG, numba compiles the element loops
-(``shaping._fem_kernels``). What is ours is the element math and the solve:
+(``shaping.controller._fem_kernels``). What is ours is the element math and the solve:
 
 * isotropic linear elasticity in each element's rotated frame
   (corotation, Mueller & Gross 2004): F = Ds Dm^-1 = R S (polar

@@ -16,7 +16,7 @@ work):
 4. back-projection with the intrinsics, then the camera pose X_WC.
 
 `CameraPerception` is the LeafSystem. (The simulated camera's depth noise is the
-simulation's: `shaping.sim_camera`.)
+simulation's: `shaping.sim.camera`.)
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 
@@ -239,6 +239,14 @@ def object_cloud(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rig
     return voxel_downsample(pts_W, p.voxel_size), hue
 
 
+@dataclasses.dataclass(frozen=True)
+class PerceivedFrame:
+    """One processed RGB-D frame: the object's cloud (k, 3), world frame."""
+
+    cloud: np.ndarray
+    process_ms: float = float("nan")  # instrumentation: what processing it took (rendering included in sim)
+
+
 class CameraPerception(LeafSystem):
     """The object's point cloud in the world frame from the RGB-D frames.
     The object's hue is found on the first frame (at initialisation) and
@@ -254,6 +262,11 @@ class CameraPerception(LeafSystem):
         - depth_image
         output_ports:
         - point_cloud_W
+        - frame
+
+    `frame` is the processed frame (a PerceivedFrame: the cloud and what
+    processing it took, for the controller's diagnostics); both outputs
+    read one cache entry of the Context.
     """
 
     def __init__(self, info: CameraInfo, X_WC: RigidTransform, params: PerceptionParams = PerceptionParams()):
@@ -263,10 +276,15 @@ class CameraPerception(LeafSystem):
         self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self._hue = self.DeclareAbstractState(AbstractValue.Make(ObjectHue(-1.0, 0.0)))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._first_frame)
-        self.DeclareAbstractOutputPort("point_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))), self._cloud,
-                                       prerequisites_of_calc={self.all_input_ports_ticket(),
-                                                              self.abstract_state_ticket(self._hue)})
-        self.process_ms: list[float] = []  # instrumentation: time per processed frame
+        self._frame = self.DeclareCacheEntry(
+            "perceived_frame", ValueProducer(allocate=lambda: AbstractValue.Make(PerceivedFrame(np.zeros((0, 3)))),
+                                             calc=self._process),
+            prerequisites_of_calc={self.all_input_ports_ticket(), self.abstract_state_ticket(self._hue)})
+        dep = {self._frame.ticket()}
+        self.DeclareAbstractOutputPort("point_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))),
+                                       lambda c, o: o.set_value(self._frame.Eval(c).cloud), prerequisites_of_calc=dep)
+        self.DeclareAbstractOutputPort("frame", lambda: AbstractValue.Make(PerceivedFrame(np.zeros((0, 3)))),
+                                       lambda c, o: o.set_value(self._frame.Eval(c)), prerequisites_of_calc=dep)
 
     def _images(self, context):
         rgba = np.array(self._rgb.Eval(context).data, copy=False)  # OpenCV reads RGBA as RGB: no copy
@@ -281,7 +299,7 @@ class CameraPerception(LeafSystem):
             return
         state.get_mutable_abstract_state(self._hue).set_value(hue)
 
-    def _cloud(self, context, output):
+    def _process(self, context, value):
         t0 = time.perf_counter()
         hue = context.get_abstract_state(self._hue).get_value()
         rgb, depth = self._images(context)
@@ -289,5 +307,4 @@ class CameraPerception(LeafSystem):
             cloud, _ = object_cloud(rgb, depth, self.info, self.X_WC, hue if hue.center >= 0 else None, self.params)
         except PerceptionError:  # nothing of the object's colour between the grippers
             cloud = np.zeros((0, 3))
-        output.set_value(cloud)
-        self.process_ms.append(1e3 * (time.perf_counter() - t0))
+        value.set_value(PerceivedFrame(cloud, 1e3 * (time.perf_counter() - t0)))

@@ -10,7 +10,7 @@ joints (forward kinematics) and how deep the object sits in the jaws
 **Rods** (foam noodle, rope; eq. 13-14):
 
 1. the object's pixels: the grippers' green, then the object's hue found
-   near the line between the grippers (`shaping.perception`), over the whole
+   near the line between the grippers (`shaping.controller.perception`), over the whole
    image (a bent rod leaves the grippers' hull), largest connected
    component; touching the image border is an error (the object is cut);
 2. its skeleton (OpenCV's thinning) and the longest path through it (the
@@ -123,7 +123,7 @@ class Reconstruction:
     seconds: float = 0.0
 
     def size(self) -> dict:
-        """Catalogue size parameters (shaping.objects)."""
+        """Catalogue size parameters (shaping.cell.objects)."""
         if self.kind == "rod":
             return {"radius": self.radius, "length": self.length}
         return {"length": self.length, "width": self.width, "thickness": self.thickness}

@@ -27,6 +27,7 @@ from pydrake.systems.framework import LeafSystem
 
 from shaping.cell.config import ControllerConfig
 from shaping.cell.signals import MotionStatus, RobotFault, ShapeQuality, StopReason
+from shaping.controller.diagnostics import Diagnostics
 from shaping.controller.estimator import NO_MEMORY, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
@@ -209,6 +210,8 @@ class ServoLog:
     shape_ms: list = dataclasses.field(default_factory=list)  # reading the shape input (all upstream work)
     servo_ms: list = dataclasses.field(default_factory=list)
     wall_s: list = dataclasses.field(default_factory=list)
+    diagnostics: list = dataclasses.field(default_factory=list)  # the stages' Diagnostics at each measurement
+    qp_ms: list = dataclasses.field(default_factory=list)  # the QP's solve time, one per tick
 
 
 @dataclasses.dataclass
@@ -250,6 +253,8 @@ class PcaServo(LeafSystem):
         - observed_error (optional)
         - robot_fault (optional)
         - gripper_speed (optional)
+        - diagnostics (optional)
+        - qp_solve_ms (optional)
         output_ports:
         - X_WG_goal_left
         - X_WG_goal_right
@@ -257,7 +262,9 @@ class PcaServo(LeafSystem):
         - shape_memory
         - servo_state
 
-    `shape` is the estimated or camera-corrected tet mesh (3n);
+    `diagnostics` (StageDiagnostics') is logged with each measurement and
+    `qp_solve_ms` (the QP's last tick) at every tick: instrumentation that
+    no decision reads. `shape` is the estimated or camera-corrected tet mesh (3n);
     `von_mises` its element stresses (the limit is checked on their peak).
     `gripper_speed` (GripperPoses', from the robot's velocity estimates),
     when connected, must also be under `settle_speed` for the grippers to
@@ -277,7 +284,7 @@ class PcaServo(LeafSystem):
     camera, X_MC is the ICP transform from the cloud to the model; with
     error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
     ||m* - m~||, see VisionConfig); shape_quality (a ShapeQuality, from
-    IcpCorrection) is logged, and
+    CloudCorrection) is logged, and
     shape_memory (what the shape source wants back at the next
     measurement) is kept in the state and sent out again. The goals
     start at the initial poses, and on a stop they are the poses measured
@@ -323,6 +330,8 @@ class PcaServo(LeafSystem):
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(NO_MEMORY))
         self._fault = self.DeclareAbstractInputPort("robot_fault", AbstractValue.Make(RobotFault.NONE))
         self._speed = self.DeclareVectorInputPort("gripper_speed", 1)
+        self._diagnostics = self.DeclareAbstractInputPort("diagnostics", AbstractValue.Make(Diagnostics()))
+        self._qp_ms = self.DeclareVectorInputPort("qp_solve_ms", 1)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -351,6 +360,10 @@ class PcaServo(LeafSystem):
         REACHED, STUCK, FAULT = self._codes
         if st.phase == "stopped":
             return
+        if self._qp_ms.HasValue(context):  # instrumentation: the QP's last tick
+            ms = float(self._qp_ms.Eval(context)[0])
+            if np.isfinite(ms):
+                st.log.qp_ms.append(ms)
         if self._fault.HasValue(context):
             fault = RobotFault(self._fault.Eval(context))
             if fault != RobotFault.NONE:
@@ -390,6 +403,8 @@ class PcaServo(LeafSystem):
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
             t1 = time.perf_counter()
+            if self._diagnostics.HasValue(context):  # what the stages just took (cached: nothing runs again)
+                st.log.diagnostics.append(self._diagnostics.Eval(context))
             self._iterate(st, m, vm, X, t, X_MC, quality, observed)
             st.log.shape_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))

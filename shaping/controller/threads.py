@@ -6,7 +6,7 @@ thousand points). A BLAS or OpenMP pool of several threads buys nothing
 on them and, on a 2-core robot PC where the camera driver, LCM and a
 browser also run, its spinning threads fight every other thread: the
 servo stage's 1 ms SVD took 40-100 ms inside the loop with one busy
-process beside it (issue 12). So the controller runs single-threaded
+process beside it. So the controller runs single-threaded
 numerics:
 
 | pool | how | count |

@@ -32,12 +32,12 @@ station on hardware). Its ports are those a real cell has, named
 the command gate's (no status, an unsafe command refused); in simulation
 always none. ``object.sim_ground_truth_positions`` (the plant's deformable
 vertices, world frame, flattened xyz) exists in simulation only: it is for
-scoring (`shaping.sim_scoring`) and pictures, and no controller may read it.
+scoring (`shaping.sim.scoring`) and pictures, and no controller may read it.
 On hardware (`shaping.hardware`) the arms and the camera come over LCM.
 
 The simulated world is not the controller's model: the plant's object has
 its own mesh (``plant_mesh``) and material (``plant_material``); the
-controller's model (`shaping.cell_model`) is built from the same catalogue
+controller's model (`shaping.cell.model`) is built from the same catalogue
 entry. Drake's deformable solve costs about n^1.5-2 in the plant's vertex
 count, so the plant defaults to ~135 vertices and renders a fine embedded
 visual surface. The object is held by Drake fixed constraints on the
@@ -436,7 +436,7 @@ def _AddSimDrivers(builder: DiagramBuilder, plant: MultibodyPlant, scenario: Sce
 
 def _AddSimCamera(builder: DiagramBuilder, scene_graph, scenario: Scenario) -> None:
     """The RealSense-D435-like camera (colour and aligned depth), with the
-    scenario's depth noise (`shaping.sim_camera`). Drake's CameraConfig
+    scenario's depth noise (`shaping.sim.camera`). Drake's CameraConfig
     makes the cameras; `ApplyCameraConfig` does not add the sensor: it
     adds one only with an LCM publisher, which samples and renders at `fps`
     whether or not anything reads the frame (~60 ms a render here), where

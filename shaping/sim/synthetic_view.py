@@ -99,7 +99,7 @@ def tube_surface(c: np.ndarray, radius: float, x0=(1.0, 0.0, 0.0), sides: int = 
 
 def grasps_on_curve(c: np.ndarray, grasp_depth: float, x0=(1.0, 0.0, 0.0)) -> dict:
     """Both grasp frames on a centreline (left end first): at grasp_depth/2
-    from each end, approach axis into the object, as shaping.grasp puts them."""
+    from each end, approach axis into the object, as shaping.cell.grasp puts them."""
     F = frames_along(c, x0)
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
     out = {}

@@ -1,0 +1,77 @@
+"""What the controller's stages took and said at one measurement, gathered
+from their outputs so that no system keeps instrumentation on itself.
+
+The estimator's solve (`FemSolution`), the camera frame's processing
+(`PerceivedFrame`) and the correction's pass (`CorrectionResult`) each
+carry what they took in the Context's cache entry that computed them;
+`StageDiagnostics` reads them (cached: reading them computes nothing
+again) and the servo logs the result with each measurement
+(`ServoLog.diagnostics`). The report's Table 5 stages come from that log.
+
+.. pydrake_system::
+
+    name: StageDiagnostics
+    input_ports:
+    - fem_solution (optional)
+    - perceived_frame (optional)
+    - correction_result (optional)
+    output_ports:
+    - diagnostics
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+
+@dataclasses.dataclass(frozen=True)
+class Diagnostics:
+    """One measurement's instrumentation (NaN: the stage did not run)."""
+
+    fem_ms: float = float("nan")  # the estimator's solve
+    fem_error: str = ""  # the FEM's words when it failed, or dropped a correction
+    perception_ms: float = float("nan")  # the frame's processing (rendering included in simulation)
+    correction_ms: float = float("nan")  # the correction's pass
+    model_rebuilt: bool = False  # the pass built the FEM model of a new material (a refactorisation)
+
+
+class StageDiagnostics(LeafSystem):
+    """The stages' instrumentation as one `Diagnostics` value (module doc)."""
+
+    def __init__(self):
+        super().__init__()
+        self._fem = self.DeclareAbstractInputPort("fem_solution", AbstractValue.Make(None))
+        self._frame = self.DeclareAbstractInputPort("perceived_frame", AbstractValue.Make(None))
+        self._correction = self.DeclareAbstractInputPort("correction_result", AbstractValue.Make(None))
+        self.DeclareAbstractOutputPort("diagnostics", lambda: AbstractValue.Make(Diagnostics()), self._calc)
+
+    def _calc(self, context, output) -> None:
+        d = {}
+        if self._fem.HasValue(context):
+            s = self._fem.Eval(context)
+            d.update(fem_ms=float(s.solve_ms), fem_error=s.error)
+        if self._frame.HasValue(context):
+            d["perception_ms"] = float(self._frame.Eval(context).process_ms)
+        if self._correction.HasValue(context):
+            r = self._correction.Eval(context)
+            d.update(correction_ms=float(r.correct_ms), model_rebuilt=bool(r.model_rebuilt))
+        output.set_value(Diagnostics(**d))
+
+
+def medians(diagnostics: list[Diagnostics]) -> dict:
+    """The stages' median times [ms] over a run's measurements; the
+    correction's without the passes that built a new material's model
+    (counted apart: `rebuilt_ms`)."""
+    def med(values):
+        a = np.asarray([v for v in values if np.isfinite(v)], float)
+        return float(np.median(a)) if a.size else None
+
+    plain = [d.correction_ms for d in diagnostics if not d.model_rebuilt]
+    rebuilt = [d.correction_ms for d in diagnostics if d.model_rebuilt and np.isfinite(d.correction_ms)]
+    return {"fem_ms": med([d.fem_ms for d in diagnostics]), "perception_ms": med([d.perception_ms for d in diagnostics]),
+            "correction_ms": med(plain), "correction_passes": sum(np.isfinite(d.correction_ms) for d in diagnostics),
+            "rebuilt": len(rebuilt), "rebuilt_ms": med(rebuilt)}
