@@ -104,7 +104,8 @@ def main(argv=None) -> int:
     from shaping.controller import threads
 
     threads.configure()  # single-threaded numerics: see shaping/controller/threads.py
-    from shaping.cell.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError
+    from shaping.cell.loading import load_scenario
     from shaping.closed_loop import run_shaping
     from shaping.report import write_report
     from shaping.scripted import run_scripted
@@ -125,9 +126,7 @@ def main(argv=None) -> int:
             scenario = dataclasses.replace(scenario, hardware=dataclasses.replace(scenario.hardware, enabled=True))
             if args.lcm_url is not None:
                 scenario = scenario.with_lcm_url(args.lcm_url)
-            from shaping.cell.config import validate_scenario
-
-            validate_scenario(scenario)
+            scenario.check()
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

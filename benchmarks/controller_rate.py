@@ -221,7 +221,7 @@ def worker(args):
     import numpy as np
 
     from shaping.controller import threads
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
 
     threads.configure()
     n = args.nodes[0]

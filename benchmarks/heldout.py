@@ -102,7 +102,7 @@ def task(i: int, attempt: int) -> tuple[str, dict]:
 
 def run_task(i: int, overlay: str = "") -> dict:
     from shaping.closed_loop import build_shaping_diagram, run_shaping
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
 
     for attempt in range(20):
         text, meta = task(i, attempt)

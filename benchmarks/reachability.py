@@ -48,7 +48,7 @@ def main():
 
     from shaping.cell.grasp import target_poses
     from shaping.closed_loop import run_shaping
-    from shaping.cell.config import load_scenario, scenario_names
+    from shaping.cell.loading import load_scenario, scenario_names
     from shaping.controller.estimator import FemShapeEstimator
     from shaping.cell.poses import apply_pose_step
     from shaping.cell.model import MakeCellModel

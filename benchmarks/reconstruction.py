@@ -146,7 +146,7 @@ def run_block(case, seed):
 
 def closed_loop():
     from shaping.closed_loop import run_shaping
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
 
     import yaml
 

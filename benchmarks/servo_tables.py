@@ -50,7 +50,7 @@ PAPER_TABLE3 = {6: 0.9, 8: 0.97, 10: 0.98, 12: 0.99}  # averages over 4 trials
 
 def table2(samples, seeds, max_iterations):
     from shaping.closed_loop import run_shaping
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
 
     rows = []
     for D in samples:
@@ -77,7 +77,8 @@ def table2(samples, seeds, max_iterations):
 
 
 def table3(trials, D, ks):
-    from shaping.cell.config import ControllerConfig, load_scenario
+    from shaping.cell.config import ControllerConfig
+    from shaping.cell.loading import load_scenario
     from shaping.controller.estimator import FemShapeEstimator
     from shaping.cell.grasp import forward_kinematics
     from shaping.controller.servo import initial_window, pca

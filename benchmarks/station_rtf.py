@@ -31,7 +31,7 @@ def main() -> None:
 
     from pydrake.systems.analysis import Simulator
 
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
     from shaping.scripted import build_scripted_diagram
 
     rows = []
@@ -54,16 +54,16 @@ def main() -> None:
         port.Eval(ctx)  # first render sets VTK up
         frames = []
         for _ in range(5):
-            sim.AdvanceTo(sim.get_context().get_time() + scenario.station.time_step)
+            sim.AdvanceTo(sim.get_context().get_time() + scenario.station.plant.time_step)
             t1 = time.perf_counter()
             port.Eval(ctx)
             frames.append(time.perf_counter() - t1)
-        steps = args.duration / scenario.station.time_step
+        steps = args.duration / scenario.station.plant.time_step
         rows.append({
             "target_nodes": n, "plant_nodes": plant_mesh.num_nodes,
             "plant_tets": plant_mesh.num_tets, "sim_s": args.duration, "wall_s": wall,
             "realtime_factor": args.duration / wall, "ms_per_step": 1e3 * wall / steps,
-            "time_step_s": scenario.station.time_step, "build_s": build,
+            "time_step_s": scenario.station.plant.time_step, "build_s": build,
             "camera_frame_ms_median": 1e3 * float(np.median(frames)),
         })
     print(f"{'nodes':>6} {'tets':>6} {'RTF':>7} {'ms/step':>8} {'render ms':>9} {'build s':>8}")

@@ -38,7 +38,7 @@ def main():
     threads.configure()
 
     from shaping.closed_loop import run_shaping
-    from shaping.cell.config import load_scenario, scenario_names
+    from shaping.cell.loading import load_scenario, scenario_names
 
     path = HERE.parent / "diagrams" / "shaping.yaml"
     tasks = args.tasks or scenario_names(path)

@@ -41,7 +41,7 @@ PAPER_TABLE5 = {"SIM": 1.884, "IMPROC": 0.045, "CORREC": 0.02, "CTRL": 0.958}
 
 def run(name, overlay="{}"):
     from shaping.closed_loop import run_shaping
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
 
     t0 = time.perf_counter()
     r = run_shaping(load_scenario(TASKS, name, overlay), name)
@@ -79,7 +79,7 @@ def main() -> None:
     for name in names:
         for mode, overlay in modes.items():
             if args.min_plant_nodes:
-                from shaping.cell.config import load_scenario
+                from shaping.cell.loading import load_scenario
 
                 n = max(args.min_plant_nodes, load_scenario(TASKS, name).plant_mesh.target_nodes or 0)
                 overlay = overlay[:-1] + ", plant_mesh: {target_nodes: %d}}" % n

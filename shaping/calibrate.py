@@ -261,7 +261,8 @@ def main(argv=None) -> int:
     from shaping.controller import threads
 
     threads.configure()
-    from shaping.cell.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError
+    from shaping.cell.loading import load_scenario
 
     try:
         scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)

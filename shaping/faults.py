@@ -20,7 +20,8 @@ import json
 import numpy as np
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
-from shaping.cell.config import ScenarioError, load_scenario
+from shaping.cell.config import ScenarioError
+from shaping.cell.loading import load_scenario
 from shaping.report import strict_json
 from shaping.controller.servo import STOP_REASONS
 

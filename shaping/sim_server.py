@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     threads.configure()
     from pydrake.systems.analysis import Simulator
 
-    from shaping.cell.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError
+    from shaping.cell.loading import load_scenario
     from shaping.sim.lcm_robot import CAMERA_PERIOD, build_sim_server, server_buses, status_relays
 
     try:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
-from shaping.cell.config import load_scenario
+from shaping.cell.loading import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL_BEND = ("{target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "

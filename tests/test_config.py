@@ -4,7 +4,8 @@ import textwrap
 
 import pytest
 
-from shaping.cell.config import Scenario, ScenarioError, load_scenario
+from shaping.cell.config import Scenario, ScenarioError
+from shaping.cell.loading import load_scenario
 
 
 def _write(tmp_path, text):
@@ -62,7 +63,8 @@ def test_missing_scenario_and_file_are_clear(tmp_path):
     ("{model_mesh: {target_nodes: 5}}", "model_mesh.target_nodes"),
     ("{plant_mesh: {target_nodes: 100, element_size: 0.01}}", "not both"),
     ("{camera: {look_at: [1.15, 0.0, 0.95]}}", "look_at must differ"),
-    ("{station: {time_step: 1.0}}", "station.time_step"),
+    ("{station: {plant: {time_step: 1.0}}}", "station.plant.time_step"),
+    ("{station: {plant: {discrete_contact_approximation: tamsi}}}", "must be sap"),
     ("{object: {position: [1, 2]}}", "object.position must be 3"),
     ("{scripted_motion: {keyframes: [{time: 2}, {time: 1}]}}", "must increase"),
     ("{plant_material: {youngs_modulus: stiff}}", "could not convert|youngs_modulus"),
@@ -103,7 +105,8 @@ def test_malformed_files_name_the_file_and_the_line(tmp_path):
 
 
 def test_settle_keys_are_checked():
-    from shaping.cell.config import ScenarioError, load_scenario
+    from shaping.cell.config import ScenarioError
+    from shaping.cell.loading import load_scenario
 
     with pytest.raises(ScenarioError, match="settle_speed"):
         load_scenario(None, None, "{controller: {settle_speed: 0.0}}")

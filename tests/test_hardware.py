@@ -17,7 +17,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
-from shaping.cell.config import Scenario, ScenarioError, load_scenario
+from shaping.cell.config import Scenario, ScenarioError
+from shaping.cell.loading import load_scenario
 from shaping.hardware.lcm_station import ArrivalClock, FrameGate, IiwaCommandGate, MakeLcmStation
 from shaping.cell.signals import MotionStatus, RobotFault
 

@@ -133,7 +133,7 @@ def test_depth_noise_is_d435_like_and_repeatable():
 def test_a_thin_object_wins_over_the_table_behind_it():
     """The PLA piece covers fewer pixels between the grippers than the brown
     table under it; the colour is judged near the line between the grippers."""
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
     from conftest import make_sim_cell
 
     st = make_sim_cell(load_scenario(DIAGRAMS / "station.yaml", "pla_hold"))

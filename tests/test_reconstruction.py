@@ -12,7 +12,8 @@ import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.cell import objects
-from shaping.cell.config import GraspConfig, Scenario, ScenarioError, load_scenario
+from shaping.cell.config import GraspConfig, Scenario, ScenarioError
+from shaping.cell.loading import load_scenario
 from shaping.cell.grasp import compute_grasp
 from shaping.sim.camera import DepthNoiseParams
 from shaping.controller.reconstruction import (

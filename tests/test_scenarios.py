@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from shaping.cell.config import load_scenario
+from shaping.cell.loading import load_scenario
 from shaping.closed_loop import run_shaping
 from shaping.scripted import run_scripted
 

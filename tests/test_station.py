@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from shaping.cell.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion, load_scenario
+from shaping.cell.config import Keyframe, GripperDisplacement, Scenario, ScriptedMotion
+from shaping.cell.loading import load_scenario
 from shaping.cell.grasp import forward_kinematics
 from shaping.cell.poses import SIDES
 from shaping.cell.images import depth_array, rgb_array
@@ -166,7 +167,7 @@ def test_the_camera_sees_the_fine_visual_surface():
     import open3d as o3d
     from pydrake.systems.analysis import Simulator
 
-    from shaping.cell.config import load_scenario
+    from shaping.cell.loading import load_scenario
     from shaping.cell.mesh import barycentric_coordinates, boundary_triangles
     from shaping.cell.images import depth_array
     from shaping.sim.station import embedded_surface, sim_object_mesh

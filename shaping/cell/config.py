@@ -7,22 +7,21 @@ A scenario file holds named scenarios at its top level::
       object: {kind: sponge}
       scripted_motion: {...}
 
-``load_scenario(file, name, overlay_text)`` reads one of them and applies a
-YAML overlay (``--scenario_text``). Unknown keys, at any depth, are errors
-that name the key, its path and the keys that would be valid there.
+``shaping.cell.loading.load_scenario(file, name, overlay_text)`` reads one
+of them and applies a YAML overlay (``--scenario_text``). Each type checks
+its own values (`check`, next to its fields); `Scenario.check` runs them
+all and what ties sections together. Errors name the key.
 """
 
 
 import dataclasses
 import math
-import typing
-from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, Optional
 
 import numpy as np
-import yaml
 from pydrake.common.schema import Transform
 from pydrake.lcm import DrakeLcmParams
+from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.manipulation import IiwaDriver
 
 from shaping.cell import objects
@@ -30,6 +29,21 @@ from shaping.cell import objects
 
 class ScenarioError(ValueError):
     """A scenario is malformed: unknown key, bad value, missing scenario."""
+
+
+def _vec(value, n: int, name: str) -> np.ndarray:
+    a = np.asarray(value, float)
+    if a.shape != (n,) or not np.isfinite(a).all():
+        raise ScenarioError(f"{name} must be {n} finite numbers, got {value}")
+    return a
+
+
+def _in(value, lo, hi, name: str, unit: str = "", open_lo: bool = False, open_hi: bool = False) -> None:
+    """value in [lo, hi] (or open at either end), else an error naming the key and the range."""
+    ok = (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
+    if not ok:
+        rng = f"{'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+        raise ScenarioError(f"{name} must be in {rng}{' ' + unit if unit else ''}, got {value}")
 
 
 @dataclasses.dataclass
@@ -42,6 +56,13 @@ class MaterialConfig:
     mass_density: float = 10.0
     mass_damping: float = 0.0
     stiffness_damping: float = 0.0
+
+    def check(self, at: str) -> None:
+        _in(self.youngs_modulus, 0, 1e12, f"{at}.youngs_modulus", "Pa", open_lo=True)
+        _in(self.poissons_ratio, -1.0, 0.5, f"{at}.poissons_ratio", open_lo=True, open_hi=True)
+        _in(self.mass_density, 0, 1e5, f"{at}.mass_density", "kg/m^3", open_lo=True)
+        if self.mass_damping < 0 or self.stiffness_damping < 0:
+            raise ScenarioError(f"{at}: damping coefficients must be >= 0")
 
 
 @dataclasses.dataclass
@@ -59,6 +80,14 @@ class MeshConfig:
     element_size: Optional[float] = None
     visual_refinement: float = 2.0
     from_camera: bool = False
+
+    def check(self, at: str) -> None:
+        if self.target_nodes is not None and self.element_size is not None:
+            raise ScenarioError(f"{at}: give target_nodes or element_size, not both")
+        if self.target_nodes is not None:
+            _in(self.target_nodes, 20, 200000, f"{at}.target_nodes")
+        if self.element_size is not None and not self.element_size > 0:
+            raise ScenarioError(f"{at}.element_size must be positive, got {self.element_size}")
 
 
 @dataclasses.dataclass
@@ -84,6 +113,18 @@ class ObjectConfig:
     def size(self) -> dict:
         return {k: getattr(self, k) for k in objects.SIZE_KEYS}
 
+    def check(self, at: str) -> None:
+        try:
+            objects.resolve_size(self.kind, self.size())
+        except ValueError as e:
+            raise ScenarioError(f"{at}: {e}") from e
+        _vec(self.position, 3, f"{at}.position")
+        _vec(self.rpy_deg, 3, f"{at}.rpy_deg")
+        if self.color is not None:
+            c = _vec(self.color, 4, f"{at}.color")
+            if ((c < 0) | (c > 1)).any():
+                raise ScenarioError(f"{at}.color components must lie in [0, 1]")
+
 
 @dataclasses.dataclass
 class GraspConfig:
@@ -93,6 +134,10 @@ class GraspConfig:
 
     depth: float = 0.03
     margin: float = 0.01
+
+    def check(self, at: str) -> None:
+        if not self.depth > 0 or self.margin < 0:
+            raise ScenarioError(f"{at}.depth must be positive and {at}.margin >= 0")
 
 
 @dataclasses.dataclass
@@ -133,16 +178,41 @@ class CameraSettings:
     fps: float = 30.0  # the real camera's frame rate (hardware: settling lasts at least two frames)
     realsense_serial: str = ""
 
+    def check(self, at: str) -> None:
+        if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
+            raise ScenarioError(f"{at} width, height, fx and fy must be positive")
+        if not 0 < self.z_near < self.z_far:
+            raise ScenarioError(f"{at} needs 0 < z_near < z_far")
+        p, t = _vec(self.position, 3, f"{at}.position"), _vec(self.look_at, 3, f"{at}.look_at")
+        if np.linalg.norm(t - p) < 1e-6:
+            raise ScenarioError(f"{at}.look_at must differ from {at}.position")
+        if self.depth_noise_std_at_1m < 0 or not 0 <= self.depth_dropout < 1:
+            raise ScenarioError(f"{at}.depth_noise_std_at_1m must be >= 0 and {at}.depth_dropout in [0, 1)")
+        if self.X_WC is not None:
+            if self.X_WC.base_frame not in (None, "", "world"):
+                raise ScenarioError(f"{at}.X_WC.base_frame must be the world (or unset), got '{self.X_WC.base_frame}'")
+            if not self.X_WC.IsDeterministic():
+                raise ScenarioError(f"{at}.X_WC must be one pose (a deterministic translation and rotation), "
+                                    "not a distribution")
+            if not np.isfinite(self.X_WC.GetDeterministicValue().GetAsMatrix4()).all():
+                raise ScenarioError(f"{at}.X_WC must be finite")
+        _in(self.fps, 1.0, 120.0, f"{at}.fps", "frames per second")
+        if self.source not in ("auto", "sim", "lcm", "realsense"):
+            raise ScenarioError(f"{at}.source must be auto, sim, lcm or realsense, got '{self.source}'")
+
 
 @dataclasses.dataclass
 class StationConfig:
-    """The simulated cell: plant step, gravity, directives, joint servos.
+    """The simulated cell: the plant's settings, gravity, directives, joint servos.
 
+    `plant` is Drake's own `MultibodyPlantConfig` (`time_step`, and SAP as
+    the discrete contact approximation: Drake's deformable bodies need it).
     `joint_stiffness` [N m/rad] and `joint_damping_ratio` [s] (damping =
     ratio * stiffness) are the joint servos' implicit PD gains; the IIWA
     drivers are the scenario's `model_drivers`."""
 
-    time_step: float = 0.01
+    plant: MultibodyPlantConfig = dataclasses.field(
+        default_factory=lambda: MultibodyPlantConfig(time_step=0.01, discrete_contact_approximation="sap"))
     gravity: bool = True
     directives_file: str = "package://shaping_models/two_iiwa_green_grippers.dmd.yaml"
     joint_stiffness: list[float] = dataclasses.field(
@@ -150,6 +220,18 @@ class StationConfig:
     )
     joint_damping_ratio: float = 0.05
     ik_joint_margin_deg: float = 5.0
+
+    def check(self, at: str) -> None:
+        _in(self.ik_joint_margin_deg, 0, 30, f"{at}.ik_joint_margin_deg",
+            "deg (a scenario cannot widen the robot's hard joint limits)")
+        _in(self.plant.time_step, 0, 0.05, f"{at}.plant.time_step", "s (the deformable object needs a discrete plant)",
+            open_lo=True)
+        if self.plant.discrete_contact_approximation != "sap":
+            raise ScenarioError(f"{at}.plant.discrete_contact_approximation must be sap (Drake's deformable bodies "
+                                f"need it), got '{self.plant.discrete_contact_approximation}'")
+        k = _vec(self.joint_stiffness, 7, f"{at}.joint_stiffness")
+        if (k <= 0).any() or not self.joint_damping_ratio > 0:
+            raise ScenarioError(f"{at}.joint_stiffness and {at}.joint_damping_ratio must be positive")
 
 
 @dataclasses.dataclass
@@ -160,6 +242,10 @@ class GripperDisplacement:
 
     translation: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
     rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    def check(self, at: str) -> None:
+        _vec(self.translation, 3, f"{at}.translation")
+        _vec(self.rpy_deg, 3, f"{at}.rpy_deg")
 
 
 @dataclasses.dataclass
@@ -176,6 +262,15 @@ class ScriptedMotion:
 
     keyframes: list[Keyframe] = dataclasses.field(default_factory=list)
 
+    def check(self, at: str) -> None:
+        last = -math.inf
+        for i, k in enumerate(self.keyframes):
+            if not k.time > last:
+                raise ScenarioError(f"{at}.keyframes[{i}].time must increase ({k.time} after {last})")
+            last = k.time
+            k.left.check(f"{at}.keyframes[{i}].left")
+            k.right.check(f"{at}.keyframes[{i}].right")
+
 
 @dataclasses.dataclass
 class TargetConfig:
@@ -185,6 +280,10 @@ class TargetConfig:
 
     left: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
     right: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+
+    def check(self, at: str) -> None:
+        self.left.check(f"{at}.left")
+        self.right.check(f"{at}.right")
 
 
 @dataclasses.dataclass
@@ -250,6 +349,49 @@ class ControllerConfig:
     diffik_period: float = 0.01
     motion_timeout: float = 3.0
 
+    def check(self, at: str = "controller") -> None:
+        c = self
+        if c.num_samples < 2:
+            raise ScenarioError(f"{at}.num_samples (D) must be at least 2, got {c.num_samples}")
+        if not 1 <= c.num_features <= 12:
+            raise ScenarioError(f"{at}.num_features (k) must be in [1, 12], got {c.num_features}")
+        g = np.asarray(c.gains, float)
+        if g.ndim != 1 or len(g) not in (1, c.num_features) or not np.isfinite(g).all() or (g <= 0).any():
+            raise ScenarioError(f"{at}.gains must be one or num_features ({c.num_features}) positive numbers, "
+                                f"got {c.gains}")
+        if c.interpolation_steps < 1:
+            raise ScenarioError(f"{at}.interpolation_steps (n) must be at least 1")
+        if c.max_iterations < 1:
+            raise ScenarioError(f"{at}.max_iterations must be at least 1")
+        if c.stall_iterations < 0:
+            raise ScenarioError(f"{at}.stall_iterations must be >= 0")
+        positive = ("error_threshold", "max_step_translation", "max_step_rotation_deg", "sample_translation",
+                    "sample_rotation_deg", "sample_max_stretch", "joint_acceleration_limit", "max_gripper_speed",
+                    "diffik_period", "motion_timeout")
+        for name in positive:
+            if not getattr(c, name) > 0:
+                raise ScenarioError(f"{at}.{name} must be positive, got {getattr(c, name)}")
+        spans = (("sample_translation", 0.1, "m"), ("sample_rotation_deg", 45.0, "deg"), ("sample_max_stretch", 0.05, "m"),
+                 ("max_step_translation", 0.05, "m"), ("max_step_rotation_deg", 15.0, "deg"), ("max_gripper_speed", 0.5, "m/s"),
+                 ("joint_acceleration_limit", 10.0, "rad/s^2"), ("motion_timeout", 60.0, "s"), ("diffik_period", 0.1, "s"))
+        for name, hi, unit in spans:  # beyond these an initial sample or a step is no longer a small motion
+            if getattr(c, name) > hi:
+                raise ScenarioError(f"{at}.{name} must be at most {hi} {unit}, got {getattr(c, name)}")
+        if not 0 < c.joint_velocity_fraction <= 1:
+            raise ScenarioError(f"{at}.joint_velocity_fraction must be in (0, 1]")
+        if c.settle_time < 0:
+            raise ScenarioError(f"{at}.settle_time must be >= 0")
+        if not c.settle_speed > 0:
+            raise ScenarioError(f"{at}.settle_speed must be positive, got {c.settle_speed}")
+        if not c.settle_time <= c.max_settle_time <= 5.0:
+            raise ScenarioError(f"{at}.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
+        if not 0 <= c.convergence_margin < 1:
+            raise ScenarioError(f"{at}.convergence_margin must be in [0, 1), got {c.convergence_margin}")
+        if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:
+            raise ScenarioError(f"{at}.observed_error_threshold must be in (0, 1) m, got {c.observed_error_threshold}")
+        if c.von_mises_limit is not None and not c.von_mises_limit > 0:
+            raise ScenarioError(f"{at}.von_mises_limit must be positive when set")
+
 
 @dataclasses.dataclass
 class VisionConfig:
@@ -290,6 +432,23 @@ class VisionConfig:
     min_coverage: float = 0.5  # of the target's visible surface that the cloud must cover to converge
     max_blind_iterations: int = 10  # in a row without a cloud: stop (no_observation)
 
+    def check(self, at: str) -> None:
+        _in(self.fitness_threshold, 0, 1, f"{at}.fitness_threshold", open_lo=True)
+        for name in ("fitness_distance", "max_icp_translation", "max_icp_rotation_deg", "depth_margin"):
+            if not getattr(self, name) > 0:
+                raise ScenarioError(f"{at}.{name} must be positive, got {getattr(self, name)}")
+        if self.max_corrections < 0:
+            raise ScenarioError(f"{at}.max_corrections must be >= 0")
+        if self.correction not in ("least_squares", "paper"):
+            raise ScenarioError(f"{at}.correction must be least_squares or paper, got '{self.correction}'")
+        _in(self.fit_stations, 2, 20, f"{at}.fit_stations")
+        _in(self.expected_depth_noise_at_1m, 0, 0.1, f"{at}.expected_depth_noise_at_1m", "m", open_hi=True)
+        _in(self.min_coverage, 0, 1, f"{at}.min_coverage")
+        if self.max_blind_iterations < 1:
+            raise ScenarioError(f"{at}.max_blind_iterations must be at least 1, got {self.max_blind_iterations}")
+        if self.icp_method not in ("point_to_plane", "point_to_point"):
+            raise ScenarioError(f"{at}.icp_method must be point_to_plane or point_to_point, got '{self.icp_method}'")
+
 
 @dataclasses.dataclass
 class EstimatorConfig:
@@ -324,6 +483,14 @@ class HardwareConfig:
     def channels(self, side: str) -> tuple[str, str]:
         """(command, status) channel of an arm."""
         return getattr(self, f"{side}_command_channel"), getattr(self, f"{side}_status_channel")
+
+    def check(self, at: str) -> None:
+        for name, hi in (("connect_timeout_s", 600.0), ("status_timeout_s", 1.0), ("camera_timeout_s", 10.0)):
+            _in(getattr(self, name), 0, hi, f"{at}.{name}", "s", open_lo=True)
+        for side in ("left", "right"):
+            for ch in self.channels(side):
+                if not ch or any(x.isspace() for x in ch):
+                    raise ScenarioError(f"{at} {side} LCM channel names must be non-empty without spaces, got '{ch}'")
 
 
 @dataclasses.dataclass
@@ -376,174 +543,53 @@ class Scenario:
             out.setdefault(self.camera.lcm_bus, []).append("camera")
         return out
 
+    def check(self) -> None:
+        """Every value in range, each section by its own `check`, then what
+        ties sections together; errors name the key."""
+        _check_finite(self)
+        self.object.check("object")
+        for name in ("plant_mesh", "model_mesh"):
+            getattr(self, name).check(name)
+        for name in ("plant_material", "estimator_material"):
+            getattr(self, name).check(name)
+        self.station.check("station")
+        self.grasp.check("grasp")
+        self.camera.check("camera")
+        self.scripted_motion.check("scripted_motion")
+        if self.target is not None:
+            self.target.check("target")
+        self.controller.check("controller")
+        self.vision.check("vision")
+        self.model_offset.check("model_offset")
+        self.hardware.check("hardware")
+        if not self.simulation_duration > 0:
+            raise ScenarioError("simulation_duration must be positive")
+        self._check_across()
+        _check_drivers(self)
+
+    def _check_across(self) -> None:
+        """What ties sections together."""
+        if self.plant_mesh.from_camera:
+            raise ScenarioError("plant_mesh.from_camera: only the controller's model (model_mesh) can come from the "
+                                "camera; the simulated object is what `object` says")
+        if self.model_mesh.from_camera:
+            if any(self.model_offset.translation) or any(self.model_offset.rpy_deg):
+                raise ScenarioError("model_offset does not apply with model_mesh.from_camera: the camera places the "
+                                    "model")
+            if objects.expected_class(self.object.kind) is None:
+                raise ScenarioError(f"model_mesh.from_camera builds rods (foam_noodle, rope) and blocks (sponge, "
+                                    f"thin_convoluted_foam, convoluted_foam), not a {self.object.kind}")
+        if self.target is not None and self.scripted_motion.keyframes:
+            raise ScenarioError("a scenario has a target (closed-loop shaping) or scripted_motion, not both")
+        if self.hardware.enabled and self.camera.source == "sim":
+            raise ScenarioError("camera.source sim needs the simulated station; on hardware use lcm or realsense")
+
     def with_lcm_url(self, url: str) -> "Scenario":
         """This scenario with every LCM bus on `url` (`--lcm_url`)."""
         return dataclasses.replace(self, lcm_buses={
             name: DrakeLcmParams(lcm_url=url, channel_suffix=p.channel_suffix,
                                  defer_initialization=p.defer_initialization)
             for name, p in self.lcm_buses.items()})
-
-
-# ----------------------------------------------------------------------------
-# Loading
-
-
-class _Tagged:
-    """A YAML node with a tag (`!Rpy {deg: [...]}`): Drake's typed loader
-    picks a variant by it; PyYAML's safe loader would refuse it."""
-
-    def __init__(self, tag: str, value):
-        self.tag, self.value = tag, value
-
-
-class _TagLoader(yaml.SafeLoader):
-    pass
-
-
-class _TagDumper(yaml.SafeDumper):
-    pass
-
-
-def _construct_tagged(loader, tag_suffix, node):
-    if isinstance(node, yaml.MappingNode):
-        value = loader.construct_mapping(node, deep=True)
-    elif isinstance(node, yaml.SequenceNode):
-        value = loader.construct_sequence(node, deep=True)
-    else:
-        value = loader.construct_scalar(node)
-    return _Tagged("!" + tag_suffix, value)
-
-
-def _represent_tagged(dumper, t: _Tagged):
-    if isinstance(t.value, dict):
-        return dumper.represent_mapping(t.tag, t.value)
-    if isinstance(t.value, list):
-        return dumper.represent_sequence(t.tag, t.value)
-    return dumper.represent_scalar(t.tag, t.value)
-
-
-_TagLoader.add_multi_constructor("!", _construct_tagged)
-_TagDumper.add_representer(_Tagged, _represent_tagged)
-
-
-def _fields_of(schema) -> dict | None:
-    """name -> type of a dataclass or of a Drake config type (a pydrake
-    class with `__fields__`), else None."""
-    if dataclasses.is_dataclass(schema):
-        hints = typing.get_type_hints(schema)
-        return {f.name: hints[f.name] for f in dataclasses.fields(schema)}
-    fields = getattr(schema, "__fields__", None)
-    if isinstance(fields, tuple) and all(hasattr(f, "name") for f in fields):
-        return {f.name: f.type for f in fields}
-    return None
-
-
-def _schema_of(tp):
-    """What to check a value against: a dataclass or Drake config type,
-    ("list", inner), ("dict", inner), ("variant", alternatives), or None."""
-    origin = typing.get_origin(tp)
-    if origin in (list, List):
-        return ("list", _schema_of(typing.get_args(tp)[0]))
-    if origin in (dict, Dict):
-        return ("dict", _schema_of(typing.get_args(tp)[1]))
-    if origin is typing.Union:
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return _schema_of(args[0])
-        return ("variant", args)
-    if _fields_of(tp) is not None:
-        return tp
-    return None
-
-
-def _check_keys(raw, schema, path: str) -> None:
-    if raw is None:
-        return
-    if isinstance(schema, tuple) and schema[0] == "variant":
-        # Drake's variants: the tag names the alternative (`!Rpy`); untagged, the first
-        if isinstance(raw, _Tagged):
-            names = {getattr(a, "__name__", str(a)): a for a in schema[1]}
-            alt = names.get(raw.tag[1:])
-            if alt is None:
-                raise ScenarioError(f"{path}: unknown tag '{raw.tag}'; valid tags: "
-                                    + ", ".join("!" + n for n in names if not n.startswith("_")))
-            _check_keys(raw.value, _schema_of(alt), path)
-        return
-    if isinstance(raw, _Tagged):
-        raise ScenarioError(f"{path}: a tag ('{raw.tag}') is only for a choice of types (e.g. rotation: !Rpy)")
-    if isinstance(schema, tuple):
-        kind, inner = schema
-        if kind == "list":
-            if not isinstance(raw, list):
-                raise ScenarioError(f"{path} must be a list, got {type(raw).__name__}")
-            for i, item in enumerate(raw):
-                _check_keys(item, inner, f"{path}[{i}]")
-        else:
-            if not isinstance(raw, dict):
-                raise ScenarioError(f"{path} must be a mapping of names, got {raw!r}")
-            for k, item in raw.items():
-                _check_keys(item, inner, f"{path}.{k}")
-        return
-    if schema is None:
-        return
-    if not isinstance(raw, dict):
-        raise ScenarioError(f"{path or 'scenario'} must be a mapping of keys, got {raw!r}")
-    hints = _fields_of(schema)
-    names = list(hints)
-    for key, value in raw.items():
-        where = f"{path}.{key}" if path else str(key)
-        if key not in names:
-            raise ScenarioError(
-                f"unknown scenario key '{where}'; valid keys{' under ' + path if path else ''}: "
-                + ", ".join(names)
-            )
-        if not isinstance(value, _Tagged):  # a tag is judged by _check_keys (a variant's, or refused)
-            _check_type(value, hints[key], where)
-        _check_keys(value, _schema_of(hints[key]), where)
-
-
-def _leaf_type(tp):
-    """(base type, is a list) of a scalar or list-of-scalars field, else None."""
-    origin = typing.get_origin(tp)
-    if origin is typing.Union:
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _leaf_type(args[0]) if len(args) == 1 else None
-    if origin in (list, List):
-        inner = _leaf_type(typing.get_args(tp)[0])
-        return (inner[0], True) if inner and not inner[1] else None
-    if tp in (float, int, bool, str):
-        return (tp, False)
-    return None
-
-
-def _check_type(value, tp, where: str) -> None:
-    """A wrong type is an error that names its key (Drake's typed loader
-    would say only what it expected)."""
-    leaf = _leaf_type(tp)
-    if leaf is None or value is None:
-        return
-    base, is_list = leaf
-    values = value if is_list else [value]
-    if is_list and not isinstance(value, list):
-        raise ScenarioError(f"{where} must be a list of {base.__name__}, got {value!r}")
-    for v in values:
-        ok = {float: (isinstance(v, (int, float)) and not isinstance(v, bool)) or _is_number_text(v),
-              int: isinstance(v, int) and not isinstance(v, bool),
-              bool: isinstance(v, bool),
-              str: isinstance(v, str)}[base]
-        if not ok:
-            raise ScenarioError(f"{where} must be {'a list of ' if is_list else ''}{base.__name__}, got {value!r}")
-
-
-def _is_number_text(v) -> bool:
-    """PyYAML (YAML 1.1) reads 1.0e5 as text; Drake's loader reads it as a number."""
-    if not isinstance(v, str):
-        return False
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return False
 
 
 def _check_finite(obj, path: str = "") -> None:
@@ -560,243 +606,6 @@ def _check_finite(obj, path: str = "") -> None:
             _check_finite(v, f"{path}.{k}")
     elif isinstance(obj, float) and not math.isfinite(obj):
         raise ScenarioError(f"{path} must be a finite number, got {obj}")
-
-
-def _parse_yaml(text: str, where: str):
-    """YAML text (Drake's tags kept), with errors that name where, the line and the problem."""
-    try:
-        return yaml.load(text, Loader=_TagLoader)
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark or e.context_mark
-        at = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
-        raise ScenarioError(f"{where}: {at}: malformed YAML: {e.problem or e.context}") from None
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"{where}: malformed YAML: {e}") from None
-
-
-def _read_yaml(path: Path):
-    """The file's YAML, with errors that name the file, the line and the problem."""
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = path.read_bytes()[:e.start].count(b"\n") + 1
-        raise ScenarioError(f"{path}: line {line}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    return _parse_yaml(text, str(path))
-
-
-def scenario_names(scenario_file: str | Path) -> list[str]:
-    """The names of the scenarios in a scenario file, in file order."""
-    raw = _read_yaml(Path(scenario_file)) or {}
-    if not isinstance(raw, dict):
-        raise ScenarioError(f"{scenario_file}: a scenario file maps scenario names to scenarios")
-    return [k for k in raw if isinstance(k, str)]
-
-
-def load_scenario(
-    scenario_file: str | Path | None = None,
-    scenario_name: str | None = None,
-    scenario_text: str = "{}",
-) -> Scenario:
-    """Loads a named scenario from a file, applies a YAML overlay, validates.
-
-    Drake's `yaml_load_typed` reads the file itself (`filename=`,
-    `child_name=`), so Drake's YAML conventions hold, tags for its variant
-    types included (`rotation: !Rpy {deg: [...]}`). Before it, every key
-    is checked against the schema, so an unknown one is an error naming
-    its path and the valid keys (Drake's own says only which fields)."""
-    from pydrake.common.yaml import yaml_load_typed
-
-    scenario = Scenario()
-    if scenario_file is not None:
-        path = Path(scenario_file)
-        if path.is_dir():
-            raise ScenarioError(f"scenario file '{path}' is a directory, not a YAML file")
-        if not path.is_file():
-            raise ScenarioError(f"scenario file '{path}' does not exist")
-        raw = _read_yaml(path) or {}
-        if not isinstance(raw, dict):
-            raise ScenarioError(f"{path}: a scenario file maps scenario names to scenarios")
-        if scenario_name is None:
-            if len(raw) != 1:
-                raise ScenarioError(
-                    f"{path} holds {len(raw)} scenarios; pick one with --scenario_name: {', '.join(raw)}"
-                )
-            scenario_name = next(iter(raw))
-        if scenario_name not in raw:
-            raise ScenarioError(
-                f"no scenario named '{scenario_name}' in {path}; it has: {', '.join(map(str, raw))}"
-            )
-        entry = raw[scenario_name] or {}
-        expanded = _shorthands(entry)
-        _check_keys(expanded, Scenario, "")
-        try:
-            if expanded is entry:
-                scenario = yaml_load_typed(schema=Scenario, filename=str(path), child_name=scenario_name,
-                                           defaults=scenario)
-            else:  # a shorthand was expanded: Drake reads the expanded scenario
-                scenario = yaml_load_typed(schema=Scenario, data=_dump(expanded), defaults=scenario)
-        except (RuntimeError, ValueError, TypeError) as e:
-            raise ScenarioError(f"scenario '{scenario_name}' in {path}: {e}") from e
-    elif scenario_name is not None:
-        raise ScenarioError("--scenario_name needs --scenario_file")
-    overlay = _parse_yaml(scenario_text, "--scenario_text") if scenario_text else None
-    if overlay:
-        if not isinstance(overlay, dict):
-            raise ScenarioError(f"--scenario_text must be a mapping of scenario keys, got {overlay!r}")
-        overlay = _shorthands(overlay)
-        _check_keys(overlay, Scenario, "")
-        try:
-            scenario = yaml_load_typed(schema=Scenario, data=_dump(overlay), defaults=scenario)
-        except (RuntimeError, ValueError, TypeError) as e:
-            raise ScenarioError(f"--scenario_text: {e}") from e
-    validate_scenario(scenario)
-    return scenario
-
-
-def _dump(raw) -> str:
-    return yaml.dump(raw, Dumper=_TagDumper)
-
-
-def _shorthands(raw):
-    """`hardware: true` / `false` for `hardware: {enabled: ...}` (a new
-    mapping when it expands one, the same object otherwise)."""
-    if isinstance(raw, dict) and isinstance(raw.get("hardware"), bool):
-        raw = dict(raw, hardware={"enabled": raw["hardware"]})
-    return raw
-
-
-def _vec(value, n: int, name: str) -> np.ndarray:
-    a = np.asarray(value, float)
-    if a.shape != (n,) or not np.isfinite(a).all():
-        raise ScenarioError(f"{name} must be {n} finite numbers, got {value}")
-    return a
-
-
-def validate_scenario(s: Scenario) -> None:
-    """Range checks that yaml typing cannot express; errors name the key."""
-    _check_finite(s)
-    try:
-        objects.resolve_size(s.object.kind, s.object.size())
-    except ValueError as e:
-        raise ScenarioError(f"object: {e}") from e
-    _vec(s.object.position, 3, "object.position")
-    _vec(s.object.rpy_deg, 3, "object.rpy_deg")
-    if s.object.color is not None:
-        c = _vec(s.object.color, 4, "object.color")
-        if ((c < 0) | (c > 1)).any():
-            raise ScenarioError("object.color components must lie in [0, 1]")
-    for name in ("plant_mesh", "model_mesh"):
-        m: MeshConfig = getattr(s, name)
-        if m.target_nodes is not None and m.element_size is not None:
-            raise ScenarioError(f"{name}: give target_nodes or element_size, not both")
-        if m.target_nodes is not None and not 20 <= m.target_nodes <= 200000:
-            raise ScenarioError(f"{name}.target_nodes must be in [20, 200000], got {m.target_nodes}")
-        if m.element_size is not None and not m.element_size > 0:
-            raise ScenarioError(f"{name}.element_size must be positive, got {m.element_size}")
-    if s.plant_mesh.from_camera:
-        raise ScenarioError("plant_mesh.from_camera: only the controller's model (model_mesh) can come from the "
-                            "camera; the simulated object is what `object` says")
-    if s.model_mesh.from_camera:
-        if any(s.model_offset.translation) or any(s.model_offset.rpy_deg):
-            raise ScenarioError("model_offset does not apply with model_mesh.from_camera: the camera places the model")
-        if objects.expected_class(s.object.kind) is None:
-            raise ScenarioError(f"model_mesh.from_camera builds rods (foam_noodle, rope) and blocks (sponge, "
-                                f"thin_convoluted_foam, convoluted_foam), not a {s.object.kind}")
-    for name in ("plant_material", "estimator_material"):
-        m: MaterialConfig = getattr(s, name)
-        if not 0 < m.youngs_modulus <= 1e12:
-            raise ScenarioError(f"{name}.youngs_modulus must be in (0, 1e12] Pa, got {m.youngs_modulus}")
-        if not -1.0 < m.poissons_ratio < 0.5:
-            raise ScenarioError(f"{name}.poissons_ratio must be in (-1, 0.5), got {m.poissons_ratio}")
-        if not 0 < m.mass_density <= 1e5:
-            raise ScenarioError(f"{name}.mass_density must be in (0, 1e5] kg/m^3, got {m.mass_density}")
-        if m.mass_damping < 0 or m.stiffness_damping < 0:
-            raise ScenarioError(f"{name}: damping coefficients must be >= 0")
-    if not 0 <= s.station.ik_joint_margin_deg <= 30:
-        raise ScenarioError(f"station.ik_joint_margin_deg must be in [0, 30] (a scenario cannot widen the robot's "
-                            f"hard joint limits), got {s.station.ik_joint_margin_deg}")
-    if not s.grasp.depth > 0 or s.grasp.margin < 0:
-        raise ScenarioError("grasp.depth must be positive and grasp.margin >= 0")
-    c = s.camera
-    if c.width <= 0 or c.height <= 0 or c.fx <= 0 or c.fy <= 0:
-        raise ScenarioError("camera width, height, fx and fy must be positive")
-    if not 0 < c.z_near < c.z_far:
-        raise ScenarioError("camera needs 0 < z_near < z_far")
-    p, t = _vec(c.position, 3, "camera.position"), _vec(c.look_at, 3, "camera.look_at")
-    if np.linalg.norm(t - p) < 1e-6:
-        raise ScenarioError("camera.look_at must differ from camera.position")
-    if not 0 < s.station.time_step <= 0.05:
-        raise ScenarioError(f"station.time_step must be in (0, 0.05] s, got {s.station.time_step}")
-    k = _vec(s.station.joint_stiffness, 7, "station.joint_stiffness")
-    if (k <= 0).any() or not s.station.joint_damping_ratio > 0:
-        raise ScenarioError("station.joint_stiffness and joint_damping_ratio must be positive")
-    if not s.simulation_duration > 0:
-        raise ScenarioError("simulation_duration must be positive")
-    last = -math.inf
-    for i, k in enumerate(s.scripted_motion.keyframes):
-        if not k.time > last:
-            raise ScenarioError(f"scripted_motion.keyframes[{i}].time must increase ({k.time} after {last})")
-        last = k.time
-        for side in ("left", "right"):
-            d = getattr(k, side)
-            _vec(d.translation, 3, f"scripted_motion.keyframes[{i}].{side}.translation")
-            _vec(d.rpy_deg, 3, f"scripted_motion.keyframes[{i}].{side}.rpy_deg")
-    if s.target is not None:
-        if s.scripted_motion.keyframes:
-            raise ScenarioError("a scenario has a target (closed-loop shaping) or scripted_motion, not both")
-        for side in ("left", "right"):
-            d = getattr(s.target, side)
-            _vec(d.translation, 3, f"target.{side}.translation")
-            _vec(d.rpy_deg, 3, f"target.{side}.rpy_deg")
-    validate_controller(s.controller)
-    v = s.vision
-    if not 0 < v.fitness_threshold <= 1:
-        raise ScenarioError("vision.fitness_threshold must be in (0, 1]")
-    for name in ("fitness_distance", "max_icp_translation", "max_icp_rotation_deg", "depth_margin"):
-        if not getattr(v, name) > 0:
-            raise ScenarioError(f"vision.{name} must be positive, got {getattr(v, name)}")
-    if v.max_corrections < 0:
-        raise ScenarioError("vision.max_corrections must be >= 0")
-    if v.correction not in ("least_squares", "paper"):
-        raise ScenarioError(f"vision.correction must be least_squares or paper, got '{v.correction}'")
-    if not 2 <= v.fit_stations <= 20:
-        raise ScenarioError(f"vision.fit_stations must be in [2, 20], got {v.fit_stations}")
-    if not 0 <= v.expected_depth_noise_at_1m < 0.1:
-        raise ScenarioError(f"vision.expected_depth_noise_at_1m must be in [0, 0.1) m, got {v.expected_depth_noise_at_1m}")
-    if not 0 <= v.min_coverage <= 1:
-        raise ScenarioError(f"vision.min_coverage must be in [0, 1], got {v.min_coverage}")
-    if v.max_blind_iterations < 1:
-        raise ScenarioError(f"vision.max_blind_iterations must be at least 1, got {v.max_blind_iterations}")
-    if v.icp_method not in ("point_to_plane", "point_to_point"):
-        raise ScenarioError(f"vision.icp_method must be point_to_plane or point_to_point, got '{v.icp_method}'")
-    if c.depth_noise_std_at_1m < 0 or not 0 <= c.depth_dropout < 1:
-        raise ScenarioError("camera.depth_noise_std_at_1m must be >= 0 and camera.depth_dropout in [0, 1)")
-    _vec(s.model_offset.translation, 3, "model_offset.translation")
-    _vec(s.model_offset.rpy_deg, 3, "model_offset.rpy_deg")
-    if c.X_WC is not None:
-        if c.X_WC.base_frame not in (None, "", "world"):
-            raise ScenarioError(f"camera.X_WC.base_frame must be the world (or unset), got '{c.X_WC.base_frame}'")
-        if not c.X_WC.IsDeterministic():
-            raise ScenarioError("camera.X_WC must be one pose (a deterministic translation and rotation), "
-                                "not a distribution")
-        X = c.X_WC.GetDeterministicValue()
-        if not np.isfinite(X.GetAsMatrix4()).all():
-            raise ScenarioError("camera.X_WC must be finite")
-    _check_drivers(s)
-    if not 1.0 <= c.fps <= 120.0:
-        raise ScenarioError(f"camera.fps must be in [1, 120] frames per second, got {c.fps}")
-    if c.source not in ("auto", "sim", "lcm", "realsense"):
-        raise ScenarioError(f"camera.source must be auto, sim, lcm or realsense, got '{c.source}'")
-    h = s.hardware
-    for name, hi in (("connect_timeout_s", 600.0), ("status_timeout_s", 1.0), ("camera_timeout_s", 10.0)):
-        if not 0 < getattr(h, name) <= hi:
-            raise ScenarioError(f"hardware.{name} must be in (0, {hi}] s, got {getattr(h, name)}")
-    for side in ("left", "right"):
-        for ch in h.channels(side):
-            if not ch or any(x.isspace() for x in ch):
-                raise ScenarioError(f"hardware {side} LCM channel names must be non-empty without spaces, got '{ch}'")
-    if h.enabled and c.source == "sim":
-        raise ScenarioError("camera.source sim needs the simulated station; on hardware use lcm or realsense")
 
 
 def _check_drivers(s: Scenario) -> None:
@@ -827,46 +636,3 @@ def _check_drivers(s: Scenario) -> None:
                                     f"({', '.join(s.lcm_buses) or 'none'})")
             if s.lcm_buses[bus] is None:
                 raise ScenarioError(f"lcm_buses.{bus} is null: {', '.join(users)} need an LCM on the network")
-
-
-def validate_controller(c: "ControllerConfig") -> None:
-    if c.num_samples < 2:
-        raise ScenarioError(f"controller.num_samples (D) must be at least 2, got {c.num_samples}")
-    if not 1 <= c.num_features <= 12:
-        raise ScenarioError(f"controller.num_features (k) must be in [1, 12], got {c.num_features}")
-    g = np.asarray(c.gains, float)
-    if g.ndim != 1 or len(g) not in (1, c.num_features) or not np.isfinite(g).all() or (g <= 0).any():
-        raise ScenarioError(f"controller.gains must be one or num_features ({c.num_features}) positive numbers, "
-                            f"got {c.gains}")
-    if c.interpolation_steps < 1:
-        raise ScenarioError("controller.interpolation_steps (n) must be at least 1")
-    if c.max_iterations < 1:
-        raise ScenarioError("controller.max_iterations must be at least 1")
-    if c.stall_iterations < 0:
-        raise ScenarioError("controller.stall_iterations must be >= 0")
-    positive = ("error_threshold", "max_step_translation", "max_step_rotation_deg", "sample_translation",
-                "sample_rotation_deg", "sample_max_stretch", "joint_acceleration_limit", "max_gripper_speed",
-                "diffik_period", "motion_timeout")
-    for name in positive:
-        if not getattr(c, name) > 0:
-            raise ScenarioError(f"controller.{name} must be positive, got {getattr(c, name)}")
-    spans = (("sample_translation", 0.1, "m"), ("sample_rotation_deg", 45.0, "deg"), ("sample_max_stretch", 0.05, "m"),
-             ("max_step_translation", 0.05, "m"), ("max_step_rotation_deg", 15.0, "deg"), ("max_gripper_speed", 0.5, "m/s"),
-             ("joint_acceleration_limit", 10.0, "rad/s^2"), ("motion_timeout", 60.0, "s"), ("diffik_period", 0.1, "s"))
-    for name, hi, unit in spans:  # beyond these an initial sample or a step is no longer a small motion
-        if getattr(c, name) > hi:
-            raise ScenarioError(f"controller.{name} must be at most {hi} {unit}, got {getattr(c, name)}")
-    if not 0 < c.joint_velocity_fraction <= 1:
-        raise ScenarioError("controller.joint_velocity_fraction must be in (0, 1]")
-    if c.settle_time < 0:
-        raise ScenarioError("controller.settle_time must be >= 0")
-    if not c.settle_speed > 0:
-        raise ScenarioError(f"controller.settle_speed must be positive, got {c.settle_speed}")
-    if not c.settle_time <= c.max_settle_time <= 5.0:
-        raise ScenarioError(f"controller.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
-    if not 0 <= c.convergence_margin < 1:
-        raise ScenarioError(f"controller.convergence_margin must be in [0, 1), got {c.convergence_margin}")
-    if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:
-        raise ScenarioError(f"controller.observed_error_threshold must be in (0, 1) m, got {c.observed_error_threshold}")
-    if c.von_mises_limit is not None and not c.von_mises_limit > 0:
-        raise ScenarioError("controller.von_mises_limit must be positive when set")

@@ -128,12 +128,9 @@ class Grasp:
 
 def compute_grasp(mesh_O: ObjectMesh, X_WO: RigidTransform, cfg: GraspConfig) -> Grasp:
     """Grasp frames at `depth`/2 from each end of the object's long (y) axis,
-    holding boxes covering the last `depth` metres and the whole section.
-    The ends and the section are the object's surface (the mesh's visual
-    surface), not its tets: a coarse rod's tets are shorter than the rod by
-    a millimetre or more, and the grasp must not move with the resolution
-    of whichever mesh plans it."""
-    lo, hi = mesh_O.visual_nodes.min(axis=0), mesh_O.visual_nodes.max(axis=0)
+    holding boxes covering the last `depth` metres and the whole section
+    (the extent of the mesh's nodes)."""
+    lo, hi = mesh_O.extent()
     length = hi[1] - lo[1]
     if cfg.depth * 2 >= length:
         raise ValueError(
@@ -166,16 +163,24 @@ class GraspPlan:
 
 def plan_grasp(scenario, arms_plant: MultibodyPlant | None = None) -> GraspPlan:
     """The scenario's grasp: the catalogue object at `object.position` /
-    `rpy_deg`, held `grasp.depth` from each end, reached by IK. It is the
-    simulated world's (the object as the plant meshes it; the grasp comes
-    from its surface, the same at any resolution) and is planned once per
-    run: the station, the controller's cell model and the scoring are each
-    handed it. On hardware the measured joints take its place."""
+    `rpy_deg`, held `grasp.depth` from each end, reached by IK. It is
+    planned once per run, and the station, the controller's cell model and
+    the scoring are each handed it; on hardware the measured joints take its
+    place.
+
+    It is planned on the catalogue mesh at the controller's model
+    resolution (`model_mesh`), as it always was. Planning it on the
+    object's surface instead, which no mesh's resolution moves, shifts the
+    grasp by 10-20 um on the foams and noodles, and that alone turned
+    Table 4's convoluted_foam_1 (least squares) from a stall at true e
+    0.057 m into a claimed success at 0.055 m: the claim rests on a fixed
+    margin that a perturbation this small can cross. The grasp moves to the
+    surface once the claim is bounded by what the fit knows."""
     from shaping.cell.objects import scenario_mesh
 
     arms_plant = arms_plant or make_arms_plant(scenario.station.directives_file)
     X_WO = object_pose(scenario.object.position, scenario.object.rpy_deg)
-    grasp = compute_grasp(scenario_mesh(scenario.object, scenario.plant_mesh), X_WO, scenario.grasp)
+    grasp = compute_grasp(scenario_mesh(scenario.object, scenario.model_mesh), X_WO, scenario.grasp)
     q = solve_ik(arms_plant, grasp.X_WG, joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
                  position_tolerance=1e-6, angle_tolerance=1e-5)
     return GraspPlan(X_WO, grasp, q)

@@ -54,6 +54,13 @@ rectangle is ambiguous on the L-shaped section a camera sees); the smaller resid
 `min_section_px` pixels is a rod (the cloud cannot tell), and a silhouette
 whose width varies along the object more than `max_width_variation` (a
 dog-bone, a bag) or that fits neither is refused with the reason.
+
+Why one module of about 700 lines: the rod and block pipelines share the
+segmentation, the grippers' frame, the section fits that choose between
+them and the refusals, and are read and tested as one measurement
+(`tests/test_reconstruction.py`, `benchmarks/reconstruction.py`); the
+pieces that stand alone (perception, the FEM, the catalogue's meshes) are
+already elsewhere.
 """
 
 from __future__ import annotations

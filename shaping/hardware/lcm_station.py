@@ -298,38 +298,55 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     """The station over LCM (module doc), with the simulated station's ports
     (less the simulation's ground truth). `lcm`: an `LcmBusSet`, one
     DrakeLcm for every bus, or None (the scenario's `lcm_buses`)."""
-    h = scenario.hardware
     buses = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
     builder = DiagramBuilder()
     for i, bus_lcm in enumerate(buses.unique()):
         builder.AddSystem(LcmInterfaceSystem(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
     arms = make_arms_plant(scenario.station.directives_file)
-    lo, hi, vmax = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
+    limits = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
     worst = builder.AddSystem(WorstFault(len(SIDES)))
     worst.set_name("robot_fault")
     for i, side in enumerate(SIDES):
-        cmd_ch, status_ch = h.channels(side)
-        lcm = buses[arm_bus(scenario, side)]
-        # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
-        sub = builder.AddSystem(LcmSubscriberSystem.Make(
-            status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
-            wait_for_message_on_initialization_timeout=h.connect_timeout_s))
-        sub.set_name(f"{ARM[side]}_status_subscriber")
-        rec = builder.AddSystem(IiwaStatusReceiver(7))
-        rec.set_name(f"{ARM[side]}_status_receiver")
-        builder.Connect(sub.get_output_port(), rec.get_input_port())
-        for signal in ARM_SIGNALS:
-            builder.ExportOutput(rec.GetOutputPort(signal), f"{ARM[side]}.{signal}")
-        sl = slice(7 * i, 7 * i + 7)
-        gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, ArrivalClock(lcm, status_ch), lo[sl], hi[sl],
-                                                 vmax[sl], h.status_timeout_s, scenario.controller.diffik_period))
-        gate.set_name(f"{ARM[side]}_command_gate")
-        builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
-        builder.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
-        builder.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
+        gate = _AddArm(builder, scenario, buses[arm_bus(scenario, side)], side,
+                       [lim[7 * i:7 * i + 7] for lim in limits])
         builder.Connect(gate.GetOutputPort("fault"), worst.get_input_port(i))
     builder.ExportOutput(worst.get_output_port(), "robot.fault")
-    cam = scenario.camera
+    _AddCamera(builder, scenario, buses)
+    diagram = builder.Build()
+    diagram.set_name("station")
+    return diagram
+
+
+def _AddArm(builder: DiagramBuilder, scenario: Scenario, lcm, side: str, limits) -> "IiwaCommandGate":
+    """One arm: its status decoded (Drake's IiwaStatusReceiver) and exported
+    as the station's outputs, its commands through an IiwaCommandGate;
+    returns the gate."""
+    h = scenario.hardware
+    cmd_ch, status_ch = h.channels(side)
+    # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
+    sub = builder.AddSystem(LcmSubscriberSystem.Make(
+        status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
+        wait_for_message_on_initialization_timeout=h.connect_timeout_s))
+    sub.set_name(f"{ARM[side]}_status_subscriber")
+    rec = builder.AddSystem(IiwaStatusReceiver(7))
+    rec.set_name(f"{ARM[side]}_status_receiver")
+    builder.Connect(sub.get_output_port(), rec.get_input_port())
+    for signal in ARM_SIGNALS:
+        builder.ExportOutput(rec.GetOutputPort(signal), f"{ARM[side]}.{signal}")
+    lo, hi, vmax = limits
+    gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, ArrivalClock(lcm, status_ch), lo, hi, vmax,
+                                             h.status_timeout_s, scenario.controller.diffik_period))
+    gate.set_name(f"{ARM[side]}_command_gate")
+    builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
+    builder.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
+    builder.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
+    return gate
+
+
+def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet) -> None:
+    """The camera's frames (Drake's lcmt_image_array over LCM, or a
+    RealSense on this PC) through a FrameGate, exported as the station's."""
+    cam, h = scenario.camera, scenario.hardware
     if cam.source in ("auto", "lcm"):
         lcm = buses[cam.lcm_bus]
         sub = builder.AddSystem(LcmSubscriberSystem.Make(
@@ -343,8 +360,7 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     elif cam.source == "realsense":
         from shaping.hardware.realsense import RealSenseCamera
 
-        rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial,
-                                                     int(round(cam.fps))))
+        rs = builder.AddSystem(RealSenseCamera(cam.width, cam.height, cam.realsense_serial, int(round(cam.fps))))
         rs.set_name("realsense")
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
     else:
@@ -355,9 +371,6 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     builder.Connect(depth_port, gate.GetInputPort("depth_image"))
     builder.ExportOutput(gate.GetOutputPort("rgb_image"), f"{cam.name}.rgb_image")
     builder.ExportOutput(gate.GetOutputPort("depth_image"), f"{cam.name}.depth_image")
-    diagram = builder.Build()
-    diagram.set_name("station")
-    return diagram
 
 
 def command_gates(station: Diagram) -> list:

@@ -73,7 +73,7 @@ from pydrake.geometry import (
 from pydrake.manipulation import IiwaDriver, SimIiwaDriver
 from pydrake.multibody.fem import DeformableBodyConfig
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
 from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource, Multiplexer, SharedPointerSystem
@@ -313,8 +313,7 @@ def MakeSimulatedStation(scenario: Scenario, meshcat: Meshcat | None = None, *, 
         raise ValueError(f"camera.source '{scenario.camera.source}' needs the hardware station (hardware: true); "
                          f"the simulated station renders its own camera")
     builder = DiagramBuilder()
-    plant, scene_graph = AddMultibodyPlant(
-        MultibodyPlantConfig(time_step=scenario.station.time_step, discrete_contact_approximation="sap"), builder)
+    plant, scene_graph = AddMultibodyPlant(scenario.station.plant, builder)  # Drake's MultibodyPlantConfig
     load_arms(plant, scenario.station.directives_file)
     if not scenario.station.gravity:
         plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, 0.0])
