@@ -167,6 +167,9 @@ def main(argv=None) -> int:
     except ReconstructionError as e:  # model_mesh.from_camera: no run starts with a wrong model
         print(f"error: the object's model from the camera: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except ScenarioError as e:  # a goal file that cannot be a goal (shaping.cell.goal.GoalError)
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except Exception as e:  # a clear one-line error for users; the trace with -X dev
         if sys.flags.dev_mode:
             raise

@@ -24,6 +24,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from shaping.cell.config import Scenario
 from shaping.cell.images import rgb_array, save_png
+from shaping.cell.goal import load_goal
 from shaping.cell.grasp import plan_grasp
 from shaping.cell.model import CellModel
 from shaping.cell.poses import SIDES
@@ -32,7 +33,8 @@ from shaping.cell.visualization import DeformableMeshcatVisualizer
 from shaping.controller.diagnostics import medians
 from shaping.controller.diagram import MakeController, MakeEstimator
 from shaping.controller.servo import ServoState, initial_window
-from shaping.controller.target import TargetPlan, plan_target
+from shaping.controller.observation import default_threshold
+from shaping.controller.target import TargetPlan, fit_starts, plan_goal, plan_target
 from shaping.plots import overlay, project_points
 from shaping.report import ShapingReport, progress_line, stats
 from shaping.station import MakeStation
@@ -128,6 +130,30 @@ def _first_cloud(scenario: Scenario, first) -> np.ndarray:
     return cloud
 
 
+def _plan_and_window(scenario: Scenario, cell: CellModel, estimator):
+    """The target plan and the servo's initial data window (with how many
+    samples were discarded). For a goal shape, the target fit starts from
+    the taught poses, or from the grasp and the initial samples closest to
+    the goal, so the window comes first; for gripper displacements the plan
+    (the model's shape there) comes first, as it always has: the FEM's
+    preconditioner follows its solves, so the order moves the numbers by a
+    few micrometres."""
+    margin = np.radians(scenario.station.ik_joint_margin_deg)
+    rng = np.random.default_rng(scenario.random_seed)
+    goal = load_goal(scenario.target, cell.X_WC, scenario.object.position)
+    if goal is None:
+        plan = plan_target(cell, estimator.predict, scenario.target, margin)
+        return (plan, *initial_window(estimator.predict, cell.X_WG(), scenario.controller, rng))
+    window, discarded = initial_window(estimator.predict, cell.X_WG(), scenario.controller, rng)
+    cfg = scenario.controller
+    tolerance = cfg.goal_reach_tolerance
+    if tolerance is None:  # the camera's threshold at the goal's depth: a goal farther than it can never be claimed
+        depth = float(np.median(np.linalg.norm(goal.points_W - cell.X_WC.translation(), axis=1)))
+        tolerance = default_threshold(cfg.error_threshold, cell.model_mesh.num_nodes,
+                                      scenario.vision.expected_depth_noise_at_1m, depth, 16)
+    return plan_goal(cell, estimator.predict, goal, margin, fit_starts(cell, goal, window), tolerance), window, discarded
+
+
 def _kinematic_bound(scenario: Scenario, cell: CellModel, plan: TargetPlan) -> float | None:
     """The least time the arms need to reach the target (for the report's
     task-time ratio); None for a refused target, or where the straight
@@ -166,9 +192,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
     station = MakeStation(scenario, meshcat, hardware=hardware, lcm=link.lcm if link else None, grasp_plan=grasp)
     cell, scoring, reconstruction = _cell_and_scoring(scenario, station, link, grasp)
     estimator = MakeEstimator(scenario, cell)
-    plan = plan_target(cell, estimator.predict, scenario.target, np.radians(scenario.station.ik_joint_margin_deg))
-    window, discarded = initial_window(estimator.predict, cell.X_WG(), scenario.controller,
-                                       np.random.default_rng(scenario.random_seed))
+    plan, window, discarded = _plan_and_window(scenario, cell, estimator)
     controller = MakeController(scenario, cell, plan, estimator, window, hardware=hardware)
     builder = DiagramBuilder()
     builder.AddSystem(station)
@@ -204,6 +228,13 @@ def _AddMeshcat(builder: DiagramBuilder, meshcat: Meshcat, cell: CellModel, plan
     est_vis = builder.AddSystem(DeformableMeshcatVisualizer(
         meshcat, "/shaping/estimate", mesh, rgba=(0.1, 0.3, 0.9, 1.0), publish_period=0.2, wireframe=True))
     builder.Connect(controller.GetOutputPort("last_shape"), est_vis.get_input_port(0))
+    if plan.goal is not None:  # the goal itself, as green points beside the object, the estimate and m*
+        from pydrake.geometry import Rgba
+        from pydrake.perception import PointCloud
+
+        cloud = PointCloud(len(plan.goal.points_W))
+        cloud.mutable_xyzs()[:] = plan.goal.points_W.T
+        meshcat.SetObject("/shaping/goal", cloud, point_size=0.003, rgba=Rgba(0.1, 0.8, 0.2, 1.0))
 
 
 def _max_sim_time(scenario: Scenario) -> float:
@@ -273,9 +304,11 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
 def _ground_truth_monitor(s: ShapingSetup, station):
     if s.scoring is None:
         return None
-    from shaping.sim.scoring import GroundTruthMonitor
+    from shaping.sim.scoring import GoalScoring, GroundTruthMonitor
 
-    return GroundTruthMonitor(s.scoring, station, s.plan.m_star)
+    g = s.plan.goal
+    goal = None if g is None else GoalScoring(s.scoring, g.points_W, g.sim_ground_truth_W)
+    return GroundTruthMonitor(s.scoring, station, s.plan.m_star, goal)
 
 
 class _JointMargin:
@@ -312,7 +345,19 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
             truth, least_margin: float, sim_time: float, wall: float, build_s: float) -> ShapingReport:
     cfg, log = scenario.controller, state.log
     stage = medians(log.diagnostics)
+    goal = s.plan.goal
     true_err = truth.true_error_m if truth is not None else []
+    threshold = cfg.error_threshold
+    goal_keys = {}
+    if goal is not None:
+        goal_keys = dict(goal_kind=goal.kind, goal_source=goal.source, goal_fit_residual_m=s.plan.goal_fit_residual_m,
+                         goal_distance_m=log.observed_error_m,
+                         final_goal_distance_m=log.observed_error_m[-1] if log.observed_error_m else None)
+        if truth is not None:  # scored against the goal itself; the fitted m* apart
+            goal_keys.update(true_error_measure=truth.goal.measure, true_error_vs_fit_m=true_err)
+            true_err = truth.true_goal_error_m
+            if truth.goal.truth_at_nodes is None:  # a surface distance: the per-node RMS that e's threshold means
+                threshold = cfg.error_threshold / np.sqrt(s.cell.model_mesh.num_nodes)
     final_true = true_err[-1] if true_err else None
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     timing = {
@@ -325,7 +370,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         scenario=name, object=scenario.object.kind, model_nodes=s.cell.model_mesh.num_nodes,
         plant_nodes=s.scoring.plant_mesh.num_nodes if s.scoring else None, hardware=s.hardware is not None,
         model_placement=s.cell.placement, success=stop == StopReason.CONVERGED,
-        true_success=None if truth is None else (final_true is not None and final_true <= cfg.error_threshold),
+        true_success=None if truth is None else (final_true is not None and final_true <= threshold),
         stop_reason=str(stop), stop_detail=detail, iterations=state.iteration,
         error_threshold_m=cfg.error_threshold, observed_error_threshold_m=s.observed_error_threshold,
         estimated_error_m=log.estimated_error_m, measured_at_s=log.time_s, observed_error_m=log.observed_error_m,
@@ -353,7 +398,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         iterations_without_cloud=sum(1 for k in log.vision_status if k == VisionStatus.NO_CLOUD),
         timing_ms=timing, stages_s=_stages(stage, timing["iteration"]["median"]),
         **_correction_passes(stage, s.correction is not None),
-        **({"estimator_error": _fem_error(state)} if _fem_error(state) else {}))
+        **({"estimator_error": _fem_error(state)} if _fem_error(state) else {}), **goal_keys)
 
 
 def _stages(stage: dict, iteration_ms: float | None) -> dict:

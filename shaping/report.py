@@ -84,12 +84,20 @@ class ShapingReport:
     iterations_without_cloud: int
     timing_ms: dict  # median, p95 and count of reading the shape, the servo, a QP tick, a whole iteration
     stages_s: dict  # the paper's Table 5 stages (SIM, IMPROC, CORREC, CTRL), medians per iteration
+    # the target: gripper_displacements, or a goal shape (point_cloud, mesh, taught) and its fit
+    goal_kind: str = "gripper_displacements"
+    goal_source: str | None = None
+    goal_fit_residual_m: float | None = None  # the goal's smoothed RMS distance from the reachable m*
+    goal_distance_m: list = dataclasses.field(default_factory=list)  # the camera's cloud against the goal (observed)
+    final_goal_distance_m: float | None = None
+    true_error_measure: str = "eq. 28 against m*"  # what true_error_m measures (sim only)
     # the keys below are in a report only where they apply (UNSET: left out)
     correction_passes: int = UNSET  # with the camera on: correction passes run
     correction_refactorisations: int = UNSET  # ... of which built a new material's model
     correction_refactorisation_ms_median: float | None = UNSET  # ... and their median cost
     estimator_error: str = UNSET  # the FEM's last failure, if there was one
     camera_png: str = UNSET  # where the camera's last frame was saved
+    true_error_vs_fit_m: list = UNSET  # a goal shape in simulation: the plant against the fitted m* (eq. 28)
 
     def __getitem__(self, key: str):
         if key not in self:

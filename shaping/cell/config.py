@@ -274,16 +274,43 @@ class ScriptedMotion:
 
 @dataclasses.dataclass
 class TargetConfig:
-    """A target shape, chosen as the paper does: both grippers' displacements
-    from their grasp poses (world frame); the target mesh m* is the
-    estimator's prediction at those poses."""
+    """The target: a goal shape, or (the paper's way) both grippers'
+    displacements from their grasp poses (world frame).
+
+    A goal shape is a file (`shaping.cell.goal`): `point_cloud` (PLY, PCD,
+    NPY), `mesh` (OBJ, PLY, STL, VTK) or `taught` (the YAML or PLY that
+    `python -m shaping.teach` wrote), in the world frame or, with `frame:
+    camera`, in the camera's. A relative path is relative to the scenario
+    file's folder (to the working directory in an overlay). The controller
+    fits its model to the goal (the reachable shape m* closest to it); with
+    displacements, m* is the model's prediction there."""
 
     left: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
     right: GripperDisplacement = dataclasses.field(default_factory=GripperDisplacement)
+    point_cloud: str = ""
+    mesh: str = ""
+    taught: str = ""
+    frame: str = "world"
+
+    @property
+    def goal_file(self) -> str:
+        """The goal shape's file, '' for a target of gripper displacements."""
+        return self.point_cloud or self.mesh or self.taught
 
     def check(self, at: str) -> None:
         self.left.check(f"{at}.left")
         self.right.check(f"{at}.right")
+        given = [k for k in ("point_cloud", "mesh", "taught") if getattr(self, k)]
+        if len(given) > 1:
+            raise ScenarioError(f"{at}: one goal shape at a time, got {' and '.join(given)}")
+        if given and (any(self.left.translation) or any(self.left.rpy_deg) or any(self.right.translation)
+                      or any(self.right.rpy_deg)):
+            raise ScenarioError(f"{at}: a target is a goal shape ({given[0]}) or gripper displacements "
+                                f"(left, right), not both")
+        if self.frame not in ("world", "camera"):
+            raise ScenarioError(f"{at}.frame must be world or camera, got '{self.frame}'")
+        if self.frame == "camera" and self.taught:
+            raise ScenarioError(f"{at}.frame: a taught goal is recorded in the world frame")
 
 
 @dataclasses.dataclass
@@ -348,9 +375,16 @@ class ControllerConfig:
     max_settle_time: float = 0.3
     diffik_period: float = 0.01
     motion_timeout: float = 3.0
+    # A goal shape farther than this (RMS over the goal's points, smoothed as the observed error is) from
+    # the closest shape the model can reach is refused before anything moves (target_unreachable); unset:
+    # the observed error's threshold, since a run whose best reachable shape is farther from the goal than
+    # the camera's threshold could never claim it
+    goal_reach_tolerance: Optional[float] = None
 
     def check(self, at: str = "controller") -> None:
         c = self
+        if c.goal_reach_tolerance is not None:
+            _in(c.goal_reach_tolerance, 0, 0.1, f"{at}.goal_reach_tolerance", "m", open_lo=True)
         if c.num_samples < 2:
             raise ScenarioError(f"{at}.num_samples (D) must be at least 2, got {c.num_samples}")
         if not 1 <= c.num_features <= 12:

@@ -247,15 +247,30 @@ def load_scenario(
                 raise
         else:  # a shorthand was expanded: Drake reads the expanded scenario
             scenario = _drake_load(expanded, scenario, where)
+        scenario = _goal_paths_from(scenario, path.parent)
     elif scenario_name is not None:
         raise ScenarioError("--scenario_name needs --scenario_file")
     overlay = _parse_yaml(scenario_text, "--scenario_text") if scenario_text else None
     if overlay:
         if not isinstance(overlay, dict):
             raise ScenarioError(f"--scenario_text must be a mapping of scenario keys, got {overlay!r}")
+        if "target" in overlay:  # an overlay's target replaces the scenario's whole, whatever kind either is
+            scenario = dataclasses.replace(scenario, target=None)
         scenario = _drake_load(_shorthands(overlay), scenario, "--scenario_text")
+        scenario = _goal_paths_from(scenario, Path.cwd())
     scenario.check()
     return scenario
+
+
+def _goal_paths_from(scenario: Scenario, folder: Path) -> Scenario:
+    """The target's goal file as an absolute path, a relative one taken
+    from `folder`."""
+    t = scenario.target
+    if t is None or not t.goal_file:
+        return scenario
+    fixed = {k: str((folder / getattr(t, k)).resolve()) for k in ("point_cloud", "mesh", "taught")
+             if getattr(t, k) and not Path(getattr(t, k)).is_absolute()}
+    return dataclasses.replace(scenario, target=dataclasses.replace(t, **fixed)) if fixed else scenario
 
 
 def _dump(raw) -> str:

@@ -32,6 +32,21 @@ class AlignParams:
     method: str = "point_to_plane"  # or "point_to_point" (the fallback)
 
 
+def surface_samples(vertices: np.ndarray, tris: np.ndarray, spacing: float,
+                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed random points on a triangle mesh, about one per spacing^2 and
+    at least one per triangle: (triangle of each, barycentric weights
+    (k, 3)). The same seed gives the same points."""
+    v, tri = np.asarray(vertices, float), np.asarray(tris, np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
+    counts = np.maximum(1, np.round(area / spacing ** 2)).astype(int)
+    rng = np.random.default_rng(seed)
+    tri_of = np.repeat(np.arange(len(tri)), counts)
+    r1, r2 = rng.random((2, len(tri_of)))
+    s = np.sqrt(r1)
+    return tri_of, np.column_stack([1 - s, s * (1 - r2), s * r2])
+
+
 class SurfaceSampler:
     """Fixed points on the visual mesh's triangles (about one per
     spacing^2, at least one per triangle), moving with the mesh through
@@ -39,15 +54,7 @@ class SurfaceSampler:
 
     def __init__(self, mesh: ObjectMesh, spacing: float, seed: int = 0):
         self.mesh = mesh
-        tri = mesh.visual_tris
-        v = mesh.visual_nodes
-        area = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
-        counts = np.maximum(1, np.round(area / spacing ** 2)).astype(int)
-        rng = np.random.default_rng(seed)
-        self.tri_of = np.repeat(np.arange(len(tri)), counts)
-        r1, r2 = rng.random((2, len(self.tri_of)))
-        s = np.sqrt(r1)
-        self.w = np.column_stack([1 - s, s * (1 - r2), s * r2])
+        self.tri_of, self.w = surface_samples(mesh.visual_nodes, mesh.visual_tris, spacing, seed)
 
     def points_normals(self, visual_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         v = visual_positions[self.mesh.visual_tris]  # (t, 3, 3)
@@ -110,3 +117,19 @@ def fitness(cloud: np.ndarray, surf_pts: np.ndarray, T: np.ndarray, distance: fl
 def _is_jump(T: np.ndarray, p: AlignParams) -> bool:
     angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
     return bool(np.linalg.norm(T[:3, 3]) > p.max_translation or angle > p.max_rotation_deg)
+
+
+def signed_distances(points: np.ndarray, surface_points: np.ndarray, surface_normals: np.ndarray) -> np.ndarray:
+    """Each point's signed distance to the plane of its nearest surface
+    sample (positive outside, along the sample's normal)."""
+    from scipy.spatial import cKDTree
+
+    _, i = cKDTree(surface_points).query(points)
+    return np.einsum("ij,ij->i", points - surface_points[i], surface_normals[i])
+
+
+def smoothed_rms(values: np.ndarray, neighbours: np.ndarray) -> float:
+    """The RMS of per-point values averaged over each point's neighbours
+    (indices (k_points, k)): zero-mean noise falls by about sqrt(k), a
+    smooth shape error stays."""
+    return float(np.sqrt(np.mean(np.asarray(values)[neighbours].mean(axis=1) ** 2)))

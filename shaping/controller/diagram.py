@@ -50,7 +50,7 @@ from shaping.controller.correction import CloudCorrection, CorrectionParams
 from shaping.controller.diagnostics import StageDiagnostics
 from shaping.controller.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.controller.estimator import FemShapeEstimator, GripperPoses
-from shaping.controller.observation import ObservedShapeError, TargetView, default_threshold
+from shaping.controller.observation import GoalView, ObservedShapeError, TargetView, default_threshold
 from shaping.controller.perception import CameraPerception, PerceptionParams
 from shaping.controller.servo import DataWindow, PcaServo
 from shaping.controller.target import TargetPlan
@@ -72,6 +72,19 @@ def target_view(scenario: Scenario, cell: CellModel, estimator: FemShapeEstimato
                       image_size=(scenario.camera.width, scenario.camera.height), intrinsics=cell.camera_info)
     threshold = cfg.observed_error_threshold or default_threshold(
         cfg.error_threshold, mesh.num_nodes, v.expected_depth_noise_at_1m, view.depth, view.params.neighbours)
+    return view, threshold
+
+
+def goal_view(scenario: Scenario, cell: CellModel, plan: TargetPlan) -> tuple[GoalView, float]:
+    """What the camera should see of a goal shape (its points under the
+    jaws at the target poses left out) and the observed error's threshold:
+    the same rule as for m* (`default_threshold`), at the goal's depth."""
+    cfg, v = scenario.controller, scenario.vision
+    view = GoalView(plan.goal.points_W, cell.X_WC,
+                    lambda pts: np.logical_or.reduce([cell.grasp.box[s].contains(plan.X_WG[s], pts) for s in SIDES]))
+    threshold = cfg.observed_error_threshold or default_threshold(
+        cfg.error_threshold, cell.model_mesh.num_nodes, v.expected_depth_noise_at_1m, view.depth,
+        view.params.neighbours)
     return view, threshold
 
 
@@ -98,7 +111,10 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
     builder = DiagramBuilder()
     v, cfg, mesh = scenario.vision, scenario.controller, cell.model_mesh
     sampler = SurfaceSampler(mesh, CorrectionParams().surface_spacing)
-    view, obs_threshold = target_view(scenario, cell, estimator, plan, sampler) if v.enabled else (None, np.inf)
+    view, obs_threshold = None, np.inf
+    if v.enabled:  # the camera judges the goal itself when there is one, else m*
+        view, obs_threshold = (goal_view(scenario, cell, plan) if plan.goal is not None
+                               else target_view(scenario, cell, estimator, plan, sampler))
     estimator = builder.AddNamedSystem("estimator", estimator)
     poses = builder.AddNamedSystem("gripper_poses", GripperPoses(cell.arms_plant))
     servo = builder.AddNamedSystem("servo", PcaServo(

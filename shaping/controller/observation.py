@@ -143,6 +143,71 @@ class TargetView:
         return ObservedError(rms, coverage, n_seen)
 
 
+class GoalView:
+    """A goal shape's points as the camera sees them (built once): the
+    points facing the camera and not hidden behind the goal itself
+    (Open3D's hidden point removal), less those under the jaws at the
+    target poses, with normals (Open3D's, turned toward the camera).
+
+    `error` is symmetric and coverage-aware, as `TargetView.error` is: the
+    RMS of the cloud's signed distances to the goal's nearest point planes
+    and of the visible goal points' distances to the cloud, each averaged
+    over `neighbours` nearest points (noise falls, a shape error stays),
+    added in quadrature over two; `coverage` the fraction of the visible
+    goal points with a cloud point within `coverage_distance`. A partial
+    goal (one view) is judged on what the camera sees of it."""
+
+    def __init__(self, goal_points_W: np.ndarray, X_WC: RigidTransform, held,
+                 params: ObservedErrorParams = ObservedErrorParams()):
+        """`held(points) -> bool mask`: the points inside a gripper's jaws at
+        the target poses (not visible)."""
+        self.params = params
+        g = np.asarray(goal_points_W, float)
+        eye = X_WC.translation()
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(g))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+        pc.orient_normals_towards_camera_location(eye)
+        normals = np.asarray(pc.normals)
+        dist = np.linalg.norm(g - eye, axis=1)
+        _, seen = pc.hidden_point_removal(eye, 100.0 * float(dist.max()))
+        visible = np.zeros(len(g), bool)
+        visible[np.asarray(seen, int)] = True
+        visible &= ~np.asarray(held(g), bool)
+        self.points, self.normals = g, normals
+        self.visible = g[visible]
+        self._tree = cKDTree(g)
+        self.depth = float(np.median(dist)) if len(dist) else 1.0
+
+    def error(self, cloud_W: np.ndarray) -> ObservedError:
+        p = self.params
+        cloud = np.asarray(cloud_W, float).reshape(-1, 3)
+        if len(cloud) < p.min_points or len(self.visible) == 0:
+            return ObservedError.none(len(cloud))
+        n_seen = len(cloud)
+        if len(cloud) > p.max_points:
+            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        _, i = self._tree.query(cloud)
+        r_cloud = np.einsum("ij,ij->i", cloud - self.points[i], self.normals[i])
+        index = Neighbours(cloud)
+        k = min(p.neighbours, len(cloud))
+        at = np.arange(len(cloud))
+        if len(cloud) > p.max_evaluated:
+            at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
+        rms_cloud = float(np.sqrt(np.mean(r_cloud[index.query(cloud[at], k)[0]].mean(axis=1) ** 2)))
+        gap = index.query(self.visible, 1)[1][:, 0]
+        coverage = float(np.mean(gap <= p.coverage_distance))
+        covered = self.visible[gap <= p.coverage_distance]
+        if len(covered) >= k:
+            j = index.query(covered, 1)[0]
+            vis_normals = self.normals[self._tree.query(covered)[1]]
+            r_goal = np.einsum("ij,ij->i", covered - cloud[j[:, 0]], vis_normals)
+            nb = cKDTree(covered).query(covered, k)[1]
+            rms_goal = float(np.sqrt(np.mean(r_goal[nb].mean(axis=1) ** 2)))
+        else:
+            rms_goal = rms_cloud
+        return ObservedError(float(np.sqrt((rms_cloud ** 2 + rms_goal ** 2) / 2)), coverage, n_seen)
+
+
 class ObservedShapeError(LeafSystem):
     """The observed error of the camera's cloud against the target (see
     the module doc): [rms_m (NaN when nothing is seen), coverage, points].
@@ -156,7 +221,7 @@ class ObservedShapeError(LeafSystem):
         - observed_error
     """
 
-    def __init__(self, view: TargetView):
+    def __init__(self, view: "TargetView | GoalView"):
         super().__init__()
         self.view = view
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))

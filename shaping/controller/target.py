@@ -2,6 +2,19 @@
 anything moves: the target gripper poses, the model's shape there (m*)
 and its stress, or why the target is refused.
 
+A target of gripper displacements (the paper's) gives the poses, and m*
+is the model's prediction there. A goal shape (`shaping.cell.goal`) gives
+points of the wanted surface: the target fit (`plan_goal`) finds the
+reachable shape of the model closest to them, by least squares over both
+grippers' 12 pose coordinates through the FEM (scipy), from the taught
+poses when the goal has them and from several starts otherwise. Its
+residual is each goal point's signed distance to the model's visual
+surface, one-sided (goal to model), so a partial goal (one view) is fitted
+on what it shows. The goal's residual, smoothed over neighbouring goal
+points as the observed error is (noise averages out, a shape error does
+not), is reported, and a goal farther than the tolerance from every shape
+the model can reach is refused (target_unreachable) with that residual.
+
 A target the arms cannot reach, or one where the model has no equilibrium
 (it would buckle or crush the object), is refused with a stop reason and a
 detail, and the servo starts stopped. A target over the stress limit is not
@@ -14,9 +27,15 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from pydrake.math import RigidTransform
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
+from shaping.cell.goal import GoalShape
 from shaping.cell.grasp import UnreachableError, solve_ik, target_poses
 from shaping.cell.model import CellModel
+from shaping.cell.poses import SIDES, apply_pose_step, rotation_from_vector
+from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler, signed_distances, smoothed_rms
 from shaping.cell.signals import StopReason
 from shaping.controller.fem import FemError
 
@@ -28,6 +47,8 @@ class TargetPlan:
     max_von_mises_pa: float  # the element peak of m* (0 when refused)
     refused: StopReason | None = None  # None, or why the target was refused before moving
     detail: str = ""  # which arm cannot reach it, or the FEM's failure
+    goal: GoalShape | None = None  # the goal shape, for a target that is one
+    goal_fit_residual_m: float = float("nan")  # the goal's smoothed RMS distance from m*
 
     @property
     def accepted(self) -> bool:
@@ -52,3 +73,98 @@ def plan_target(cell: CellModel, predict, target, joint_margin: float) -> Target
                           f"the target gripper poses give the model no equilibrium shape ({e}); "
                           "choose a target that does not buckle or crush the object")
     return TargetPlan(X, m_star, float(np.max(vm_star)))
+
+
+# rotations weighed at 0.1 m per rad in the fit's pose coordinates (as the servo's settling does)
+POSE_WEIGHTS = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
+FIT_POINTS = 1500  # the fit works on at most this many goal points (a fixed subset)
+NEIGHBOURS = 16  # goal points averaged in the reported residual
+
+
+class GoalResidual:
+    """The goal's points against the model's visual surface at a shape:
+    each point's signed distance to its nearest surface sample's plane,
+    raw (for the least squares) and smoothed over its neighbouring goal
+    points (for the report and the tolerance)."""
+
+    def __init__(self, cell: CellModel, goal: GoalShape):
+        self.mesh = cell.model_mesh
+        self.sampler = SurfaceSampler(self.mesh, SURFACE_SPACING)
+        g = goal.points_W
+        self.points = g if len(g) <= FIT_POINTS else g[np.random.default_rng(0).choice(len(g), FIT_POINTS,
+                                                                                        replace=False)]
+        k = min(NEIGHBOURS, len(self.points))
+        self._neighbours = cKDTree(self.points).query(self.points, k)[1]
+
+    def signed(self, x: np.ndarray) -> np.ndarray:
+        return signed_distances(self.points, *self.sampler.points_normals(self.mesh.visual_positions(x)))
+
+    def smoothed_rms(self, x: np.ndarray) -> float:
+        return smoothed_rms(self.signed(x), self._neighbours)
+
+
+def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, starts: list,
+              tolerance: float, max_nfev: int = 40) -> TargetPlan:
+    """The target plan for a goal shape (module doc): the best of least
+    squares fits from `starts` (gripper pose pairs; a taught goal's own
+    poses come first), then IK for both arms at the fitted poses and the
+    tolerance on the smoothed residual. `predict(X_WG, correction, x0)`
+    is the estimator's."""
+    res = GoalResidual(cell, goal)
+    starts = ([goal.X_WG] if goal.X_WG is not None else []) + list(starts)
+    best = None
+    for X0 in starts:
+        warm = [None]
+
+        def residual(z, X0=X0):
+            try:  # each solve starts from the last one's shape (the fit's steps are small)
+                x, _ = predict(apply_pose_step(X0, z / POSE_WEIGHTS), None, warm[0])
+            except FemError:
+                return np.full(len(res.points), 1.0)  # no equilibrium there: far from any goal
+            if not np.isfinite(x).all():
+                return np.full(len(res.points), 1.0)
+            warm[0] = x
+            return res.signed(x)
+
+        sol = least_squares(residual, np.zeros(12), diff_step=1e-3, max_nfev=max_nfev, x_scale=0.01)
+        cost = float(np.sum(sol.fun ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, apply_pose_step(X0, sol.x / POSE_WEIGHTS))
+    X = best[1]
+    rest = cell.model_mesh.nodes.copy()
+    try:
+        solve_ik(cell.arms_plant, X, q_guess=cell.q_grasp, joint_margin=joint_margin)
+    except UnreachableError as e:
+        return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
+                          f"the model's shape closest to the goal {goal.source} needs gripper poses the arms cannot "
+                          f"reach: {e}", goal)
+    try:
+        m_star, vm = predict(X)
+    except FemError as e:
+        return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
+                          f"the model has no equilibrium at the poses closest to the goal ({e})", goal)
+    residual_m = res.smoothed_rms(m_star)
+    if residual_m > tolerance:
+        return TargetPlan(X, m_star, float(np.max(vm)), StopReason.TARGET_UNREACHABLE,
+                          f"goal {goal.source}: the closest shape the model can reach is {1e3 * residual_m:.1f} mm "
+                          f"RMS from it (goal_reach_tolerance {1e3 * tolerance:.1f} mm)", goal, residual_m)
+    return TargetPlan(X, m_star, float(np.max(vm)), goal=goal, goal_fit_residual_m=residual_m)
+
+
+def fit_starts(cell: CellModel, goal: GoalShape, window, count: int = 2) -> list:
+    """Where the goal fit starts without taught poses: the grasp, and the
+    `count` initial samples (`servo.initial_window`'s shapes, already
+    solved) whose shapes are closest to the goal."""
+    res = GoalResidual(cell, goal)
+    D = window.M.shape[1]
+    # the samples' poses, back from the last (the grasp) through the pose steps
+    poses = [window.X_last]
+    for i in range(D - 2, -1, -1):
+        dr = window.dR[:, i]
+        later = poses[0]
+        poses.insert(0, {s: RigidTransform(rotation_from_vector(dr[6 * k + 3:6 * k + 6]).inverse() @ later[s].rotation(),
+                                           later[s].translation() - dr[6 * k:6 * k + 3])
+                         for k, s in enumerate(SIDES)})
+    cost = [float(np.mean(res.signed(window.M[:, i].reshape(-1, 3)) ** 2)) for i in range(D - 1)]
+    best = [poses[i] for i in np.argsort(cost)[:count]]
+    return [window.X_last] + best

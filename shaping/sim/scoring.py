@@ -82,6 +82,42 @@ class SimScoring:
         return worst
 
 
+class GoalScoring:
+    """A goal shape scored on ground truth: with the goal's own true shape
+    (a taught goal in simulation), eq. 28 between the plant now and the
+    plant then, at the model's material points; otherwise how far the
+    goal's points lie from the plant's true surface (the smoothed RMS of
+    their signed distances, the measure the controller's fit reports)."""
+
+    def __init__(self, scoring: SimScoring, goal_points_W: np.ndarray, goal_truth_W: np.ndarray | None,
+                 neighbours: int = 16):
+        from scipy.spatial import cKDTree
+
+        from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler
+
+        self.scoring = scoring
+        g = np.asarray(goal_points_W, float)
+        self.points = g if len(g) <= 1500 else g[np.random.default_rng(0).choice(len(g), 1500, replace=False)]
+        self._neighbours = cKDTree(self.points).query(self.points, min(neighbours, len(self.points)))[1]
+        self._sampler = SurfaceSampler(scoring.plant_mesh, SURFACE_SPACING)
+        self.truth_at_nodes = None if goal_truth_W is None else scoring.truth_at_model_nodes(goal_truth_W)
+
+    @property
+    def measure(self) -> str:
+        return "eq. 28 against the goal's true shape" if self.truth_at_nodes is not None else \
+            "the goal's points against the true surface (smoothed RMS)"
+
+    def error(self, ground_truth_positions: np.ndarray) -> float:
+        from shaping.cell.registration import signed_distances, smoothed_rms
+
+        if self.truth_at_nodes is not None:
+            now = self.scoring.truth_at_model_nodes(ground_truth_positions)
+            return float(np.linalg.norm(now - self.truth_at_nodes))
+        q = np.asarray(ground_truth_positions, float).reshape(-1, 3)
+        surface = self._sampler.points_normals(self.scoring.plant_mesh.visual_positions(q))
+        return smoothed_rms(signed_distances(self.points, *surface), self._neighbours)
+
+
 class GroundTruthMonitor:
     """The simulation's side of a run's scoring: at each of the
     controller's measurements the runner hands over the model's shape, and
@@ -90,13 +126,14 @@ class GroundTruthMonitor:
     per node and how far the controller's (corrected) model is from the
     object. Nothing of the controller reads it."""
 
-    def __init__(self, scoring: SimScoring, station, m_star: np.ndarray):
-        self.scoring = scoring
+    def __init__(self, scoring: SimScoring, station, m_star: np.ndarray, goal: GoalScoring | None = None):
+        self.scoring, self.goal = scoring, goal
         self._port = station.GetOutputPort(GROUND_TRUTH_PORT)
         self._m_star = np.asarray(m_star, float).ravel()
-        self.true_error_m: list[float] = []
+        self.true_error_m: list[float] = []  # the plant against m* (eq. 28)
         self.true_rms_m: list[float] = []
         self.model_vs_truth_m: list[float] = []
+        self.true_goal_error_m: list[float] = []  # with a goal shape: the plant against the goal (GoalScoring)
 
     def record(self, station_context, model_shape: np.ndarray) -> float:
         """Scores one measurement; returns its true error [m]."""
@@ -106,4 +143,6 @@ class GroundTruthMonitor:
         self.true_rms_m.append(rms)
         truth = self.scoring.truth_at_model_nodes(gt).ravel()
         self.model_vs_truth_m.append(float(np.linalg.norm(truth - np.ravel(model_shape))))
+        if self.goal is not None:
+            self.true_goal_error_m.append(self.goal.error(gt))
         return e
