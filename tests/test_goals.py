@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
-from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.cell.config import ScenarioError
 from shaping.cell.goal import GoalError, GoalShape, load_goal, read_mesh_surface, read_point_cloud
