@@ -177,11 +177,11 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     camera really is; `scenario` is what the controller believes."""
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import Demultiplexer, TrajectorySource
 
     from shaping.cell.model import MakeCellModel
     from shaping.cell.grasp import forward_kinematics, grasp_frame
     from shaping.cell.images import depth_array, rgb_array
+    from shaping.scripted import AddDrivenStation
     from shaping.scripted_motion import make_joint_trajectory
     from shaping.station import MakeStation
 
@@ -198,12 +198,8 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     traj = make_joint_trajectory(cell.arms_plant, cell.grasp, cell.q_grasp, motion,
                                  joint_margin=np.radians(scenario.station.ik_joint_margin_deg), speed_fraction=0.5)
     builder = DiagramBuilder()
-    st = builder.AddSystem(MakeStation(sim_world or scenario, hardware=hardware, lcm=link.lcm if link else None))
-    src = builder.AddSystem(TrajectorySource(traj))
-    demux = builder.AddSystem(Demultiplexer([7, 7]))
-    builder.Connect(src.get_output_port(), demux.get_input_port())
-    for i, side in enumerate(SIDES):
-        builder.Connect(demux.get_output_port(i), st.GetInputPort(f"iiwa_{side}.position"))
+    st = AddDrivenStation(builder, MakeStation(sim_world or scenario, hardware=hardware,
+                                               lcm=link.lcm if link else None), traj)
     diagram = builder.Build()
     sim = Simulator(diagram)
     if hardware:

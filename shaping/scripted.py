@@ -27,6 +27,18 @@ from shaping.station import MakeStation
 from shaping.viewer import advance_recorded
 
 
+def AddDrivenStation(builder: DiagramBuilder, station, trajectory):
+    """The station, its arms commanded along a joint trajectory (14:
+    left then right); returns the station as added."""
+    st = builder.AddSystem(station)
+    source = builder.AddSystem(TrajectorySource(trajectory))
+    demux = builder.AddSystem(Demultiplexer([7, 7]))
+    builder.Connect(source.get_output_port(), demux.get_input_port())
+    for i, side in enumerate(SIDES):
+        builder.Connect(demux.get_output_port(i), st.GetInputPort(f"iiwa_{side}.position"))
+    return st
+
+
 def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, log_period: float = 0.05,
                            grasp_plan: GraspPlan | None = None):
     """Station + joint-trajectory source + loggers, as one diagram; returns
@@ -39,13 +51,9 @@ def build_scripted_diagram(scenario: Scenario, meshcat: Meshcat | None = None, l
         joint_margin=np.radians(scenario.station.ik_joint_margin_deg),
     )
     builder = DiagramBuilder()
-    st = builder.AddSystem(MakeStation(scenario, meshcat, hardware=False, grasp_plan=grasp))
-    source = builder.AddSystem(TrajectorySource(traj))
-    demux = builder.AddSystem(Demultiplexer([7, 7]))
-    builder.Connect(source.get_output_port(), demux.get_input_port())
+    st = AddDrivenStation(builder, MakeStation(scenario, meshcat, hardware=False, grasp_plan=grasp), traj)
     logs = {}
-    for i, side in enumerate(SIDES):
-        builder.Connect(demux.get_output_port(i), st.GetInputPort(f"iiwa_{side}.position"))
+    for side in SIDES:
         logs[f"cmd_{side}"] = LogVectorOutput(st.GetOutputPort(f"iiwa_{side}.position_commanded"), builder, log_period)
         logs[f"meas_{side}"] = LogVectorOutput(st.GetOutputPort(f"iiwa_{side}.position_measured"), builder, log_period)
     logs["truth"] = LogVectorOutput(st.GetOutputPort("object.sim_ground_truth_positions"), builder, log_period)

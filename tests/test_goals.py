@@ -140,7 +140,8 @@ def test_the_target_fit_recovers_the_poses_of_a_goal_the_model_made(model):
         assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 1e-3, (goal.source, d)  # within 1 mm
         assert np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 1.0, (goal.source, d)  # and 1 degree
         assert plan.goal_fit_residual_m < 2e-4
-        assert np.linalg.norm(plan.m_star - x_true) < 0.01  # e (eq. 28) of m* against the goal's own shape
+        # e (eq. 28) of m* against the goal's own shape: well under the 0.05 threshold (0.4 mm a node)
+        assert np.linalg.norm(plan.m_star - x_true) < 0.02
 
 
 def test_a_goal_the_model_cannot_take_is_refused_with_its_residual(model):
@@ -191,3 +192,40 @@ def test_an_unreachable_goal_stops_before_anything_moves(tmp_path, model):
     r = run_shaping(load_scenario(*TASK, "{target: {point_cloud: %s}, controller: {num_samples: 4}}" % path), "fat")
     assert r["stop_reason"] == "target_unreachable" and not r["success"] and r["iterations"] == 0
     assert "fat.ply" in r["stop_detail"] and r["goal_fit_residual_m"] > r["observed_error_threshold_m"]
+
+
+TEACH = ("{scripted_motion: {keyframes: [{time: 2.0, left: {translation: [0, -0.01, 0.01], rpy_deg: [0, 0, 12]}, "
+         "right: {translation: [0, 0.01, 0.01], rpy_deg: [0, 0, -12]}}]}, camera: {depth_noise_std_at_1m: 0.0026}}")
+
+
+def test_a_taught_goal_round_trips_teach_then_shape_to_it(tmp_path):
+    """Teach a bend in simulation (keyframes, the camera's fused cloud, the
+    measured poses, the plant's true shape for scoring), then shape the
+    object to it from rest: the claim holds on ground truth, eq. 28 against
+    the taught shape itself."""
+    import yaml
+
+    from shaping.closed_loop import run_shaping
+    from shaping.teach import teach
+
+    written = teach(load_scenario(scenario_text=TEACH), tmp_path / "bend.ply")
+    meta = yaml.safe_load((tmp_path / "bend.yaml").read_text())
+    assert meta["points_file"] == "bend.ply" and meta["frame"] == "world" and set(meta["gripper_poses"]) == {
+        "left", "right"}
+    assert meta["ground_truth_file"] == "bend.sim_ground_truth.npy" and written["points"] > 2000
+    r = run_shaping(load_scenario(scenario_text="{target: {taught: %s}, camera: {depth_noise_std_at_1m: 0.0026}}"
+                                  % (tmp_path / "bend.yaml")), "taught")
+    assert r["goal_kind"] == "taught" and r["true_error_measure"].startswith("eq. 28 against the goal")
+    assert r["success"] and r["true_success"], (r["stop_reason"], r["final_true_error_m"])
+    assert r["final_true_error_m"] <= 0.05 and r["final_goal_distance_m"] <= r["observed_error_threshold_m"]
+
+
+def test_the_teach_command_refuses_bad_input_with_exit_2(tmp_path, capsys):
+    from shaping.teach import main
+
+    scenario = str(ROOT / "diagrams" / "shaping.yaml")
+    assert main(["--scenario_file", scenario, "--scenario_name", "sponge_bend_z", "--out", str(tmp_path / "g.ply")]) == 2
+    assert "scripted_motion keyframes" in capsys.readouterr().err  # a target scenario: nothing says where to move
+    scripted = str(ROOT / "diagrams" / "station.yaml")
+    assert main(["--scenario_file", scripted, "--scenario_name", "sponge_bend_twist", "--out", str(tmp_path / "g.txt")]) == 2
+    assert "PLY" in capsys.readouterr().err

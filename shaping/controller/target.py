@@ -10,7 +10,8 @@ grippers' 12 pose coordinates through the FEM (scipy), from the taught
 poses when the goal has them and from several starts otherwise. Its
 residual is each goal point's signed distance to the model's visual
 surface, one-sided (goal to model), so a partial goal (one view) is fitted
-on what it shows. The goal's residual, smoothed over neighbouring goal
+on what it shows, with a weak prior on the poses' change from the start
+(a surface cannot say where the object slides along itself). The goal's residual, smoothed over neighbouring goal
 points as the observed error is (noise averages out, a shape error does
 not), is reported, and a goal farther than the tolerance from every shape
 the model can reach is refused (target_unreachable) with that residual.
@@ -78,6 +79,16 @@ def plan_target(cell: CellModel, predict, target, joint_margin: float) -> Target
 # rotations weighed at 0.1 m per rad in the fit's pose coordinates (as the servo's settling does)
 POSE_WEIGHTS = np.tile(np.r_[np.ones(3), np.full(3, 0.1)], 2)
 FIT_POINTS = 1500  # the fit works on at most this many goal points (a fixed subset)
+# The fit's weights: a goal point's distance against a millimetre, the poses' change from the start against
+# a prior. A surface cannot say where the object slides along itself: a taught sponge's top face, its ends
+# under the jaws, let the grippers drift 18 mm along it at no cost, and the run converged with the object's
+# surface on the goal (1.2 mm) but its material 0.33 m (eq. 28) from the taught shape. A taught goal's poses
+# were measured where the object had that shape: a 1 mm prior keeps the fit there (the same run: eq. 28
+# 0.034 m, surface 0.9 mm; a 1 cm prior still drifted 5 mm and ended at 0.10 m). A goal from a file has no
+# poses: a 1 cm prior from each start only holds what the surface leaves free (1500 points 1 mm off weigh
+# 1500, a 1 cm move 1)
+POINT_STD = 0.001
+POSE_PRIOR_TAUGHT, POSE_PRIOR_FREE = 0.001, 0.01
 NEIGHBOURS = 16  # goal points averaged in the reported residual
 
 
@@ -106,12 +117,13 @@ class GoalResidual:
 def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, starts: list,
               tolerance: float, max_nfev: int = 40) -> TargetPlan:
     """The target plan for a goal shape (module doc): the best of least
-    squares fits from `starts` (gripper pose pairs; a taught goal's own
-    poses come first), then IK for both arms at the fitted poses and the
+    squares fits from `starts` (gripper pose pairs; a taught goal starts
+    from its own poses alone), then IK for both arms at the fitted poses and the
     tolerance on the smoothed residual. `predict(X_WG, correction, x0)`
     is the estimator's."""
     res = GoalResidual(cell, goal)
-    starts = ([goal.X_WG] if goal.X_WG is not None else []) + list(starts)
+    starts = [goal.X_WG] if goal.X_WG is not None else list(starts)  # taught: where it was taught
+    prior = POSE_PRIOR_TAUGHT if goal.X_WG is not None else POSE_PRIOR_FREE
     best = None
     for X0 in starts:
         warm = [None]
@@ -120,11 +132,11 @@ def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, st
             try:  # each solve starts from the last one's shape (the fit's steps are small)
                 x, _ = predict(apply_pose_step(X0, z / POSE_WEIGHTS), None, warm[0])
             except FemError:
-                return np.full(len(res.points), 1.0)  # no equilibrium there: far from any goal
+                return np.full(len(res.points) + 12, 1.0 / POINT_STD)  # no equilibrium there: far from any goal
             if not np.isfinite(x).all():
-                return np.full(len(res.points), 1.0)
+                return np.full(len(res.points) + 12, 1.0 / POINT_STD)
             warm[0] = x
-            return res.signed(x)
+            return np.r_[res.signed(x) / POINT_STD, z / prior]
 
         sol = least_squares(residual, np.zeros(12), diff_step=1e-3, max_nfev=max_nfev, x_scale=0.01)
         cost = float(np.sum(sol.fun ** 2))

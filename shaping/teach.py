@@ -1,0 +1,167 @@
+"""`python -m shaping.teach`: teach a goal shape by showing it to the camera.
+
+    python -m shaping.teach --scenario_file F --scenario_name N [--scenario_text T] \\
+        [--hardware] [--lcm_url U] [--frames 5] --out goal.ply
+
+The arms move the held object through the scenario's `scripted_motion`
+keyframes (gripper displacements from the grasp, as a scripted run takes
+them), in simulation or on the robot (`--hardware`, over LCM: the same
+station the shaping run uses), hold at the last one, let the object settle,
+and the camera records it: `--frames` frames, each the object's cloud as
+the controller's perception finds it, fused (a 2 mm voxel grid, then
+Open3D's statistical outlier removal drops the stray points). It writes
+
+* `goal.ply`: the fused cloud, world frame, that any point-cloud tool opens;
+* `goal.yaml` beside it: what a run needs (`points_file`, `frame: world`,
+  the measured `gripper_poses`, where the target fit starts, and the
+  camera's pose);
+* in simulation only, `goal.sim_ground_truth.npy`: the plant's true shape
+  then, named as ground truth, for scoring (`ground_truth_file` in the
+  YAML); no controller reads it.
+
+Then `target: {taught: goal.yaml}` shapes the object to it from wherever
+it is. Exit status: 0 written, 2 bad input, 1 an internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from shaping.cell.config import Scenario, ScenarioError
+from shaping.cell.goal import MIN_POINTS, pose_dict
+from shaping.cell.poses import SIDES
+
+
+def fuse(clouds: list, voxel: float = 0.002, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
+    """Several frames' clouds of the object as one: a voxel grid (the
+    frames' noise averages within a voxel) and statistical outlier removal."""
+    import open3d as o3d
+
+    points = np.concatenate([c for c in clouds if len(c)]) if any(len(c) for c in clouds) else np.zeros((0, 3))
+    if len(points) == 0:
+        return points
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+    pc, _ = pc.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
+    return np.asarray(pc.points)
+
+
+def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=None, frames: int = 5,
+          settle_s: float = 0.5) -> dict:
+    """Moves the object through the keyframes and records the goal (module
+    doc); returns what was written."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from shaping.cell.grasp import forward_kinematics, plan_grasp
+    from shaping.cell.images import depth_array, rgb_array
+    from shaping.cell.model import MakeCellModel
+    from shaping.controller.perception import PerceptionError, PerceptionParams, object_cloud
+    from shaping.scripted import AddDrivenStation
+    from shaping.scripted_motion import make_joint_trajectory
+    from shaping.station import MakeStation
+
+    if not scenario.scripted_motion.keyframes:
+        raise ScenarioError("teaching needs the shape to move to: give scripted_motion keyframes")
+    hardware = scenario.hardware.enabled if hardware is None else hardware
+    link, grasp = None, None
+    if hardware:
+        from shaping.hardware.lcm_station import HardwareLink
+
+        link = HardwareLink.connect(scenario, lcm)
+        cell = MakeCellModel(scenario, q_measured=link.first.q)
+    else:
+        grasp = plan_grasp(scenario)
+        cell = MakeCellModel(scenario, grasp_plan=grasp)
+    traj = make_joint_trajectory(cell.arms_plant, cell.grasp, cell.q_grasp, scenario.scripted_motion,
+                                 joint_margin=np.radians(scenario.station.ik_joint_margin_deg))
+    builder = DiagramBuilder()
+    st = AddDrivenStation(builder, MakeStation(scenario, hardware=hardware, lcm=link.lcm if link else None,
+                                               grasp_plan=grasp), traj)
+    sim = Simulator(builder.Build())
+    sim.set_target_realtime_rate(1.0 if hardware else 0.0)
+    sim.Initialize()
+    ctx = st.GetMyContextFromRoot(sim.get_context())
+    sim.AdvanceTo(traj.end_time() + settle_s)  # at the last keyframe, the object at rest
+    cam, params = scenario.camera, PerceptionParams(depth_margin=scenario.vision.depth_margin)
+    clouds, hue = [], None
+    for _ in range(frames):
+        rgb = rgb_array(st.GetOutputPort(f"{cam.name}.rgb_image").Eval(ctx))
+        depth = depth_array(st.GetOutputPort(f"{cam.name}.depth_image").Eval(ctx))
+        try:
+            cloud, hue = object_cloud(rgb, depth, cell.camera_info, cell.X_WC, hue, params)
+            clouds.append(cloud)
+        except PerceptionError as e:
+            print(f"teach: a frame without the object ({e})", file=sys.stderr)
+        sim.AdvanceTo(sim.get_context().get_time() + 1.0 / cam.fps)
+    points = fuse(clouds)
+    if len(points) < MIN_POINTS:
+        raise RuntimeError(f"the camera saw {len(points)} points of the object over {frames} frames (a goal needs "
+                           f"{MIN_POINTS}): is the object in view, between the grippers?")
+    q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
+    X_WG = forward_kinematics(cell.arms_plant, cell.arms_plant.CreateDefaultContext(), q)
+    return write_goal(Path(out), points, X_WG, cell.X_WC, len(clouds),
+                      None if hardware else st.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx))
+
+
+def write_goal(out: Path, points: np.ndarray, X_WG: dict, X_WC, frames: int, sim_ground_truth=None) -> dict:
+    """The taught goal's PLY, its YAML and (simulation) its ground truth."""
+    import open3d as o3d
+
+    if out.suffix.lower() != ".ply":
+        raise ScenarioError(f"--out {out}: a taught goal is written as a PLY file (goal.ply)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_point_cloud(str(out), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    meta = {"points_file": out.name, "frame": "world", "frames_fused": int(frames),
+            "gripper_poses": {s: pose_dict(X_WG[s]) for s in SIDES}, "camera_pose": pose_dict(X_WC)}
+    if sim_ground_truth is not None:
+        truth = out.with_suffix(".sim_ground_truth.npy")
+        np.save(truth, np.asarray(sim_ground_truth, float).reshape(-1, 3))
+        meta["ground_truth_file"] = truth.name
+    out.with_suffix(".yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return {"points": int(len(points)), "ply": str(out), "yaml": str(out.with_suffix(".yaml")), **meta}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario_file", required=True)
+    ap.add_argument("--scenario_name", default=None)
+    ap.add_argument("--scenario_text", default="{}")
+    ap.add_argument("--hardware", action="store_true", help="teach on the real cell over LCM")
+    ap.add_argument("--lcm_url", default=None)
+    ap.add_argument("--frames", type=int, default=5, help="camera frames fused into the goal")
+    ap.add_argument("--out", required=True, help="the goal's PLY (a YAML is written beside it)")
+    args = ap.parse_args(argv)
+    from shaping.controller import threads
+
+    threads.configure()
+    from shaping.cell.loading import load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
+        if args.lcm_url is not None:
+            scenario = scenario.with_lcm_url(args.lcm_url)
+        if not 1 <= args.frames <= 100:
+            raise ScenarioError(f"--frames must be in [1, 100], got {args.frames}")
+        if Path(args.out).suffix.lower() != ".ply":
+            raise ScenarioError(f"--out {args.out}: a taught goal is written as a PLY file (goal.ply)")
+        written = teach(scenario, Path(args.out), hardware=args.hardware or None, frames=args.frames)
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # a clear one-line error: the robot, the camera, an object not seen
+        if sys.flags.dev_mode:
+            raise
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    print(f"taught goal: {written['points']} points from {written['frames_fused']} frames -> {written['ply']}, "
+          f"{written['yaml']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
