@@ -294,7 +294,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     stop = StopReason.INTERRUPTED if interrupted else (state.stop_reason or StopReason.SIM_TIME_LIMIT)
     detail = _stop_detail(s, state, stop, st_ctx)
     report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, float(root.get_time()),
-                     wall, build_s)
+                     wall, build_s, _refits(s, root))
     if camera_png is not None:
         _save_camera_png(s, scenario, root, camera_png)
         report.camera_png = str(camera_png)
@@ -342,7 +342,8 @@ def _fem_error(state: ServoState) -> str:
 
 
 def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, stop: StopReason, detail: str,
-            truth, least_margin: float, sim_time: float, wall: float, build_s: float) -> ShapingReport:
+            truth, least_margin: float, sim_time: float, wall: float, build_s: float,
+            refits: int = 0) -> ShapingReport:
     cfg, log = scenario.controller, state.log
     stage = medians(log.diagnostics)
     goal = s.plan.goal
@@ -351,6 +352,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
     goal_keys = {}
     if goal is not None:
         goal_keys = dict(goal_kind=goal.kind, goal_source=goal.source, goal_fit_residual_m=s.plan.goal_fit_residual_m,
+                         goal_refits=refits,
                          goal_distance_m=log.observed_error_m,
                          final_goal_distance_m=log.observed_error_m[-1] if log.observed_error_m else None)
         if truth is not None:  # scored against the goal itself; the fitted m* apart
@@ -399,6 +401,14 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         timing_ms=timing, stages_s=_stages(stage, timing["iteration"]["median"]),
         **_correction_passes(stage, s.correction is not None),
         **({"estimator_error": _fem_error(state)} if _fem_error(state) else {}), **goal_keys)
+
+
+def _refits(s: ShapingSetup, root) -> int:
+    """How often m* was refitted to a new material (GoalRefit's state)."""
+    refit = s.subsystem("goal_refit")
+    if refit is None:
+        return 0
+    return refit.GetMyContextFromRoot(root).get_abstract_state(0).get_value().refits
 
 
 def _stages(stage: dict, iteration_ms: float | None) -> dict:

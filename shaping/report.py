@@ -90,6 +90,7 @@ class ShapingReport:
     goal_fit_residual_m: float | None = None  # the goal's smoothed RMS distance from the reachable m*
     goal_distance_m: list = dataclasses.field(default_factory=list)  # the camera's cloud against the goal (observed)
     final_goal_distance_m: float | None = None
+    goal_refits: int = 0  # m* refitted to a material the camera identified
     true_error_measure: str = "eq. 28 against m*"  # what true_error_m measures (sim only)
     # the keys below are in a report only where they apply (UNSET: left out)
     correction_passes: int = UNSET  # with the camera on: correction passes run

@@ -229,3 +229,36 @@ def test_the_teach_command_refuses_bad_input_with_exit_2(tmp_path, capsys):
     scripted = str(ROOT / "diagrams" / "station.yaml")
     assert main(["--scenario_file", scripted, "--scenario_name", "sponge_bend_twist", "--out", str(tmp_path / "g.txt")]) == 2
     assert "PLY" in capsys.readouterr().err
+
+
+def test_m_star_is_refitted_when_the_camera_identifies_another_material(model):
+    """GoalRefit: the first material the fit names is the plan's own; a
+    different one refits m* through the model with that material, and the
+    loads of every iteration do not."""
+    import dataclasses
+
+    from shaping.controller.cloud_fit import FitState
+    from shaping.controller.target import GoalRefit
+
+    sc, cell, est, X, x, pts = model
+    plan = plan_goal(cell, est.predict, GoalShape("point_cloud", "g", pts), np.radians(5), [cell.X_WG()], 0.004)
+    refit = GoalRefit(cell, plan, est.predict, 0.01, max_nfev=8)
+    ctx = refit.CreateDefaultContext()
+
+    def tick(memory):
+        refit.GetInputPort("shape_memory").FixValue(ctx, memory)
+        refit.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
+        return ctx.get_abstract_state(0).get_value()
+
+    np.testing.assert_array_equal(refit.GetOutputPort("target_shape").Eval(ctx), plan.m_star.ravel())
+    first = FitState.initial(5, 0.3)
+    assert tick(first).refits == 0  # the model's own material: nothing to refit
+    assert tick(dataclasses.replace(first, holding_offsets=np.full((2, 3), 1e-3))).refits == 0  # not a material
+    st = tick(dataclasses.replace(first, nu_estimate=0.45, nu_model=0.45))
+    assert st.refits == 1 and st.nu == 0.45
+    m_new = refit.GetOutputPort("target_shape").Eval(ctx)
+    assert 1e-4 < np.linalg.norm(m_new - plan.m_star.ravel()) < 0.05  # m* moved with the material, still near
+    # the new m* is the model with nu = 0.45 at the refitted poses
+    from shaping.controller.estimator import ShapeCorrection
+
+    np.testing.assert_allclose(est.predict(st.X_WG, ShapeCorrection(poissons_ratio=0.45))[0].ravel(), m_new, atol=1e-5)

@@ -26,7 +26,7 @@ controller runs against the simulated cell and the real one. It reads
 nothing else of the cell: what it knows is the `CellModel` and the
 `TargetPlan`. Its subsystems are named (`gripper_poses`, `estimator`,
 `perception`, `correction`, `observed_error`, `servo`, `diffik`,
-`diagnostics`) so that a runner or a benchmark finds them with
+`diagnostics`, and for a goal shape `goal_refit`) so that a runner or a benchmark finds them with
 `GetSubsystemByName`. What each stage took is logged by the servo with
 each measurement (`shaping.controller.diagnostics`), not kept on the
 systems.
@@ -53,7 +53,7 @@ from shaping.controller.estimator import FemShapeEstimator, GripperPoses
 from shaping.controller.observation import GoalView, ObservedShapeError, TargetView, default_threshold
 from shaping.controller.perception import CameraPerception, PerceptionParams
 from shaping.controller.servo import DataWindow, PcaServo
-from shaping.controller.target import TargetPlan
+from shaping.controller.target import GoalRefit, TargetPlan
 
 
 def MakeEstimator(scenario: Scenario, cell: CellModel) -> FemShapeEstimator:
@@ -139,6 +139,11 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
         builder.Connect(builder.GetSubsystemByName("perception").GetOutputPort("frame"),
                         diagnostics.GetInputPort("perceived_frame"))
         builder.Connect(correction.GetOutputPort("result"), diagnostics.GetInputPort("correction_result"))
+        if plan.goal is not None and v.correction == "least_squares" and v.identify_material:
+            # m* follows what the camera teaches the model of the material: the goal refitted on a change
+            refit = builder.AddNamedSystem("goal_refit", GoalRefit(cell, plan, estimator.predict, cfg.diffik_period))
+            builder.Connect(servo.GetOutputPort("shape_memory"), refit.GetInputPort("shape_memory"))
+            builder.Connect(refit.GetOutputPort("target_shape"), servo.GetInputPort("target_shape"))
     builder.Connect(shape_port, servo.GetInputPort("shape"))
     builder.Connect(vm_port, servo.GetInputPort("von_mises"))
     builder.Connect(diffik.GetOutputPort("motion_status"), servo.GetInputPort("motion_status"))

@@ -229,6 +229,7 @@ class ServoState:
     settle_last: dict | None = None  # the measured grippers at the last tick while settling
     motion_reached: bool = False  # the QP reported the last step made (not stuck, not timed out)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
+    m_star: np.ndarray | None = None  # the target shape, when `target_shape` replaced the constructor's
 
 
 class PcaServo(LeafSystem):
@@ -255,6 +256,7 @@ class PcaServo(LeafSystem):
         - gripper_speed (optional)
         - diagnostics (optional)
         - qp_solve_ms (optional)
+        - target_shape (optional)
         output_ports:
         - X_WG_goal_left
         - X_WG_goal_right
@@ -262,7 +264,9 @@ class PcaServo(LeafSystem):
         - shape_memory
         - servo_state
 
-    `diagnostics` (StageDiagnostics') is logged with each measurement and
+    `target_shape` (3n), when connected, replaces m* at the next
+    measurement where it differs (a goal shape refitted to what the camera
+    taught the model: GoalRefit). `diagnostics` (StageDiagnostics') is logged with each measurement and
     `qp_solve_ms` (the QP's last tick) at every tick: instrumentation that
     no decision reads. `shape` is the estimated or camera-corrected tet mesh (3n);
     `von_mises` its element stresses (the limit is checked on their peak).
@@ -332,6 +336,7 @@ class PcaServo(LeafSystem):
         self._speed = self.DeclareVectorInputPort("gripper_speed", 1)
         self._diagnostics = self.DeclareAbstractInputPort("diagnostics", AbstractValue.Make(Diagnostics()))
         self._qp_ms = self.DeclareVectorInputPort("qp_solve_ms", 1)
+        self._target = self.DeclareVectorInputPort("target_shape", n3)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -403,6 +408,10 @@ class PcaServo(LeafSystem):
             if self._memory_in.HasValue(context):
                 st.shape_memory = self._memory_in.Eval(context)
             t1 = time.perf_counter()
+            if self._target.HasValue(context):  # a refitted m*
+                target = self._target.Eval(context)
+                if not np.array_equal(target, self._m_star_of(st)) and np.isfinite(target).all():
+                    st.m_star = np.array(target, float)
             if self._diagnostics.HasValue(context):  # what the stages just took (cached: nothing runs again)
                 st.log.diagnostics.append(self._diagnostics.Eval(context))
             self._iterate(st, m, vm, X, t, X_MC, quality, observed)
@@ -410,6 +419,9 @@ class PcaServo(LeafSystem):
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
             st.log.wall_s.append(time.perf_counter())
         state.get_mutable_abstract_state(self._state).set_value(st)
+
+    def _m_star_of(self, st: ServoState) -> np.ndarray:
+        return self.m_star if st.m_star is None else st.m_star
 
     def _measured_poses(self, context) -> dict:
         # Copies: Eval returns the upstream cache's storage, which is
@@ -444,7 +456,7 @@ class PcaServo(LeafSystem):
         if X_MC is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
             X_CM = X_MC.inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
-        e = shape_error(m_seen, self.m_star)
+        e = shape_error(m_seen, self._m_star_of(st))
         q = ShapeQuality() if quality is None else quality
         obs = np.array([np.nan, 0.0, 0.0]) if observed is None else observed
         seen = bool(np.isfinite(obs[0]))
@@ -505,7 +517,7 @@ class PcaServo(LeafSystem):
             return self._stop(st, StopReason.STALLED, X)
         if st.iteration >= cfg.max_iterations:
             return self._stop(st, StopReason.MAX_ITERATIONS, X)
-        dr = control_step(m, self.m_star, p, L_inv, self._gains, cfg.interpolation_steps)
+        dr = control_step(m, self._m_star_of(st), p, L_inv, self._gains, cfg.interpolation_steps)
         dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
         if not np.isfinite(dr).all():
             return self._stop(st, StopReason.FAULT, X)

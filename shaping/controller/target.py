@@ -28,7 +28,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
@@ -38,6 +40,7 @@ from shaping.cell.model import CellModel
 from shaping.cell.poses import SIDES, apply_pose_step, rotation_from_vector
 from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler, signed_distances, smoothed_rms
 from shaping.cell.signals import StopReason
+from shaping.controller.estimator import NO_MEMORY
 from shaping.controller.fem import FemError
 
 
@@ -114,6 +117,28 @@ class GoalResidual:
         return smoothed_rms(self.signed(x), self._neighbours)
 
 
+def fit_goal_poses(res: GoalResidual, predict, X0: dict, prior: float, max_nfev: int = 40,
+                   correction=None) -> tuple[dict, float]:
+    """The gripper poses whose model shape is closest to the goal, by least
+    squares from X0 with a prior of `prior` on the poses' change (module
+    doc); `correction` solves the corrected model (a ShapeCorrection: what
+    the camera taught it). Returns (poses, cost)."""
+    warm = [None]
+
+    def residual(z):
+        try:  # each solve starts from the last one's shape (the fit's steps are small)
+            x, _ = predict(apply_pose_step(X0, z / POSE_WEIGHTS), correction, warm[0])
+        except FemError:
+            return np.full(len(res.points) + 12, 1.0 / POINT_STD)  # no equilibrium there: far from any goal
+        if not np.isfinite(x).all():
+            return np.full(len(res.points) + 12, 1.0 / POINT_STD)
+        warm[0] = x
+        return np.r_[res.signed(x) / POINT_STD, z / prior]
+
+    sol = least_squares(residual, np.zeros(12), diff_step=1e-3, max_nfev=max_nfev, x_scale=0.01)
+    return apply_pose_step(X0, sol.x / POSE_WEIGHTS), float(np.sum(sol.fun ** 2))
+
+
 def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, starts: list,
               tolerance: float, max_nfev: int = 40) -> TargetPlan:
     """The target plan for a goal shape (module doc): the best of least
@@ -126,22 +151,9 @@ def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, st
     prior = POSE_PRIOR_TAUGHT if goal.X_WG is not None else POSE_PRIOR_FREE
     best = None
     for X0 in starts:
-        warm = [None]
-
-        def residual(z, X0=X0):
-            try:  # each solve starts from the last one's shape (the fit's steps are small)
-                x, _ = predict(apply_pose_step(X0, z / POSE_WEIGHTS), None, warm[0])
-            except FemError:
-                return np.full(len(res.points) + 12, 1.0 / POINT_STD)  # no equilibrium there: far from any goal
-            if not np.isfinite(x).all():
-                return np.full(len(res.points) + 12, 1.0 / POINT_STD)
-            warm[0] = x
-            return np.r_[res.signed(x) / POINT_STD, z / prior]
-
-        sol = least_squares(residual, np.zeros(12), diff_step=1e-3, max_nfev=max_nfev, x_scale=0.01)
-        cost = float(np.sum(sol.fun ** 2))
+        X_fit, cost = fit_goal_poses(res, predict, X0, prior, max_nfev)
         if best is None or cost < best[0]:
-            best = (cost, apply_pose_step(X0, sol.x / POSE_WEIGHTS))
+            best = (cost, X_fit)
     X = best[1]
     rest = cell.model_mesh.nodes.copy()
     try:
@@ -180,3 +192,66 @@ def fit_starts(cell: CellModel, goal: GoalShape, window, count: int = 2) -> list
     cost = [float(np.mean(res.signed(window.M[:, i].reshape(-1, 3)) ** 2)) for i in range(D - 1)]
     best = [poses[i] for i in np.argsort(cost)[:count]]
     return [window.X_last] + best
+
+
+class GoalRefit(LeafSystem):
+    """m* for a goal shape, refitted when the camera's fit re-identifies
+    the model's material: the target fit again (from the target poses it
+    has, with the free prior) through the model as corrected then (its
+    Poisson ratio, smooth loads and grasp offsets), so that m* follows what
+    the controller knows of the object. Only a change of material refits
+    (a fit of a few seconds); the loads and offsets of every iteration do
+    not.
+
+    .. pydrake_system::
+
+        name: GoalRefit
+        input_ports:
+        - shape_memory (optional)
+        output_ports:
+        - target_shape
+    """
+
+    def __init__(self, cell: CellModel, plan: TargetPlan, predict, period: float, max_nfev: int = 20):
+        super().__init__()
+        self._res = GoalResidual(cell, plan.goal)
+        self._predict, self._max_nfev = predict, max_nfev
+        n3 = plan.m_star.size
+        self._memory = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(NO_MEMORY))
+        init = RefitState(float("nan"), plan.X_WG, np.ravel(plan.m_star).copy(), 0)
+        self._state = self.DeclareAbstractState(AbstractValue.Make(init))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)  # one check on demand (tests)
+        self.DeclareVectorOutputPort("target_shape", n3,
+                                     lambda c, o: o.SetFromVector(c.get_abstract_state(self._state).get_value().m_star),
+                                     prerequisites_of_calc={self.abstract_state_ticket(self._state)})
+
+    def _update(self, context, state) -> None:
+        if not self._memory.HasValue(context):
+            return
+        memory = self._memory.Eval(context)
+        nu = getattr(memory, "nu_model", float("nan"))
+        st: RefitState = context.get_abstract_state(self._state).get_value()
+        if not np.isfinite(nu) or nu == st.nu:
+            return
+        if not np.isfinite(st.nu):  # the first material the fit names: the model's own, as the plan used
+            state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(st, nu=nu))
+            return
+        correction = memory.correction()
+        X, _ = fit_goal_poses(self._res, self._predict, st.X_WG, POSE_PRIOR_FREE, self._max_nfev, correction)
+        try:
+            m_star, _ = self._predict(X, correction, None)
+        except FemError:
+            m_star = None
+        if m_star is None or not np.isfinite(m_star).all():  # keep the m* it has
+            state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(st, nu=nu))
+            return
+        state.get_mutable_abstract_state(self._state).set_value(RefitState(nu, X, np.ravel(m_star), st.refits + 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class RefitState:
+    nu: float  # the material m* was last fitted with (NaN: the plan's, before the fit named one)
+    X_WG: dict  # the target poses of that fit
+    m_star: np.ndarray  # (3n,)
+    refits: int
