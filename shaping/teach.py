@@ -8,8 +8,10 @@ keyframes (gripper displacements from the grasp, as a scripted run takes
 them), in simulation or on the robot (`--hardware`, over LCM: the same
 station the shaping run uses), hold at the last one, let the object settle,
 and the camera records it: `--frames` frames, each the object's cloud as
-the controller's perception finds it, fused (a 2 mm voxel grid, then
-Open3D's statistical outlier removal drops the stray points). It writes
+the controller's perception finds it, fused (a 2 mm voxel grid; the one
+connected piece the grippers hold, so the table or anything else of the
+object's colour is left out; Open3D's statistical outlier removal drops
+the stray points). It writes
 
 * `goal.ply`: the fused cloud, world frame, that any point-cloud tool opens;
 * `goal.yaml` beside it: what a run needs (`points_file`, `frame: world`,
@@ -37,15 +39,28 @@ from shaping.cell.goal import MIN_POINTS, pose_dict
 from shaping.cell.poses import SIDES
 
 
-def fuse(clouds: list, voxel: float = 0.002, neighbours: int = 20, std_ratio: float = 2.0) -> np.ndarray:
+def fuse(clouds: list, grippers_W: np.ndarray, voxel: float = 0.002, neighbours: int = 20, std_ratio: float = 2.0,
+         gap: float = 0.01, near: float = 0.08) -> np.ndarray:
     """Several frames' clouds of the object as one: a voxel grid (the
-    frames' noise averages within a voxel) and statistical outlier removal."""
+    frames' noise averages within a voxel), the one connected piece that
+    the grippers hold (Open3D's DBSCAN with `gap`: the piece with the most
+    points within `near` of a grasp point; the table, or anything else of
+    the object's colour, is another piece), then statistical outlier
+    removal. `grippers_W`: (2, 3) the grasp points."""
     import open3d as o3d
 
     points = np.concatenate([c for c in clouds if len(c)]) if any(len(c) for c in clouds) else np.zeros((0, 3))
     if len(points) == 0:
         return points
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+    labels = np.asarray(pc.cluster_dbscan(eps=gap, min_points=5))
+    pts = np.asarray(pc.points)
+    held = np.min(np.linalg.norm(pts[:, None, :] - np.asarray(grippers_W)[None], axis=2), axis=1) <= near
+    pieces = [k for k in np.unique(labels) if k >= 0]
+    if not pieces:
+        return np.zeros((0, 3))
+    piece = max(pieces, key=lambda k: int(np.sum(held & (labels == k))))
+    pc = pc.select_by_index(np.flatnonzero(labels == piece))
     pc, _ = pc.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
     return np.asarray(pc.points)
 
@@ -98,12 +113,12 @@ def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=No
         except PerceptionError as e:
             print(f"teach: a frame without the object ({e})", file=sys.stderr)
         sim.AdvanceTo(sim.get_context().get_time() + 1.0 / cam.fps)
-    points = fuse(clouds)
-    if len(points) < MIN_POINTS:
-        raise RuntimeError(f"the camera saw {len(points)} points of the object over {frames} frames (a goal needs "
-                           f"{MIN_POINTS}): is the object in view, between the grippers?")
     q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
     X_WG = forward_kinematics(cell.arms_plant, cell.arms_plant.CreateDefaultContext(), q)
+    points = fuse(clouds, np.array([X_WG[s].translation() for s in SIDES]))
+    if len(points) < MIN_POINTS:
+        raise RuntimeError(f"the camera saw {len(points)} points of the held object over {frames} frames (a goal "
+                           f"needs {MIN_POINTS}): is the object in view, between the grippers?")
     return write_goal(Path(out), points, X_WG, cell.X_WC, len(clouds),
                       None if hardware else st.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx))
 

@@ -199,9 +199,10 @@ class GoalRefit(LeafSystem):
     the model's material: the target fit again (from the target poses it
     has, with the free prior) through the model as corrected then (its
     Poisson ratio, smooth loads and grasp offsets), so that m* follows what
-    the controller knows of the object. Only a change of material refits
-    (a fit of a few seconds); the loads and offsets of every iteration do
-    not.
+    the controller knows of the object (a taught goal's fit stays anchored
+    at its measured poses, with the taught prior). Only a change of
+    material refits (a fit of a few seconds); the loads and offsets of
+    every iteration do not.
 
     .. pydrake_system::
 
@@ -216,6 +217,7 @@ class GoalRefit(LeafSystem):
         super().__init__()
         self._res = GoalResidual(cell, plan.goal)
         self._predict, self._max_nfev = predict, max_nfev
+        self._taught = plan.goal.X_WG
         n3 = plan.m_star.size
         self._memory = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(NO_MEMORY))
         init = RefitState(float("nan"), plan.X_WG, np.ravel(plan.m_star).copy(), 0)
@@ -238,7 +240,9 @@ class GoalRefit(LeafSystem):
             state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(st, nu=nu))
             return
         correction = memory.correction()
-        X, _ = fit_goal_poses(self._res, self._predict, st.X_WG, POSE_PRIOR_FREE, self._max_nfev, correction)
+        # a taught goal's poses were measured: the refit stays anchored there, as the plan was
+        X0, prior = (self._taught, POSE_PRIOR_TAUGHT) if self._taught is not None else (st.X_WG, POSE_PRIOR_FREE)
+        X, _ = fit_goal_poses(self._res, self._predict, X0, prior, self._max_nfev, correction)
         try:
             m_star, _ = self._predict(X, correction, None)
         except FemError:
