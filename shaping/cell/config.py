@@ -11,6 +11,11 @@ A scenario file holds named scenarios at its top level::
 of them and applies a YAML overlay (``--scenario_text``). Each type checks
 its own values (`check`, next to its fields); `Scenario.check` runs them
 all and what ties sections together. Errors name the key.
+
+Why one module of about 670 lines: it is the schema of a scenario file,
+read top to bottom as its specification (each section's type, its fields'
+meaning and units, and its checks beside them); the reading of files is
+apart (`shaping.cell.loading`).
 """
 
 
