@@ -37,6 +37,42 @@ def stress_colors(values: np.ndarray, vmax: float) -> np.ndarray:
     return np.vstack([r, g, b])
 
 
+def add_displacement_sliders(meshcat: Meshcat, max_translation_cm: float = 8.0, max_rotation_deg: float = 45.0):
+    """Sliders for both grippers' displacements from the grasp (cm and
+    degrees; world frame, rotations about the grasp point), at zero."""
+    for side in SIDES:
+        for axis, _, _ in AXES:
+            span = max_translation_cm if axis in "xyz" else max_rotation_deg
+            meshcat.AddSlider(slider_name(side, axis), -span, span, 0.1 if axis in "xyz" else 0.5, 0.0)
+
+
+def slider_displacements(meshcat: Meshcat) -> TargetConfig:
+    """The displacements the sliders say now."""
+    d = {}
+    for side in SIDES:
+        g = GripperDisplacement()
+        for axis, field, i in AXES:
+            v = meshcat.GetSliderValue(slider_name(side, axis))
+            getattr(g, field)[i] = v / 100.0 if axis in "xyz" else v
+        d[side] = g
+    return TargetConfig(left=d["left"], right=d["right"])
+
+
+def set_displacement_sliders(meshcat: Meshcat, target: TargetConfig) -> None:
+    """The sliders moved to a target's displacements."""
+    for side in SIDES:
+        d = getattr(target, side)
+        for axis, field, i in AXES:
+            v = getattr(d, field)[i]
+            meshcat.SetSliderValue(slider_name(side, axis), 100.0 * v if axis in "xyz" else v)
+
+
+def delete_displacement_sliders(meshcat: Meshcat) -> None:
+    for side in SIDES:
+        for axis, _, _ in AXES:
+            meshcat.DeleteSlider(slider_name(side, axis))
+
+
 class TargetPicker:
     """Sliders for both grippers' displacements (cm, degrees; world frame,
     rotations about the grasp point), a stress-coloured preview of the
@@ -50,24 +86,14 @@ class TargetPicker:
         self.meshcat, self.estimator, self.grasp = meshcat, estimator, grasp
         self.limit = von_mises_limit
         self.path = path
-        for side in SIDES:
-            for axis, _, _ in AXES:
-                span = max_translation_cm if axis in "xyz" else max_rotation_deg
-                meshcat.AddSlider(slider_name(side, axis), -span, span, 0.1 if axis in "xyz" else 0.5, 0.0)
+        add_displacement_sliders(meshcat, max_translation_cm, max_rotation_deg)
         meshcat.AddButton(BUTTON)
         self._clicks = meshcat.GetButtonClicks(BUTTON)
         self.message = ""
 
     def target(self) -> TargetConfig:
         """The displacements the sliders say now."""
-        d = {}
-        for side in SIDES:
-            g = GripperDisplacement()
-            for axis, field, i in AXES:
-                v = self.meshcat.GetSliderValue(slider_name(side, axis))
-                getattr(g, field)[i] = v / 100.0 if axis in "xyz" else v
-            d[side] = g
-        return TargetConfig(left=d["left"], right=d["right"])
+        return slider_displacements(self.meshcat)
 
     def preview(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Solves and draws the model's shape at the sliders' poses; returns
@@ -110,8 +136,6 @@ class TargetPicker:
         return None
 
     def close(self) -> None:
-        for side in SIDES:
-            for axis, _, _ in AXES:
-                self.meshcat.DeleteSlider(slider_name(side, axis))
+        delete_displacement_sliders(self.meshcat)
         self.meshcat.DeleteButton(BUTTON)
         self.meshcat.Delete(self.path)

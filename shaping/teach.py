@@ -1,12 +1,15 @@
 """`python -m shaping.teach`: teach a goal shape by showing it to the camera.
 
     python -m shaping.teach --scenario_file F --scenario_name N [--scenario_text T] \\
-        [--hardware] [--lcm_url U] [--frames 5] --out goal.ply
+        [--hardware] [--lcm_url U] [--frames 5] [--sliders] --out goal.ply
 
 The arms move the held object through the scenario's `scripted_motion`
 keyframes (gripper displacements from the grasp, as a scripted run takes
-them), in simulation or on the robot (`--hardware`, over LCM: the same
-station the shaping run uses), hold at the last one, let the object settle,
+them), or with `--sliders` wherever Meshcat's sliders say (each gripper's
+displacement from the grasp; the arms follow slowly through the
+controller's dual-arm QP, and the "Record" button records), in
+simulation or on the robot (`--hardware`, over LCM: the same station the
+shaping run uses), hold at the last one, let the object settle,
 and the camera records it: `--frames` frames, each the object's cloud as
 the controller's perception finds it, fused (a 2 mm voxel grid; the one
 connected piece the grippers hold, so the table or anything else of the
@@ -33,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from pydrake.systems.framework import LeafSystem
 
 from shaping.cell.config import Scenario, ScenarioError
 from shaping.cell.goal import MIN_POINTS, pose_dict
@@ -65,24 +69,13 @@ def fuse(clouds: list, grippers_W: np.ndarray, voxel: float = 0.002, neighbours:
     return np.asarray(pc.points)
 
 
-def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=None, frames: int = 5,
-          settle_s: float = 0.5) -> dict:
-    """Moves the object through the keyframes and records the goal (module
-    doc); returns what was written."""
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
-
-    from shaping.cell.grasp import forward_kinematics, plan_grasp
-    from shaping.cell.images import depth_array, rgb_array
+def _connect(scenario: Scenario, hardware: bool, lcm):
+    """The cell model (from the measured joints on hardware) and the
+    station, with the grasp planned once in simulation."""
+    from shaping.cell.grasp import plan_grasp
     from shaping.cell.model import MakeCellModel
-    from shaping.controller.perception import PerceptionError, PerceptionParams, object_cloud
-    from shaping.scripted import AddDrivenStation
-    from shaping.scripted_motion import make_joint_trajectory
     from shaping.station import MakeStation
 
-    if not scenario.scripted_motion.keyframes:
-        raise ScenarioError("teaching needs the shape to move to: give scripted_motion keyframes")
-    hardware = scenario.hardware.enabled if hardware is None else hardware
     link, grasp = None, None
     if hardware:
         from shaping.hardware.lcm_station import HardwareLink
@@ -92,16 +85,126 @@ def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=No
     else:
         grasp = plan_grasp(scenario)
         cell = MakeCellModel(scenario, grasp_plan=grasp)
+    return cell, MakeStation(scenario, hardware=hardware, lcm=link.lcm if link else None, grasp_plan=grasp)
+
+
+def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=None, frames: int = 5,
+          settle_s: float = 0.5) -> dict:
+    """Moves the object through the keyframes and records the goal (module
+    doc); returns what was written."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from shaping.scripted import AddDrivenStation
+    from shaping.scripted_motion import make_joint_trajectory
+
+    if not scenario.scripted_motion.keyframes:
+        raise ScenarioError("teaching needs the shape to move to: give scripted_motion keyframes (or --sliders)")
+    hardware = scenario.hardware.enabled if hardware is None else hardware
+    cell, station = _connect(scenario, hardware, lcm)
     traj = make_joint_trajectory(cell.arms_plant, cell.grasp, cell.q_grasp, scenario.scripted_motion,
                                  joint_margin=np.radians(scenario.station.ik_joint_margin_deg))
     builder = DiagramBuilder()
-    st = AddDrivenStation(builder, MakeStation(scenario, hardware=hardware, lcm=link.lcm if link else None,
-                                               grasp_plan=grasp), traj)
+    st = AddDrivenStation(builder, station, traj)
     sim = Simulator(builder.Build())
     sim.set_target_realtime_rate(1.0 if hardware else 0.0)
     sim.Initialize()
-    ctx = st.GetMyContextFromRoot(sim.get_context())
     sim.AdvanceTo(traj.end_time() + settle_s)  # at the last keyframe, the object at rest
+    return _record(scenario, cell, st, sim, Path(out), frames, hardware)
+
+
+def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool | None = None, lcm=None,
+                       frames: int = 5, settle_s: float = 0.5, max_speed: float = 0.02,
+                       record_after_s: float | None = None, timeout_s: float = 3600.0) -> dict:
+    """Meshcat sliders move each gripper from its grasp (cm, degrees); the
+    arms follow slowly (at most `max_speed` m/s) through the controller's
+    dual-arm QP, in real time; the "Record" button records the goal there
+    (`record_after_s`: at that sim time instead, for scripts and tests).
+    The sliders start at the scenario's target displacements, if it has
+    them."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from shaping.controller.diffik import DiffIkLimits, DualArmDiffIk
+    from shaping.target_picker import add_displacement_sliders, delete_displacement_sliders, set_displacement_sliders
+
+    hardware = scenario.hardware.enabled if hardware is None else hardware
+    cell, station = _connect(scenario, hardware, lcm)
+    cfg, margin = scenario.controller, np.radians(scenario.station.ik_joint_margin_deg)
+    limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
+                                     margin)
+    builder = DiagramBuilder()
+    st = builder.AddSystem(station)
+    goals = builder.AddSystem(SliderGoals(meshcat, cell.grasp))
+    qp = builder.AddSystem(DualArmDiffIk(cell.arms_plant, limits, period=cfg.diffik_period, max_speed=max_speed,
+                                         q_nominal=cell.q_grasp))
+    for s in SIDES:
+        builder.Connect(goals.GetOutputPort(f"X_WG_goal_{s}"), qp.GetInputPort(f"X_WG_goal_{s}"))
+        builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), qp.GetInputPort(f"iiwa_{s}.position_measured"))
+        builder.Connect(qp.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
+    add_displacement_sliders(meshcat)
+    if scenario.target is not None and not scenario.target.goal_file:  # the sliders start at the scenario's target
+        set_displacement_sliders(meshcat, scenario.target)
+    meshcat.AddButton(RECORD)
+    clicks = meshcat.GetButtonClicks(RECORD)
+    try:
+        sim = Simulator(builder.Build())
+        sim.set_target_realtime_rate(1.0 if record_after_s is None or hardware else 0.0)
+        sim.Initialize()
+        print(f"teach: move the sliders in Meshcat ({meshcat.web_url()}), then press '{RECORD}'", flush=True)
+        while (meshcat.GetButtonClicks(RECORD) == clicks if record_after_s is None
+               else sim.get_context().get_time() < record_after_s):
+            if sim.get_context().get_time() > timeout_s:
+                raise RuntimeError(f"nothing recorded within {timeout_s:.0f} s")
+            sim.AdvanceTo(sim.get_context().get_time() + 0.05)
+        sim.AdvanceTo(sim.get_context().get_time() + settle_s)
+        return _record(scenario, cell, st, sim, Path(out), frames, hardware)
+    finally:
+        delete_displacement_sliders(meshcat)
+        meshcat.DeleteButton(RECORD)
+
+
+RECORD = "Record"
+
+
+class SliderGoals(LeafSystem):
+    """Both grippers' goal poses from Meshcat's displacement sliders,
+    read at every evaluation (the user moves them as the arms follow).
+
+    .. pydrake_system::
+
+        name: SliderGoals
+        output_ports:
+        - X_WG_goal_left
+        - X_WG_goal_right
+    """
+
+    def __init__(self, meshcat, grasp):
+        super().__init__()
+        from pydrake.common.value import AbstractValue
+        from pydrake.math import RigidTransform
+
+        self._meshcat, self._grasp = meshcat, grasp
+        for s in SIDES:
+            self.DeclareAbstractOutputPort(f"X_WG_goal_{s}", lambda: AbstractValue.Make(RigidTransform()),
+                                           lambda c, o, s=s: o.set_value(self._poses()[s]),
+                                           prerequisites_of_calc={self.time_ticket()})
+
+    def _poses(self) -> dict:
+        from shaping.cell.grasp import target_poses
+        from shaping.target_picker import slider_displacements
+
+        return target_poses(self._grasp, slider_displacements(self._meshcat))
+
+
+def _record(scenario: Scenario, cell, st, sim, out: Path, frames: int, hardware: bool) -> dict:
+    """`frames` camera frames of the held object, fused, and the goal
+    written (module doc)."""
+    from shaping.cell.grasp import forward_kinematics
+    from shaping.cell.images import depth_array, rgb_array
+    from shaping.controller.perception import PerceptionError, PerceptionParams, object_cloud
+
+    ctx = st.GetMyContextFromRoot(sim.get_context())
     cam, params = scenario.camera, PerceptionParams(depth_margin=scenario.vision.depth_margin)
     clouds, hue = [], None
     for _ in range(frames):
@@ -119,7 +222,7 @@ def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=No
     if len(points) < MIN_POINTS:
         raise RuntimeError(f"the camera saw {len(points)} points of the held object over {frames} frames (a goal "
                            f"needs {MIN_POINTS}): is the object in view, between the grippers?")
-    return write_goal(Path(out), points, X_WG, cell.X_WC, len(clouds),
+    return write_goal(out, points, X_WG, cell.X_WC, len(clouds),
                       None if hardware else st.GetOutputPort("object.sim_ground_truth_positions").Eval(ctx))
 
 
@@ -149,6 +252,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hardware", action="store_true", help="teach on the real cell over LCM")
     ap.add_argument("--lcm_url", default=None)
     ap.add_argument("--frames", type=int, default=5, help="camera frames fused into the goal")
+    ap.add_argument("--sliders", action="store_true",
+                    help="move the grippers with Meshcat sliders (the arms follow through the QP), then 'Record'")
     ap.add_argument("--out", required=True, help="the goal's PLY (a YAML is written beside it)")
     args = ap.parse_args(argv)
     from shaping.controller import threads
@@ -164,7 +269,13 @@ def main(argv=None) -> int:
             raise ScenarioError(f"--frames must be in [1, 100], got {args.frames}")
         if Path(args.out).suffix.lower() != ".ply":
             raise ScenarioError(f"--out {args.out}: a taught goal is written as a PLY file (goal.ply)")
-        written = teach(scenario, Path(args.out), hardware=args.hardware or None, frames=args.frames)
+        if args.sliders:
+            from shaping.viewer import make_meshcat
+
+            written = teach_with_sliders(scenario, Path(args.out), make_meshcat(), hardware=args.hardware or None,
+                                         frames=args.frames)
+        else:
+            written = teach(scenario, Path(args.out), hardware=args.hardware or None, frames=args.frames)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

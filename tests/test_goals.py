@@ -262,3 +262,26 @@ def test_m_star_is_refitted_when_the_camera_identifies_another_material(model):
     from shaping.controller.estimator import ShapeCorrection
 
     np.testing.assert_allclose(est.predict(st.X_WG, ShapeCorrection(poissons_ratio=0.45))[0].ravel(), m_new, atol=1e-5)
+
+
+def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses(tmp_path):
+    """The sliders (starting at the scenario's displacements) move the
+    grippers; the arms follow through the QP; the recorded goal's gripper
+    poses are where the sliders say. (The Record button itself needs a
+    browser: here the recording comes at a set sim time.)"""
+    import yaml
+
+    from shaping.cell.goal import read_taught
+    from shaping.teach import teach_with_sliders
+    from shaping.viewer import make_meshcat
+
+    sc = load_scenario(scenario_text="{target: {left: {translation: [0, -0.01, 0], rpy_deg: [0, 0, 8]}, "
+                                     "right: {translation: [0, 0.01, 0], rpy_deg: [0, 0, -8]}}}")
+    meshcat = make_meshcat()
+    teach_with_sliders(sc, tmp_path / "s.ply", meshcat, record_after_s=3.0, frames=2)
+    goal = read_taught(tmp_path / "s.yaml")
+    want = target_poses(MakeCellModel(sc).grasp, sc.target)
+    d = pose_step(want, goal.X_WG)
+    assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.002 and np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 0.5
+    assert "Record" not in meshcat.GetButtonNames() and not meshcat.GetSliderNames()  # the UI is taken down
+    assert yaml.safe_load((tmp_path / "s.yaml").read_text())["frames_fused"] == 2
