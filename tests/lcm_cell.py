@@ -10,6 +10,7 @@ MODE:
   interrupt     the controller gets SIGINT mid-run
   no_robot      the controller alone: nothing answers
   camera_stops  the server stops sending frames after 0.3 s of sim time
+  teach         python -m shaping.teach --hardware: a bend taught on the robot
 
 Writes what happened (exit codes, the controller's report, the server's
 truth report, when commands were seen on the bus) as JSON to OUT.json.
@@ -90,7 +91,13 @@ def main(mode: str, out_path: str) -> int:
         srv = server(truth, ["--camera_stops_at", "0.3"] if mode == "camera_stops" else [])
         time.sleep(0.5)
     t0 = time.monotonic()
-    if mode == "no_robot":
+    if mode == "teach":
+        ctl = subprocess.Popen([PY, "-m", "shaping.teach", "--scenario_file", str(ROOT / "diagrams" / "teach.yaml"),
+                                "--scenario_name", "sponge_bend", "--hardware", "--lcm_url", URL, "--frames", "3",
+                                "--scenario_text", "{hardware: {status_timeout_s: %g}}" % STATUS_TIMEOUT_S,
+                                "--out", str(work / "goal.ply")],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    elif mode == "no_robot":
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
@@ -127,6 +134,11 @@ def main(mode: str, out_path: str) -> int:
         result["server_output"] = srv.communicate(timeout=60)[0][-2000:]
         result["server_rc"] = srv.returncode
     listener.stop()
+    if mode == "teach" and (work / "goal.yaml").is_file():
+        import yaml
+
+        result["goal_yaml"] = yaml.safe_load((work / "goal.yaml").read_text())
+        result["goal_dir"] = str(work)
     result.update(controller_rc=ctl.returncode, controller_stdout=stdout[-4000:], controller_stderr=stderr[-4000:],
                   report=_read(report), truth=_read(truth))
     cmds = listener.times["IIWA_COMMAND_LEFT"] + listener.times["IIWA_COMMAND_RIGHT"]

@@ -417,3 +417,26 @@ def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_control
         assert sim.get_context().get_time() == pytest.approx(t_start + 0.5)
         assert 0.45 <= wall <= 0.75, (jump, wall)  # on the wall clock's pace through the jump
         assert link.clock_jumps == 1
+
+
+def test_a_goal_is_taught_on_the_robot_over_lcm(tmp_path):
+    """python -m shaping.teach --hardware against the simulated robot: the
+    keyframes played through the command gates, the camera's frames over
+    LCM, the goal written with the measured gripper poses and no ground
+    truth (a real cell has none)."""
+    from shaping.cell.goal import read_taught
+    from shaping.cell.grasp import target_poses
+    from shaping.cell.model import MakeCellModel
+    from shaping.cell.poses import pose_step
+
+    r = _rehearse("teach", tmp_path)
+    assert r["controller_rc"] == 0, r["controller_stderr"]
+    meta = r["goal_yaml"]
+    assert "ground_truth_file" not in meta and meta["frames_fused"] == 3
+    goal = read_taught(Path(r["goal_dir"]) / "goal.yaml")
+    assert goal.num_points > 1000 and goal.sim_ground_truth_W is None
+    sc = load_scenario(ROOT / "diagrams" / "teach.yaml", "sponge_bend")
+    kf = sc.scripted_motion.keyframes[-1]
+    want = target_poses(MakeCellModel(sc).grasp, type("T", (), {"left": kf.left, "right": kf.right})())
+    d = pose_step(want, goal.X_WG)
+    assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.003  # the arms went where the keyframes say
