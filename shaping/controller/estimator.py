@@ -241,7 +241,11 @@ class FemShapeEstimator(LeafSystem):
     cache entry of the Context (per context, recomputed when an input
     changes), and the Newton solve starts from `warm_start` (the servo's
     last measured shape, which the servo's state holds), or from rest when
-    it is unconnected. `predict` is a pure function of its arguments. What
+    it is unconnected. `predict` depends on its arguments to within the
+    solver's tolerance, not to the last bit: the FEM's preconditioner
+    follows its solves (it is refactored when the drift has paid for it),
+    so the order of a run's solves moves its numbers by micrometres, and a
+    run repeats exactly only when its solves come in the same order. What
     the object holds is what does not change: the mesh, the grasp and one
     FEM model (with its factorisations) per material.
     """
