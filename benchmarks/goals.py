@@ -18,7 +18,7 @@ not), and partial goals (one view, as taught) against whole ones.
    refused before anything moves (target_unreachable, with the residual),
    none claimed falsely.
 
-    python benchmarks/goals.py [--count 30] [--first 0] [--no-analytic]
+    python benchmarks/goals.py [--count 30] [--first 0] [--no-analytic | --analytic-only] [--out F]
 
 Prints the tables and writes benchmarks/results/goals.json.
 """
@@ -104,7 +104,7 @@ ANALYTIC = [
     ("sponge_arc_R0.8", "sponge", "arc", 0.8, True),
     ("sponge_arc_R0.06", "sponge", "arc", 0.06, False),
     ("sponge_twist_10deg", "sponge", "twist", 10.0, True),
-    ("sponge_twist_150deg", "sponge", "twist", 150.0, False),
+    ("sponge_twist_150deg", "sponge", "twist", 150.0, True),  # +-75 deg at the ends: the arms can
     ("noodle_S_5mm", "foam_noodle", "s", 0.005, True),
     ("noodle_S_80mm", "foam_noodle", "s", 0.08, False),
     ("noodle_helix_60mm", "foam_noodle", "helix", 0.06, False),
@@ -160,6 +160,7 @@ def main() -> None:
     ap.add_argument("--count", type=int, default=30)
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--no-analytic", action="store_true")
+    ap.add_argument("--analytic-only", action="store_true", help="only the analytic goals")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "goals.json"))
     args = ap.parse_args()
     from shaping.controller import threads
@@ -171,7 +172,7 @@ def main() -> None:
     taught, whole, analytic = [], [], []
     print(f"{'task':>4} {'object':20s} {'kind':11s} {'view':6s} {'stop':18s} {'it':>3} {'fit mm':>7} {'goal mm':>7} "
           f"{'true':>7} claim true")
-    for i in range(args.first, args.first + args.count):
+    for i in range(args.first, args.first + (0 if args.analytic_only else args.count)):
         res = taught_task(i, folder)
         for view, rows in (("taught", taught), ("whole", whole)):
             r = res[view]

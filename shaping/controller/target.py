@@ -157,17 +157,17 @@ def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, st
     X = best[1]
     rest = cell.model_mesh.nodes.copy()
     try:
-        solve_ik(cell.arms_plant, X, q_guess=cell.q_grasp, joint_margin=joint_margin)
-    except UnreachableError as e:
-        return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
-                          f"the model's shape closest to the goal {goal.source} needs gripper poses the arms cannot "
-                          f"reach: {e}", goal)
-    try:
         m_star, vm = predict(X)
     except FemError as e:
         return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
                           f"the model has no equilibrium at the poses closest to the goal ({e})", goal)
     residual_m = res.smoothed_rms(m_star)
+    try:
+        solve_ik(cell.arms_plant, X, q_guess=cell.q_grasp, joint_margin=joint_margin)
+    except UnreachableError as e:
+        return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
+                          f"the model's shape closest to the goal {goal.source} ({1e3 * residual_m:.1f} mm RMS from "
+                          f"it) needs gripper poses the arms cannot reach: {e}", goal, residual_m)
     if residual_m > tolerance:
         return TargetPlan(X, m_star, float(np.max(vm)), StopReason.TARGET_UNREACHABLE,
                           f"goal {goal.source}: the closest shape the model can reach is {1e3 * residual_m:.1f} mm "
