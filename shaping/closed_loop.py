@@ -130,7 +130,7 @@ def _first_cloud(scenario: Scenario, first) -> np.ndarray:
     return cloud
 
 
-def _plan_and_window(scenario: Scenario, cell: CellModel, estimator):
+def plan_and_window(scenario: Scenario, cell: CellModel, estimator):
     """The target plan and the servo's initial data window (with how many
     samples were discarded). For a goal shape, the target fit starts from
     the taught poses, or from the grasp and the initial samples closest to
@@ -192,7 +192,7 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
     station = MakeStation(scenario, meshcat, hardware=hardware, lcm=link.lcm if link else None, grasp_plan=grasp)
     cell, scoring, reconstruction = _cell_and_scoring(scenario, station, link, grasp)
     estimator = MakeEstimator(scenario, cell)
-    plan, window, discarded = _plan_and_window(scenario, cell, estimator)
+    plan, window, discarded = plan_and_window(scenario, cell, estimator)
     controller = MakeController(scenario, cell, plan, estimator, window, hardware=hardware)
     builder = DiagramBuilder()
     builder.AddSystem(station)

@@ -23,14 +23,14 @@ from pathlib import Path
 
 
 def _target_shape(scenario):
-    """The scenario's m*, as an in-process run plans it."""
+    """The scenario's m*, as an in-process run plans it (a goal shape's
+    target fit included)."""
     from shaping.cell.model import MakeCellModel
-    from shaping.controller.estimator import FemShapeEstimator
-    from shaping.cell.grasp import target_poses
+    from shaping.closed_loop import plan_and_window
+    from shaping.controller.diagram import MakeEstimator
 
     cell = MakeCellModel(scenario)
-    est = FemShapeEstimator(cell.model_mesh, cell.grasp, scenario.estimator_material, gravity=scenario.estimator.gravity)
-    return est.predict(target_poses(cell.grasp, scenario.target))[0]
+    return plan_and_window(scenario, cell, MakeEstimator(scenario, cell))[0].m_star
 
 
 def main(argv=None) -> int:
