@@ -133,3 +133,16 @@ def test_the_poissons_ratio_is_identified_in_the_loop():
     assert 1 <= r["correction_refactorisations"] <= r["model_refactorisations"]
     assert r["correction_passes"] > r["correction_refactorisations"]
     assert not r["success"] or r["true_success"]  # no false success
+
+
+def test_a_stalled_run_never_claims_success():
+    """A threshold no step can meet (1 mm of e over 579 nodes, with depth
+    noise): the servo stops `stalled`, and neither the claim nor the report
+    says success."""
+    r = run_shaping(load_scenario(scenario_text=(
+        "{target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, right: {translation: [0, 0.005, 0], "
+        "rpy_deg: [0, 0, -10]}}, controller: {max_iterations: 30, error_threshold: 0.001, stall_iterations: 3}, "
+        "camera: {depth_noise_std_at_1m: 0.0026}}")), "stall")
+    assert r["stop_reason"] == "stalled", r["stop_reason"]
+    assert not r["success"]
+    assert r["final_true_error_m"] > 0.001 and not r["true_success"]
