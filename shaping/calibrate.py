@@ -37,6 +37,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from shaping.cell.config import GripperDisplacement, Keyframe, Scenario, ScriptedMotion
+from shaping.cell.loading import add_scenario_arguments, scenario_from_arguments
 from shaping.cell.poses import SIDES, camera_pose
 
 # (translation [m], roll-pitch-yaw [deg] about the grippers' midpoint), world frame: the held pair moves rigidly.
@@ -247,23 +248,16 @@ def overlay_yaml(report: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario_file", required=True)
-    ap.add_argument("--scenario_name", default=None)
-    ap.add_argument("--scenario_text", default="{}")
-    ap.add_argument("--hardware", action="store_true", help="calibrate the real cell over LCM")
-    ap.add_argument("--lcm_url", default=None)
+    add_scenario_arguments(ap)
     ap.add_argument("--out", default="camera_overlay.yaml", help="the scenario overlay written (YAML)")
     args = ap.parse_args(argv)
     from shaping.controller import threads
 
     threads.configure()
     from shaping.cell.config import ScenarioError
-    from shaping.cell.loading import load_scenario
 
     try:
-        scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
-        if args.lcm_url is not None:
-            scenario = scenario.with_lcm_url(args.lcm_url)
+        scenario = scenario_from_arguments(args)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

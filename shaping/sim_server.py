@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from shaping.cell.loading import add_scenario_arguments, scenario_from_arguments
+
 
 def _target_shape(scenario):
     """The scenario's m*, as an in-process run plans it (a goal shape's
@@ -35,10 +37,7 @@ def _target_shape(scenario):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario_file", required=True)
-    ap.add_argument("--scenario_name", default=None)
-    ap.add_argument("--scenario_text", default="{}")
-    ap.add_argument("--lcm_url", default=None, help="the URL of every LCM bus (default: the scenario's lcm_buses)")
+    add_scenario_arguments(ap, hardware=False)
     ap.add_argument("--truth_report", default=None, help="tests only: the true error against the target, as JSON")
     ap.add_argument("--duration", type=float, default=float("inf"), help="sim seconds to run (default: until stopped)")
     ap.add_argument("--camera_stops_at", type=float, default=float("inf"),
@@ -51,19 +50,16 @@ def main(argv=None) -> int:
     from pydrake.systems.analysis import Simulator
 
     from shaping.cell.config import ScenarioError
-    from shaping.cell.loading import load_scenario
     from shaping.sim.lcm_robot import CAMERA_PERIOD, build_sim_server, server_buses, status_relays
 
     try:
-        scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
+        scenario = scenario_from_arguments(args)
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.truth_report and scenario.target is None:
         print("error: --truth_report needs a scenario with a target", file=sys.stderr)
         return 2
-    if args.lcm_url is not None:
-        scenario = scenario.with_lcm_url(args.lcm_url)
     lcm = server_buses(scenario)
     truth_path = Path(args.truth_report) if args.truth_report else None
     diagram, truth = build_sim_server(scenario, lcm, truth_path, _target_shape(scenario) if truth_path else None)

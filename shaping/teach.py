@@ -40,6 +40,7 @@ from pydrake.systems.framework import LeafSystem
 
 from shaping.cell.config import Scenario, ScenarioError
 from shaping.cell.goal import MIN_POINTS, pose_dict
+from shaping.cell.loading import add_scenario_arguments, scenario_from_arguments
 from shaping.cell.poses import SIDES
 
 
@@ -246,11 +247,7 @@ def write_goal(out: Path, points: np.ndarray, X_WG: dict, X_WC, frames: int, sim
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario_file", required=True)
-    ap.add_argument("--scenario_name", default=None)
-    ap.add_argument("--scenario_text", default="{}")
-    ap.add_argument("--hardware", action="store_true", help="teach on the real cell over LCM")
-    ap.add_argument("--lcm_url", default=None)
+    add_scenario_arguments(ap)
     ap.add_argument("--frames", type=int, default=5, help="camera frames fused into the goal")
     ap.add_argument("--sliders", action="store_true",
                     help="move the grippers with Meshcat sliders (the arms follow through the QP), then 'Record'")
@@ -259,12 +256,8 @@ def main(argv=None) -> int:
     from shaping.controller import threads
 
     threads.configure()
-    from shaping.cell.loading import load_scenario
-
     try:
-        scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
-        if args.lcm_url is not None:
-            scenario = scenario.with_lcm_url(args.lcm_url)
+        scenario = scenario_from_arguments(args)
         if not 1 <= args.frames <= 100:
             raise ScenarioError(f"--frames must be in [1, 100], got {args.frames}")
         if Path(args.out).suffix.lower() != ".ply":

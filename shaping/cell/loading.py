@@ -285,3 +285,19 @@ def _shorthands(raw):
     return raw
 
 
+def add_scenario_arguments(parser, hardware: bool = True) -> None:
+    """The scenario flags every command takes: `--scenario_file` (required),
+    `--scenario_name`, `--scenario_text`, `--lcm_url` and, with `hardware`,
+    `--hardware`."""
+    parser.add_argument("--scenario_file", required=True)
+    parser.add_argument("--scenario_name", default=None)
+    parser.add_argument("--scenario_text", default="{}", help="a YAML overlay on the scenario")
+    if hardware:
+        parser.add_argument("--hardware", action="store_true", help="the real cell over LCM")
+    parser.add_argument("--lcm_url", default=None, help="the URL of every LCM bus (default: the scenario's lcm_buses)")
+
+
+def scenario_from_arguments(args) -> Scenario:
+    """The scenario those flags name (ScenarioError when it is malformed)."""
+    scenario = load_scenario(args.scenario_file, args.scenario_name, args.scenario_text)
+    return scenario.with_lcm_url(args.lcm_url) if args.lcm_url is not None else scenario

@@ -102,12 +102,15 @@ class DataWindow:
     M: np.ndarray  # (3n, D+1)
     dR: np.ndarray  # (12, D)
     X_last: dict
+    X: list = dataclasses.field(default_factory=list)  # the gripper poses of M's columns, when known
 
     def push(self, m: np.ndarray, X: dict) -> None:
         """Slide the window: drop the oldest shape, append m at pose X."""
         self.M = np.column_stack([self.M[:, 1:], np.ravel(m)])
         self.dR = np.column_stack([self.dR[:, 1:], pose_step(self.X_last, X)])
         self.X_last = X
+        if self.X:
+            self.X = self.X[1:] + [X]
 
     def model(self, k: int) -> tuple[Pca, np.ndarray]:
         """PCA of the window and L^-1 from it (eq. 15-19)."""
@@ -176,7 +179,7 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
     shapes.append(np.ravel(x0))
     poses.append(X0)
     dR = np.column_stack([pose_step(poses[i - 1], poses[i]) for i in range(1, len(poses))])
-    return DataWindow(np.column_stack(shapes), dR, X0), discarded
+    return DataWindow(np.column_stack(shapes), dR, X0, poses), discarded
 
 
 # -- the system ------------------------------------------------------------------

@@ -29,7 +29,6 @@ import dataclasses
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
@@ -37,7 +36,7 @@ from scipy.spatial import cKDTree
 from shaping.cell.goal import GoalShape
 from shaping.cell.grasp import UnreachableError, solve_ik, target_poses
 from shaping.cell.model import CellModel
-from shaping.cell.poses import SIDES, apply_pose_step, rotation_from_vector
+from shaping.cell.poses import apply_pose_step
 from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler, signed_distances, smoothed_rms
 from shaping.cell.signals import StopReason
 from shaping.controller.estimator import NO_MEMORY
@@ -180,17 +179,9 @@ def fit_starts(cell: CellModel, goal: GoalShape, window, count: int = 2) -> list
     `count` initial samples (`servo.initial_window`'s shapes, already
     solved) whose shapes are closest to the goal."""
     res = GoalResidual(cell, goal)
-    D = window.M.shape[1]
-    # the samples' poses, back from the last (the grasp) through the pose steps
-    poses = [window.X_last]
-    for i in range(D - 2, -1, -1):
-        dr = window.dR[:, i]
-        later = poses[0]
-        poses.insert(0, {s: RigidTransform(rotation_from_vector(dr[6 * k + 3:6 * k + 6]).inverse() @ later[s].rotation(),
-                                           later[s].translation() - dr[6 * k:6 * k + 3])
-                         for k, s in enumerate(SIDES)})
-    cost = [float(np.mean(res.signed(window.M[:, i].reshape(-1, 3)) ** 2)) for i in range(D - 1)]
-    best = [poses[i] for i in np.argsort(cost)[:count]]
+    samples = range(window.M.shape[1] - 1)  # the last column is the grasp itself
+    cost = [float(np.mean(res.signed(window.M[:, i].reshape(-1, 3)) ** 2)) for i in samples]
+    best = [window.X[i] for i in np.argsort(cost)[:count]]
     return [window.X_last] + best
 
 
