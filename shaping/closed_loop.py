@@ -279,7 +279,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         return EventStatus.DidNothing()
 
     simulator.set_monitor(monitor)
-    interrupted, t_run = False, time.perf_counter()
+    interrupted, failure, t_run = False, "", time.perf_counter()
     try:
         simulator.Initialize()
         advance = None
@@ -288,11 +288,17 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         wall = advance_recorded(simulator, meshcat, max_sim_time or _max_sim_time(scenario), advance)
     except KeyboardInterrupt:
         interrupted, wall = True, time.perf_counter() - t_run
+    except Exception as e:  # on the robot: whatever failed mid-run, the arms hold and the report is kept
+        if s.hardware is None:
+            raise
+        failure, wall = f"the run failed on the robot ({type(e).__name__}: {e}); the arms hold", \
+            time.perf_counter() - t_run
     if s.hardware is not None:
         s.hardware.hold(station, st_ctx)
     state: ServoState = servo.GetOutputPort("servo_state").Eval(servo_ctx)
-    stop = StopReason.INTERRUPTED if interrupted else (state.stop_reason or StopReason.SIM_TIME_LIMIT)
-    detail = _stop_detail(s, state, stop, st_ctx)
+    stop = StopReason.INTERRUPTED if interrupted else (
+        StopReason.FAULT if failure else (state.stop_reason or StopReason.SIM_TIME_LIMIT))
+    detail = failure or _stop_detail(s, state, stop, st_ctx)
     report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, float(root.get_time()),
                      wall, build_s, _refits(s, root))
     if camera_png is not None:

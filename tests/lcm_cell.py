@@ -11,6 +11,7 @@ MODE:
   no_robot      the controller alone: nothing answers
   camera_stops  the server stops sending frames after 0.3 s of sim time
   teach         python -m shaping.teach --hardware: a bend taught on the robot
+  malformed     random bytes on the left arm's status channel mid-run
 
 Writes what happened (exit codes, the controller's report, the server's
 truth report, when commands were seen on the bus) as JSON to OUT.json.
@@ -101,14 +102,14 @@ def main(mode: str, out_path: str) -> int:
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
-    elif mode in ("server_killed", "interrupt"):
+    elif mode in ("server_killed", "interrupt", "malformed"):
         # a target it cannot meet and no stall stop: the event comes mid-run however fast the
         # controller is
         ctl = controller(report, other="controller: {error_threshold: 0.001, stall_iterations: 0}")
     else:
         ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))
     event_at = None
-    if mode in ("server_killed", "interrupt"):
+    if mode in ("server_killed", "interrupt", "malformed"):
         # mid-run: once the controller is commanding the arms
         while time.monotonic() - t0 < 120 and not listener.times["IIWA_COMMAND_LEFT"]:
             time.sleep(0.05)
@@ -118,6 +119,10 @@ def main(mode: str, out_path: str) -> int:
         result["event_after_first_command_s"] = event_at - first[0] if first else None
         if mode == "server_killed":
             srv.kill()
+        elif mode == "malformed":
+            from pydrake.lcm import DrakeLcm
+
+            DrakeLcm(URL).Publish("IIWA_STATUS_LEFT", os.urandom(37))
         else:
             ctl.send_signal(signal.SIGINT)
     try:

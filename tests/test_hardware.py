@@ -440,3 +440,18 @@ def test_a_goal_is_taught_on_the_robot_over_lcm(tmp_path):
     want = target_poses(MakeCellModel(sc).grasp, type("T", (), {"left": kf.left, "right": kf.right})())
     d = pose_step(want, goal.X_WG)
     assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.003  # the arms went where the keyframes say
+
+
+def test_a_malformed_status_mid_run_holds_the_arms_and_keeps_the_report(tmp_path):
+    """Random bytes on an arm's status channel: the run stops `fault` with
+    the failure named, the arms hold (the last command is sent again, then
+    nothing), and the report is written. (Decoding every message where it
+    arrives, with a stop reason of its own, is still to do.)"""
+    r = _rehearse("malformed", tmp_path)
+    rep = r["report"]
+    assert rep is not None, r["controller_stderr"]
+    assert rep["stop_reason"] == "fault" and not rep["success"]
+    assert "Decode error" in rep["stop_detail"] and "the arms hold" in rep["stop_detail"]
+    assert r["controller_rc"] == 3  # the run ended without success
+    late = [t for t in r["commands_after_event"] if t > 1.0]
+    assert not late, late  # nothing commanded a second after the fault
