@@ -146,3 +146,35 @@ def test_a_thin_object_wins_over_the_table_behind_it():
     assert 125 < hue.center < 150  # the PLA's purple, not the table's brown (about 14)
     d = _surface_distance(st.plant_mesh.nodes, st.plant_mesh.tets, cloud)
     assert len(cloud) > 30 and np.percentile(d, 95) < 0.004
+
+
+def test_a_face_turned_to_the_light_stays_the_object(frames):
+    """The colour's brightness is learned on the first (flat) frame; a face
+    of the object that is brighter later (twisted toward the light) is
+    still the object, while a darker surface of the same hue (a table in
+    shadow) is not."""
+    import cv2
+
+    st, rgb_img, depth_img = frames
+    rgb, depth = rgb_array(rgb_img), depth_array(depth_img)
+    first, hue = object_cloud(rgb, depth, st.camera_info, st.X_WC, None)
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
+    from shaping.controller.perception import hue_distance
+
+    obj = (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth) & (hsv[:, :, 1] >= 50) & (hsv[:, :, 2] >= hue.value_lo)
+    cols = np.nonzero(obj.any(axis=0))[0]
+    lit = obj & (np.arange(rgb.shape[1]) < np.median(cols))[None, :]  # one half of the object, lit
+    dark = obj & ~lit  # the other half in deep shadow, below the least brightness
+    bright = hsv.copy()
+    bright[lit, 2] = 250
+    bright[dark, 2] = max(int(hue.value_lo) - 30, 0)
+    edited = rgb.copy()
+    edited[:, :, :3] = cv2.cvtColor(bright, cv2.COLOR_HSV2RGB)
+    again, _ = object_cloud(edited, depth, st.camera_info, st.X_WC, hue)
+    assert hue.value_lo > 60  # the least brightness was learned (it keeps dark surfaces out)
+    # the lit half is kept whole, the dark half is gone
+    assert 0.4 * len(first) < len(again) < 0.65 * len(first)
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(again).query(first)[0] < 0.004  # the first frame's points the edited frame still has
+    assert near.mean() > 0.4

@@ -12,7 +12,7 @@ work):
 3. on the first frame, k-means on the hue of what is left gives the
    object's dominant colour (the cluster with the most pixels near the
    3D line between the grippers: the object is held there); every frame is then
-   segmented by that hue and its brightness band;
+   segmented by that hue and its least brightness;
 4. back-projection with the intrinsics, then the camera pose X_WC.
 
 `CameraPerception` is the LeafSystem. (The simulated camera's depth noise is the
@@ -50,8 +50,13 @@ class PerceptionParams:
 @dataclasses.dataclass(frozen=True)
 class ObjectHue:
     """The object's colour: a hue (OpenCV units, 0..179) with a half-width,
-    and the brightness (HSV value) band of the same cluster, which keeps a
-    dark surface of a similar hue (a brown table under an orange noodle) out."""
+    and the least brightness (HSV value) of the same cluster, which keeps a
+    dark surface of a similar hue (a brown table under an orange noodle) out.
+    There is no upper bound: a face of the object turned toward the light
+    (a twisted or bent piece) is brighter than the first frame showed it,
+    and nothing of the object's hue that is brighter than the object is a
+    confounder (a band fitted on a flat first frame kept 17 % of a sponge
+    twisted by 150 degrees)."""
 
     center: float
     halfwidth: float
@@ -148,8 +153,7 @@ def dominant_hue(hsv: np.ndarray, mask: np.ndarray, p: PerceptionParams, seed: i
     v = hsv[:, :, 2][sel][labels == best].astype(float)
     lo, hi = np.percentile(v, [2, 98])
     pad = max(20.0, 0.5 * (hi - lo))
-    return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())), float(lo - pad),
-                     float(hi + pad))
+    return ObjectHue(float(center), float(max(p.min_hue_halfwidth, 2.5 * spread.std())), float(lo - pad))
 
 
 def near_gripper_line(grip: np.ndarray, depth: np.ndarray, region: np.ndarray, info: CameraInfo,
