@@ -14,7 +14,7 @@ from shaping.cell.grasp import target_poses
 from shaping.cell.loading import load_scenario
 from shaping.cell.mesh import write_vtk
 from shaping.cell.model import MakeCellModel
-from shaping.cell.poses import pose_step
+from shaping.cell.poses import SIDES, pose_step
 from shaping.cell.registration import SurfaceSampler
 from shaping.cell.signals import StopReason
 from shaping.controller.diagram import MakeEstimator
@@ -267,8 +267,8 @@ def test_m_star_is_refitted_when_the_camera_identifies_another_material(model):
 def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses(tmp_path):
     """The sliders (starting at the scenario's displacements) move the
     grippers; the arms follow through the QP; the recorded goal's gripper
-    poses are where the sliders say. (The Record button itself needs a
-    browser: here the recording comes at a set sim time.)"""
+    poses are where the sliders say (the recording at a set sim time, as
+    scripts do; the button: the next test)."""
     import yaml
 
     from shaping.cell.goal import read_taught
@@ -285,3 +285,57 @@ def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses
     assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.002 and np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 0.5
     assert "Record" not in meshcat.GetButtonNames() and not meshcat.GetSliderNames()  # the UI is taken down
     assert yaml.safe_load((tmp_path / "s.yaml").read_text())["frames_fused"] == 2
+
+
+def test_the_record_button_records_where_the_user_moved_the_sliders(tmp_path):
+    """As a browser would: a websocket client moves the sliders and clicks
+    "Record" (Meshcat's own messages) while the arms follow in real time;
+    the goal is recorded at the sliders' poses, after the click."""
+    import threading
+    import time
+
+    import msgpack
+    from websockets.sync.client import connect
+
+    from shaping.cell.config import GripperDisplacement, TargetConfig
+    from shaping.cell.goal import read_taught
+    from shaping.target_picker import slider_name
+    from shaping.teach import RECORD, teach_with_sliders
+    from shaping.viewer import make_meshcat
+
+    sc = load_scenario(scenario_text="{}")
+    meshcat = make_meshcat()
+    moves = {("left", "y"): -1.2, ("left", "yaw"): 6.0, ("right", "y"): 0.8, ("right", "z"): 0.5}
+    clicked, url = threading.Event(), meshcat.web_url().replace("http", "ws")
+
+    def browser():  # Meshcat's methods belong to the main thread: the user comes over the websocket
+        with connect(url) as ws:
+            shown = set()
+            while RECORD not in shown:  # what the page shows: the sliders, then the button
+                msg = msgpack.unpackb(ws.recv(timeout=60))
+                if msg.get("type") == "set_control":
+                    shown.add(msg["name"])
+            assert all(slider_name(side, axis) in shown for side, axis in moves)
+            for (side, axis), v in moves.items():
+                ws.send(msgpack.packb({"type": "slider", "name": slider_name(side, axis), "value": v}))
+            time.sleep(5.0)  # the arms follow at 2 cm/s
+            ws.send(msgpack.packb({"type": "button", "name": RECORD}))
+            clicked.set()
+            time.sleep(0.5)
+
+    thread = threading.Thread(target=browser, daemon=True)
+    thread.start()
+    teach_with_sliders(sc, tmp_path / "b.ply", meshcat, frames=2, timeout_s=120.0)
+    thread.join(5.0)
+    assert clicked.is_set()  # recorded on the click, not before it
+    goal = read_taught(tmp_path / "b.yaml")
+    disp = {s: GripperDisplacement() for s in SIDES}
+    for (side, axis), v in moves.items():
+        if axis in "xyz":
+            disp[side].translation["xyz".index(axis)] = v / 100.0
+        else:
+            disp[side].rpy_deg[("roll", "pitch", "yaw").index(axis)] = v
+    want = target_poses(MakeCellModel(sc).grasp, TargetConfig(left=disp["left"], right=disp["right"]))
+    d = pose_step(want, goal.X_WG)
+    assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.002 and np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 0.5
+    assert RECORD not in meshcat.GetButtonNames()
