@@ -386,6 +386,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         final_observed_error_m=log.observed_error_m[-1] if log.observed_error_m else None,
         iterations_blind=int(sum(log.blind)), model_explained=log.model_explained,
         material_changed=log.material_changed, nu_estimate=log.nu_estimate, fit_residual_m=log.fit_residual_m,
+        sigma_e_m=log.sigma_e_m, final_sigma_e_m=log.sigma_e_m[-1] if log.sigma_e_m else None,
         correction=scenario.vision.correction if s.correction is not None else None, reconstruction=s.reconstruction,
         model_refactorisations=s.estimator.models_built, true_error_m=true_err,
         true_rms_m=truth.true_rms_m if truth is not None else [],

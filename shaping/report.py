@@ -53,6 +53,10 @@ class ShapingReport:
     material_changed: list  # the fit switched the model's nu at this iteration (no convergence there)
     nu_estimate: list
     fit_residual_m: list
+    # the corrected model's uncertainty in e's norm, per iteration (NaN: not read, no claim in reach, or no
+    # posterior); the claim needs e + claim_sigmas * sigma_e under the threshold
+    sigma_e_m: list
+    final_sigma_e_m: float | None
     correction: str | None
     reconstruction: dict | None  # model_mesh.from_camera: what the camera measured
     model_refactorisations: int  # the model re-built with an identified material (a new factorisation each)
@@ -123,6 +127,9 @@ class ShapingReport:
 def progress_line(log, i: int, true_error: float | None, sim_time: float) -> str:
     """One iteration of a run as a line of text."""
     parts = [f"iteration {i:3d}", f"e {log.estimated_error_m[i]:.4f} m"]
+    sigma = log.sigma_e_m[i] if i < len(getattr(log, "sigma_e_m", [])) else None
+    if sigma is not None and np.isfinite(sigma):
+        parts.append(f"sigma_e {sigma:.4f} m")
     if i < len(log.observed_error_m) and log.observed_error_m[i] is not None and np.isfinite(log.observed_error_m[i]):
         parts.append(f"observed {1e3 * log.observed_error_m[i]:.2f} mm")
     if i < len(log.icp_fitness) and np.isfinite(log.icp_fitness[i]):

@@ -346,10 +346,19 @@ class ControllerConfig:
     # must be under this [m] for `converged`; unset: derived from error_threshold,
     # the model's node count and the camera's noise model (observation.default_threshold).
     observed_error_threshold: Optional[float] = None
-    # The model's e estimates the object's error only to within the model's
-    # own mismatch (measured: 0.015-0.02 m of corrected model against ground
-    # truth at 579 nodes, report key model_vs_truth_m), so a run converges at
-    # e < (1 - convergence_margin) * error_threshold.
+    # The claim is bounded by what the fit knows (DESIGN "bounded claim"): a
+    # model the whole-cloud fit corrected converges only when
+    # e + claim_sigmas * sigma_e < error_threshold, sigma_e the corrected
+    # model's posterior uncertainty in e's norm, hidden side included
+    # (report key sigma_e_m). k = 1: by the triangle inequality
+    # ||m* - x_true|| <= e + ||x_true - m~||, and the second term's expected
+    # size is sigma_e; the bound is the worst case (the model's error all
+    # along the target's direction), which a Gaussian error rarely is.
+    claim_sigmas: float = 1.0
+    # A model without a posterior (the paper's correction, camera off, a fit
+    # the cloud contradicts) keeps the fixed margin as its floor: e <
+    # (1 - convergence_margin) * error_threshold (measured: 0.015-0.02 m of
+    # corrected model against ground truth at 579 nodes, report key model_vs_truth_m).
     convergence_margin: float = 0.2
     gains: list[float] = dataclasses.field(default_factory=lambda: [1.0])
     # n = 1: each step aims at the target itself (a Gauss-Newton step in the features), capped by the
@@ -426,6 +435,8 @@ class ControllerConfig:
             raise ScenarioError(f"{at}.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
         if not 0 <= c.convergence_margin < 1:
             raise ScenarioError(f"{at}.convergence_margin must be in [0, 1), got {c.convergence_margin}")
+        if not (math.isfinite(c.claim_sigmas) and 0 <= c.claim_sigmas <= 10):
+            raise ScenarioError(f"{at}.claim_sigmas must be in [0, 10], got {c.claim_sigmas}")
         if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:
             raise ScenarioError(f"{at}.observed_error_threshold must be in (0, 1) m, got {c.observed_error_threshold}")
         if c.von_mises_limit is not None and not c.von_mises_limit > 0:

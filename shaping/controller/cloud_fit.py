@@ -250,14 +250,7 @@ class CloudFit:
         if not force and systematic <= p.fire_level:
             return FitResult(x, state, False, before, before, False, nearest_distance=dist)
         n = self.mesh.num_nodes
-        axis = X_WG["left"].translation() - X_WG["right"].translation()
-        a = axis / np.linalg.norm(axis)
-        # two directions across the axis, for the holding offsets
-        u = np.cross(a, [0.0, 0.0, 1.0])
-        if np.linalg.norm(u) < 1e-6:
-            u = np.cross(a, [1.0, 0.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(a, u)
+        a, u, v = self._frame(X_WG)
         best_x, best_state, best_cost = x, state, self._cost(r, p)
         cur_x, cur_state = x, state
         res_cur = (r, k, nrm, dist)  # the residuals at cur_x
@@ -276,61 +269,23 @@ class CloudFit:
                 if systematic_residual(cloud, res_cur[0], p.neighbours, idx=nb)[1] <= p.fire_level:
                     break  # the material explains what the camera sees: no loads needed
             fem = fem_for(cur_state.correction())
-            B = load_basis(cur_x, self.s, fem._node_vol / 4.0, p.stations, a)
-            D = np.zeros((3 * n, 4))
-            for i, side in enumerate(SIDES):
-                for j, dirn in enumerate((u, v)):
-                    col = np.zeros((n, 3))
-                    col[self.holding[side]] = dirn * 1e-3  # 1 mm
-                    D[:, 2 * i + j] = col.ravel()
+            stage = "material" if material_stage else "loads"
+            G, scale, nl, B = self._design(cur_x, fem, a, u, v, stage, nu_at_x)
             material = p.identify_material
-            # only the columns this pass frees (the frozen ones stay zero)
-            nl = B.shape[1]
-            if material_stage:
-                Gd = fem.sensitivities(cur_x, self.fixed, None, D, material=True,
-                                       iterations=p.sensitivity_iterations)
-                G = np.hstack([np.zeros((3 * n, nl)), Gd])
-            else:
-                Gd = fem.sensitivities(cur_x, self.fixed, B, D, material=False,
-                                       iterations=p.sensitivity_iterations)
-                G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material else Gd
-            if material:
-                G = G[:, :-1]  # the d/d ln E column: E is not fitted (module doc)
-            # scale load columns to 1 mm RMS of node motion, so the prior is in metres
-            # (in the material pass the loads are frozen: their scale is unused)
-            scale = np.ones(G.shape[1])
-            if not material_stage:
-                rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))
-                scale[:nl] = np.where(rms_cols > 0, 1e-3 / np.maximum(rms_cols, 1e-300), 0.0)
-            if material:
-                # nu as p = nu / (1 - nu), in steps of 0.01: the shape responds
-                # nearly linearly to p (to nu it saturates toward 0.5, and a
-                # linear step in nu overshoots)
-                G[:, nl + 4] *= (1.0 - nu_at_x) ** 2
-                scale[nl + 4] = 0.01
             Gs = G * scale
             r, k, nrm, _ = res_cur
-            Sk = self.S[k]
-            Gn = Gs.reshape(n, 3, -1)
-            J = -sum(nrm[:, d, None] * (Sk @ Gn[:, d, :]) for d in range(3))
+            J = self._jacobian(Gs, k, nrm)
             sigma = max(p.point_noise, 1e-6)
             w = self._huber_weights(r, sigma, p)
             A = (J * w[:, None]).T @ J / sigma ** 2
             b = -(J * w[:, None]).T @ r / sigma ** 2
             P = Gs.shape[1]
-            # The prior on the loads is on the displacement field they make,
-            # summed over all nodes (hidden ones too): a pattern that moves the
-            # unseen side a lot but the seen side little is costly, as it should be.
-            Prior = np.zeros((P, P))
-            Gl = Gs[:, :nl]
-            Prior[:nl, :nl] = Gl.T @ Gl / p.prior_displacement ** 2
-            Prior[nl:nl + 4, nl:nl + 4] = np.eye(4) * (1e-3 / p.prior_offset) ** 2
+            Prior = self._prior(Gs, nl, material)
             theta_cur = np.zeros(P)
             theta_cur[:nl] = cur_state.theta / np.where(scale[:nl] > 0, scale[:nl], 1.0)
             off = cur_state.holding_offsets
             theta_cur[nl:nl + 4] = [off[0] @ u / 1e-3, off[0] @ v / 1e-3, off[1] @ u / 1e-3, off[1] @ v / 1e-3]
             if material:
-                Prior[nl + 4, nl + 4] = (0.01 * (1.0 - self.nu_reference) ** 2 / p.prior_nu) ** 2
                 theta_cur[nl + 4] = (_p(nu_at_x) - _p(self.nu_reference)) / 0.01
             A += Prior
             b -= Prior @ theta_cur
@@ -381,6 +336,114 @@ class CloudFit:
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
                          explained=systematic_after <= p.max_unexplained, nearest_distance=d_best)
 
+
+    def _frame(self, X_WG: dict):
+        """The grippers' axis and two directions across it (the holding offsets')."""
+        axis = X_WG["left"].translation() - X_WG["right"].translation()
+        a = axis / np.linalg.norm(axis)
+        u = np.cross(a, [0.0, 0.0, 1.0])
+        if np.linalg.norm(u) < 1e-6:
+            u = np.cross(a, [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        return a, u, np.cross(a, u)
+
+    def _design(self, x: np.ndarray, fem: CorotatedFem, a, u, v, stage: str, nu_at_x: float):
+        """The parameters' sensitivities at x, (3n, P) in the fit's units
+        (loads scaled to 1 mm RMS of node motion, offsets per mm, nu's
+        parameter in steps of 0.01): G (unscaled), the scale, the number of
+        load columns and the load basis. `stage`: "material" (the loads'
+        columns zero), "loads" (the material's zero) or "all"."""
+        p = self.params
+        n = self.mesh.num_nodes
+        B = load_basis(x, self.s, fem._node_vol / 4.0, p.stations, a)
+        D = np.zeros((3 * n, 4))
+        for i, side in enumerate(SIDES):
+            for j, dirn in enumerate((u, v)):
+                col = np.zeros((n, 3))
+                col[self.holding[side]] = dirn * 1e-3  # 1 mm
+                D[:, 2 * i + j] = col.ravel()
+        material = p.identify_material
+        nl = B.shape[1]
+        # only the columns this pass frees (the frozen ones stay zero)
+        if stage == "material":
+            Gd = fem.sensitivities(x, self.fixed, None, D, material=True, iterations=p.sensitivity_iterations)
+            G = np.hstack([np.zeros((3 * n, nl)), Gd])
+        else:
+            with_material = material and stage == "all"
+            Gd = fem.sensitivities(x, self.fixed, B, D, material=with_material, iterations=p.sensitivity_iterations)
+            G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material and not with_material else Gd
+        if material:
+            G = G[:, :-1]  # the d/d ln E column: E is not fitted (module doc)
+        scale = np.ones(G.shape[1])
+        if stage != "material":  # in the material pass the loads are frozen: their scale is unused
+            rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))
+            scale[:nl] = np.where(rms_cols > 0, 1e-3 / np.maximum(rms_cols, 1e-300), 0.0)
+        if material:
+            # nu as p = nu / (1 - nu), in steps of 0.01: the shape responds
+            # nearly linearly to p (to nu it saturates toward 0.5, and a
+            # linear step in nu overshoots)
+            G[:, nl + 4] *= (1.0 - nu_at_x) ** 2
+            scale[nl + 4] = 0.01
+        return G, scale, nl, B
+
+    def _jacobian(self, Gs: np.ndarray, k: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+        """The point-to-plane residuals' Jacobian (points x P): each cloud
+        point's sample k moved through the surface map, along its normal."""
+        Sk = self.S[k]
+        Gn = Gs.reshape(self.mesh.num_nodes, 3, -1)
+        return -sum(nrm[:, d, None] * (Sk @ Gn[:, d, :]) for d in range(3))
+
+    def _prior(self, Gs: np.ndarray, nl: int, material: bool) -> np.ndarray:
+        """The prior's information (P x P). The prior on the loads is on the
+        displacement field they make, summed over all nodes (hidden ones
+        too): a pattern that moves the unseen side a lot but the seen side
+        little is costly, as it should be."""
+        p = self.params
+        P = Gs.shape[1]
+        Prior = np.zeros((P, P))
+        Gl = Gs[:, :nl]
+        Prior[:nl, :nl] = Gl.T @ Gl / p.prior_displacement ** 2
+        Prior[nl:nl + 4, nl:nl + 4] = np.eye(4) * (1e-3 / p.prior_offset) ** 2
+        if material:
+            Prior[nl + 4, nl + 4] = (0.01 * (1.0 - self.nu_reference) ** 2 / p.prior_nu) ** 2
+        return Prior
+
+    def uncertainty(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
+                    fem_for: Callable[[ShapeCorrection], CorotatedFem]) -> float:
+        """sigma_e [m]: the expected size, in eq. 28's norm (all 3n
+        coordinates), of the corrected model's error x_true - x that the
+        fit's parameters leave, hidden side included (DESIGN "bounded
+        claim"). The Gauss-Newton normal matrix at x with every parameter
+        free, prior included, is their posterior information; through the
+        FEM's sensitivities G it gives the nodes' covariance
+        G A^-1 G^T, and sigma_e = sqrt(trace) (by the triangle inequality
+        ||m* - x_true|| <= e + ||x_true - x||, and the norm of a Gaussian
+        error is about the root of its covariance's trace).
+
+        The cloud's information is weighed by the residual the fit leaves:
+        white noise per point (as measured on the cloud itself,
+        ``systematic_residual``) plus the systematic part, correlated over
+        `neighbours` points (counted once per neighbourhood). What the
+        camera cannot see (the far side's loads, a round rod's twist and
+        slide along its axis) keeps its prior, and sigma_e says so."""
+        p = self.params
+        if len(cloud) > p.max_points:
+            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        a, u, v = self._frame(X_WG)
+        fem = fem_for(state.correction())
+        G, scale, nl, _ = self._design(x, fem, a, u, v, "all", state.nu_estimate)
+        Gs = G * scale
+        r, k, nrm, _ = self.residuals(x, cloud)
+        J = self._jacobian(Gs, k, nrm)
+        _, systematic, noise = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))
+        var = max(noise, p.point_noise * 0.25) ** 2 + p.neighbours * systematic ** 2
+        w = self._huber_weights(r, np.sqrt(var), p)
+        A = (J * w[:, None]).T @ J / var + self._prior(Gs, nl, p.identify_material)
+        try:
+            cov = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            return float("inf")
+        return float(np.sqrt(max(np.trace(cov @ (Gs.T @ Gs)), 0.0)))
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,
                    u: np.ndarray, v: np.ndarray, material: bool, nu_at_x: float, n: int) -> FitState:

@@ -348,7 +348,14 @@ class CloudCorrection(LeafSystem):
         - object_cloud_W
         - von_mises_element
         - result
+        - model_sigma
 
+    `model_sigma` ([sigma_e] in metres) is the corrected model's
+    uncertainty in eq. 28's norm, hidden side included
+    (``CloudFit.uncertainty``), from the least-squares fit's posterior;
+    NaN where there is none (the paper's correction, no cloud, a fit the
+    cloud contradicts). It is computed only when read: the servo reads it
+    when a claim is in reach.
     `result` is the whole pass (a CorrectionResult, with what it took),
     for the controller's diagnostics. `object_cloud_W` is the cloud without the points farther than
     `outlier_distance` from the model (something else of the object's
@@ -413,6 +420,11 @@ class CloudCorrection(LeafSystem):
         self.DeclareAbstractOutputPort("result", lambda: AbstractValue.Make(blank),
                                        lambda c, o: o.set_value(self._get(c)),
                                        prerequisites_of_calc={self._result.ticket()})
+        self._sigma = self.DeclareCacheEntry(
+            "model_sigma", ValueProducer(allocate=lambda: AbstractValue.Make(float("nan")), calc=self._calc_sigma),
+            prerequisites_of_calc={self._result.ticket()})
+        self.DeclareVectorOutputPort("model_sigma", 1, lambda c, o: o.SetFromVector([self._sigma.Eval(c)]),
+                                     prerequisites_of_calc={self._sigma.ticket()})
         # the FEM models' cache misses: a pass that built a new material's model
         # (a refactorisation) is marked, and the report counts those apart
         self._models_built = models_built
@@ -432,6 +444,20 @@ class CloudCorrection(LeafSystem):
 
     def _get(self, context) -> CorrectionResult:
         return self._result.Eval(context)
+
+    def _calc_sigma(self, context, value):
+        r = self._get(context)
+        fitted = r.status in (VisionStatus.FITTED, VisionStatus.KEPT, VisionStatus.ALIGNED)
+        if (self.params.correction != "least_squares" or not fitted or not r.explained
+                or not isinstance(r.memory, FitState) or len(r.cloud) < self.params.min_points
+                or not np.isfinite(r.corrected).all()):
+            value.set_value(float("nan"))
+            return
+        X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
+        try:
+            value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, r.memory, self._fem_for))
+        except FemError:
+            value.set_value(float("inf"))  # no tangent at the corrected shape: nothing bounds it
 
     def _calc(self, context, value):
         x = self._x.Eval(context).reshape(-1, 3)  # (upstream work: the FEM solve, the image processing)

@@ -203,6 +203,7 @@ def _AddVision(builder: DiagramBuilder, scenario: Scenario, cell: CellModel, est
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), correction.GetInputPort(f"X_WG_{s}"))
     builder.Connect(correction.GetOutputPort("X_MC"), servo.GetInputPort("X_MC"))
     builder.Connect(correction.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
+    builder.Connect(correction.GetOutputPort("model_sigma"), servo.GetInputPort("model_sigma"))
     builder.Connect(correction.GetOutputPort("memory"), servo.GetInputPort("shape_memory"))
     builder.Connect(servo.GetOutputPort("shape_memory"), correction.GetInputPort("memory"))
     if v.correction == "least_squares":

@@ -215,6 +215,9 @@ class ServoLog:
     wall_s: list = dataclasses.field(default_factory=list)
     diagnostics: list = dataclasses.field(default_factory=list)  # the stages' Diagnostics at each measurement
     qp_ms: list = dataclasses.field(default_factory=list)  # the QP's solve time, one per tick
+    # the corrected model's uncertainty in e's norm (CloudCorrection's model_sigma), read where a claim
+    # is in reach (e under twice the threshold); NaN elsewhere and where the model has no posterior
+    sigma_e_m: list = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -260,6 +263,7 @@ class PcaServo(LeafSystem):
         - diagnostics (optional)
         - qp_solve_ms (optional)
         - target_shape (optional)
+        - model_sigma (optional)
         output_ports:
         - X_WG_goal_left
         - X_WG_goal_right
@@ -279,7 +283,9 @@ class PcaServo(LeafSystem):
     none stops the servo at once with the fault's stop reason, holding.
     `observed_error` ([rms, coverage, points], ObservedShapeError) is the
     camera's cloud against the target: with `observe`, the run converges
-    only when e < (1 - convergence_margin) error_threshold AND rms <=
+    only when the model's bound holds (`claim_in_reach`: e + k sigma_e <
+    error_threshold, sigma_e from `model_sigma` when connected and finite,
+    else e < (1 - convergence_margin) error_threshold) AND rms <=
     observed_threshold with coverage >= min_coverage AND the corrected model
     explains the cloud (shape_quality's `explained`: a model the camera
     contradicts says nothing with its e) AND the model's material was not
@@ -340,6 +346,7 @@ class PcaServo(LeafSystem):
         self._diagnostics = self.DeclareAbstractInputPort("diagnostics", AbstractValue.Make(Diagnostics()))
         self._qp_ms = self.DeclareVectorInputPort("qp_solve_ms", 1)
         self._target = self.DeclareVectorInputPort("target_shape", n3)
+        self._sigma = self.DeclareVectorInputPort("model_sigma", 1)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
                           goal=dict(window.X_last), stop_reason=stop_reason)
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
@@ -417,7 +424,8 @@ class PcaServo(LeafSystem):
                     st.m_star = np.array(target, float)
             if self._diagnostics.HasValue(context):  # what the stages just took (cached: nothing runs again)
                 st.log.diagnostics.append(self._diagnostics.Eval(context))
-            self._iterate(st, m, vm, X, t, X_MC, quality, observed)
+            sigma_of = (lambda: float(self._sigma.Eval(context)[0])) if self._sigma.HasValue(context) else None
+            self._iterate(st, m, vm, X, t, X_MC, quality, observed, sigma_of)
             st.log.shape_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
             st.log.wall_s.append(time.perf_counter())
@@ -437,7 +445,7 @@ class PcaServo(LeafSystem):
 
     def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
                  X_MC: RigidTransform | None = None, quality: ShapeQuality | None = None,
-                 observed: np.ndarray | None = None) -> None:
+                 observed: np.ndarray | None = None, sigma_of=None) -> None:
         cfg = self.cfg
         st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
         st.log = copy_log(st.log)
@@ -495,7 +503,10 @@ class PcaServo(LeafSystem):
         # its e 6 mm optimistic; one step later the object was at 0.029.)
         observed_ok = (seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
                        and not q.material_changed)
-        if e < cfg.error_threshold * (1.0 - cfg.convergence_margin):
+        # the model's uncertainty, where a claim is in reach (it costs a linearisation of the fit)
+        sigma = sigma_of() if (sigma_of is not None and e < 2.0 * cfg.error_threshold) else np.nan
+        st.log.sigma_e_m.append(sigma)
+        if claim_in_reach(e, sigma, cfg):
             if not self._observe:
                 return self._stop(st, StopReason.MODEL_CONVERGED, X)
             if observed_ok:
@@ -538,6 +549,17 @@ class PcaServo(LeafSystem):
         st.goal, st.commanded_step, st.step_start = goal, dr, X
         st.phase, st.t_phase = "moving", t
         st.iteration += 1
+
+
+def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
+    """The model's part of the stop test (DESIGN "bounded claim"): a model
+    with a posterior (sigma_e finite) converges when e + k sigma_e is under
+    the threshold (k = claim_sigmas); one without (sigma NaN: camera off,
+    the paper's correction, a fit the cloud contradicts) at e < (1 -
+    convergence_margin) threshold. An infinite sigma never converges."""
+    if np.isnan(sigma):
+        return e < cfg.error_threshold * (1.0 - cfg.convergence_margin)
+    return e + cfg.claim_sigmas * sigma < cfg.error_threshold
 
 
 def copy_log(log: ServoLog) -> ServoLog:
