@@ -155,3 +155,47 @@ def test_the_fit_recovers_a_known_slice_displacement(cell):
     assert np.linalg.norm(x - truth) < 0.4 * np.linalg.norm(x0 - truth)
     sag = (x - x0)[mid, 2]
     assert -0.010 < sag.mean() < -0.005  # the slice came down by about the 8 mm
+
+
+def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_cannot_see(cell):
+    """The posterior's sigma_e: after the fit of a sponge whose nu the model
+    does not know, it bounds the corrected model's true error (hidden side
+    included) without being vacuous; it falls as the camera sees more of
+    the object (a third of the camera's side, the camera's side, all
+    around); and a round rod seen all around keeps more of it than a
+    sponge does (its twist about the axis moves no surface)."""
+    from conftest import make_sim_cell
+    from shaping.cell.loading import load_scenario
+
+    st, est, X0, sampler = cell
+    X = apply_pose_step(X0, COMPRESS)
+    truth = FemShapeEstimator(st.model_mesh, st.grasp, MaterialConfig(poissons_ratio=0.45)).predict(X)[0]
+    cloud = _seen(st, sampler, truth, noise=0.0017)
+    fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.0017))
+    x, state = est.predict(X)[0], FitState.initial(5, 0.3)
+    pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    for _ in range(3):
+        r = fit.fit(x, cloud, X, state, est.fem_for, pred)
+        x, state = r.x, r.state
+    err, sigma = np.linalg.norm(x - truth), fit.uncertainty(x, cloud, X, state, est.fem_for)
+    assert err <= sigma <= 3 * err, (err, sigma)
+
+    def views(station, estimator, smp):
+        X_ = apply_pose_step(forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(),
+                                                station.q_grasp), COMPRESS)
+        x_ = estimator.predict(X_)[0]
+        pts, nrm = smp.points_normals(station.model_mesh.visual_positions(x_))
+        facing = np.einsum("ij,ij->i", nrm, station.X_WC.translation() - pts) > 0
+        third = facing & (pts[:, 1] < np.percentile(pts[:, 1], 33))
+        f = CloudFit(station.model_mesh, estimator.holding, smp, 0.3, FitParams(point_noise=0.0017))
+        rng = np.random.default_rng(0)
+        return [f.uncertainty(x_, pts[sel] + 0.0017 * rng.standard_normal((sel.sum(), 3)), X_,
+                              FitState.initial(5, 0.3), estimator.fem_for)
+                for sel in (np.ones(len(pts), bool), facing, third)]
+
+    around, side, third = views(st, est, sampler)
+    assert around < side < third and third > 3 * side
+    rod = make_sim_cell(load_scenario(scenario_text="{object: {kind: foam_noodle}}"))
+    rod_est = FemShapeEstimator(rod.model_mesh, rod.grasp, Scenario().estimator_material)
+    rod_around = views(rod, rod_est, SurfaceSampler(rod.model_mesh, 0.004))[0]
+    assert rod_around > 1.3 * around

@@ -1,5 +1,7 @@
 """The PCA shape servo: pure functions on synthetic data, then the system."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pydrake.common.value import AbstractValue
@@ -388,3 +390,31 @@ def test_the_shape_is_measured_once_the_grippers_have_come_to_rest():
         if len(st.log.estimated_error_m) == measured + 2:
             break
     assert len(st.log.estimated_error_m) == measured + 2 and 0.01 * (k + 1) <= 0.2 + 1e-9
+
+
+def test_the_claim_is_bounded_by_the_models_uncertainty():
+    """At the target (e = 0) with the camera agreeing, a model whose sigma_e
+    says its hidden shape is uncertain by more than the threshold does not
+    converge; once sigma_e is small, it does. Without a posterior (NaN) the
+    fixed margin decides; an infinite sigma never converges."""
+    from shaping.controller.diffik import REACHED
+    from shaping.controller.servo import claim_in_reach
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    assert claim_in_reach(0.79e-3, np.nan, cfg) and not claim_in_reach(0.81e-3, np.nan, cfg)  # the 0.2 margin
+    assert claim_in_reach(0.6e-3, 0.39e-3, cfg) and not claim_in_reach(0.6e-3, 0.41e-3, cfg)  # e + 1 sigma
+    assert not claim_in_reach(0.0, np.inf, cfg)
+    assert claim_in_reach(0.6e-3, 0.19e-3, dataclasses.replace(cfg, claim_sigmas=2.0))
+    assert not claim_in_reach(0.6e-3, 0.21e-3, dataclasses.replace(cfg, claim_sigmas=2.0))
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)  # already at the target: e = 0
+    for sigma, stopped in ((2e-3, False), (np.inf, False), (0.5e-3, True)):
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
+        servo.GetInputPort("model_sigma").FixValue(ctx, [sigma])
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        assert (st.phase == "stopped") == stopped, (sigma, st.phase, st.stop_reason)
+    assert st.stop_reason == "converged" and st.log.sigma_e_m == [2e-3, np.inf, 0.5e-3]
