@@ -64,8 +64,10 @@ class ShapingReport:
     true_rms_m: list
     model_vs_truth_m: list  # simulation only: the corrected model against the object
     final_estimated_error_m: float | None
-    final_true_error_m: float | None
+    final_true_error_m: float | None  # simulation only: after the run's hold (scoring_hold_s), the arms still
     final_true_rms_m: float | None
+    true_error_at_stop_m: float | None  # ... and at the last measurement, as the controller saw it
+    scoring_hold_s: float | None
     max_von_mises_pa: float | None
     target_max_von_mises_pa: float
     von_mises_limit_pa: float | None

@@ -440,8 +440,17 @@ class PcaServo(LeafSystem):
         return {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
 
     def _stop(self, st: ServoState, reason: str, X: dict) -> None:
-        """Stop, holding the arms where they were measured."""
+        """Stop, holding the arms where they were measured (a fault, a step
+        the arms could not make: the last goal is no place to hold)."""
         st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
+
+    def _stop_settled(self, st: ServoState, reason: str) -> None:
+        """Stop at a measurement, the arms settled at their last goal: hold
+        that goal. (Under the object's load the arms sit a little off their
+        commands; re-commanding the measured poses would let them give way
+        by that much: the default demo's object moved from true e 0.029 to
+        0.041 in the half second after a stop that did.)"""
+        st.phase, st.stop_reason = "stopped", reason
 
     def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
                  X_MC: RigidTransform | None = None, quality: ShapeQuality | None = None,
@@ -508,13 +517,13 @@ class PcaServo(LeafSystem):
         st.log.sigma_e_m.append(sigma)
         if claim_in_reach(e, sigma, cfg):
             if not self._observe:
-                return self._stop(st, StopReason.MODEL_CONVERGED, X)
+                return self._stop_settled(st, StopReason.MODEL_CONVERGED)
             if observed_ok:
-                return self._stop(st, StopReason.CONVERGED, X)
+                return self._stop_settled(st, StopReason.CONVERGED)
         if self._observe and st.blind_run >= self._max_blind:
-            return self._stop(st, StopReason.NO_OBSERVATION, X)
+            return self._stop_settled(st, StopReason.NO_OBSERVATION)
         if vm.max() > limit:
-            return self._stop(st, StopReason.STRESS_LIMIT, X)
+            return self._stop_settled(st, StopReason.STRESS_LIMIT)
         c = st.commanded_step
         if (c is not None and not st.motion_reached and fraction < 0.1 and remaining > 0.9
                 and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
@@ -528,9 +537,9 @@ class PcaServo(LeafSystem):
         errs = [max(ei / cfg.error_threshold, (oi / self._obs_thr) if (self._observe and np.isfinite(oi)) else 0.0)
                 for ei, oi in zip(st.log.estimated_error_m, st.log.observed_error_m)]
         if w and len(errs) > w and min(errs[-w:]) > 0.98 * min(errs[:-w]):
-            return self._stop(st, StopReason.STALLED, X)
+            return self._stop_settled(st, StopReason.STALLED)
         if st.iteration >= cfg.max_iterations:
-            return self._stop(st, StopReason.MAX_ITERATIONS, X)
+            return self._stop_settled(st, StopReason.MAX_ITERATIONS)
         dr = control_step(m, self._m_star_of(st), p, L_inv, self._gains, cfg.interpolation_steps)
         dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
         if not np.isfinite(dr).all():
@@ -543,9 +552,9 @@ class PcaServo(LeafSystem):
             try:
                 _, vm_next = self._predict(goal)
             except FemError:
-                return self._stop(st, StopReason.INFEASIBLE_STEP, X)
+                return self._stop_settled(st, StopReason.INFEASIBLE_STEP)
             if vm_next.max() > limit:  # look ahead: never command a step the model says overstresses
-                return self._stop(st, StopReason.STRESS_LIMIT, X)
+                return self._stop_settled(st, StopReason.STRESS_LIMIT)
         st.goal, st.commanded_step, st.step_start = goal, dr, X
         st.phase, st.t_phase = "moving", t
         st.iteration += 1

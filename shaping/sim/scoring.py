@@ -118,6 +118,12 @@ class GoalScoring:
         return smoothed_rms(signed_distances(self.points, *surface), self._neighbours)
 
 
+# After the servo stops, a simulated run holds the arms this long before its
+# final score [s]: the object's own motion has settled (the LCM server's
+# truth report, written when the rehearsal ends, scores the same way).
+SCORING_HOLD_S = 0.5
+
+
 class GroundTruthMonitor:
     """The simulation's side of a run's scoring: at each of the
     controller's measurements the runner hands over the model's shape, and
@@ -134,6 +140,19 @@ class GroundTruthMonitor:
         self.true_rms_m: list[float] = []
         self.model_vs_truth_m: list[float] = []
         self.true_goal_error_m: list[float] = []  # with a goal shape: the plant against the goal (GoalScoring)
+        # after the hold that ends a run (`settled`); None until then
+        self.final_true_error_m: float | None = None
+        self.final_true_rms_m: float | None = None
+        self.final_goal_error_m: float | None = None
+
+    def settled(self, station_context) -> None:
+        """Scores the object once more, after the run's hold (the object
+        settled with the arms still): `final_*`, the instant both the
+        runner and the LCM server (its truth report, after the controller
+        stops) score."""
+        gt = self._port.Eval(station_context)
+        self.final_true_error_m, self.final_true_rms_m = self.scoring.true_error(gt, self._m_star)
+        self.final_goal_error_m = self.goal.error(gt) if self.goal is not None else None
 
     def record(self, station_context, model_shape: np.ndarray) -> float:
         """Scores one measurement; returns its true error [m]."""
