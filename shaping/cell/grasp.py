@@ -129,8 +129,9 @@ class Grasp:
 def compute_grasp(mesh_O: ObjectMesh, X_WO: RigidTransform, cfg: GraspConfig) -> Grasp:
     """Grasp frames at `depth`/2 from each end of the object's long (y) axis,
     holding boxes covering the last `depth` metres and the whole section
-    (the extent of the mesh's nodes)."""
-    lo, hi = mesh_O.extent()
+    (the extent of the object's surface, the visual mesh: no tet mesh's
+    resolution moves it)."""
+    lo, hi = mesh_O.visual_nodes.min(axis=0), mesh_O.visual_nodes.max(axis=0)
     length = hi[1] - lo[1]
     if cfg.depth * 2 >= length:
         raise ValueError(
@@ -168,14 +169,12 @@ def plan_grasp(scenario, arms_plant: MultibodyPlant | None = None) -> GraspPlan:
     the scoring are each handed it; on hardware the measured joints take its
     place.
 
-    It is planned on the catalogue mesh at the controller's model
-    resolution (`model_mesh`), as it always was. Planning it on the
-    object's surface instead, which no mesh's resolution moves, shifts the
-    grasp by 10-20 um on the foams and noodles, and that alone turned
-    Table 4's convoluted_foam_1 (least squares) from a stall at true e
-    0.057 m into a claimed success at 0.055 m: the claim rests on a fixed
-    margin that a perturbation this small can cross. The grasp moves to the
-    surface once the claim is bounded by what the fit knows."""
+    It is planned on the object's surface (`compute_grasp`), which no
+    mesh's resolution moves: the plant and the controller's model hold the
+    same object at the same place whatever their meshes. (Until the claim
+    was bounded by what the fit knows it was planned on the model's mesh:
+    the 10-20 um the surface moves it on the foams and noodles turned Table
+    4's convoluted_foam_1 into a false claim under the fixed margin.)"""
     from shaping.cell.objects import scenario_mesh
 
     arms_plant = arms_plant or make_arms_plant(scenario.station.directives_file)
