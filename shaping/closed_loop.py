@@ -293,6 +293,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
             raise
         failure, wall = f"the run failed on the robot ({type(e).__name__}: {e}); the arms hold", \
             time.perf_counter() - t_run
+    t_stop = float(root.get_time())  # the task's time: the scoring's hold below is not the task's
     if s.hardware is not None:
         s.hardware.hold(station, st_ctx)
     elif truth is not None and not interrupted:  # the final score waits for the object, the arms holding
@@ -305,7 +306,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     stop = StopReason.INTERRUPTED if interrupted else (
         StopReason.FAULT if failure else (state.stop_reason or StopReason.SIM_TIME_LIMIT))
     detail = failure or _stop_detail(s, state, stop, st_ctx)
-    report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, float(root.get_time()),
+    report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, t_stop,
                      wall, build_s, _refits(s, root))
     if camera_png is not None:
         _save_camera_png(s, scenario, root, camera_png)
@@ -396,6 +397,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         iterations_blind=int(sum(log.blind)), model_explained=log.model_explained,
         material_changed=log.material_changed, nu_estimate=log.nu_estimate, fit_residual_m=log.fit_residual_m,
         sigma_e_m=log.sigma_e_m, final_sigma_e_m=log.sigma_e_m[-1] if log.sigma_e_m else None,
+        step_scale=log.step_scale, step_agreement=log.step_agreement,
         correction=scenario.vision.correction if s.correction is not None else None, reconstruction=s.reconstruction,
         model_refactorisations=s.estimator.models_built, true_error_m=true_err,
         true_rms_m=truth.true_rms_m if truth is not None else [],

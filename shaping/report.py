@@ -57,6 +57,8 @@ class ShapingReport:
     # posterior); the claim needs e + claim_sigmas * sigma_e under the threshold
     sigma_e_m: list
     final_sigma_e_m: float | None
+    step_scale: list  # the trust region's scale of the step bounds at each iteration (1: max_step_translation/rotation)
+    step_agreement: list  # the last step's actual over predicted drop of e (what the trust region judges)
     correction: str | None
     reconstruction: dict | None  # model_mesh.from_camera: what the camera measured
     model_refactorisations: int  # the model re-built with an identified material (a new factorisation each)

@@ -113,3 +113,34 @@ def test_no_setting_widens_the_hard_limits():
     assert (lim.q_lower >= plant.GetPositionLowerLimits()).all()
     assert (lim.q_upper <= plant.GetPositionUpperLimits()).all()
     assert (lim.v_max <= plant.GetVelocityUpperLimits()).all() and (lim.a_max <= HARD_ACCELERATION).all()
+
+
+def test_a_step_comes_to_rest_at_its_goal_without_hunting(arms):
+    """A 7 degree turn of each gripper, under way, from a posture the QP's
+    centering pulls away from (as after a few steps of a run): at the goal
+    the arms brake in the QP holding the pose, so the step is REACHED soon
+    after the motion's own time. (Braking in joint space alone moved the
+    grippers off the goal again: a limit cycle that took 1.6 s where 0.6 s
+    do, measured on sponge_bend_z's third step.)"""
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    q = q0 + np.array([0.044, 0., -0.103, -0.102, -0.194, -0.191, 0.226, -0.034, -0.012, 0.08, -0.103, 0.204, -0.182,
+                       -0.213])
+    v = np.array([0.007, -0.006, -0.026, -0.044, -0.145, -0.071, 0.145, -0.062, 0.047, 0.15, -0.046, 0.054, -0.146,
+                  -0.15])
+    goal = apply_pose_step(forward_kinematics(plant, plant.CreateDefaultContext(), q),
+                           np.r_[0, -0.005, 0, 0, 0, 0.12, 0, 0.005, 0, 0, 0, -0.12])
+    qs, vs, status, stuck = [q], [v], [], 0
+    for _ in range(300):
+        v, code, stuck = ik.step(q, v, goal, stuck)
+        q = np.clip(q + v * ik.period, ik.limits.q_lower, ik.limits.q_upper)
+        qs.append(q)
+        vs.append(v)
+        status.append(code)
+        if code == REACHED:
+            break
+    assert status[-1] == REACHED
+    _assert_within_limits(ik, np.array(qs), np.array(vs[1:]))
+    assert len(status) * ik.period < 0.8, len(status) * ik.period
+    err = pose_step(forward_kinematics(plant, plant.CreateDefaultContext(), qs[-1]), goal)
+    assert np.abs(err[[0, 1, 2, 6, 7, 8]]).max() < 1e-4 and np.abs(err[[3, 4, 5, 9, 10, 11]]).max() < 1e-3

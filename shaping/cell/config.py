@@ -374,6 +374,10 @@ class ControllerConfig:
     stall_iterations: int = 20
     max_step_translation: float = 0.01
     max_step_rotation_deg: float = 3.0
+    # The trust region (servo.trust_region): the step bounds above grow up to this many times while the
+    # steps do what the interaction matrix predicts, and shrink when they do not (never past 5 cm, 15 deg).
+    # 1: fixed bounds (the paper's)
+    max_step_scale: float = 4.0
     sample_translation: float = 0.02
     sample_rotation_deg: float = 10.0
     sample_max_stretch: float = 0.01
@@ -435,6 +439,8 @@ class ControllerConfig:
             raise ScenarioError(f"{at}.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
         if not 0 <= c.convergence_margin < 1:
             raise ScenarioError(f"{at}.convergence_margin must be in [0, 1), got {c.convergence_margin}")
+        if not (math.isfinite(c.max_step_scale) and 1 <= c.max_step_scale <= 10):
+            raise ScenarioError(f"{at}.max_step_scale must be in [1, 10], got {c.max_step_scale}")
         if not (math.isfinite(c.claim_sigmas) and 0 <= c.claim_sigmas <= 10):
             raise ScenarioError(f"{at}.claim_sigmas must be in [0, 10], got {c.claim_sigmas}")
         if c.observed_error_threshold is not None and not 0 < c.observed_error_threshold < 1:

@@ -44,6 +44,7 @@ MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, Moti
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
 # no scenario may ask the QP for more.
 HARD_ACCELERATION = 10.0
+REST_SPEED = 1e-3  # [rad/s] at its goal, an arm this slow (every joint) is at rest: the step is REACHED
 
 
 @dataclasses.dataclass
@@ -136,6 +137,16 @@ class DualArmDiffIk(LeafSystem):
         p.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
         p.set_joint_centering_gain(centering_gain * np.eye(nq))
         self._params = p
+        # at the goal: the same QP without the posture's pull, so that the arms come to rest holding the
+        # pose (joint-space braking alone moved the grippers off again: a limit cycle that kept a 4 cm
+        # step "moving" for 0.8 s at 0.1 mm from its goal)
+        hold = DifferentialInverseKinematicsParameters(nq, nq)
+        hold.set_time_step(period)
+        hold.set_joint_position_limits((limits.q_lower, limits.q_upper))
+        hold.set_joint_velocity_limits((-limits.v_max, limits.v_max))
+        hold.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
+        hold.set_joint_centering_gain(np.zeros((nq, nq)))
+        self._hold_params = hold
         # the hard limits themselves: the last clip before a command leaves
         self._hard = (arms_plant.GetPositionLowerLimits(), arms_plant.GetPositionUpperLimits(),
                       arms_plant.GetVelocityUpperLimits())
@@ -202,11 +213,21 @@ class DualArmDiffIk(LeafSystem):
         err = pose_error(X_cur, goal)
         lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
         ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
-        if lin < self.tol[0] and ang < self.tol[1]:
-            v_next = self.decelerate(v)
-            return v_next, REACHED if np.abs(v_next).max() < 1e-9 else MOVING, 0
+        at_goal = lin < self.tol[0] and ang < self.tol[1]
+        if at_goal and np.abs(v).max() < REST_SPEED:
+            return np.zeros_like(v), REACHED, 0
         V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed)
         J = stacked_jacobian(self._plant, self._ctx)
+        if at_goal:  # brake in the QP, holding the pose (no posture pull)
+            self._hold_params.set_nominal_joint_position(q)
+            result = DoDifferentialInverseKinematics(q, v, V, J, self._hold_params)
+            if result.status != DifferentialInverseKinematicsStatus.kSolutionFound or result.joint_velocities is None:
+                return self.decelerate(v), MOVING, 0
+            v_next = np.asarray(result.joint_velocities).ravel()
+            a_dt = self.limits.a_max * self.period
+            v_next = np.clip(v_next, np.maximum(-self.limits.v_max, v - a_dt), np.minimum(self.limits.v_max, v + a_dt))
+            v_next = np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)
+            return v_next, MOVING, 0
         self._params.set_nominal_joint_position(q if self._q_nominal is None else self._q_nominal)
         result = DoDifferentialInverseKinematics(q, v, V, J, self._params)
         if result.status != DifferentialInverseKinematicsStatus.kSolutionFound or result.joint_velocities is None:

@@ -218,6 +218,8 @@ class ServoLog:
     # the corrected model's uncertainty in e's norm (CloudCorrection's model_sigma), read where a claim
     # is in reach (e under twice the threshold); NaN elsewhere and where the model has no posterior
     sigma_e_m: list = dataclasses.field(default_factory=list)
+    step_scale: list = dataclasses.field(default_factory=list)  # the trust region's scale of the step bounds
+    step_agreement: list = dataclasses.field(default_factory=list)  # the last step's actual / predicted e drop
 
 
 @dataclasses.dataclass
@@ -236,6 +238,11 @@ class ServoState:
     motion_reached: bool = False  # the QP reported the last step made (not stuck, not timed out)
     log: ServoLog = dataclasses.field(default_factory=ServoLog)
     m_star: np.ndarray | None = None  # the target shape, when `target_shape` replaced the constructor's
+    # the trust region (`trust_region`): the step bounds' scale, and what the last step was predicted to do
+    step_scale: float = 1.0
+    e_before_step: float = float("nan")  # e where the last step started
+    e_predicted: float = float("nan")  # e the interaction matrix predicted after it
+    step_clipped: bool = False  # the last step was cut to the bounds (a larger one was wanted)
 
 
 class PcaServo(LeafSystem):
@@ -477,6 +484,12 @@ class PcaServo(LeafSystem):
             X_CM = X_MC.inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
         e = shape_error(m_seen, self._m_star_of(st))
+        agreement = np.nan
+        if st.commanded_step is not None:
+            st.step_scale, agreement = trust_region(st.step_scale, st.e_before_step, st.e_predicted, e,
+                                                    st.step_clipped, cfg)
+        st.log.step_scale.append(st.step_scale)
+        st.log.step_agreement.append(agreement)
         q = ShapeQuality() if quality is None else quality
         obs = np.array([np.nan, 0.0, 0.0]) if observed is None else observed
         seen = bool(np.isfinite(obs[0]))
@@ -540,10 +553,13 @@ class PcaServo(LeafSystem):
             return self._stop_settled(st, StopReason.STALLED)
         if st.iteration >= cfg.max_iterations:
             return self._stop_settled(st, StopReason.MAX_ITERATIONS)
-        dr = control_step(m, self._m_star_of(st), p, L_inv, self._gains, cfg.interpolation_steps)
-        dr = bound_step(dr, cfg.max_step_translation, np.radians(cfg.max_step_rotation_deg))
+        raw = control_step(m, self._m_star_of(st), p, L_inv, self._gains, cfg.interpolation_steps)
+        max_t, max_r = step_bounds(cfg, st.step_scale)
+        dr = bound_step(raw, max_t, max_r)
         if not np.isfinite(dr).all():
             return self._stop(st, StopReason.FAULT, X)
+        st.e_before_step, st.step_clipped = e, bool(np.linalg.norm(dr) < 0.999 * np.linalg.norm(raw))
+        st.e_predicted = predicted_error(m, self._m_star_of(st), p, st.window, dr)
         # The step is added to the last goal, not to the measured pose: under
         # the object's load the arms sit a little off their commands, and
         # re-basing on the measurement would undo that much of every step.
@@ -558,6 +574,47 @@ class PcaServo(LeafSystem):
         st.goal, st.commanded_step, st.step_start = goal, dr, X
         st.phase, st.t_phase = "moving", t
         st.iteration += 1
+
+
+# The trust region on the pose step (issue 24): the step bounds are
+# max_step_translation / max_step_rotation_deg times a scale that doubles
+# after a step that did what the interaction matrix predicted (its actual
+# drop of e at least GROW_AGREEMENT of the predicted one) and wanted more,
+# and halves after one that did not (under SHRINK_AGREEMENT, or made e
+# worse), within [MIN_STEP_SCALE, max_step_scale] and never past the hard
+# limits (HARD_STEP_TRANSLATION, HARD_STEP_ROTATION_DEG).
+GROW_AGREEMENT, SHRINK_AGREEMENT, MIN_STEP_SCALE = 0.75, 0.25, 0.5
+HARD_STEP_TRANSLATION, HARD_STEP_ROTATION_DEG = 0.05, 15.0
+
+
+def step_bounds(cfg: ControllerConfig, scale: float) -> tuple[float, float]:
+    """The pose step's bounds [m, rad] at a trust-region scale."""
+    return (min(cfg.max_step_translation * scale, HARD_STEP_TRANSLATION),
+            np.radians(min(cfg.max_step_rotation_deg * scale, HARD_STEP_ROTATION_DEG)))
+
+
+def predicted_error(m: np.ndarray, m_star: np.ndarray, p: Pca, window: DataWindow, dr: np.ndarray) -> float:
+    """e after the pose step dr as the window's interaction matrix predicts
+    it: the features move by L dr (L = Delta S Delta R^+, the forward map
+    of eq. 17-19), the shape by U L dr."""
+    S = p.U.T @ (window.M - p.mean[:, None])
+    L = np.diff(S, axis=1) @ np.linalg.pinv(window.dR, rcond=1e-6)
+    return shape_error(np.ravel(m) + p.U @ (L @ dr), m_star)
+
+
+def trust_region(scale: float, e_before: float, e_predicted: float, e_now: float, clipped: bool,
+                 cfg: ControllerConfig) -> tuple[float, float]:
+    """The step bounds' next scale and the last step's agreement (actual
+    over predicted drop of e; NaN when nothing was predicted)."""
+    predicted = e_before - e_predicted
+    if not (np.isfinite(predicted) and predicted > 1e-9 and np.isfinite(e_now)):
+        return scale, float("nan")
+    agreement = (e_before - e_now) / predicted
+    if agreement >= GROW_AGREEMENT and clipped:
+        scale = min(2.0 * scale, cfg.max_step_scale)
+    elif agreement < SHRINK_AGREEMENT:
+        scale = max(0.5 * scale, min(MIN_STEP_SCALE, cfg.max_step_scale))
+    return scale, float(agreement)
 
 
 def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
