@@ -418,3 +418,38 @@ def test_the_claim_is_bounded_by_the_models_uncertainty():
         st = servo.GetOutputPort("servo_state").Eval(ctx)
         assert (st.phase == "stopped") == stopped, (sigma, st.phase, st.stop_reason)
     assert st.stop_reason == "converged" and st.log.sigma_e_m == [2e-3, np.inf, 0.5e-3]
+
+
+def test_a_target_the_camera_cannot_confirm_stops_unconfirmed():
+    """At the target with the camera agreeing, but sigma_e keeps e + k
+    sigma_e over the threshold: after confirm_iterations measurements
+    without the bound improving the run stops `unconfirmed`, holding, and
+    claims nothing."""
+    from shaping.controller.diffik import REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0, confirm_iterations=3)
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)  # e = 0
+    phases = []
+    for _ in range(6):
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
+        servo.GetInputPort("model_sigma").FixValue(ctx, [1.5e-3])
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        phases.append(st.phase)
+        if st.phase == "stopped":
+            break
+    # the first sets the best bound, three more without improving it stop the run
+    assert phases[-1] == "stopped" and st.stop_reason == "unconfirmed" and len(st.log.estimated_error_m) == 4
+    # with the camera disagreeing, nothing is unconfirmed: the servo goes on
+    servo, _ = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    for _ in range(6):
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.01, 0.9, 500])
+        servo.GetInputPort("model_sigma").FixValue(ctx, [1.5e-3])
+        _tick(servo, ctx)
+    assert servo.GetOutputPort("servo_state").Eval(ctx).phase != "stopped"

@@ -355,6 +355,10 @@ class ControllerConfig:
     # size is sigma_e; the bound is the worst case (the model's error all
     # along the target's direction), which a Gaussian error rarely is.
     claim_sigmas: float = 1.0
+    # The model and the camera meet the target but the bound does not hold (sigma_e too large): after this
+    # many such measurements without the bound improving by 2 %, the run stops `unconfirmed` (no success)
+    # rather than servoing on: more steps do not teach the fit what the camera cannot see
+    confirm_iterations: int = 5
     # A model without a posterior (the paper's correction, camera off, a fit
     # the cloud contradicts) keeps the fixed margin as its floor: e <
     # (1 - convergence_margin) * error_threshold (measured: 0.015-0.02 m of
@@ -439,6 +443,8 @@ class ControllerConfig:
             raise ScenarioError(f"{at}.max_settle_time must be in [settle_time, 5] s, got {c.max_settle_time}")
         if not 0 <= c.convergence_margin < 1:
             raise ScenarioError(f"{at}.convergence_margin must be in [0, 1), got {c.convergence_margin}")
+        if c.confirm_iterations < 1:
+            raise ScenarioError(f"{at}.confirm_iterations must be at least 1, got {c.confirm_iterations}")
         if not (math.isfinite(c.max_step_scale) and 1 <= c.max_step_scale <= 10):
             raise ScenarioError(f"{at}.max_step_scale must be in [1, 10], got {c.max_step_scale}")
         if not (math.isfinite(c.claim_sigmas) and 0 <= c.claim_sigmas <= 10):

@@ -22,6 +22,10 @@ class StopReason(enum.StrEnum):
     STRESS_LIMIT = "stress_limit"
     INFEASIBLE_STEP = "infeasible_step"
     STALLED = "stalled"
+    # the model's e and the camera meet the target, but what the camera cannot see leaves the model uncertain:
+    # e + k sigma_e stayed over the threshold for controller.confirm_iterations measurements. Not a success
+    # (the object may well be there: nothing says so)
+    UNCONFIRMED = "unconfirmed"
     TARGET_UNREACHABLE = "target_unreachable"
     FAULT = "fault"  # no model shape (the FEM found no equilibrium), or the arms stopped short
     INTERRUPTED = "interrupted"  # Ctrl-C: the arms hold, the report is written

@@ -243,6 +243,10 @@ class ServoState:
     e_before_step: float = float("nan")  # e where the last step started
     e_predicted: float = float("nan")  # e the interaction matrix predicted after it
     step_clipped: bool = False  # the last step was cut to the bounds (a larger one was wanted)
+    # measurements where the model and the camera met the target but the bound did not hold: the best
+    # bound e + k sigma_e among them, and how many since it last improved
+    best_bound: float = float("inf")
+    unconfirmed_run: int = 0
 
 
 class PcaServo(LeafSystem):
@@ -533,6 +537,15 @@ class PcaServo(LeafSystem):
                 return self._stop_settled(st, StopReason.MODEL_CONVERGED)
             if observed_ok:
                 return self._stop_settled(st, StopReason.CONVERGED)
+        elif self._observe and observed_ok and e < cfg.error_threshold and np.isfinite(sigma):
+            # the object looks there, but its hidden side is not known well enough to claim it
+            bound = e + cfg.claim_sigmas * sigma
+            if bound < 0.98 * st.best_bound:
+                st.best_bound, st.unconfirmed_run = bound, 0
+            else:
+                st.unconfirmed_run += 1
+            if st.unconfirmed_run >= cfg.confirm_iterations:
+                return self._stop_settled(st, StopReason.UNCONFIRMED)
         if self._observe and st.blind_run >= self._max_blind:
             return self._stop_settled(st, StopReason.NO_OBSERVATION)
         if vm.max() > limit:
