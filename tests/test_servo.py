@@ -398,7 +398,7 @@ def test_the_claim_is_bounded_by_the_models_uncertainty():
     converge; once sigma_e is small, it does. Without a posterior (NaN) the
     fixed margin decides; an infinite sigma never converges."""
     from shaping.controller.diffik import REACHED
-    from shaping.controller.servo import claim_in_reach
+    from shaping.controller.stop_rules import claim_in_reach
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
     assert claim_in_reach(0.79e-3, np.nan, cfg) and not claim_in_reach(0.81e-3, np.nan, cfg)  # the 0.2 margin

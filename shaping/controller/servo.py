@@ -32,6 +32,7 @@ from shaping.controller.estimator import NO_MEMORY, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
+from shaping.controller.stop_rules import claim_in_reach, predicted_error, shape_error, step_bounds, trust_region
 
 # -- features and the inverse interaction matrix -------------------------------
 
@@ -74,11 +75,6 @@ def inverse_interaction(S: np.ndarray, dR: np.ndarray, rcond: float = 1e-6) -> n
     if dS.shape[1] != dR.shape[1]:
         raise ValueError(f"{dS.shape[1]} feature steps but {dR.shape[1]} pose steps")
     return dR @ np.linalg.pinv(dS, rcond=rcond)
-
-
-def shape_error(m: np.ndarray, m_star: np.ndarray) -> float:
-    """Task error e = ||m* - m|| over all node coordinates (eq. 28), m."""
-    return float(np.linalg.norm(np.ravel(m_star) - np.ravel(m)))
 
 
 def control_step(m: np.ndarray, m_star: np.ndarray, p: Pca, L_inv: np.ndarray, gains: np.ndarray,
@@ -587,58 +583,6 @@ class PcaServo(LeafSystem):
         st.goal, st.commanded_step, st.step_start = goal, dr, X
         st.phase, st.t_phase = "moving", t
         st.iteration += 1
-
-
-# The trust region on the pose step (issue 24): the step bounds are
-# max_step_translation / max_step_rotation_deg times a scale that doubles
-# after a step that did what the interaction matrix predicted (its actual
-# drop of e at least GROW_AGREEMENT of the predicted one) and wanted more,
-# and halves after one that did not (under SHRINK_AGREEMENT, or made e
-# worse), within [MIN_STEP_SCALE, max_step_scale] and never past the hard
-# limits (HARD_STEP_TRANSLATION, HARD_STEP_ROTATION_DEG).
-GROW_AGREEMENT, SHRINK_AGREEMENT, MIN_STEP_SCALE = 0.75, 0.25, 0.5
-HARD_STEP_TRANSLATION, HARD_STEP_ROTATION_DEG = 0.05, 15.0
-
-
-def step_bounds(cfg: ControllerConfig, scale: float) -> tuple[float, float]:
-    """The pose step's bounds [m, rad] at a trust-region scale."""
-    return (min(cfg.max_step_translation * scale, HARD_STEP_TRANSLATION),
-            np.radians(min(cfg.max_step_rotation_deg * scale, HARD_STEP_ROTATION_DEG)))
-
-
-def predicted_error(m: np.ndarray, m_star: np.ndarray, p: Pca, window: DataWindow, dr: np.ndarray) -> float:
-    """e after the pose step dr as the window's interaction matrix predicts
-    it: the features move by L dr (L = Delta S Delta R^+, the forward map
-    of eq. 17-19), the shape by U L dr."""
-    S = p.U.T @ (window.M - p.mean[:, None])
-    L = np.diff(S, axis=1) @ np.linalg.pinv(window.dR, rcond=1e-6)
-    return shape_error(np.ravel(m) + p.U @ (L @ dr), m_star)
-
-
-def trust_region(scale: float, e_before: float, e_predicted: float, e_now: float, clipped: bool,
-                 cfg: ControllerConfig) -> tuple[float, float]:
-    """The step bounds' next scale and the last step's agreement (actual
-    over predicted drop of e; NaN when nothing was predicted)."""
-    predicted = e_before - e_predicted
-    if not (np.isfinite(predicted) and predicted > 1e-9 and np.isfinite(e_now)):
-        return scale, float("nan")
-    agreement = (e_before - e_now) / predicted
-    if agreement >= GROW_AGREEMENT and clipped:
-        scale = min(2.0 * scale, cfg.max_step_scale)
-    elif agreement < SHRINK_AGREEMENT:
-        scale = max(0.5 * scale, min(MIN_STEP_SCALE, cfg.max_step_scale))
-    return scale, float(agreement)
-
-
-def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
-    """The model's part of the stop test (DESIGN "bounded claim"): a model
-    with a posterior (sigma_e finite) converges when e + k sigma_e is under
-    the threshold (k = claim_sigmas); one without (sigma NaN: camera off,
-    the paper's correction, a fit the cloud contradicts) at e < (1 -
-    convergence_margin) threshold. An infinite sigma never converges."""
-    if np.isnan(sigma):
-        return e < cfg.error_threshold * (1.0 - cfg.convergence_margin)
-    return e + cfg.claim_sigmas * sigma < cfg.error_threshold
 
 
 def copy_log(log: ServoLog) -> ServoLog:
