@@ -359,7 +359,7 @@ class ControllerConfig:
     # many such measurements without the bound improving by 2 %, the run stops `unconfirmed` (no success)
     # rather than servoing on: more steps do not teach the fit what the camera cannot see
     confirm_iterations: int = 5
-    # A model without a posterior (the paper's correction, camera off, a fit
+    # A model without a posterior (camera off, no cloud, a model
     # the cloud contradicts) keeps the fixed margin as its floor: e <
     # (1 - convergence_margin) * error_threshold (measured: 0.015-0.02 m of
     # corrected model against ground truth at 579 nodes, report key model_vs_truth_m).

@@ -353,8 +353,10 @@ class CloudCorrection(LeafSystem):
     `model_sigma` ([sigma_e] in metres) is the corrected model's
     uncertainty in eq. 28's norm, hidden side included
     (``CloudFit.uncertainty``), from the least-squares fit's posterior;
-    NaN where there is none (the paper's correction, no cloud, a fit the
-    cloud contradicts). It is computed only when read: the servo reads it
+    for the paper's correction, the same posterior about its corrected
+    shape at the configured material (its slices are no parameters of the
+    fit); NaN where there is none (no cloud, a model the cloud
+    contradicts). It is computed only when read: the servo reads it
     when a claim is in reach.
     `result` is the whole pass (a CorrectionResult, with what it took),
     for the controller's diagnostics. `object_cloud_W` is the cloud without the points farther than
@@ -447,15 +449,19 @@ class CloudCorrection(LeafSystem):
 
     def _calc_sigma(self, context, value):
         r = self._get(context)
-        fitted = r.status in (VisionStatus.FITTED, VisionStatus.KEPT, VisionStatus.ALIGNED)
-        if (self.params.correction != "least_squares" or not fitted or not r.explained
-                or not isinstance(r.memory, FitState) or len(r.cloud) < self.params.min_points
-                or not np.isfinite(r.corrected).all()):
+        if self.params.correction == "least_squares":
+            usable = r.status in (VisionStatus.FITTED, VisionStatus.KEPT, VisionStatus.ALIGNED)
+            state = r.memory if isinstance(r.memory, FitState) else None
+        else:  # the paper's slices: the fit's parameters about the corrected shape, at the configured material
+            usable = r.status in (VisionStatus.ALIGNED, VisionStatus.CORRECTED)
+            state = FitState.initial(self.params.fit.stations, self.fitter.nu_reference)
+        if (not usable or state is None or not r.explained or self._fem_for is None
+                or len(r.cloud) < self.params.min_points or not np.isfinite(r.corrected).all()):
             value.set_value(float("nan"))
             return
         X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
         try:
-            value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, r.memory, self._fem_for))
+            value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, state, self._fem_for))
         except FemError:
             value.set_value(float("inf"))  # no tangent at the corrected shape: nothing bounds it
 

@@ -65,8 +65,8 @@ def trust_region(scale: float, e_before: float, e_predicted: float, e_now: float
 def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
     """The model's part of the stop test (DESIGN "bounded claim"): a model
     with a posterior (sigma_e finite) converges when e + k sigma_e is under
-    the threshold (k = claim_sigmas); one without (sigma NaN: camera off,
-    the paper's correction, a fit the cloud contradicts) at e < (1 -
+    the threshold (k = claim_sigmas); one without (sigma NaN: camera off, no
+    cloud, a model the cloud contradicts) at e < (1 -
     convergence_margin) threshold. An infinite sigma never converges."""
     if np.isnan(sigma):
         return e < cfg.error_threshold * (1.0 - cfg.convergence_margin)
