@@ -339,3 +339,27 @@ def test_the_record_button_records_where_the_user_moved_the_sliders(tmp_path):
     d = pose_step(want, goal.X_WG)
     assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.002 and np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 0.5
     assert RECORD not in meshcat.GetButtonNames()
+
+
+def test_the_fitted_poses_are_solved_warm_when_rest_is_too_far():
+    """A stretched goal's fitted poses may have no equilibrium reachable
+    from rest in the solver's iterations while the fit's own small steps
+    found one: the plan's solve falls back to the fit's last shape (a
+    taught noodle stretch and the S-shaped noodle were refused 'no
+    equilibrium' before)."""
+    from shaping.controller.fem import FemError
+    from shaping.controller.target import solve_at
+
+    calls = []
+
+    def predict(X, correction, x0):
+        calls.append(x0)
+        if x0 is None:
+            raise FemError("did not converge from rest")
+        return x0 + 1.0, np.zeros(3)
+
+    x, _ = solve_at(predict, {}, None, np.zeros((2, 3)))
+    np.testing.assert_array_equal(x, np.ones((2, 3)))
+    assert calls[0] is None and calls[1] is not None  # from rest first: where that works nothing changes
+    with pytest.raises(FemError):
+        solve_at(predict, {}, None, None)

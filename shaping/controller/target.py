@@ -121,7 +121,9 @@ def fit_goal_poses(res: GoalResidual, predict, X0: dict, prior: float, max_nfev:
     """The gripper poses whose model shape is closest to the goal, by least
     squares from X0 with a prior of `prior` on the poses' change (module
     doc); `correction` solves the corrected model (a ShapeCorrection: what
-    the camera taught it). Returns (poses, cost)."""
+    the camera taught it). Returns (poses, cost, the last shape the fit
+    solved: a warm start for the solve at the poses found, which from rest
+    may not converge where the fit's small steps did)."""
     warm = [None]
 
     def residual(z):
@@ -135,7 +137,18 @@ def fit_goal_poses(res: GoalResidual, predict, X0: dict, prior: float, max_nfev:
         return np.r_[res.signed(x) / POINT_STD, z / prior]
 
     sol = least_squares(residual, np.zeros(12), diff_step=1e-3, max_nfev=max_nfev, x_scale=0.01)
-    return apply_pose_step(X0, sol.x / POSE_WEIGHTS), float(np.sum(sol.fun ** 2))
+    return apply_pose_step(X0, sol.x / POSE_WEIGHTS), float(np.sum(sol.fun ** 2)), warm[0]
+
+
+def solve_at(predict, X: dict, correction, warm: np.ndarray | None):
+    """The model at poses X: from rest, and if that finds no equilibrium,
+    from `warm` (a nearby solved shape). Raises FemError when neither does."""
+    try:
+        return predict(X, correction, None)
+    except FemError:
+        if warm is None:
+            raise
+        return predict(X, correction, warm)
 
 
 def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, starts: list,
@@ -150,13 +163,13 @@ def plan_goal(cell: CellModel, predict, goal: GoalShape, joint_margin: float, st
     prior = POSE_PRIOR_TAUGHT if goal.X_WG is not None else POSE_PRIOR_FREE
     best = None
     for X0 in starts:
-        X_fit, cost = fit_goal_poses(res, predict, X0, prior, max_nfev)
+        X_fit, cost, warm = fit_goal_poses(res, predict, X0, prior, max_nfev)
         if best is None or cost < best[0]:
-            best = (cost, X_fit)
+            best = (cost, X_fit, warm)
     X = best[1]
     rest = cell.model_mesh.nodes.copy()
     try:
-        m_star, vm = predict(X)
+        m_star, vm = solve_at(predict, X, None, best[2])
     except FemError as e:
         return TargetPlan(X, rest, 0.0, StopReason.TARGET_UNREACHABLE,
                           f"the model has no equilibrium at the poses closest to the goal ({e})", goal)
@@ -233,9 +246,9 @@ class GoalRefit(LeafSystem):
         correction = memory.correction()
         # a taught goal's poses were measured: the refit stays anchored there, as the plan was
         X0, prior = (self._taught, POSE_PRIOR_TAUGHT) if self._taught is not None else (st.X_WG, POSE_PRIOR_FREE)
-        X, _ = fit_goal_poses(self._res, self._predict, X0, prior, self._max_nfev, correction)
+        X, _, warm = fit_goal_poses(self._res, self._predict, X0, prior, self._max_nfev, correction)
         try:
-            m_star, _ = self._predict(X, correction, None)
+            m_star, _ = solve_at(self._predict, X, correction, warm)
         except FemError:
             m_star = None
         if m_star is None or not np.isfinite(m_star).all():  # keep the m* it has
