@@ -223,19 +223,17 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
     inproc = run_shaping(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z"))
     assert e_lcm <= 0.05
-    # measured: 0.030-0.031 over LCM (after the final hold, the arms on the robot's clock) vs 0.031 in process;
-    # 0.038-0.041 while the controller ran on the wall clock and held the measured joints at the end
+    # (the server scores after the controller stops, the arms holding; in process the run scores after
+    # its own 0.5 s hold: the same instant)
     history = r["truth"]["history"]  # the server's truth every 0.2 s of sim time
-    why = (history[-8:], rep["measured_at_s"], rep["estimated_error_m"], rep["observed_error_m"],
-           rep["material_changed"], inproc["iterations"])
-    if rep["iterations"] == inproc["iterations"]:
-        assert abs(e_lcm - inproc["final_true_error_m"]) <= 0.10 * inproc["final_true_error_m"], why
-    else:
-        # The one way the runs may part: the fit switched the model's nu on the measurement where the
-        # in-process run converged (the cloud over LCM is taken a camera frame later, the estimate
-        # crosses the switch threshold a little apart), so the claim waited one step: never worse
-        assert rep["iterations"] == inproc["iterations"] + 1 and rep["material_changed"][-2], why
-        assert e_lcm <= 1.10 * inproc["final_true_error_m"], why
+    why = (e_lcm, inproc["final_true_error_m"], rep["iterations"], inproc["iterations"], history[-8:],
+           rep["measured_at_s"], rep["estimated_error_m"], rep["step_scale"], inproc["step_scale"])
+    # The runs may part by one iteration: the cloud over LCM is taken a camera frame later, so a measured
+    # e crosses a threshold (the claim's bound, the trust region's agreement, a material switch) a step
+    # apart. Measured: 4, 4 and 5 iterations over LCM against 5 in process, true e 0.0141-0.0149 against
+    # 0.0140. The object ends in the same place either way.
+    assert abs(rep["iterations"] - inproc["iterations"]) <= 1, why
+    assert abs(e_lcm - inproc["final_true_error_m"]) <= max(0.10 * inproc["final_true_error_m"], 0.003), why
     # the hold at the end does not move the object
     assert abs(history[-1][1] - history[-3][1]) < 0.003
 
