@@ -261,7 +261,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     correction already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
@@ -269,7 +269,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     keep = d <= p.outlier_distance
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state)
+        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
     few = cloud if len(cloud) <= p.report_icp_points else \
         cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
     # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every

@@ -44,9 +44,19 @@ class StageDiagnostics(LeafSystem):
 
     def __init__(self):
         super().__init__()
-        self._fem = self.DeclareAbstractInputPort("fem_solution", AbstractValue.Make(None))
-        self._frame = self.DeclareAbstractInputPort("perceived_frame", AbstractValue.Make(None))
-        self._correction = self.DeclareAbstractInputPort("correction_result", AbstractValue.Make(None))
+        # typed defaults (Drake 1.58's AbstractValue.Make refuses None)
+        from pydrake.math import RigidTransform
+
+        from shaping.controller.correction import CorrectionResult
+        from shaping.controller.estimator import FemSolution, ShapeCorrection
+        from shaping.controller.perception import PerceivedFrame
+
+        empty = np.zeros((0, 3))
+        self._fem = self.DeclareAbstractInputPort(
+            "fem_solution", AbstractValue.Make(FemSolution(empty, np.zeros(0), np.zeros(0), False)))
+        self._frame = self.DeclareAbstractInputPort("perceived_frame", AbstractValue.Make(PerceivedFrame(empty)))
+        self._correction = self.DeclareAbstractInputPort("correction_result", AbstractValue.Make(
+            CorrectionResult(empty, RigidTransform(), float("nan"), float("nan"), 0, None, ShapeCorrection())))
         self.DeclareAbstractOutputPort("diagnostics", lambda: AbstractValue.Make(Diagnostics()), self._calc)
 
     def _calc(self, context, output) -> None:
