@@ -91,6 +91,17 @@ def desired_velocity(err: np.ndarray, dt: float, max_speed: float, max_angular_s
     return V * scale
 
 
+def _qp_parameters(nq: int, period: float, limits: DiffIkLimits, centering_gain: float):
+    """Drake's differential-IK parameters at the QP's limits."""
+    p = DifferentialInverseKinematicsParameters(nq, nq)
+    p.set_time_step(period)
+    p.set_joint_position_limits((limits.q_lower, limits.q_upper))
+    p.set_joint_velocity_limits((-limits.v_max, limits.v_max))
+    p.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
+    p.set_joint_centering_gain(centering_gain * np.eye(nq))
+    return p
+
+
 class DualArmDiffIk(LeafSystem):
     """Both arms' joint position commands that carry the grasp frames to the
     goal poses, through the differential-IK QP at `period` (see module doc).
@@ -130,23 +141,11 @@ class DualArmDiffIk(LeafSystem):
         self.max_speed, self.max_angular_speed = max_speed, max_angular_speed
         self.tol = (position_tolerance, angle_tolerance)
         nq = arms_plant.num_positions()
-        p = DifferentialInverseKinematicsParameters(nq, nq)
-        p.set_time_step(period)
-        p.set_joint_position_limits((limits.q_lower, limits.q_upper))
-        p.set_joint_velocity_limits((-limits.v_max, limits.v_max))
-        p.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
-        p.set_joint_centering_gain(centering_gain * np.eye(nq))
-        self._params = p
+        self._params = _qp_parameters(nq, period, limits, centering_gain)
         # at the goal: the same QP without the posture's pull, so that the arms come to rest holding the
         # pose (joint-space braking alone moved the grippers off again: a limit cycle that kept a 4 cm
         # step "moving" for 0.8 s at 0.1 mm from its goal)
-        hold = DifferentialInverseKinematicsParameters(nq, nq)
-        hold.set_time_step(period)
-        hold.set_joint_position_limits((limits.q_lower, limits.q_upper))
-        hold.set_joint_velocity_limits((-limits.v_max, limits.v_max))
-        hold.set_joint_acceleration_limits((-limits.a_max, limits.a_max))
-        hold.set_joint_centering_gain(np.zeros((nq, nq)))
-        self._hold_params = hold
+        self._hold_params = _qp_parameters(nq, period, limits, 0.0)
         # the hard limits themselves: the last clip before a command leaves
         self._hard = (arms_plant.GetPositionLowerLimits(), arms_plant.GetPositionUpperLimits(),
                       arms_plant.GetVelocityUpperLimits())
@@ -223,11 +222,7 @@ class DualArmDiffIk(LeafSystem):
             result = DoDifferentialInverseKinematics(q, v, V, J, self._hold_params)
             if result.status != DifferentialInverseKinematicsStatus.kSolutionFound or result.joint_velocities is None:
                 return self.decelerate(v), MOVING, 0
-            v_next = np.asarray(result.joint_velocities).ravel()
-            a_dt = self.limits.a_max * self.period
-            v_next = np.clip(v_next, np.maximum(-self.limits.v_max, v - a_dt), np.minimum(self.limits.v_max, v + a_dt))
-            v_next = np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)
-            return v_next, MOVING, 0
+            return self._within_limits(np.asarray(result.joint_velocities).ravel(), v, q), MOVING, 0
         self._params.set_nominal_joint_position(q if self._q_nominal is None else self._q_nominal)
         result = DoDifferentialInverseKinematics(q, v, V, J, self._params)
         if result.status != DifferentialInverseKinematicsStatus.kSolutionFound or result.joint_velocities is None:
@@ -237,9 +232,11 @@ class DualArmDiffIk(LeafSystem):
             v_next = np.asarray(result.joint_velocities).ravel()
             progress = float(V @ (J @ v_next)) / max(float(V @ V), 1e-300)
             stuck = stuck + 1 if progress < 0.01 else 0
-        # The QP solver meets its constraints to a tolerance; clip so that the
-        # limits hold exactly (velocity, acceleration, and position next tick).
+        return self._within_limits(v_next, v, q), STUCK if stuck >= 10 else MOVING, stuck
+
+    def _within_limits(self, v_next: np.ndarray, v: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The QP solver meets its constraints to a tolerance; clip so that the
+        limits hold exactly (velocity, acceleration, and position next tick)."""
         a_dt = self.limits.a_max * self.period
         v_next = np.clip(v_next, np.maximum(-self.limits.v_max, v - a_dt), np.minimum(self.limits.v_max, v + a_dt))
-        v_next = np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)
-        return v_next, STUCK if stuck >= 10 else MOVING, stuck
+        return np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)

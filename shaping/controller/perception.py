@@ -61,7 +61,6 @@ class ObjectHue:
     center: float
     halfwidth: float
     value_lo: float = 0.0
-    value_hi: float = 255.0
 
 
 class PerceptionError(ValueError):
@@ -188,7 +187,7 @@ def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: Percepti
     v_idx, u_idx = np.nonzero(region)
     px = hsv[v_idx, u_idx]
     keep = ((hue_distance(px[:, 0], hue.center) <= hue.halfwidth) & (px[:, 1] >= p.min_saturation)
-            & (px[:, 2] >= hue.value_lo) & (px[:, 2] <= hue.value_hi))
+            & (px[:, 2] >= hue.value_lo))
     out = np.zeros(region.shape, bool)
     out[v_idx[keep], u_idx[keep]] = True
     return out
