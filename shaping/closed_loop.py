@@ -297,11 +297,7 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     if s.hardware is not None:
         s.hardware.hold(station, st_ctx)
     elif truth is not None and not interrupted:  # the final score waits for the object, the arms holding
-        from shaping.sim.scoring import SCORING_HOLD_S
-
-        simulator.clear_monitor()
-        simulator.AdvanceTo(root.get_time() + SCORING_HOLD_S)
-        truth.settled(st_ctx)
+        truth.hold_and_score(simulator, st_ctx)
     state: ServoState = servo.GetOutputPort("servo_state").Eval(servo_ctx)
     stop = StopReason.INTERRUPTED if interrupted else (
         StopReason.FAULT if failure else (state.stop_reason or StopReason.SIM_TIME_LIMIT))
@@ -375,7 +371,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
                 threshold = cfg.error_threshold / np.sqrt(s.cell.model_mesh.num_nodes)
     final_true = true_err[-1] if true_err else None
     at_stop = final_true
-    if truth is not None and truth.final_true_error_m is not None:  # after the hold (SCORING_HOLD_S)
+    if truth is not None and truth.final_true_error_m is not None:  # after the hold (GroundTruthMonitor.hold_and_score)
         final_true = truth.final_goal_error_m if goal is not None else truth.final_true_error_m
     iter_wall = np.diff(log.wall_s) * 1e3 if len(log.wall_s) > 1 else []
     timing = {
@@ -406,7 +402,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         final_true_error_m=final_true,
         final_true_rms_m=(truth.final_true_rms_m if truth.final_true_rms_m is not None else truth.true_rms_m[-1])
         if truth is not None and truth.true_rms_m else None,
-        true_error_at_stop_m=at_stop, scoring_hold_s=_hold_of(truth),
+        true_error_at_stop_m=at_stop, scoring_hold_s=truth.hold_s if truth is not None else None,
         max_von_mises_pa=max(log.max_von_mises_pa) if log.max_von_mises_pa else None,
         target_max_von_mises_pa=s.plan.max_von_mises_pa, von_mises_limit_pa=cfg.von_mises_limit,
         min_joint_limit_margin_rad=least_margin, explained_variance_k=log.explained_variance,
@@ -421,12 +417,6 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         timing_ms=timing, stages_s=_stages(stage, timing["iteration"]["median"]),
         **_correction_passes(stage, s.correction is not None),
         **({"estimator_error": _fem_error(state)} if _fem_error(state) else {}), **goal_keys)
-
-
-def _hold_of(truth) -> float | None:
-    from shaping.sim.scoring import SCORING_HOLD_S
-
-    return SCORING_HOLD_S if truth is not None and truth.final_true_error_m is not None else None
 
 
 def _refits(s: ShapingSetup, root) -> int:

@@ -140,19 +140,23 @@ class GroundTruthMonitor:
         self.true_rms_m: list[float] = []
         self.model_vs_truth_m: list[float] = []
         self.true_goal_error_m: list[float] = []  # with a goal shape: the plant against the goal (GoalScoring)
-        # after the hold that ends a run (`settled`); None until then
+        # after the hold that ends a run (`hold_and_score`); None until then
         self.final_true_error_m: float | None = None
         self.final_true_rms_m: float | None = None
         self.final_goal_error_m: float | None = None
+        self.hold_s: float | None = None
 
-    def settled(self, station_context) -> None:
-        """Scores the object once more, after the run's hold (the object
-        settled with the arms still): `final_*`, the instant both the
-        runner and the LCM server (its truth report, after the controller
-        stops) score."""
+    def hold_and_score(self, simulator, station_context) -> None:
+        """Holds the arms still for SCORING_HOLD_S (the servo has stopped and
+        its goals hold), then scores the object once more: `final_*`, the
+        instant both the runner and the LCM server (its truth report, after
+        the controller stops) score."""
+        simulator.clear_monitor()
+        simulator.AdvanceTo(simulator.get_context().get_time() + SCORING_HOLD_S)
         gt = self._port.Eval(station_context)
         self.final_true_error_m, self.final_true_rms_m = self.scoring.true_error(gt, self._m_star)
         self.final_goal_error_m = self.goal.error(gt) if self.goal is not None else None
+        self.hold_s = SCORING_HOLD_S
 
     def record(self, station_context, model_shape: np.ndarray) -> float:
         """Scores one measurement; returns its true error [m]."""
