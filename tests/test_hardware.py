@@ -61,11 +61,13 @@ class _Robot:
 
 def _gate_sim(timeout=0.05):
     from pydrake.manipulation import IiwaStatusReceiver
-    from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
+    from pydrake.systems.lcm import LcmSubscriberSystem
+
+    from shaping.hardware.lcm_station import LcmPump
 
     lcm = DrakeLcm("memq://")
     b = DiagramBuilder()
-    b.AddSystem(LcmInterfaceSystem(lcm))
+    b.AddSystem(LcmPump(lcm))
     sub = b.AddSystem(LcmSubscriberSystem.Make("STATUS", drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True))
     rec = b.AddSystem(IiwaStatusReceiver(7))
     b.Connect(sub.get_output_port(), rec.get_input_port())

@@ -38,7 +38,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
 from pydrake.manipulation import IiwaStatusReceiver, kIiwaLcmStatusPeriod
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
+from pydrake.systems.lcm import LcmSubscriberSystem
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmImageArrayToImages
 
 from shaping.cell.buses import LcmBusSet, arm_bus
@@ -73,6 +73,29 @@ class ArrivalClock:
         return time.monotonic() - self.last
 
 
+class LcmPump(LeafSystem):
+    """Handles one bus's LCM messages every `period` (the FRI's 5 ms), from
+    a Python event: the station's stand-in for Drake's LcmInterfaceSystem.
+
+    Why not Drake's: the station's clocks (ArrivalClock, RobotClock) are
+    Python handlers, and Drake 1.58's bindings (nanobind) run a Python
+    handler without the interpreter lock when C++ code pumps the LCM inside
+    `Simulator.AdvanceTo`: a segfault at the first status. Pumped from a
+    Python event, the handlers run with the lock held, on both Drakes. The
+    latency is the same: LcmInterfaceSystem pumps once a step, and the
+    station's steps are its gates' 5 ms ticks; `ArrivalClock.age` pumps too.
+    The subscribers see what was pumped at their next update (Drake's
+    LcmSubscriberSystem schedules one as soon as a message is in)."""
+
+    def __init__(self, lcm, period: float = kIiwaLcmStatusPeriod):
+        super().__init__()
+        self._lcm = lcm
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._pump)
+
+    def _pump(self, context) -> None:
+        self._lcm.HandleSubscriptions(0)
+
+
 class RobotClock:
     """The robot's own clock: the `utime` of the arm's latest
     `lcmt_iiwa_status` (the FRI driver's time; the simulated cell's sim
@@ -96,6 +119,13 @@ class RobotClock:
         self._lcm.HandleSubscriptions(timeout_ms)
 
 
+# The gate's start (state[9]): no status yet; a status seen by the clock (the
+# subscriber takes it at its next update, which may come after this tick:
+# the clock can see a message first when its pump runs inside the gate's
+# update); started from the measured joints one tick later.
+_WAITING, _SEEN, _STARTED = 0.0, 0.5, 1.0
+
+
 class IiwaCommandGate(LeafSystem):
     """One arm's commands to the robot, published only when safe (module
     doc). Every `period` (the FRI's 5 ms) it takes the commanded position,
@@ -115,7 +145,8 @@ class IiwaCommandGate(LeafSystem):
 
     State: [q_last (7), t_change, fault, started] and the fault's words
     (`fault_detail`, for the report). Before the first
-    status nothing is published; then q_last starts at the measured joints.
+    status nothing is published; one tick after it q_last starts at the
+    measured joints.
     A step of |dq| is allowed when |dq| <= v_max * min(t - t_change,
     `max_step_time`) * 1.05 per joint (t_change: when the published command
     last changed; `max_step_time`: the controller's QP period)."""
@@ -168,13 +199,15 @@ class IiwaCommandGate(LeafSystem):
         x = np.array(context.get_discrete_state(self._state).value())
         detail = ""
         t = context.get_time()
-        if x[8] == RobotFault.NONE and x[9] and self._clock.age() > self._timeout:
+        if x[8] == RobotFault.NONE and x[9] == _STARTED and self._clock.age() > self._timeout:
             x[8] = RobotFault.STATUS_TIMEOUT
             detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
         if x[8] == RobotFault.NONE:
-            if not x[9]:
-                if self._clock.count > 0:  # the first status: start from where the arm is
-                    x[:7], x[7], x[9] = self._meas.Eval(context), t, 1.0
+            if x[9] == _SEEN:  # a tick after the first status: the subscriber has it, start where the arm is
+                x[:7], x[7], x[9] = self._meas.Eval(context), t, _STARTED
+            elif x[9] == _WAITING:
+                if self._clock.count > 0:
+                    x[9] = _SEEN
             elif self._q.HasValue(context):
                 q = np.asarray(self._q.Eval(context), float)
                 why = self.check(q, x[:7], t - x[7])
@@ -198,7 +231,7 @@ class IiwaCommandGate(LeafSystem):
 
     def _publish(self, context):
         x = context.get_discrete_state(self._state).value()
-        if x[9] and x[8] != RobotFault.STATUS_TIMEOUT:
+        if x[9] == _STARTED and x[8] != RobotFault.STATUS_TIMEOUT:
             self._send(x[:7], float(self._time.Eval(context)[0]))
 
     def hold(self, context, repeats: int = 5) -> None:
@@ -210,7 +243,7 @@ class IiwaCommandGate(LeafSystem):
         that much again (measured over LCM on the default task: the true e
         went from 0.032 to 0.040 m after such a hold)."""
         x = context.get_discrete_state(self._state).value()
-        if not x[9] or self._clock.age() > self._timeout:
+        if x[9] != _STARTED or self._clock.age() > self._timeout:
             return
         q = np.array(x[:7], float)
         if not np.isfinite(q).all():
@@ -301,7 +334,7 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     buses = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
     builder = DiagramBuilder()
     for i, bus_lcm in enumerate(buses.unique()):
-        builder.AddSystem(LcmInterfaceSystem(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
+        builder.AddSystem(LcmPump(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
     arms = make_arms_plant(scenario.station.directives_file)
     limits = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
     worst = builder.AddSystem(WorstFault(len(SIDES)))
