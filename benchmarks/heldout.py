@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -36,68 +37,11 @@ from provenance import provenance
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-OBJECTS = ("sponge", "thin_convoluted_foam", "foam_noodle")
-KINDS = ("bending", "torsion", "compression", "stretching", "mix")
+sys.path.insert(0, str(ROOT))
 
-
-def _target(kind: str, obj: str, rng: np.random.Generator) -> dict:
-    """Gripper displacements (left, right) for one deformation kind."""
-    s = rng.choice([-1.0, 1.0])
-    t_l, r_l, t_r, r_r = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-    rod = obj == "foam_noodle"
-    if kind == "bending":
-        ang = s * rng.uniform(8, 20)
-        axis = 2 if rod or rng.random() < 0.5 else 0  # in plane (about z) or out of plane (about x)
-        r_l[axis], r_r[axis] = ang, -ang
-        shorten = rng.uniform(0.002, 0.01)
-        t_l[1], t_r[1] = -shorten, shorten
-        if rod:  # a rod bends out of plane too: ends up and down
-            dz = rng.uniform(0.0, 0.04) * s
-            t_l[2], t_r[2] = dz, -dz
-    elif kind == "torsion":
-        ang = s * rng.uniform(8, 20)
-        r_l[1], r_r[1] = ang, -ang
-    elif kind == "compression":
-        c = rng.uniform(0.005, 0.02) if not rod else rng.uniform(0.003, 0.01)
-        t_l[1], t_r[1] = -c, c
-        tilt = s * rng.uniform(0, 15)  # with a tilt, as the paper's compression-with-rotation
-        r_l[0], r_r[0] = tilt, -tilt
-        if rod:  # a pure push buckles a rod: bend it as it is pushed
-            r_l[2], r_r[2] = 10.0 * s, 10.0 * s
-    elif kind == "stretching":
-        c = rng.uniform(0.003, 0.01)
-        t_l[1], t_r[1] = c, -c
-    else:  # a mix of all, smaller each
-        ang = rng.uniform(-12, 12, 3)
-        r_l, r_r = ang.copy(), -ang.copy()
-        if rod:
-            r_l[1], r_r[1] = 0.0, 0.0
-        t = rng.uniform(-0.01, 0.01, 3)
-        t_l, t_r = t.copy(), -t.copy()
-        t_l[1] = -abs(t_l[1]) if rng.random() < 0.5 else abs(t_l[1]) * 0.5
-        t_r[1] = -t_l[1]
-    fmt = lambda v: "[" + ", ".join(f"{x:.4f}" for x in v) + "]"  # noqa: E731
-    return {"left": {"translation": fmt(t_l), "rpy_deg": fmt(r_l)},
-            "right": {"translation": fmt(t_r), "rpy_deg": fmt(r_r)}}
-
-
-def task(i: int, attempt: int) -> tuple[str, dict]:
-    rng = np.random.default_rng([2026, i, attempt])
-    obj = OBJECTS[i % len(OBJECTS)]
-    kind = KINDS[(i // len(OBJECTS)) % len(KINDS)]
-    E = float(np.exp(rng.uniform(np.log(3e4), np.log(3e5))))
-    nu = float(rng.uniform(0.2, 0.45))
-    rho = float(rng.uniform(10, 60))
-    tg = _target(kind, obj, rng)
-    # the foams' egg-crate face needs a finer plant mesh to be rendered (as in diagrams/table4.yaml)
-    plant_nodes = 400
-    text = (f"{{object: {{kind: {obj}}}, plant_mesh: {{target_nodes: {plant_nodes}}}, "
-            f"plant_material: {{youngs_modulus: {E:.6g}, poissons_ratio: {nu:.4f}, mass_density: {rho:.3f}, "
-            f"mass_damping: 5.0, stiffness_damping: 0.01}}, "
-            f"camera: {{depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}}, random_seed: {i}, "
-            f"target: {{left: {{translation: {tg['left']['translation']}, rpy_deg: {tg['left']['rpy_deg']}}}, "
-            f"right: {{translation: {tg['right']['translation']}, rpy_deg: {tg['right']['rpy_deg']}}}}}}}")
-    return text, {"object": obj, "kind": kind, "E": E, "nu": nu, "rho": rho, "target": tg}
+# The draws live in the package (shaping.suites), so `shaping-evaluate --suite heldout` runs the same tasks.
+from shaping.suites import HELDOUT_KINDS as KINDS, HELDOUT_OBJECTS as OBJECTS  # noqa: E402,F401
+from shaping.suites import heldout_task as task, overlay_onto  # noqa: E402,F401
 
 
 def run_task(i: int, overlay: str = "") -> dict:
@@ -124,19 +68,6 @@ def run_task(i: int, overlay: str = "") -> dict:
                 sim_time_s=r["sim_time_s"], wall_time_s=time.perf_counter() - t0,
                 correc_ms=r["stages_s"]["CORREC"] * 1e3)
     return meta
-
-
-def overlay_onto(text: str, overlay: str) -> str:
-    """Two YAML flow mappings merged (the overlay's keys win at the top level)."""
-    import yaml
-
-    a, b = yaml.safe_load(text), yaml.safe_load(overlay)
-    for k, v in b.items():
-        if isinstance(v, dict) and isinstance(a.get(k), dict):
-            a[k].update(v)
-        else:
-            a[k] = v
-    return yaml.safe_dump(a, default_flow_style=True)
 
 
 def main() -> None:

@@ -177,9 +177,13 @@ def strict_json(value):
 def write_report(path: Path, report) -> None:
     """Writes a report (a `ShapingReport` or a dict) as strict JSON,
     atomically: a reader sees the old file or the whole new one."""
+    write_text_atomically(path, json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n")
+
+
+def write_text_atomically(path: Path, text: str) -> None:
+    """Writes text through a temporary file beside `path` and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n"
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(text)

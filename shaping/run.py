@@ -1,11 +1,12 @@
-#!/usr/bin/env python3
-"""Runs a shaping scenario on the simulated dual-arm station.
+"""Runs a shaping scenario on the simulated dual-arm station (or the real
+cell with --hardware): the `shaping-run` command; `run_diagram.py` in a
+checkout is the same.
 
-    python run_diagram.py                                   # the default demo: bend the sponge
-    python run_diagram.py --scenario_name sponge_torsion --report out/report.json
-    python run_diagram.py --scenario_file diagrams/station.yaml --scenario_name noodle_wave
-    python run_diagram.py --scenario_text "{controller: {num_samples: 25}}" --no-meshcat
-    python run_diagram.py --scenario_name noodle_out_of_plane --reconstruct --no-meshcat   # the model from the camera
+    shaping-run                                             # the default demo: bend the sponge
+    shaping-run --scenario_name sponge_torsion --report out/report.json --html out/run.html
+    shaping-run --scenario_file diagrams/station.yaml --scenario_name noodle_wave
+    shaping-run --scenario_text "{controller: {num_samples: 25}}" --no-meshcat
+    shaping-run --scenario_name noodle_out_of_plane --reconstruct --no-meshcat   # the model from the camera
 
 A scenario with a `target` is shaped in closed loop: the controller reads
 the measured joints, predicts the object's shape with its FEM model, servos
@@ -15,7 +16,9 @@ threshold or it stops for a stated reason. A scenario with a
 `scripted_motion` plays it open loop. Meshcat (localhost) shows the plant's
 object (yellow), the controller's estimate (blue wireframe) and the target
 (red wireframe); the camera's last frame is saved as a PNG with the target
-(red) and estimate (blue) nodes drawn on it.
+(red) and estimate (blue) nodes drawn on it. `--html FILE` writes the whole
+recorded run as one self-contained HTML page (Drake's Meshcat.StaticHtml):
+it opens in a browser with no server, to share.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-DEFAULT_FILE = HERE / "diagrams" / "shaping.yaml"
+from shaping.scenarios import scenario_path
+
+DEFAULT_FILE = scenario_path("shaping.yaml")
 DEFAULT_NAME = "sponge_bend_z"
 
 
@@ -51,6 +55,16 @@ def _check_writable(path: Path) -> None:
         path.unlink()
 
 
+def save_html(meshcat, path: Path) -> int:
+    """The run's Meshcat scene and recorded animation as one self-contained
+    HTML file (no server needed to open it); returns its size in bytes."""
+    from shaping.report import write_text_atomically
+
+    html = meshcat.StaticHtml()
+    write_text_atomically(path, html)
+    return len(html)
+
+
 def _stop_on_signals() -> None:
     """Ctrl-C (SIGINT) and a process manager's stop (SIGTERM) both end a run
     as Ctrl-C does: the arms hold and the report of what ran is kept.
@@ -72,7 +86,8 @@ def main(argv=None) -> int:
     reason); 2 bad input (scenario, flags, an unwritable report path); 1 an
     internal error."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario_file", default=None, help=f"scenario YAML (default {DEFAULT_FILE.relative_to(HERE)})")
+    ap.add_argument("--scenario_file", default=None, help="scenario YAML (default: the packaged shaping.yaml, "
+                                                          "diagrams/shaping.yaml in a checkout)")
     ap.add_argument("--scenario_name", default=None, help=f"scenario in the file (default {DEFAULT_NAME})")
     ap.add_argument("--scenario_text", default="{}", help="YAML overlay applied on top of the scenario")
     ap.add_argument("--meshcat", dest="meshcat", action="store_true", default=True, help="show in Meshcat (default)")
@@ -89,6 +104,9 @@ def main(argv=None) -> int:
     ap.add_argument("--plots", default=None,
                     help="PNG of the errors per iteration and stage timings (default: beside the report, else "
                          "out/errors.png; '' for none)")
+    ap.add_argument("--html", default=None,
+                    help="write the run's Meshcat animation here as one self-contained HTML file (opens with no "
+                         "server; works with --no-meshcat too)")
     ap.add_argument("--quiet", action="store_true", help="no progress line per iteration")
     ap.add_argument("--hardware", action="store_true",
                     help="drive the real cell over LCM (the scenario's hardware keys; see README: Running on your robot)")
@@ -130,19 +148,21 @@ def main(argv=None) -> int:
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.report:
-        try:
-            _check_writable(Path(args.report))
-        except OSError as e:
-            print(f"error: cannot write the report to {args.report}: {e.strerror or e}", file=sys.stderr)
-            return EXIT_BAD_INPUT
+    for what, path in (("the report", args.report), ("the HTML replay", args.html)):
+        if path:
+            try:
+                _check_writable(Path(path))
+            except OSError as e:
+                print(f"error: cannot write {what} to {path}: {e.strerror or e}", file=sys.stderr)
+                return EXIT_BAD_INPUT
     meshcat = None
-    if args.meshcat:
+    if args.meshcat or args.html:  # --html records into a Meshcat of its own (localhost) even without a viewer
         meshcat = make_meshcat()
-        print(f"Meshcat: {meshcat.web_url()}", flush=True)
-    rate = args.realtime_rate if args.realtime_rate is not None else (1.0 if meshcat else 0.0)
+        if args.meshcat:
+            print(f"Meshcat: {meshcat.web_url()}", flush=True)
+    rate = args.realtime_rate if args.realtime_rate is not None else (1.0 if args.meshcat else 0.0)
     if args.pick_target:
-        if meshcat is None:
+        if not args.meshcat:
             print("error: --pick_target needs Meshcat (drop --no-meshcat)", file=sys.stderr)
             return 2
         scenario = pick_target(scenario, meshcat)
@@ -194,6 +214,8 @@ def main(argv=None) -> int:
     if args.report:
         write_report(Path(args.report), report)
         print(f"report: {args.report}")
+    if args.html:
+        print(f"HTML replay: {args.html} ({save_html(meshcat, Path(args.html)) / 1e6:.1f} MB)")
     if scenario.target is not None:
         plots = args.plots
         if plots is None:
@@ -205,7 +227,7 @@ def main(argv=None) -> int:
     keep_open = args.keep_open
     if keep_open is None:  # a newcomer at a terminal gets time to open the page; scripts and CI do not wait
         keep_open = sys.stdin.isatty() and sys.stdout.isatty()
-    if meshcat is not None and keep_open:
+    if args.meshcat and keep_open:
         print(f"Meshcat is serving the run's replay at {meshcat.web_url()} (use the page's animation "
               "controls to play it again); Ctrl-C to stop.", flush=True)
         try:

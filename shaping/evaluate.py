@@ -1,0 +1,246 @@
+"""Evaluates methods side by side on a suite of tasks: `shaping-evaluate`.
+
+    shaping-evaluate --suite table4 --methods default camera_off paper --out out/eval
+    shaping-evaluate --suite heldout --count 10 --methods default --out out/heldout --workers 2
+    shaping-evaluate --suite my_tasks.yaml --methods default --out out/mine --resume
+
+Every (task, method) pair is one run of the closed loop in simulation, in
+its own worker process (`--workers`, each single-threaded as
+`shaping.controller.threads` sets), scored on ground truth. A method is a
+product setting, a scenario overlay on every task (`METHODS`). The task
+function (`run_pair`) takes plain data (the task's scenario text and the
+method's name) and returns the report, nothing global.
+
+Results stream to `OUT/results.jsonl` as each run ends, one report per line
+with its `suite`, `task`, `object` and `method` (flushed and synced: a
+crash or a kill loses at most the runs in flight); `--resume` keeps what is
+there and runs only the rest. At the end: `OUT/summary.json` (per method:
+tasks, true_success, claimed, false_successes, missed claims, final true
+error median and p90, median iterations and task time over the kinematic
+bound; also per object kind) and `OUT/summary.png`.
+
+Exit status: 0 when every run ran (whatever its outcome) and no method
+claimed a false success; 3 when a method claimed a false success; 1 when a
+run failed with an error (its row says which); 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from shaping.report import strict_json, write_text_atomically
+from shaping.suites import SUITES, Task, load_task, suite_tasks
+
+# The methods (product settings) compared: each an overlay on every task.
+METHODS = {
+    "default": "{}",  # the camera-corrected FEM servo (least-squares correction of the whole cloud)
+    "paper": "{vision: {correction: paper}}",  # the paper's ICP and slice correction
+    "camera_off": "{vision: {enabled: false}}",  # the FEM model alone (never claims: a blind run)
+}
+# The report's keys each results row keeps (the per-iteration arrays make the rest large).
+ROW_KEYS = ("scenario", "object", "success", "true_success", "stop_reason", "stop_detail", "iterations",
+            "final_estimated_error_m", "final_observed_error_m", "final_true_error_m", "error_threshold_m",
+            "observed_error_threshold_m", "final_sigma_e_m", "task_time_ratio", "sim_time_s", "wall_time_s",
+            "estimated_error_m", "observed_error_m", "true_error_m")
+EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FALSE_SUCCESS = 0, 1, 2, 3
+
+
+def run_pair(task: dict, method: str) -> dict:
+    """Runs one task (a `Task` as a dict) with one method; returns its row:
+    the report's main keys, the task, the method and the scenario text that
+    ran. An error is a row with `error` (the run is not lost silently)."""
+    from shaping.controller import threads
+
+    threads.configure()
+    from shaping.closed_loop import run_shaping
+
+    t = Task(**task)
+    row = {"suite": t.suite, "task": t.name, "object": t.object, "method": method}
+    t0 = time.perf_counter()
+    try:
+        scenario, setup, text = load_task(t, METHODS[method])
+        report = run_shaping(scenario, t.name, setup=setup, progress=False)
+        row.update({k: report[k] for k in ROW_KEYS if k in report}, scenario_text=text)
+    except Exception as e:  # one broken task must not take the evaluation with it
+        row.update(error=f"{type(e).__name__}: {e}")
+    row["worker_wall_s"] = time.perf_counter() - t0
+    return strict_json(row)
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The complete rows of a results file; a line cut short by a kill is dropped."""
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and "task" in row and "method" in row:
+                rows.append(row)
+    return rows
+
+
+def _summary_of(rows: list[dict]) -> dict:
+    ran = [r for r in rows if "error" not in r]
+    true_e = [r["final_true_error_m"] for r in ran if r.get("final_true_error_m") is not None]
+    ratio = [r["task_time_ratio"] for r in ran if r.get("task_time_ratio") is not None]
+    return {
+        "tasks": len(rows), "errors": len(rows) - len(ran),
+        "true_success": sum(bool(r.get("true_success")) for r in ran),
+        "claimed": sum(bool(r.get("success")) for r in ran),
+        "false_successes": sum(bool(r.get("success")) and not r.get("true_success") for r in ran),
+        "missed_claims": sum(bool(r.get("true_success")) and not r.get("success") for r in ran),
+        "final_true_error_median_m": float(np.median(true_e)) if true_e else None,
+        "final_true_error_p90_m": float(np.percentile(true_e, 90)) if true_e else None,
+        "iterations_median": float(np.median([r["iterations"] for r in ran])) if ran else None,
+        "task_time_ratio_median": float(np.median(ratio)) if ratio else None,
+    }
+
+
+def summarize(rows: list[dict]) -> dict:
+    """`methods: {name: {...counts..., by_object: {kind: {...}}}}` from the rows."""
+    out = {}
+    for m in dict.fromkeys(r["method"] for r in rows):
+        sel = [r for r in rows if r["method"] == m]
+        s = _summary_of(sel)
+        s["by_object"] = {o: _summary_of([r for r in sel if r["object"] == o])
+                          for o in dict.fromkeys(r["object"] for r in sel)}
+        out[m] = s
+    return {"methods": out}
+
+
+def save_summary_png(rows: list[dict], summary: dict, path: Path) -> None:
+    """True success rate per method and object kind (bars) and the final
+    true error per method (box plots)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(summary["methods"])
+    objects = list(dict.fromkeys(r["object"] for r in rows))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    w = 0.8 / max(len(objects), 1)
+    for j, o in enumerate(objects):
+        rates = []
+        for m in methods:
+            s = summary["methods"][m]["by_object"].get(o)
+            rates.append(s["true_success"] / s["tasks"] if s and s["tasks"] else 0.0)
+        a.bar(np.arange(len(methods)) + (j - (len(objects) - 1) / 2) * w, rates, w, label=o)
+    a.set_xticks(range(len(methods)), methods)
+    a.set_ylim(0, 1.05)
+    a.set_ylabel("true success rate")
+    a.legend(fontsize=8)
+    data = [[r["final_true_error_m"] for r in rows if r["method"] == m and r.get("final_true_error_m") is not None]
+            for m in methods]
+    b.boxplot([d if d else [np.nan] for d in data])
+    b.set_xticks(range(1, len(methods) + 1), methods)
+    b.set_ylabel("final true error [m]")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", required=True, help=f"{', '.join(SUITES)}, or a YAML file of named scenario overlays")
+    ap.add_argument("--count", type=int, default=None,
+                    help="heldout: tasks per object kind (default 10); others: at most this many tasks")
+    ap.add_argument("--first", type=int, default=0, help="skip the suite's first tasks (heldout: the first index)")
+    ap.add_argument("--methods", nargs="+", default=["default"], help=f"of {', '.join(METHODS)}")
+    ap.add_argument("--out", required=True, help="folder for results.jsonl, summary.json, summary.png")
+    ap.add_argument("--resume", action="store_true", help="keep the rows in OUT/results.jsonl, run only the rest")
+    ap.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1),
+                    help="runs in parallel, each in its own single-threaded process (default: the cores)")
+    args = ap.parse_args(argv)
+    unknown = [m for m in args.methods if m not in METHODS]
+    if unknown:
+        print(f"error: unknown method(s) {unknown}; known: {', '.join(METHODS)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.count is not None and not 1 <= args.count <= 10_000:
+        print(f"error: --count must be in [1, 10000], got {args.count}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not 1 <= args.workers <= 256:
+        print(f"error: --workers must be in [1, 256], got {args.workers}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        tasks = suite_tasks(args.suite, args.count, args.first)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not tasks:
+        print(f"error: suite {args.suite!r} has no tasks (--first {args.first}, --count {args.count})",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = Path(args.out)
+    results = out / "results.jsonl"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if results.exists() and not args.resume:
+            print(f"error: {results} exists: --resume to go on with it, or another --out", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        kept = [r for r in read_rows(results) if "error" not in r]  # errors run again
+        write_text_atomically(results, "".join(json.dumps(r) + "\n" for r in kept))
+    except OSError as e:
+        print(f"error: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    done = {(r["suite"], r["task"], r["method"]) for r in kept}
+    todo = [(t, m) for t in tasks for m in args.methods if (t.suite, t.name, m) not in done]
+    print(f"{len(tasks)} tasks x {len(args.methods)} methods: {len(done)} done, {len(todo)} to run on "
+          f"{min(args.workers, max(len(todo), 1))} workers -> {results}", flush=True)
+
+    from shaping.progress import Progress
+
+    rows = list(kept)
+    interrupted = False
+    with open(results, "a") as f, Progress(len(todo), "evaluate") as bar, \
+            ProcessPoolExecutor(max_workers=min(args.workers, max(len(todo), 1)), mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_pair, t.as_dict(), m) for t, m in todo]
+        try:
+            for fut in as_completed(futures):
+                row = fut.result()
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                rows.append(row)
+                what = row.get("error") or f"{row['stop_reason']}, true e {row.get('final_true_error_m')}"
+                bar.step(f"{row['task']} / {row['method']}: {what}")
+        except KeyboardInterrupt:
+            interrupted = True
+            for fut in futures:
+                fut.cancel()
+            print("interrupted: the finished runs are in the results; --resume runs the rest", file=sys.stderr)
+    selected = {(t.suite, t.name) for t in tasks}
+    rows = [r for r in rows if (r["suite"], r["task"]) in selected and r["method"] in args.methods]
+    summary = {"suite": args.suite, "count": args.count, "first": args.first, "methods_run": args.methods,
+               "complete": not interrupted and len(rows) == len(tasks) * len(args.methods), **summarize(rows)}
+    write_text_atomically(out / "summary.json", json.dumps(strict_json(summary), indent=1) + "\n")
+    save_summary_png(rows, summary, out / "summary.png")
+    print(f"{'method':12s} {'tasks':>5} {'true':>5} {'claimed':>7} {'false':>5} {'med true e':>10} {'p90':>7}")
+    for m, s in summary["methods"].items():
+        med, p90 = s["final_true_error_median_m"], s["final_true_error_p90_m"]
+        print(f"{m:12s} {s['tasks']:5d} {s['true_success']:5d} {s['claimed']:7d} {s['false_successes']:5d} "
+              f"{med if med is not None else float('nan'):10.4f} {p90 if p90 is not None else float('nan'):7.4f}")
+    print(f"summary: {out / 'summary.json'}, {out / 'summary.png'}")
+    if interrupted:
+        return EXIT_OK
+    if any(s["false_successes"] for s in summary["methods"].values()):
+        return EXIT_FALSE_SUCCESS
+    if any(s["errors"] for s in summary["methods"].values()):
+        return EXIT_ERROR
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""shaping-evaluate: methods side by side on a suite, streamed to JSON lines
+that survive a kill and resume; the summary's counts are the rows' counts;
+the suites are the benchmarks' own tasks."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shaping.evaluate import read_rows, summarize
+from shaping.suites import heldout_task, suite_tasks
+
+ROOT = Path(__file__).resolve().parent.parent
+# Two small tasks on the default sponge: a bend and a twist, a few iterations each.
+SUITE = """\
+bend_small: {controller: {max_iterations: 3}, target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 8]},
+             right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -8]}}}
+twist_small: {controller: {max_iterations: 3}, target: {left: {translation: [0, 0, 0], rpy_deg: [0, 8, 0]},
+              right: {translation: [0, 0, 0], rpy_deg: [0, -8, 0]}}}
+"""
+
+
+def _evaluate(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "shaping.evaluate", *args], capture_output=True, text=True,
+                          timeout=600, **kw)
+
+
+def _check_summary(out: Path, methods, n_tasks):
+    rows = read_rows(out / "results.jsonl")
+    assert sorted((r["task"], r["method"]) for r in rows) == sorted(
+        (t, m) for t in ("bend_small", "twist_small")[:n_tasks] for m in methods)  # each pair once
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+    assert summary["methods"] == json.loads(json.dumps(summarize(rows)))["methods"]
+    for m in methods:
+        s, sel = summary["methods"][m], [r for r in rows if r["method"] == m]
+        assert s["tasks"] == len(sel) == n_tasks
+        assert s["claimed"] == sum(r["success"] for r in sel)
+        assert s["true_success"] == sum(r["true_success"] for r in sel)
+        assert s["false_successes"] == sum(r["success"] and not r["true_success"] for r in sel) == 0
+        assert s["by_object"]["sponge"]["tasks"] == n_tasks
+    assert (out / "summary.png").stat().st_size > 10_000
+    return rows, summary
+
+
+def test_two_tasks_by_two_methods_stream_rows_and_a_summary_that_counts_them(tmp_path):
+    suite = tmp_path / "small.yaml"
+    suite.write_text(SUITE)
+    r = _evaluate("--suite", str(suite), "--methods", "default", "camera_off", "--out", str(tmp_path / "ev"),
+                  "--workers", "2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows, summary = _check_summary(tmp_path / "ev", ["default", "camera_off"], 2)
+    by = {(row["task"], row["method"]): row for row in rows}
+    for task in ("bend_small", "twist_small"):
+        assert by[(task, "default")]["success"] is True  # the camera confirms these small shapes
+        assert by[(task, "default")]["final_true_error_m"] < by[(task, "default")]["error_threshold_m"]
+        assert by[(task, "camera_off")]["success"] is False  # a blind run never succeeds
+        assert by[(task, "camera_off")]["stop_reason"] == "model_converged"
+        assert "vision: {enabled: false}" in by[(task, "camera_off")]["scenario_text"]
+    # what ran is recorded: the method's overlay on the task's own
+    assert "max_iterations: 3" in by[("bend_small", "default")]["scenario_text"]
+
+
+def test_a_killed_evaluation_keeps_its_finished_rows_and_resume_runs_only_the_rest(tmp_path):
+    suite = tmp_path / "small.yaml"
+    suite.write_text(SUITE)
+    out = tmp_path / "ev"
+    args = ["--suite", str(suite), "--methods", "default", "paper", "--out", str(out), "--workers", "1"]
+    p = subprocess.Popen([sys.executable, "-m", "shaping.evaluate", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and len(read_rows(out / "results.jsonl")) < 1:
+            time.sleep(0.2)
+            assert p.poll() is None, p.stdout.read()
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)  # the command and its workers, mid-run
+        p.wait(timeout=30)
+    with open(out / "results.jsonl", "a") as f:
+        f.write('{"suite": "small", "task": "twist_sm')  # a line cut short by the kill
+    before = read_rows(out / "results.jsonl")
+    assert 1 <= len(before) < 4
+    assert not (out / "summary.json").exists()
+    assert _evaluate(*args).returncode == 2  # results there: no silent overwrite without --resume
+    r = _evaluate(*args, "--resume")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"{len(before)} done, {4 - len(before)} to run" in r.stdout
+    rows, _ = _check_summary(out, ["default", "paper"], 2)
+    kept = {(b["task"], b["method"]): b for b in before}
+    for row in rows:  # the rows from before the kill are kept as they were, not run again
+        if (row["task"], row["method"]) in kept:
+            assert row == kept[(row["task"], row["method"])]
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--suite", "table5", "--methods", "default"], "unknown suite 'table5'"),
+    (["--suite", "table4", "--methods", "default", "magic"], "unknown method(s) ['magic']"),
+    (["--suite", "heldout", "--count", "0"], "--count must be in [1, 10000]"),
+    (["--suite", "table4", "--first", "11"], "has no tasks"),
+])
+def test_bad_arguments_are_refused_by_name(tmp_path, args, words):
+    r = _evaluate(*args, "--out", str(tmp_path / "ev"))
+    assert r.returncode == 2
+    assert words in r.stderr
+
+
+def test_the_suites_are_the_benchmarks_tasks():
+    assert len(suite_tasks("table4")) == 11
+    held = suite_tasks("heldout", count=2)
+    assert [t.object for t in held] == ["sponge", "thin_convoluted_foam", "foam_noodle"] * 2
+    # the held-out draws are the ones the committed held-out results ran (same seeds, same text)
+    rows = json.loads((ROOT / "benchmarks" / "results" / "heldout.json").read_text())["rows"]
+    for row in rows:
+        assert heldout_task(row["task"], row["attempt"])[0] == row["scenario_text"]
+    assert {t.object for t in suite_tasks("shaping")} == {"sponge", "foam_noodle"}
