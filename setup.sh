@@ -6,8 +6,9 @@
 # iproute2's ip; the browser tests drive Debian's chromium), a virtual
 # environment in .venv, and the package with its test extras.
 #
-# Python: $PYTHON if set, else the first of python3.12, python3.13 and
-# python3.11 found (3.12 first: Drake's main platform, Ubuntu 24.04). On
+# Python: $PYTHON if set (a command, or a version: PYTHON=3.11), else the
+# first of 3.12, 3.13 and 3.11 found on PATH or under pyenv (3.12 first:
+# Drake's main platform, Ubuntu 24.04's Python). On
 # 3.12+ pip takes Drake 1.58, on 3.11 Drake 1.51 (the newest wheel there).
 # An existing .venv of another Python is made again.
 set -euo pipefail
@@ -25,19 +26,31 @@ if [ -n "$missing" ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends $missing
 fi
 
+# find_python V: a runnable python V on PATH, else pyenv's newest V.x (pyenv's
+# shims answer `command -v` for every installed version but run only the
+# selected ones)
+find_python() {
+  local v="$1" cand
+  if "python$v" -c 'pass' >/dev/null 2>&1; then command -v "python$v"; return 0; fi
+  for cand in $(ls -d "${PYENV_ROOT:-$HOME/.pyenv}/versions/$v".* 2>/dev/null | sort -V -r); do
+    if [ -x "$cand/bin/python$v" ]; then echo "$cand/bin/python$v"; return 0; fi
+  done
+  return 1
+}
 PY="${PYTHON:-}"
+case "$PY" in
+  3.1[123]) PY=$(find_python "$PY") || { echo "setup.sh: Python $PYTHON not found" >&2; exit 2; } ;;
+esac
 if [ -z "$PY" ]; then
-  for cand in python3.12 python3.13 python3.11 python3; do
-    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; assert (3, 11) <= sys.version_info[:2] <= (3, 13)' 2>/dev/null; then
-      PY="$cand"; break
-    fi
+  for v in 3.12 3.13 3.11; do
+    PY=$(find_python "$v") && break
   done
 fi
 [ -n "$PY" ] || { echo "setup.sh: Python 3.11, 3.12 or 3.13 needed; none found (set PYTHON=...)" >&2; exit 2; }
 "$PY" -c 'import sys; assert (3, 11) <= sys.version_info[:2] <= (3, 13), f"Python 3.11 to 3.13 needed, {sys.executable} is {sys.version}"'
 want=$("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
 drake_for=$("$PY" -c 'import sys; print("1.58" if sys.version_info >= (3, 12) else "1.51")')
-echo "setup.sh: Python $want ($(command -v "$PY")), so Drake $drake_for"
+echo "setup.sh: Python $want ($PY), so Drake $drake_for"
 if [ -x .venv/bin/python ]; then
   have=$(.venv/bin/python -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null || echo none)
   if [ "$have" != "$want" ]; then
