@@ -165,6 +165,9 @@ def main(argv=None) -> int:
         if not args.meshcat:
             print("error: --pick_target needs Meshcat (drop --no-meshcat)", file=sys.stderr)
             return 2
+        from shaping.viewer import frame_meshcat_view
+
+        frame_meshcat_view(meshcat, scenario)  # the preview fills the view, as the run will
         scenario = pick_target(scenario, meshcat)
     png = Path(args.camera_png) if args.camera_png else None
     from shaping.controller.reconstruction import ReconstructionError

@@ -286,10 +286,11 @@ def _shorthands(raw):
 
 
 def add_scenario_arguments(parser, hardware: bool = True) -> None:
-    """The scenario flags every command takes: `--scenario_file` (required),
-    `--scenario_name`, `--scenario_text`, `--lcm_url` and, with `hardware`,
-    `--hardware`."""
-    parser.add_argument("--scenario_file", required=True)
+    """The scenario flags every command takes: `--scenario_file` (default:
+    none, the built-in defaults), `--scenario_name`, `--scenario_text`,
+    `--lcm_url` and, with `hardware`, `--hardware`."""
+    parser.add_argument("--scenario_file", default=None,
+                        help="scenario YAML (default: none, the built-in defaults with --scenario_text on them)")
     parser.add_argument("--scenario_name", default=None)
     parser.add_argument("--scenario_text", default="{}", help="a YAML overlay on the scenario")
     if hardware:

@@ -25,7 +25,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from shaping.cell.config import ControllerConfig
+from shaping.cell.config import ControllerConfig, ScenarioError
 from shaping.cell.signals import MotionStatus, RobotFault, ShapeQuality, StopReason
 from shaping.controller.diagnostics import Diagnostics
 from shaping.controller.estimator import NO_MEMORY, ShapeMemory
@@ -153,12 +153,12 @@ def initial_window(predict: Predictor, X0: dict, cfg: ControllerConfig, rng: np.
             print(f"initial samples: {len(poses)}/{D} kept, {discarded} discarded "
                   f"({t_said - t_start:.0f} s)", file=sys.stderr, flush=True)
         if time.perf_counter() - t_start > max_seconds:
-            raise ValueError(f"drawing the {D} initial samples took over {max_seconds:.0f} s ({len(poses)} kept, "
+            raise ScenarioError(f"drawing the {D} initial samples took over {max_seconds:.0f} s ({len(poses)} kept, "
                              f"{discarded} discarded); reduce controller.sample_translation/sample_rotation_deg")
         if discarded + len(poses) >= max_draws:
-            raise ValueError(f"{discarded} of {discarded + len(poses)} initial samples exceed the von Mises "
-                             f"limit {limit:.3g} Pa or have no equilibrium; reduce "
-                             "controller.sample_translation/sample_rotation_deg")
+            raise ScenarioError(f"{discarded} of {discarded + len(poses)} initial samples exceed the von Mises "
+                                f"limit {limit:.3g} Pa or have no equilibrium; raise controller.von_mises_limit "
+                                "or reduce controller.sample_translation/sample_rotation_deg")
         (X,) = sample_poses(X0, 1, rng, cfg.sample_translation, np.radians(cfg.sample_rotation_deg),
                             cfg.sample_max_stretch)
         try:
