@@ -128,9 +128,12 @@ def main() -> None:
     rows = []
     print(f"{'set':8s} {'task':40s} {'model':9s} {'stop':16s} {'it':>3} {'e':>7} {'sigma':>7} {'true e':>7} claim true",
           flush=True)
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+    from shaping.progress import Progress
+
+    with ProcessPoolExecutor(max_workers=args.workers) as pool, Progress(len(jobs), "claims") as bar:
         for r in pool.map(run, jobs, [args.overlay] * len(jobs)):
             rows.append(r)
+            bar.step(f"{r['set']} {r['task']}")
             s = r["final_sigma_e"]
             print(f"{r['set']:8s} {str(r['task']):40s} {r['model']:9s} {r['stop_reason']:16s} {r['iterations']:3d} "
                   f"{r['final_e']:7.4f} {s if s is not None and np.isfinite(s) else float('nan'):7.4f} "

@@ -172,8 +172,13 @@ def main() -> None:
     taught, whole, analytic = [], [], []
     print(f"{'task':>4} {'object':20s} {'kind':11s} {'view':6s} {'stop':18s} {'it':>3} {'fit mm':>7} {'goal mm':>7} "
           f"{'true':>7} claim true")
-    for i in range(args.first, args.first + (0 if args.analytic_only else args.count)):
+    from shaping.progress import Progress
+
+    n_taught = 0 if args.analytic_only else args.count
+    bar = Progress(n_taught + (0 if args.no_analytic else len(ANALYTIC)), "goals")
+    for i in range(args.first, args.first + n_taught):
         res = taught_task(i, folder)
+        bar.step(f"taught task {i}")
         for view, rows in (("taught", taught), ("whole", whole)):
             r = res[view]
             rows.append(r)
@@ -184,6 +189,7 @@ def main() -> None:
     if not args.no_analytic:
         for name, obj, shape, p, mild in ANALYTIC:
             r = analytic_task(name, obj, shape, p, folder)
+            bar.step(name)
             r["meant_reachable"] = mild
             analytic.append(r)
             print(f"{name:22s} {r['stop_reason']:18s} it={r['iterations']:3d} fit "

@@ -80,10 +80,14 @@ def main() -> None:
     args = ap.parse_args()
     from shaping.report import strict_json
 
+    from shaping.progress import Progress
+
     rows = []
+    bar = Progress(args.count, "heldout")
     for i in range(args.first, args.first + args.count):
         r = run_task(i, args.overlay)
         rows.append(r)
+        bar.step(f"task {i}")
         print(f"  {i:3d} {r['object']:21s} {r['kind']:11s} E={r['E']:8.3g} nu={r['nu']:.2f} -> {r['stop_reason']:15s} "
               f"it={r['iterations']:3d} true e {r['initial_true_error_m']:.3f} -> {r['final_true_error_m']:.3f} "
               f"success={r['success']} true={r['true_success']} ({r['wall_time_s']:.0f} s)", flush=True)

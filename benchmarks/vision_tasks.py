@@ -75,7 +75,10 @@ def main() -> None:
            "paper_table5_s": PAPER_TABLE5}
     modes = {"off": "{vision: {enabled: false}}", "paper": "{vision: {correction: paper}}",
              "least_squares": "{vision: {correction: least_squares}}"}
+    from shaping.progress import Progress
+
     rows = []
+    bar = Progress(len(names) * len(modes), "vision_tasks")
     for name in names:
         for mode, overlay in modes.items():
             if args.min_plant_nodes:
@@ -86,6 +89,7 @@ def main() -> None:
             r = run(name, overlay)
             r["mode"] = mode
             rows.append(r)
+            bar.step(f"{name} [{mode}]")
             print(f"  {name} [{mode}]: {r['stop_reason']} it={r['iterations']} true={r['final_true_error_m']:.3f} m "
                   f"({r['wall_time_s']:.0f} s)", flush=True)
     out["tasks"] = rows

@@ -120,3 +120,27 @@ def test_the_suites_are_the_benchmarks_tasks():
     for row in rows:
         assert heldout_task(row["task"], row["attempt"])[0] == row["scenario_text"]
     assert {t.object for t in suite_tasks("shaping")} == {"sponge", "foam_noodle"}
+
+
+def test_progress_is_plain_lines_in_a_log_and_a_bar_in_a_terminal():
+    import io
+
+    from shaping.progress import Progress
+
+    log = io.StringIO()
+    with Progress(3, "work", stream=log) as p:
+        p.step("first")
+        p.step("second")
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("work: 1/3 (") and lines[0].endswith("first")
+    assert lines[1].startswith("work: 2/3 (") and "left)" in lines[1]
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    with Progress(2, "work", stream=term) as p:
+        p.step()
+        p.step("done")
+    assert "100%" in term.getvalue() and "2/2" in term.getvalue() and "\r" in term.getvalue()  # tqdm's bar

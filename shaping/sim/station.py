@@ -95,6 +95,7 @@ from shaping.cell.grasp import (
 from shaping.cell.mesh import ObjectMesh, boundary_triangles, tet_signed_volumes, write_obj, write_vtk
 from shaping.cell.poses import SIDES, camera_pose
 from shaping.cell.signals import ARM_SIGNALS, RobotFault
+from shaping.cell.compat import MESHCAT_DRAWS_DEFORMABLES
 from shaping.cell.visualization import DeformableMeshcatVisualizer
 
 DEFAULT_KP = np.array([100.0] * 7)
@@ -333,11 +334,12 @@ def MakeSimulatedStation(scenario: Scenario, meshcat: Meshcat | None = None, *, 
     builder.ExportOutput(fault.get_output_port(), "robot.fault")
     if meshcat is not None:
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration))
-        viz = builder.AddSystem(DeformableMeshcatVisualizer(
-            meshcat, "/object/plant_ground_truth", None, tris_of_nodes=boundary_triangles(plant_mesh_W.tets),
-            rgba=rgba, num_nodes=plant_mesh_W.num_nodes))
-        viz.set_name("object_meshcat")
-        builder.Connect(gt.get_output_port(0), viz.get_input_port(0))
+        if not MESHCAT_DRAWS_DEFORMABLES:  # Drake < 1.55 skips deformable bodies: draw it ourselves
+            viz = builder.AddSystem(DeformableMeshcatVisualizer(
+                meshcat, "/object/plant_ground_truth", None, tris_of_nodes=boundary_triangles(plant_mesh_W.tets),
+                rgba=rgba, num_nodes=plant_mesh_W.num_nodes))
+            viz.set_name("object_meshcat")
+            builder.Connect(gt.get_output_port(0), viz.get_input_port(0))
     diagram = builder.Build()
     diagram.set_name("station")
     return diagram
