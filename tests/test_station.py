@@ -141,7 +141,11 @@ def test_meshcat_shows_the_deformed_object():
     for side in SIDES:
         d.GetInputPort(f"iiwa_{side}.position").FixValue(ctx, d.GetOutputPort(f"iiwa_{side}.position_measured").Eval(ctx))
     d.ForcedPublish(ctx)
-    assert meshcat.HasPath("/object/plant_ground_truth")
+    from shaping.cell.compat import MESHCAT_DRAWS_DEFORMABLES
+
+    # Drake 1.55+ draws the deformable body itself (tests/test_browser.py sees it yellow on the page);
+    # before, the station draws it
+    assert meshcat.HasPath("/object/plant_ground_truth") == (not MESHCAT_DRAWS_DEFORMABLES)
     assert meshcat.HasPath("/drake/visualizer/iiwa_left")
 
 
