@@ -122,7 +122,10 @@ def main(mode: str, out_path: str) -> int:
         elif mode == "malformed":
             from pydrake.lcm import DrakeLcm
 
-            DrakeLcm(URL).Publish("IIWA_STATUS_LEFT", os.urandom(37))
+            bad = DrakeLcm(URL)
+            for _ in range(5):  # a few times, 20 ms apart: one UDP datagram can be dropped on a busy machine
+                bad.Publish("IIWA_STATUS_LEFT", os.urandom(37))
+                time.sleep(0.02)
         else:
             ctl.send_signal(signal.SIGINT)
     try:
