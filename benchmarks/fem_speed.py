@@ -35,6 +35,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--nodes", type=int, nargs="+", default=[100, 374, 579, 1000, 2000, 5000])
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fem_speed.json"))
     ap.add_argument("--drake_max_nodes", type=int, default=2100,
                     help="skip Drake's simulation above this size (its cost grows about as n^2)")
     args = ap.parse_args()
@@ -102,12 +103,13 @@ def main() -> None:
               f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f} {tail}")
     if slope is not None:
         print(f"control-step time grows as n^{slope:.2f}")
-    out = ROOT / "benchmarks" / "results" / "fem_speed.json"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
         "benchmark": "fem_speed", "date": time.strftime("%Y-%m-%d"),
         **provenance(),
         "growth_exponent": slope, "rows": rows}, indent=2) + "\n")
-    print(f"wrote {out.relative_to(ROOT)}")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":
