@@ -66,11 +66,14 @@ def server(out: Path, extra=()):
 # The simulated robot's status thread shares 2 cores with the server's renderer, the controller and
 # this listener: gaps of 51 ms were seen, over the 50 ms default meant for a real robot's 200 Hz.
 STATUS_TIMEOUT_S = 0.25
+# The simulated robot's clock is its simulation time: it stands while the server renders a frame or its
+# physics falls behind on a loaded machine (a real robot's FRI clock never stands).
+CLOCK_STALL_S = 5.0
 
 
 def controller(report: Path, hardware: str = "", other: str = ""):
-    text = "{hardware: {status_timeout_s: %g%s}%s}" % (STATUS_TIMEOUT_S, (", " + hardware) if hardware else "",
-                                                      (", " + other) if other else "")
+    text = "{hardware: {status_timeout_s: %g, clock_stall_s: %g%s}%s}" % (
+        STATUS_TIMEOUT_S, CLOCK_STALL_S, (", " + hardware) if hardware else "", (", " + other) if other else "")
     return subprocess.Popen([PY, str(ROOT / "run_diagram.py"), *SCENARIO, "--hardware", "--lcm_url", URL,
                              "--no-meshcat", "--quiet", "--report", str(report), "--camera_png", "", "--plots", "",
                              "--scenario_text", text],
@@ -95,7 +98,8 @@ def main(mode: str, out_path: str) -> int:
     if mode == "teach":
         ctl = subprocess.Popen([PY, "-m", "shaping.teach", "--scenario_file", str(ROOT / "diagrams" / "teach.yaml"),
                                 "--scenario_name", "sponge_bend", "--hardware", "--lcm_url", URL, "--frames", "3",
-                                "--scenario_text", "{hardware: {status_timeout_s: %g}}" % STATUS_TIMEOUT_S,
+                                "--scenario_text", "{hardware: {status_timeout_s: %g, clock_stall_s: %g}}" % (
+                                    STATUS_TIMEOUT_S, CLOCK_STALL_S),
                                 "--out", str(work / "goal.ply")],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     elif mode == "no_robot":

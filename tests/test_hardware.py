@@ -19,7 +19,8 @@ from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from shaping.cell.config import Scenario, ScenarioError
 from shaping.cell.loading import load_scenario
-from shaping.hardware.lcm_station import ArrivalClock, FrameGate, IiwaCommandGate, MakeLcmStation
+from shaping.hardware.lcm_station import (ArrivalClock, FrameGate, IiwaCommandGate, IiwaStatusInput,
+                                          MakeLcmStation, StatusMonitor)
 from shaping.cell.signals import MotionStatus, RobotFault
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,21 +60,22 @@ class _Robot:
         self.lcm.Publish("STATUS", m.encode())
 
 
-def _gate_sim(timeout=0.05):
-    from pydrake.manipulation import IiwaStatusReceiver
-    from pydrake.systems.lcm import LcmSubscriberSystem
+LIM = np.full(7, 2.0)
 
+
+def _monitor(lcm, channel="STATUS", timeout=0.05):
+    return StatusMonitor(lcm, channel, -LIM, LIM, np.full(7, 1.0), timeout, arm="iiwa_test")
+
+
+def _gate_sim(timeout=0.05):
     from shaping.hardware.lcm_station import LcmPump
 
     lcm = DrakeLcm("memq://")
     b = DiagramBuilder()
     b.AddSystem(LcmPump(lcm))
-    sub = b.AddSystem(LcmSubscriberSystem.Make("STATUS", drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True))
-    rec = b.AddSystem(IiwaStatusReceiver(7))
-    b.Connect(sub.get_output_port(), rec.get_input_port())
-    clock = ArrivalClock(lcm, "STATUS")
-    lim = np.full(7, 2.0)
-    gate = b.AddSystem(IiwaCommandGate(lcm, "CMD", clock, -lim, lim, np.full(7, 1.0), timeout, 0.01))
+    monitor = _monitor(lcm, timeout=timeout)
+    rec = b.AddSystem(IiwaStatusInput(monitor))
+    gate = b.AddSystem(IiwaCommandGate(lcm, "CMD", monitor, -LIM, LIM, np.full(7, 1.0), timeout, 0.01))
     b.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
     b.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
     b.ExportInput(gate.GetInputPort("position"), "position")
@@ -85,7 +87,7 @@ def _gate_sim(timeout=0.05):
 
 def test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fast():
     lim = np.full(7, 2.0)
-    gate = IiwaCommandGate(DrakeLcm("memq://"), "CMD", ArrivalClock(DrakeLcm("memq://"), "S"), -lim, lim,
+    gate = IiwaCommandGate(DrakeLcm("memq://"), "CMD", _monitor(DrakeLcm("memq://")), -lim, lim,
                            np.full(7, 1.0), 0.05, 0.01)
     q = np.zeros(7)
     assert gate.check(q + 0.01, q, 0.01) == ""  # 1 rad/s for 10 ms: allowed
@@ -149,6 +151,103 @@ def test_the_gate_holds_the_last_safe_command_on_a_jump():
     assert "velocity limit" in d.GetOutputPort("fault_detail").Eval(ctx)
 
 
+def _status_bytes(t, q, num_joints=7, **fields):
+    m = drake.lcmt_iiwa_status()
+    m.utime, m.num_joints = int(round(t * 1e6)), num_joints
+    qq = list(np.resize(np.asarray(q, float), num_joints))
+    for f in ("joint_position_measured", "joint_position_commanded", "joint_position_ipo"):
+        setattr(m, f, qq)
+    for f in ("joint_velocity_estimated", "joint_torque_measured", "joint_torque_commanded", "joint_torque_external"):
+        setattr(m, f, [0.0] * num_joints)
+    for f, v in fields.items():
+        setattr(m, f, v)
+    return m.encode()
+
+
+def _feed(messages, timeout=0.05, gap_s=0.0):
+    """A StatusMonitor fed these status messages (bytes), pumped after each."""
+    lcm = DrakeLcm("memq://")
+    mon = _monitor(lcm, timeout=timeout)
+    for data in messages:
+        lcm.Publish("STATUS", data)
+        lcm.HandleSubscriptions(0)
+        time.sleep(gap_s)
+    return mon
+
+
+GOOD = [_status_bytes(0.005 * k, np.full(7, 0.1)) for k in range(3)]
+
+
+@pytest.mark.parametrize("bad, fault, words", [
+    (b"\x00" * 5, RobotFault.MESSAGE_INVALID, "does not decode"),
+    (bytes(np.random.default_rng(0).integers(0, 256, 37, dtype=np.uint8)), RobotFault.MESSAGE_INVALID,
+     "does not decode"),
+    (_status_bytes(0.015, np.full(6, 0.1), num_joints=6), RobotFault.MESSAGE_INVALID, "a status of 6 joints"),
+    (_status_bytes(0.015, [0.1] * 6 + [np.nan]), RobotFault.MESSAGE_INVALID, "not 7 finite numbers"),
+    (_status_bytes(0.015, np.full(7, 0.1), joint_torque_external=[np.inf] + [0.0] * 6), RobotFault.MESSAGE_INVALID,
+     "joint_torque_external"),
+    (_status_bytes(0.015, [0.1, 0.1, 0.1, 0.1, 1.4, 0.1, 0.1]), RobotFault.MESSAGE_INVALID, "joint 5 measured 1.3"),
+    (_status_bytes(0.001, np.full(7, 0.1)), RobotFault.DUPLICATE_PUBLISHER, "went back"),
+    (_status_bytes(0.015, [0.1, 0.1, 0.1, 2.0105, 0.1, 0.1, 0.1]), RobotFault.JOINT_LIMIT,
+     "joint 4 measured at 2.0105 rad, past its hard limits"),
+])
+def test_every_status_is_checked_where_it_is_decoded(bad, fault, words):
+    """Bytes that do not decode, the wrong joint count, a value that is not
+    finite, a joint that jumps, a clock that goes back, a joint past its
+    limit: each a named fault, and nothing after it is believed."""
+    mon = _feed(GOOD + [bad] + [_status_bytes(0.02, np.full(7, 0.1))])
+    assert mon.fault == fault, mon.detail
+    assert words in mon.detail and mon.detail.startswith("iiwa_test status on STATUS: ")
+    assert mon.count == 3 and mon.latest.utime == 10_000  # the last good one; the one after the fault is ignored
+
+
+def test_a_second_publisher_is_caught_before_a_command_follows_it():
+    """Two sources interleaved on one channel (a stale robot, a replayed
+    log): the first of its messages whose clock is behind is the fault."""
+    robot = [_status_bytes(10.0 + 0.005 * k, np.full(7, 0.1)) for k in range(6)]
+    stale = [_status_bytes(3.0 + 0.005 * k, np.full(7, 1.4)) for k in range(6)]
+    mon = _feed([m for pair in zip(robot, stale) for m in pair])
+    assert mon.fault == RobotFault.DUPLICATE_PUBLISHER and mon.count == 1
+    np.testing.assert_allclose(mon.latest.joint_position_measured, 0.1)  # never the other robot's joints
+    ahead = [_status_bytes(20.0 + 0.005 * k, np.full(7, 1.4)) for k in range(6)]  # the other's clock ahead
+    mon = _feed([m for pair in zip(robot, ahead) for m in pair])
+    assert mon.fault in (RobotFault.MESSAGE_INVALID, RobotFault.DUPLICATE_PUBLISHER) and mon.count == 1
+    np.testing.assert_allclose(mon.latest.joint_position_measured, 0.1)
+
+
+def test_a_clock_that_stands_still_while_statuses_keep_coming_is_a_fault():
+    frozen = [_status_bytes(1.0, np.full(7, 0.1)) for _ in range(15)]
+    mon = _feed(frozen, timeout=0.05, gap_s=0.005)
+    assert mon.fault == RobotFault.CLOCK_STALLED and "stood at 1.000000 s" in mon.detail
+    assert mon.age() < 0.05  # fresh messages: without this check the status looks alive
+
+
+def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_fault():
+    lcm, d, gate = _gate_sim(timeout=1.0)
+    robot = _Robot(lcm, np.full(7, 0.3))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    d.GetInputPort("position").FixValue(ctx, np.full(7, 0.3))
+    sim.Initialize()
+    t = 0.0
+    for _ in range(10):
+        robot.status(t)
+        t += 0.005
+        sim.AdvanceTo(t)
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.NONE and len(robot.commands) > 3
+    lcm.Publish("STATUS", _status_bytes(t, np.full(6, 0.3), num_joints=6))  # Drake's receiver would abort here
+    for k in range(20):
+        d.GetInputPort("position").FixValue(ctx, np.full(7, 0.3 + 0.001 * k))  # the controller goes on
+        robot.status(t)
+        t += 0.005
+        sim.AdvanceTo(t)
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.MESSAGE_INVALID
+    assert RobotFault.MESSAGE_INVALID.stop_reason == "robot_message_invalid"
+    assert "a status of 6 joints" in d.GetOutputPort("fault_detail").Eval(ctx)
+    late = robot.commands[-10:]
+    assert late and all(np.allclose(c.joint_position, 0.3) for c in late)  # holding, not following
+
+
 def test_a_stale_camera_frame_goes_on_without_depth():
     lcm = DrakeLcm("memq://")
     clock = ArrivalClock(lcm, "CAM")
@@ -188,6 +287,9 @@ def test_hardware_keys_are_checked():
     assert load_scenario(scenario_text="{hardware: true}").hardware.enabled
     with pytest.raises(ScenarioError, match="hardware.status_timeout_s"):
         load_scenario(scenario_text="{hardware: {status_timeout_s: 0}}")
+    with pytest.raises(ScenarioError, match="hardware.clock_stall_s"):
+        load_scenario(scenario_text="{hardware: {clock_stall_s: 100.0}}")
+    assert load_scenario(scenario_text="{hardware: {status_timeout_s: 0.1}}").hardware.clock_stall_timeout_s == 0.1
     with pytest.raises(ScenarioError, match="channel"):
         load_scenario(scenario_text="{hardware: {left_status_channel: 'A B'}}")
     with pytest.raises(ScenarioError, match="camera.source"):
@@ -321,7 +423,7 @@ def _clocked_controller(status_timeout: float = 0.1):
 
     from pydrake.systems.primitives import ConstantVectorSource
 
-    from shaping.hardware.lcm_station import HardwareLink, RobotClock
+    from shaping.hardware.lcm_station import HardwareLink
 
     lcm = DrakeLcm("memq://")
     robot = _Robot(lcm, np.zeros(7))
@@ -330,7 +432,7 @@ def _clocked_controller(status_timeout: float = 0.1):
     sim = Simulator(b.Build())
     sim.Initialize()
     link = HardwareLink(None, None, load_scenario(scenario_text="{hardware: {status_timeout_s: %g}}" % status_timeout),
-                        RobotClock(lcm, "STATUS"))
+                        _monitor(lcm, timeout=status_timeout))
     return robot, sim, link
 
 
@@ -416,7 +518,11 @@ def test_a_jump_of_the_robots_clock_neither_stalls_nor_fast_forwards_the_control
         thread.join()
         assert sim.get_context().get_time() == pytest.approx(t_start + 0.5)
         assert 0.45 <= wall <= 0.75, (jump, wall)  # on the wall clock's pace through the jump
-        assert link.clock_jumps == 1
+        if jump > 0:
+            assert link.clock_jumps == 1 and link.robot_clock.fault == RobotFault.NONE
+        else:  # a clock that goes back is a fault (a second publisher or a restarted driver): the gates stop
+            assert link.robot_clock.fault == RobotFault.DUPLICATE_PUBLISHER
+            assert "the status clock went back" in link.robot_clock.detail
 
 
 def test_a_goal_is_taught_on_the_robot_over_lcm(tmp_path):
@@ -443,15 +549,16 @@ def test_a_goal_is_taught_on_the_robot_over_lcm(tmp_path):
 
 
 def test_a_malformed_status_mid_run_holds_the_arms_and_keeps_the_report(tmp_path):
-    """Random bytes on an arm's status channel: the run stops `fault` with
-    the failure named, the arms hold (the last command is sent again, then
-    nothing), and the report is written. (Decoding every message where it
-    arrives, with a stop reason of its own, is still to do.)"""
+    """Random bytes on an arm's status channel: caught where the status is
+    decoded, the run stops `robot_message_invalid` naming the channel, the
+    arms hold (the last command is sent again, then nothing), and the
+    report is written."""
     r = _rehearse("malformed", tmp_path)
     rep = r["report"]
     assert rep is not None, r["controller_stderr"]
-    assert rep["stop_reason"] == "fault" and not rep["success"]
-    assert "Decode error" in rep["stop_detail"] and "the arms hold" in rep["stop_detail"]
+    assert rep["stop_reason"] == "robot_message_invalid" and not rep["success"]
+    assert "iiwa_left status on IIWA_STATUS_LEFT" in rep["stop_detail"]
+    assert "does not decode as lcmt_iiwa_status" in rep["stop_detail"]
     assert r["controller_rc"] == 3  # the run ended without success
     late = [t for t in r["commands_after_event"] if t > 1.0]
     assert not late, late  # nothing commanded a second after the fault

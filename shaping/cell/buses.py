@@ -19,6 +19,7 @@ class LcmBusSet:
 
     def __init__(self, scenario: Scenario, lcm=None):
         self.users = scenario.used_buses()
+        self.listeners = {}  # what listens on the buses for as long as the connection lives (by kind, bus, channel)
         if lcm is not None:
             self.by_bus = {bus: lcm for bus in self.users}
         else:

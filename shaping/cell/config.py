@@ -530,12 +530,18 @@ class HardwareConfig:
     The controller waits `connect_timeout_s` for both arms' status and the
     first camera frame; no status for `status_timeout_s` stops it
     (robot_status_timeout), no new frame for `camera_timeout_s` makes an
-    iteration `no_cloud`. A scenario may say `hardware: true` for
+    iteration `no_cloud`. Statuses that keep coming with a clock that has
+    not advanced for `clock_stall_s` (default: `status_timeout_s`) stop it
+    (robot_clock_stalled): a real robot's FRI clock never stands, while a
+    simulated robot's clock is its simulation time, which stands while its
+    renderer draws or its physics falls behind (rehearsals on a loaded
+    machine give it seconds). A scenario may say `hardware: true` for
     `hardware: {enabled: true}`."""
 
     enabled: bool = False
     connect_timeout_s: float = 10.0
     status_timeout_s: float = 0.05
+    clock_stall_s: Optional[float] = None
     camera_timeout_s: float = 0.2
     left_command_channel: str = "IIWA_COMMAND_LEFT"
     left_status_channel: str = "IIWA_STATUS_LEFT"
@@ -549,10 +555,16 @@ class HardwareConfig:
     def check(self, at: str) -> None:
         for name, hi in (("connect_timeout_s", 600.0), ("status_timeout_s", 1.0), ("camera_timeout_s", 10.0)):
             _in(getattr(self, name), 0, hi, f"{at}.{name}", "s", open_lo=True)
+        if self.clock_stall_s is not None:
+            _in(self.clock_stall_s, 0, 60.0, f"{at}.clock_stall_s", "s", open_lo=True)
         for side in ("left", "right"):
             for ch in self.channels(side):
                 if not ch or any(x.isspace() for x in ch):
                     raise ScenarioError(f"{at} {side} LCM channel names must be non-empty without spaces, got '{ch}'")
+
+    @property
+    def clock_stall_timeout_s(self) -> float:
+        return self.status_timeout_s if self.clock_stall_s is None else self.clock_stall_s
 
 
 @dataclasses.dataclass

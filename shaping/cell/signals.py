@@ -32,6 +32,10 @@ class StopReason(enum.StrEnum):
     SIM_TIME_LIMIT = "sim_time_limit"
     ROBOT_STATUS_TIMEOUT = "robot_status_timeout"  # RobotFault.STATUS_TIMEOUT
     UNSAFE_COMMAND = "unsafe_command"  # RobotFault.UNSAFE_COMMAND
+    ROBOT_MESSAGE_INVALID = "robot_message_invalid"  # RobotFault.MESSAGE_INVALID
+    ROBOT_CLOCK_STALLED = "robot_clock_stalled"  # RobotFault.CLOCK_STALLED
+    DUPLICATE_PUBLISHER = "duplicate_publisher"  # RobotFault.DUPLICATE_PUBLISHER
+    ROBOT_JOINT_LIMIT = "robot_joint_limit"  # RobotFault.JOINT_LIMIT
 
 
 class MotionStatus(enum.IntEnum):
@@ -50,11 +54,21 @@ class RobotFault(enum.IntEnum):
     NONE = 0
     STATUS_TIMEOUT = 1  # no arm status for `hardware.status_timeout_s`: commands stopped
     UNSAFE_COMMAND = 2  # a command past the joint limits or velocity limits (or NaN) was refused: holding
+    # What an arm's status said, checked where it is decoded (hardware.lcm_station.StatusMonitor); each
+    # holds the last command and believes nothing more on that channel:
+    MESSAGE_INVALID = 3  # a status that does not decode, has the wrong joint count, is not finite, or jumps
+    CLOCK_STALLED = 4  # statuses keep coming but their clock has not advanced for hardware.status_timeout_s
+    DUPLICATE_PUBLISHER = 5  # the status clock went back: a second source on the channel (or a restarted driver)
+    JOINT_LIMIT = 6  # a joint measured past its hard limit
 
     @property
     def stop_reason(self) -> StopReason | None:
         return {RobotFault.NONE: None, RobotFault.STATUS_TIMEOUT: StopReason.ROBOT_STATUS_TIMEOUT,
-                RobotFault.UNSAFE_COMMAND: StopReason.UNSAFE_COMMAND}[self]
+                RobotFault.UNSAFE_COMMAND: StopReason.UNSAFE_COMMAND,
+                RobotFault.MESSAGE_INVALID: StopReason.ROBOT_MESSAGE_INVALID,
+                RobotFault.CLOCK_STALLED: StopReason.ROBOT_CLOCK_STALLED,
+                RobotFault.DUPLICATE_PUBLISHER: StopReason.DUPLICATE_PUBLISHER,
+                RobotFault.JOINT_LIMIT: StopReason.ROBOT_JOINT_LIMIT}[self]
 
 
 class VisionStatus(enum.StrEnum):

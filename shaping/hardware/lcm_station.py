@@ -3,8 +3,12 @@
 
 Each arm speaks Drake's IIWA messages as the FRI driver (drake-iiwa-driver)
 does: `lcmt_iiwa_status` at 200 Hz in, `lcmt_iiwa_command` out, echoing the
-status `utime`. The status is decoded by Drake's `LcmSubscriberSystem` +
-`IiwaStatusReceiver`. Commands go out through `IiwaCommandGate` (below),
+status `utime`. Every status is checked where it is decoded
+(`StatusMonitor`: it decodes, has 7 finite joints within the hard limits,
+its clock advances and does not go back, its joints do not jump) and only
+then reaches the station's ports (`IiwaStatusInput`); a status that fails
+is a named `RobotFault` (module `shaping.cell.signals`), the gate holds and
+the run stops with its name. Commands go out through `IiwaCommandGate` (below),
 not Drake's `IiwaCommandSender` + `LcmPublisherSystem`: a periodic Drake
 publisher cannot withhold a message, and a command must never be published
 
@@ -36,7 +40,7 @@ import drake
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
-from pydrake.manipulation import IiwaStatusReceiver, kIiwaLcmStatusPeriod
+from pydrake.manipulation import kIiwaLcmStatusPeriod
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.lcm import LcmSubscriberSystem
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmImageArrayToImages
@@ -77,8 +81,8 @@ class LcmPump(LeafSystem):
     """Handles one bus's LCM messages every `period` (the FRI's 5 ms), from
     a Python event: the station's stand-in for Drake's LcmInterfaceSystem.
 
-    Why not Drake's: the station's clocks (ArrivalClock, RobotClock) are
-    Python handlers, and Drake 1.58's bindings (nanobind) run a Python
+    Why not Drake's: the station's listeners (StatusMonitor, ArrivalClock)
+    are Python handlers, and Drake 1.58's bindings (nanobind) run a Python
     handler without the interpreter lock when C++ code pumps the LCM inside
     `Simulator.AdvanceTo`: a segfault at the first status. Pumped from a
     Python event, the handlers run with the lock held, on both Drakes. The
@@ -96,27 +100,176 @@ class LcmPump(LeafSystem):
         self._lcm.HandleSubscriptions(0)
 
 
-class RobotClock:
-    """The robot's own clock: the `utime` of the arm's latest
-    `lcmt_iiwa_status` (the FRI driver's time; the simulated cell's sim
-    time). The controller's time follows it on hardware
-    (`HardwareLink.advance`), as a ROS node follows `/clock`: on a real
-    robot it runs with the wall clock, and behind a simulated cell slower
-    than real time the controller's motions, settling and timeouts keep
-    the robot's pace instead of running ahead of it."""
+class StatusMonitor:
+    """Every `lcmt_iiwa_status` on one arm's bus and channel, checked where
+    it is decoded, before anything believes it. A message that does not
+    decode, reports another joint count than 7 or a value that is not
+    finite, or whose measured joints jump further from the last status than
+    4 times the velocity limits allow in the time between their stamps (at
+    most the wall time between their arrivals), is a
+    `MESSAGE_INVALID` fault; a stamp that goes back is `DUPLICATE_PUBLISHER`
+    (two interleaved sources on one channel, or a driver restarted under a
+    running controller); stamps that stop advancing for `stall_timeout`
+    (`hardware.clock_stall_s`) while messages keep coming are `CLOCK_STALLED`; a joint measured past
+    its hard limit is `JOINT_LIMIT`. The first fault is kept (`fault`,
+    `detail`) and nothing after it is believed: the gate holds its last
+    command and the run stops with the fault's name.
 
-    def __init__(self, lcm, channel: str):
-        self.utime: int | None = None
-        self.arrived = -np.inf  # wall clock (monotonic) of the last status
+    What it keeps of the valid statuses: the latest (`latest`, read by the
+    station's IiwaStatusInput), how many (`count`), when the last arrived
+    (`last`, wall clock, monotonic; `age()`), and the robot's clock
+    (`utime` of the latest: the controller's time on hardware follows it,
+    as a ROS node follows `/clock`, so behind a simulated cell slower than
+    real time the controller keeps the robot's pace). One monitor per bus
+    and channel (`monitor_for`): two arms on two buses may use the same
+    channel name."""
+
+    JOINT_LIMIT_TOLERANCE = 1e-3  # rad: a measured joint this far past its limit is past it
+    JUMP_FACTOR = 4.0  # a measured joint may move at most this times its velocity limit between two stamps
+    JUMP_FLOOR = 0.05  # rad: ... plus this (a simulated arm in a rehearsal moved 0.045 rad between 5 ms stamps)
+
+    def __init__(self, lcm, channel: str, q_lo, q_hi, v_max, stall_timeout: float, arm: str = "arm",
+                 period: float = kIiwaLcmStatusPeriod):
+        self.channel, self.arm = channel, arm
+        self._lo, self._hi, self._v = (np.asarray(a, float) for a in (q_lo, q_hi, v_max))
+        self._timeout, self._period = float(stall_timeout), float(period)
+        self.count, self.last, self.utime, self.latest = 0, -np.inf, None, None
+        self.fault, self.detail = RobotFault.NONE, ""
+        self._advanced_at = None  # wall clock when the stamp last advanced
         self._lcm = lcm
         lcm.Subscribe(channel, self._on_message)
 
-    def _on_message(self, data: bytes) -> None:
-        self.utime = drake.lcmt_iiwa_status.decode(data).utime
-        self.arrived = time.monotonic()
+    @property
+    def arrived(self) -> float:
+        return self.last
+
+    def age(self) -> float:
+        """Seconds since the last valid status, after taking what has
+        arrived meanwhile: a controller event that computed for 0.4 s has not
+        pumped the LCM, and the gates judge in the same step."""
+        self._lcm.HandleSubscriptions(0)
+        return time.monotonic() - self.last
 
     def pump(self, timeout_ms: int = 0) -> None:
         self._lcm.HandleSubscriptions(timeout_ms)
+
+    def _fail(self, fault: RobotFault, why: str) -> None:
+        if self.fault == RobotFault.NONE:
+            self.fault, self.detail = fault, f"{self.arm} status on {self.channel}: {why}"
+
+    def _on_message(self, data: bytes) -> None:
+        if self.fault != RobotFault.NONE:
+            return
+        now = time.monotonic()
+        try:
+            msg = drake.lcmt_iiwa_status.decode(data)
+        except Exception as e:  # the generated decoder raises ValueError, struct.error, ...
+            return self._fail(RobotFault.MESSAGE_INVALID, f"a message of {len(data)} bytes that does not decode as "
+                                                          f"lcmt_iiwa_status ({type(e).__name__}: {e})")
+        if msg.num_joints != 7:
+            return self._fail(RobotFault.MESSAGE_INVALID, f"a status of {msg.num_joints} joints; the arm has 7")
+        fields = ("joint_position_measured", "joint_position_commanded", "joint_velocity_estimated",
+                  "joint_torque_measured", "joint_torque_external")
+        values = {f: np.asarray(getattr(msg, f), float) for f in fields}
+        for f, v in values.items():
+            if v.shape != (7,) or not np.isfinite(v).all():
+                return self._fail(RobotFault.MESSAGE_INVALID, f"{f} is not 7 finite numbers: {v.tolist()}")
+        q = values["joint_position_measured"]
+        past = (q < self._lo - self.JOINT_LIMIT_TOLERANCE) | (q > self._hi + self.JOINT_LIMIT_TOLERANCE)
+        if past.any():
+            j = int(np.argmax(past))
+            return self._fail(RobotFault.JOINT_LIMIT, f"joint {j + 1} measured at {q[j]:.4f} rad, past its hard "
+                                                      f"limits [{self._lo[j]:.4f}, {self._hi[j]:.4f}]")
+        if self.latest is not None:
+            if msg.utime < self.utime:
+                return self._fail(RobotFault.DUPLICATE_PUBLISHER,
+                                  f"the status clock went back from {1e-6 * self.utime:.6f} s to "
+                                  f"{1e-6 * msg.utime:.6f} s: a second publisher on this channel (or the driver "
+                                  "restarted)")
+            # the time the joints had to move: the stamps' difference, but no more than the wall time since
+            # the last status (a clock that leaps ahead does not license a leap of the joints)
+            dt = max(min(1e-6 * (msg.utime - self.utime), now - self.last + 2 * self._period), self._period)
+            step = np.abs(q - np.asarray(self.latest.joint_position_measured))
+            over = step > self.JUMP_FACTOR * self._v * dt + self.JUMP_FLOOR
+            if over.any():
+                j = int(np.argmax(over))
+                return self._fail(RobotFault.MESSAGE_INVALID,
+                                  f"joint {j + 1} measured {step[j]:.4f} rad from the last status {dt:.3f} s before, "
+                                  f"past its velocity limit {self._v[j]:.3f} rad/s: not this arm's motion "
+                                  "(a second publisher?)")
+            if msg.utime == self.utime:
+                if now - self._advanced_at > self._timeout:
+                    return self._fail(RobotFault.CLOCK_STALLED,
+                                      f"statuses keep coming but their clock has stood at {1e-6 * msg.utime:.6f} s "
+                                      f"for {now - self._advanced_at:.3f} s (hardware.clock_stall_s = "
+                                      f"{self._timeout:g})")
+            else:
+                self._advanced_at = now
+        else:
+            self._advanced_at = now
+        self.latest, self.utime, self.last = msg, msg.utime, now
+        self.count += 1
+
+
+def monitor_for(buses: LcmBusSet, bus: str, channel: str, *args, **kw) -> StatusMonitor:
+    """The StatusMonitor of a bus and channel, made once per LcmBusSet: the
+    connect check's probe station and the station that runs share it (what
+    arrived in between is not lost, a fault seen at connect stays seen)."""
+    key = ("status", bus, channel)
+    if key not in buses.listeners:
+        buses.listeners[key] = StatusMonitor(buses[bus], channel, *args, **kw)
+    return buses.listeners[key]
+
+
+class IiwaStatusInput(LeafSystem):
+    """One arm's status as the station's output ports, from its
+    StatusMonitor's latest valid status: every 5 ms (and at
+    initialization) the latest is taken into the state, so a port reads
+    where the arm is. Drake's LcmSubscriberSystem + IiwaStatusReceiver do
+    this decode, but they cannot refuse a message: a status of another
+    joint count stops the process in a Drake assertion, bytes that do not
+    decode throw inside `AdvanceTo` (the run then ends with no hold). Here
+    only what the monitor checked comes through.
+
+    .. pydrake_system::
+
+        name: IiwaStatusInput
+        output_ports:
+        - position_commanded
+        - position_measured
+        - velocity_estimated
+        - torque_measured
+        - torque_external
+        - time_measured
+    """
+
+    FIELDS = {"position_commanded": "joint_position_commanded", "position_measured": "joint_position_measured",
+              "velocity_estimated": "joint_velocity_estimated", "torque_measured": "joint_torque_measured",
+              "torque_external": "joint_torque_external"}
+
+    def __init__(self, monitor: StatusMonitor, period: float = kIiwaLcmStatusPeriod):
+        super().__init__()
+        self._monitor = monitor
+        n = len(self.FIELDS)
+        self._state = self.DeclareDiscreteState(7 * n + 1)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._take)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._take)
+        for i, name in enumerate(self.FIELDS):
+            self.DeclareVectorOutputPort(name, 7, lambda c, o, i=i: o.SetFromVector(
+                c.get_discrete_state(self._state).value()[7 * i:7 * i + 7]), prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareVectorOutputPort("time_measured", 1, lambda c, o: o.SetFromVector(
+            c.get_discrete_state(self._state).value()[7 * n:]), prerequisites_of_calc={self.xd_ticket()})
+
+    @property
+    def monitor(self) -> StatusMonitor:
+        return self._monitor
+
+    def _take(self, context, state) -> None:
+        msg = self._monitor.latest
+        if msg is None:
+            return
+        x = np.concatenate([np.asarray(getattr(msg, f), float) for f in self.FIELDS.values()] + [[1e-6 * msg.utime]])
+        state.get_mutable_discrete_state(self._state).SetFromVector(x)
 
 
 # The gate's start (state[9]): no status yet; a status seen by the clock (the
@@ -199,6 +352,8 @@ class IiwaCommandGate(LeafSystem):
         x = np.array(context.get_discrete_state(self._state).value())
         detail = ""
         t = context.get_time()
+        if x[8] == RobotFault.NONE and self._clock.fault != RobotFault.NONE:  # the status itself was wrong
+            x[8], detail = self._clock.fault, self._clock.detail
         if x[8] == RobotFault.NONE and x[9] == _STARTED and self._clock.age() > self._timeout:
             x[8] = RobotFault.STATUS_TIMEOUT
             detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
@@ -340,8 +495,7 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     worst = builder.AddSystem(WorstFault(len(SIDES)))
     worst.set_name("robot_fault")
     for i, side in enumerate(SIDES):
-        gate = _AddArm(builder, scenario, buses[arm_bus(scenario, side)], side,
-                       [lim[7 * i:7 * i + 7] for lim in limits])
+        gate = _AddArm(builder, scenario, buses, side, [lim[7 * i:7 * i + 7] for lim in limits])
         builder.Connect(gate.GetOutputPort("fault"), worst.get_input_port(i))
     builder.ExportOutput(worst.get_output_port(), "robot.fault")
     _AddCamera(builder, scenario, buses)
@@ -350,29 +504,25 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     return diagram
 
 
-def _AddArm(builder: DiagramBuilder, scenario: Scenario, lcm, side: str, limits) -> "IiwaCommandGate":
-    """One arm: its status decoded (Drake's IiwaStatusReceiver) and exported
-    as the station's outputs, its commands through an IiwaCommandGate;
-    returns the gate."""
+def _AddArm(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, side: str, limits) -> "IiwaCommandGate":
+    """One arm: its status checked (StatusMonitor) and exported as the
+    station's outputs (IiwaStatusInput), its commands through an
+    IiwaCommandGate; returns the gate."""
     h = scenario.hardware
     cmd_ch, status_ch = h.channels(side)
-    # Initialize waits for a message: the controller's first tick reads where the arm is, not zeros
-    sub = builder.AddSystem(LcmSubscriberSystem.Make(
-        status_ch, drake.lcmt_iiwa_status, lcm, use_cpp_serializer=True,
-        wait_for_message_on_initialization_timeout=h.connect_timeout_s))
-    sub.set_name(f"{ARM[side]}_status_subscriber")
-    rec = builder.AddSystem(IiwaStatusReceiver(7))
-    rec.set_name(f"{ARM[side]}_status_receiver")
-    builder.Connect(sub.get_output_port(), rec.get_input_port())
-    for signal in ARM_SIGNALS:
-        builder.ExportOutput(rec.GetOutputPort(signal), f"{ARM[side]}.{signal}")
+    bus = arm_bus(scenario, side)
     lo, hi, vmax = limits
-    gate = builder.AddSystem(IiwaCommandGate(lcm, cmd_ch, ArrivalClock(lcm, status_ch), lo, hi, vmax,
+    monitor = monitor_for(buses, bus, status_ch, lo, hi, vmax, h.clock_stall_timeout_s, arm=ARM[side])
+    status = builder.AddSystem(IiwaStatusInput(monitor))
+    status.set_name(f"{ARM[side]}_status")
+    for signal in ARM_SIGNALS:
+        builder.ExportOutput(status.GetOutputPort(signal), f"{ARM[side]}.{signal}")
+    gate = builder.AddSystem(IiwaCommandGate(buses[bus], cmd_ch, monitor, lo, hi, vmax,
                                              h.status_timeout_s, scenario.controller.diffik_period))
     gate.set_name(f"{ARM[side]}_command_gate")
     builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
-    builder.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
-    builder.Connect(rec.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
+    builder.Connect(status.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
+    builder.Connect(status.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
     return gate
 
 
@@ -426,7 +576,7 @@ class HardwareLink:
     """The controller's connection to the real cell: the LCM, the first
     measurements, and the arms' command gates (to hold on Ctrl-C)."""
 
-    def __init__(self, lcm, first: FirstMeasurements, scenario: Scenario, robot_clock: "RobotClock"):
+    def __init__(self, lcm, first: FirstMeasurements, scenario: Scenario, robot_clock: "StatusMonitor"):
         self.lcm, self.first, self.scenario = lcm, first, scenario
         self.robot_clock = robot_clock  # the left arm's status time: the controller's clock
 
@@ -435,16 +585,22 @@ class HardwareLink:
         """Waits for both arms' status and a camera frame (module doc). `lcm`
         as MakeLcmStation's."""
         lcm = lcm if isinstance(lcm, LcmBusSet) else LcmBusSet(scenario, lcm)
-        robot_clock = RobotClock(lcm[arm_bus(scenario, SIDES[0])], scenario.hardware.channels(SIDES[0])[1])
         probe = MakeLcmStation(scenario, lcm=lcm)
+        robot_clock = command_gates(probe)[0].status_clock  # the left arm's StatusMonitor (shared with the run's)
         timeout = scenario.hardware.connect_timeout_s
         deadline = time.monotonic() + timeout
         clocks = arrival_clocks(probe)
-        while time.monotonic() < deadline and not all(c.count for c in clocks.values()):
+
+        def faults() -> list[str]:
+            return [g.status_clock.detail for g in command_gates(probe) if g.status_clock.fault != RobotFault.NONE]
+
+        while time.monotonic() < deadline and not all(c.count for c in clocks.values()) and not faults():
             lcm.pump(10)
             for c in clocks.values():
                 if hasattr(c, "poll"):  # a camera read directly, not over LCM
                     c.poll()
+        if faults():  # e.g. an arm that starts past its joint limits: nothing moves
+            raise HardwareError("; ".join(faults()))
         missing = [ch for ch, c in clocks.items() if not c.count]
         if missing:
             raise HardwareError(f"nothing received within hardware.connect_timeout_s = {timeout:g} s on "
@@ -471,7 +627,7 @@ class HardwareLink:
         return HardwareLink(lcm, FirstMeasurements(np.asarray(q, float), rgb, depth, info), scenario, robot_clock)
 
     def advance(self, simulator, t_final: float) -> None:
-        """Runs the controller's simulator on the robot's clock (RobotClock)
+        """Runs the controller's simulator on the robot's clock (StatusMonitor)
         to t_final or until a monitor stops it. While the robot is silent
         past `hardware.status_timeout_s` the controller's time goes on with
         the wall clock, so that the command gates see the silence, stop
@@ -495,8 +651,8 @@ class HardwareLink:
         while ctx.get_time() < t_final:
             clock.pump(1)
             now = time.monotonic()
-            if clock.utime is None or now - clock.arrived > timeout:
-                target = ctx.get_time() + (now - wall)  # silent: wall-clock time, so the gates judge it
+            if clock.utime is None or now - clock.arrived > timeout or clock.fault != RobotFault.NONE:
+                target = ctx.get_time() + (now - wall)  # silent or faulted: wall-clock time, so the gates judge it
             else:
                 jumped = prev_utime is not None and (
                     clock.utime < prev_utime or 1e-6 * (clock.utime - prev_utime) > (now - wall) + 0.5)
