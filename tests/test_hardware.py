@@ -248,6 +248,39 @@ def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_faul
     assert late and all(np.allclose(c.joint_position, 0.3) for c in late)  # holding, not following
 
 
+def test_commands_keep_to_the_velocity_limits_on_the_robots_clock():
+    """A robot whose clock runs at half the controller's (a simulated cell
+    slower than real time, or stamps that lag): the controller's commands
+    are within the limits on its own clock, but what the robot receives must
+    be within them on the robot's clock, status period by status period,
+    and nothing may change under a stamp that did not advance."""
+    lcm, d, gate = _gate_sim(timeout=1.0)
+    robot = _Robot(lcm, np.full(7, 0.0))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    port = d.GetInputPort("position")
+    port.FixValue(ctx, np.zeros(7))
+    sim.Initialize()
+    t, t_robot, q = 0.0, 0.0, np.zeros(7)
+    for k in range(120):
+        if k > 4:
+            q = q + 0.9 * 1.0 * 0.005  # 0.9 of the 1 rad/s limit on the controller's clock
+        port.FixValue(ctx, q)
+        robot.status(t_robot)
+        if k % 2 == 0:
+            t_robot += 0.005  # the robot's clock: one new stamp every other tick
+        t += 0.005
+        sim.AdvanceTo(t)
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.NONE  # the controller did nothing wrong
+    sent = np.array([c.joint_position for c in robot.commands])
+    stamps = 1e-6 * np.array([c.utime for c in robot.commands])
+    dq, du = np.abs(np.diff(sent, axis=0)).max(axis=1), np.diff(stamps)
+    assert (dq <= 1.0 * np.maximum(du, 0.0) * 1.05 + 1e-9).all(), np.c_[dq, du][dq > du * 1.05 + 1e-9][:5]
+    assert dq[du == 0].max() == 0.0  # nothing changes under one stamp
+    assert sent[-1, 0] > 0.1  # and yet it follows, at the robot's pace
+    assert sent[-1, 0] <= stamps[-1] * 1.05 + 1e-9
+
+
 def test_a_stale_camera_frame_goes_on_without_depth():
     lcm = DrakeLcm("memq://")
     clock = ArrivalClock(lcm, "CAM")
@@ -281,6 +314,22 @@ def test_the_servo_stops_on_a_robot_fault():
     s.servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
     st = s.servo.GetOutputPort("servo_state").Eval(ctx)
     assert (st.phase, st.stop_reason) == ("stopped", "robot_status_timeout")
+
+
+def test_two_arms_on_one_wire_are_refused():
+    """Drake's channel naming (IIWA_STATUS, IIWA_COMMAND on one bus per arm)
+    needs a bus per arm; on one URL each arm's status would be the other's."""
+    same = ("{hardware: {enabled: true, left_status_channel: IIWA_STATUS, right_status_channel: IIWA_STATUS, "
+            "left_command_channel: IIWA_COMMAND, right_command_channel: IIWA_COMMAND}")
+    with pytest.raises(ScenarioError, match="iiwa_left and iiwa_right both use LCM channel 'IIWA_COMMAND'"):
+        load_scenario(scenario_text=same + "}")
+    two_buses = same + (", lcm_buses: {left: {lcm_url: 'udpm://239.241.129.92:20185?ttl=0'}, "
+                        "right: {lcm_url: 'udpm://239.241.129.93:20185?ttl=0'}}, "
+                        "model_drivers: {iiwa_left: {lcm_bus: left}, iiwa_right: {lcm_bus: right}}}")
+    sc = load_scenario(scenario_text=two_buses)
+    assert {d.lcm_bus for d in sc.model_drivers.values()} == {"left", "right"}
+    with pytest.raises(ScenarioError, match="both use LCM channel"):  # --lcm_url puts both on one URL again
+        sc.with_lcm_url("udpm://239.255.76.67:7667?ttl=0").check()
 
 
 def test_hardware_keys_are_checked():

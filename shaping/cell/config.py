@@ -710,3 +710,17 @@ def _check_drivers(s: Scenario) -> None:
                                     f"({', '.join(s.lcm_buses) or 'none'})")
             if s.lcm_buses[bus] is None:
                 raise ScenarioError(f"lcm_buses.{bus} is null: {', '.join(users)} need an LCM on the network")
+        # Two arms must not share a wire: the same channel on the same URL (with the same suffix) would
+        # make each arm's status the other's (Drake's naming, IIWA_STATUS on one bus per arm, then needs
+        # one URL or channel suffix per bus)
+        seen = {}
+        for side, arm in (("left", "iiwa_left"), ("right", "iiwa_right")):
+            p = s.lcm_buses[s.model_drivers[arm].lcm_bus]
+            for ch in s.hardware.channels(side):
+                key = (p.lcm_url, p.channel_suffix, ch)
+                if key in seen:
+                    raise ScenarioError(f"{seen[key]} and {arm} both use LCM channel '{ch}' on {p.lcm_url or 'the default URL'}"
+                                        f"{' with suffix ' + repr(p.channel_suffix) if p.channel_suffix else ''}: each "
+                                        "arm needs its own channels (hardware.*_channel), or its own bus URL or "
+                                        "channel_suffix (lcm_buses)")
+                seen[key] = arm

@@ -296,13 +296,24 @@ class IiwaCommandGate(LeafSystem):
         - fault
         - fault_detail
 
-    State: [q_last (7), t_change, fault, started] and the fault's words
-    (`fault_detail`, for the report). Before the first
-    status nothing is published; one tick after it q_last starts at the
-    measured joints.
-    A step of |dq| is allowed when |dq| <= v_max * min(t - t_change,
-    `max_step_time`) * 1.05 per joint (t_change: when the published command
-    last changed; `max_step_time`: the controller's QP period)."""
+    State: [q_last (7), t_change, fault, started, stamp_last, q_ctrl (7)]
+    and the fault's words (`fault_detail`, for the report). Before the first status
+    nothing is published; one tick after it q_last starts at the measured
+    joints.
+    A step of |dq| from the controller's last command (q_ctrl) is allowed
+    when |dq| <= v_max * min(t - t_change, `max_step_time`) * 1.05 per joint
+    (t_change: when the controller's command last changed, on its clock;
+    `max_step_time`: the controller's QP period); a larger one is a broken
+    controller: refused, UNSAFE_COMMAND. What is published is then held to
+    the robot's clock too: from one tick's published command to the next,
+    |dq| <= v_max * min(stamp - stamp_last, `period`) * 1.05 per joint
+    (stamp: the latest status's time; stamp_last: the one the last tick
+    saw), so nothing moves under a stamp that has not advanced, and a
+    command further than that moves only that far this tick, the rest with
+    the next statuses. So no joint moves further between two
+    of the robot's status periods than its limit allows, whichever clock
+    runs ahead (the controller sent several changes under one status
+    stamp, and the robot took them in one step)."""
 
     def __init__(self, lcm, channel: str, status_clock: ArrivalClock, q_lo: np.ndarray, q_hi: np.ndarray,
                  v_max: np.ndarray, status_timeout: float, max_step_time: float,
@@ -311,11 +322,11 @@ class IiwaCommandGate(LeafSystem):
         self._msg_type = drake.lcmt_iiwa_command
         self._lcm, self._channel, self._clock = lcm, channel, status_clock
         self._lo, self._hi, self._v = (np.asarray(a, float) for a in (q_lo, q_hi, v_max))
-        self._timeout, self._max_dt = status_timeout, max_step_time
+        self._timeout, self._max_dt, self._period = status_timeout, max_step_time, period
         self._q = self.DeclareVectorInputPort("position", 7)
         self._meas = self.DeclareVectorInputPort("position_measured", 7)
         self._time = self.DeclareVectorInputPort("time_measured", 1)
-        self._state = self.DeclareDiscreteState(10)
+        self._state = self.DeclareDiscreteState(18)
         self._detail = self.DeclareAbstractState(AbstractValue.Make(""))  # what the fault was, for the report
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
@@ -358,19 +369,26 @@ class IiwaCommandGate(LeafSystem):
             x[8] = RobotFault.STATUS_TIMEOUT
             detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
         if x[8] == RobotFault.NONE:
-            if x[9] == _SEEN:  # a tick after the first status: the subscriber has it, start where the arm is
-                x[:7], x[7], x[9] = self._meas.Eval(context), t, _STARTED
+            if x[9] == _SEEN:  # a tick after the first status: the status input has it, start where the arm is
+                x[:7], x[7], x[9], x[10] = self._meas.Eval(context), t, _STARTED, self._time.Eval(context)[0]
+                x[11:18] = x[:7]
             elif x[9] == _WAITING:
                 if self._clock.count > 0:
                     x[9] = _SEEN
             elif self._q.HasValue(context):
                 q = np.asarray(self._q.Eval(context), float)
-                why = self.check(q, x[:7], t - x[7])
+                why = self.check(q, x[11:18], t - x[7])
                 if why:
                     x[8] = RobotFault.UNSAFE_COMMAND  # hold the last published command
                     detail = f"refused on {self._channel}: {why}"
-                elif np.any(q != x[:7]):
-                    x[:7], x[7] = q, t
+                else:
+                    if np.any(q != x[11:18]):
+                        x[11:18], x[7] = q, t
+                    stamp = float(self._time.Eval(context)[0])
+                    if np.any(q != x[:7]):  # follow it as fast as the robot's clock allows (class doc)
+                        allowed = self._v * min(max(stamp - x[10], 0.0), self._period) * 1.05
+                        x[:7] = x[:7] + np.clip(q - x[:7], -allowed, allowed)
+                    x[10] = max(x[10], stamp)
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
         if detail:
             state.get_mutable_abstract_state(self._detail).set_value(detail)
@@ -387,7 +405,7 @@ class IiwaCommandGate(LeafSystem):
     def _publish(self, context):
         x = context.get_discrete_state(self._state).value()
         if x[9] == _STARTED and x[8] != RobotFault.STATUS_TIMEOUT:
-            self._send(x[:7], float(self._time.Eval(context)[0]))
+            self._send(x[:7], float(x[10]))  # the stamp this command was judged on (class doc)
 
     def hold(self, context, repeats: int = 5) -> None:
         """Publishes the last command published (the arm stops there, within
