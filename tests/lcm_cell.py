@@ -12,6 +12,7 @@ MODE:
   camera_stops  the server stops sending frames after 0.3 s of sim time
   teach         python -m shaping.teach --hardware: a bend taught on the robot
   malformed     random bytes on the left arm's status channel mid-run
+  camera_malformed  random bytes on the camera's channel mid-run
 
 Writes what happened (exit codes, the controller's report, the server's
 truth report, when commands were seen on the bus) as JSON to OUT.json.
@@ -106,14 +107,14 @@ def main(mode: str, out_path: str) -> int:
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
-    elif mode in ("server_killed", "interrupt", "malformed"):
+    elif mode in ("server_killed", "interrupt", "malformed", "camera_malformed"):
         # a target it cannot meet and no stall stop: the event comes mid-run however fast the
         # controller is
         ctl = controller(report, other="controller: {error_threshold: 0.001, stall_iterations: 0}")
     else:
         ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))
     event_at = None
-    if mode in ("server_killed", "interrupt", "malformed"):
+    if mode in ("server_killed", "interrupt", "malformed", "camera_malformed"):
         # mid-run: once the controller is commanding the arms
         while time.monotonic() - t0 < 120 and not listener.times["IIWA_COMMAND_LEFT"]:
             time.sleep(0.05)
@@ -123,12 +124,13 @@ def main(mode: str, out_path: str) -> int:
         result["event_after_first_command_s"] = event_at - first[0] if first else None
         if mode == "server_killed":
             srv.kill()
-        elif mode == "malformed":
+        elif mode in ("malformed", "camera_malformed"):
             from pydrake.lcm import DrakeLcm
 
             bad = DrakeLcm(URL)
+            channel = "IIWA_STATUS_LEFT" if mode == "malformed" else "CAMERA_IMAGES"
             for _ in range(5):  # a few times, 20 ms apart: one UDP datagram can be dropped on a busy machine
-                bad.Publish("IIWA_STATUS_LEFT", os.urandom(37))
+                bad.Publish(channel, os.urandom(37))
                 time.sleep(0.02)
         else:
             ctl.send_signal(signal.SIGINT)

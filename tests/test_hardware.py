@@ -19,8 +19,7 @@ from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from shaping.cell.config import Scenario, ScenarioError
 from shaping.cell.loading import load_scenario
-from shaping.hardware.lcm_station import (ArrivalClock, FrameGate, IiwaCommandGate, IiwaStatusInput,
-                                          MakeLcmStation, StatusMonitor)
+from shaping.hardware.lcm_station import FrameGate, IiwaCommandGate, IiwaStatusInput, MakeLcmStation, StatusMonitor
 from shaping.cell.signals import MotionStatus, RobotFault
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -281,16 +280,65 @@ def test_commands_keep_to_the_velocity_limits_on_the_robots_clock():
     assert sent[-1, 0] <= stamps[-1] * 1.05 + 1e-9
 
 
-def test_a_stale_camera_frame_goes_on_without_depth():
+def _frame_bytes(w=4, h=3, depth_mm=800, compress=True, **change):
+    """An lcmt_image_array as a RealSense driver over LCM sends it: RGBA and
+    16-bit depth in mm, zlib-compressed."""
+    import zlib
+
+    img = drake.lcmt_image
+    out = drake.lcmt_image_array()
+    for fmt, ctype, px in ((img.PIXEL_FORMAT_RGBA, img.CHANNEL_TYPE_UINT8, np.full((h, w, 4), 200, np.uint8)),
+                           (img.PIXEL_FORMAT_DEPTH, img.CHANNEL_TYPE_UINT16, np.full((h, w), depth_mm, "<u2"))):
+        m = img()
+        m.width, m.height, m.row_stride = w, h, px.nbytes // h
+        m.pixel_format, m.channel_type, m.bigendian = fmt, ctype, False
+        data = px.tobytes()
+        m.compression_method = img.COMPRESSION_METHOD_ZLIB if compress else img.COMPRESSION_METHOD_NOT_COMPRESSED
+        m.data = zlib.compress(data) if compress else data
+        m.size = len(m.data)
+        out.images.append(m)
+    out.num_images = 2
+    for k, v in change.items():
+        setattr(out.images[1], k, v)
+    return out.encode()
+
+
+def test_camera_frames_are_decoded_and_checked_where_they_arrive():
+    from shaping.hardware.frames import FrameError, FrameMonitor, decode_frame
+
+    for compress in (True, False):
+        rgba, depth = decode_frame(_frame_bytes(compress=compress), 4, 3)
+        assert rgba.shape == (3, 4, 4) and (rgba == 200).all()
+        assert depth.dtype == np.float32 and np.allclose(depth, 0.8)
+    for data, words in ((b"\x00" * 9, "does not decode as lcmt_image_array"),
+                        (_frame_bytes(w=5), "the colour image is 5x3; the scenario's camera is 4x3"),
+                        (_frame_bytes(data=b"abc", size=3), "zlib data do not decompress"),
+                        (_frame_bytes(compress=False, data=b"\x01" * 10, size=10), "do not fill 4x3 pixels"),
+                        (_frame_bytes(pixel_format=drake.lcmt_image.PIXEL_FORMAT_GRAY), "needs a colour")):
+        with pytest.raises(FrameError, match=words.replace("(", r"\(")):
+            decode_frame(data, 4, 3)
     lcm = DrakeLcm("memq://")
-    clock = ArrivalClock(lcm, "CAM")
+    mon = FrameMonitor(lcm, "CAM", 4, 3)
+    for data in (_frame_bytes(), _frame_bytes(w=2, h=2), _frame_bytes()):
+        lcm.Publish("CAM", data)
+        lcm.HandleSubscriptions(0)
+    assert mon.count == 1 and mon.fault == RobotFault.CAMERA_MESSAGE_INVALID  # nothing believed after it
+    assert mon.detail.startswith("camera frames on CAM: the colour image is 2x2")
+    assert RobotFault.CAMERA_MESSAGE_INVALID.stop_reason == "camera_message_invalid"
+
+
+def test_a_stale_camera_frame_goes_on_without_depth():
+    from shaping.hardware.frames import FrameMonitor
+
+    lcm = DrakeLcm("memq://")
+    clock = FrameMonitor(lcm, "CAM", 4, 3)
     gate = FrameGate(clock, 0.1, 4, 3)
     ctx = gate.CreateDefaultContext()
     depth = ImageDepth32F(4, 3)
     np.array(depth.mutable_data, copy=False)[:] = 0.8
     gate.GetInputPort("rgb_image").FixValue(ctx, ImageRgba8U(4, 3))
     gate.GetInputPort("depth_image").FixValue(ctx, depth)
-    lcm.Publish("CAM", b"x")
+    lcm.Publish("CAM", _frame_bytes())
     ctx.SetTime(0.01)
     assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() == pytest.approx(0.8)
     time.sleep(0.15)
@@ -611,3 +659,18 @@ def test_a_malformed_status_mid_run_holds_the_arms_and_keeps_the_report(tmp_path
     assert r["controller_rc"] == 3  # the run ended without success
     late = [t for t in r["commands_after_event"] if t > 1.0]
     assert not late, late  # nothing commanded a second after the fault
+
+
+def test_a_malformed_camera_message_mid_run_holds_the_arms_and_keeps_the_report(tmp_path):
+    """Random bytes on the camera's channel: caught where the frame is
+    decoded (Drake's converter would throw inside AdvanceTo), the run stops
+    `camera_message_invalid` naming the channel, the arms hold, the report
+    is written."""
+    r = _rehearse("camera_malformed", tmp_path)
+    rep = r["report"]
+    assert rep is not None, r["controller_stderr"]
+    assert rep["stop_reason"] == "camera_message_invalid" and not rep["success"]
+    assert "camera frames on CAMERA_IMAGES" in rep["stop_detail"] and "does not decode" in rep["stop_detail"]
+    assert r["controller_rc"] == 3
+    late = [t for t in r["commands_after_event"] if t > 1.0]
+    assert not late, late

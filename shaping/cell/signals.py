@@ -36,6 +36,7 @@ class StopReason(enum.StrEnum):
     ROBOT_CLOCK_STALLED = "robot_clock_stalled"  # RobotFault.CLOCK_STALLED
     DUPLICATE_PUBLISHER = "duplicate_publisher"  # RobotFault.DUPLICATE_PUBLISHER
     ROBOT_JOINT_LIMIT = "robot_joint_limit"  # RobotFault.JOINT_LIMIT
+    CAMERA_MESSAGE_INVALID = "camera_message_invalid"  # RobotFault.CAMERA_MESSAGE_INVALID
 
 
 class MotionStatus(enum.IntEnum):
@@ -60,6 +61,7 @@ class RobotFault(enum.IntEnum):
     CLOCK_STALLED = 4  # statuses keep coming but their clock has not advanced for hardware.status_timeout_s
     DUPLICATE_PUBLISHER = 5  # the status clock went back: a second source on the channel (or a restarted driver)
     JOINT_LIMIT = 6  # a joint measured past its hard limit
+    CAMERA_MESSAGE_INVALID = 7  # a camera message that is not a frame of the scenario's camera (hardware.frames)
 
     @property
     def stop_reason(self) -> StopReason | None:
@@ -68,7 +70,8 @@ class RobotFault(enum.IntEnum):
                 RobotFault.MESSAGE_INVALID: StopReason.ROBOT_MESSAGE_INVALID,
                 RobotFault.CLOCK_STALLED: StopReason.ROBOT_CLOCK_STALLED,
                 RobotFault.DUPLICATE_PUBLISHER: StopReason.DUPLICATE_PUBLISHER,
-                RobotFault.JOINT_LIMIT: StopReason.ROBOT_JOINT_LIMIT}[self]
+                RobotFault.JOINT_LIMIT: StopReason.ROBOT_JOINT_LIMIT,
+                RobotFault.CAMERA_MESSAGE_INVALID: StopReason.CAMERA_MESSAGE_INVALID}[self]
 
 
 class VisionStatus(enum.StrEnum):

@@ -20,7 +20,9 @@ publisher cannot withhold a message, and a command must never be published
   holds that command and reports `RobotFault.UNSAFE_COMMAND`).
 
 The camera (`camera.source`): `lcm` receives Drake's `lcmt_image_array`
-(colour + depth aligned to it) through `LcmImageArrayToImages`;
+(colour + depth aligned to it), each checked where it is decoded
+(`shaping.hardware.frames`: a message that is not a frame of the
+scenario's camera stops the run `camera_message_invalid`);
 `realsense` reads a D435 through pyrealsense2 (`RealSenseCamera`). A frame
 older than `hardware.camera_timeout_s` is passed on as an image with no
 depth, so the loop's iteration has no cloud (`no_cloud`) and cannot
@@ -42,8 +44,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
 from pydrake.manipulation import kIiwaLcmStatusPeriod
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.lcm import LcmSubscriberSystem
-from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U, LcmImageArrayToImages
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from shaping.cell.buses import LcmBusSet, arm_bus
 from shaping.cell.config import Scenario
@@ -51,45 +52,23 @@ from shaping.cell.grasp import ARM, make_arms_plant
 from shaping.cell.poses import SIDES
 from shaping.cell.signals import ARM_SIGNALS, RobotFault
 from shaping.hardware.errors import HardwareError
+from shaping.hardware.frames import CameraInput, FrameMonitor
 
-
-
-class ArrivalClock:
-    """When the last message on a channel arrived (wall clock, monotonic),
-    and how many have: a subscription of its own beside the decoding one,
-    stamped as the LCM is pumped."""
-
-    def __init__(self, lcm, channel: str):
-        self.channel, self.count, self.last = channel, 0, -np.inf
-        self._lcm = lcm
-        lcm.Subscribe(channel, self._on_message)
-
-    def _on_message(self, data: bytes) -> None:
-        self.count += 1
-        self.last = time.monotonic()
-
-    def age(self) -> float:
-        """Seconds since the last message, after taking what has arrived
-        meanwhile: a controller event that computed for 0.4 s has not
-        pumped the LCM, and the gates judge in the same step (Drake's
-        LcmInterfaceSystem pumps once a step, before its events)."""
-        self._lcm.HandleSubscriptions(0)
-        return time.monotonic() - self.last
 
 
 class LcmPump(LeafSystem):
     """Handles one bus's LCM messages every `period` (the FRI's 5 ms), from
     a Python event: the station's stand-in for Drake's LcmInterfaceSystem.
 
-    Why not Drake's: the station's listeners (StatusMonitor, ArrivalClock)
+    Why not Drake's: the station's listeners (StatusMonitor, FrameMonitor)
     are Python handlers, and Drake 1.58's bindings (nanobind) run a Python
     handler without the interpreter lock when C++ code pumps the LCM inside
     `Simulator.AdvanceTo`: a segfault at the first status. Pumped from a
     Python event, the handlers run with the lock held, on both Drakes. The
     latency is the same: LcmInterfaceSystem pumps once a step, and the
-    station's steps are its gates' 5 ms ticks; `ArrivalClock.age` pumps too.
-    The subscribers see what was pumped at their next update (Drake's
-    LcmSubscriberSystem schedules one as soon as a message is in)."""
+    station's steps are its gates' 5 ms ticks; the monitors' `age()` pumps
+    too. The station's inputs (IiwaStatusInput, CameraInput) take what was
+    pumped at their next 5 ms tick."""
 
     def __init__(self, lcm, period: float = kIiwaLcmStatusPeriod):
         super().__init__()
@@ -315,7 +294,7 @@ class IiwaCommandGate(LeafSystem):
     runs ahead (the controller sent several changes under one status
     stamp, and the robot took them in one step)."""
 
-    def __init__(self, lcm, channel: str, status_clock: ArrivalClock, q_lo: np.ndarray, q_hi: np.ndarray,
+    def __init__(self, lcm, channel: str, status_clock: StatusMonitor, q_lo: np.ndarray, q_hi: np.ndarray,
                  v_max: np.ndarray, status_timeout: float, max_step_time: float,
                  period: float = kIiwaLcmStatusPeriod):
         super().__init__()
@@ -340,7 +319,7 @@ class IiwaCommandGate(LeafSystem):
             prerequisites_of_calc={self.xa_ticket()})
 
     @property
-    def status_clock(self) -> "ArrivalClock":
+    def status_clock(self) -> "StatusMonitor":
         """When this arm's status last arrived (the connect check waits on it)."""
         return self._clock
 
@@ -510,13 +489,17 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
         builder.AddSystem(LcmPump(bus_lcm)).set_name("lcm" if i == 0 else f"lcm_{i}")
     arms = make_arms_plant(scenario.station.directives_file)
     limits = arms.GetPositionLowerLimits(), arms.GetPositionUpperLimits(), arms.GetVelocityUpperLimits()
-    worst = builder.AddSystem(WorstFault(len(SIDES)))
+    gates = [_AddArm(builder, scenario, buses, side, [lim[7 * i:7 * i + 7] for lim in limits])
+             for i, side in enumerate(SIDES)]
+    faults = [g.GetOutputPort("fault") for g in gates]
+    camera_fault = _AddCamera(builder, scenario, buses)
+    if camera_fault is not None:
+        faults.append(camera_fault)
+    worst = builder.AddSystem(WorstFault(len(faults)))
     worst.set_name("robot_fault")
-    for i, side in enumerate(SIDES):
-        gate = _AddArm(builder, scenario, buses, side, [lim[7 * i:7 * i + 7] for lim in limits])
-        builder.Connect(gate.GetOutputPort("fault"), worst.get_input_port(i))
+    for i, port in enumerate(faults):
+        builder.Connect(port, worst.get_input_port(i))
     builder.ExportOutput(worst.get_output_port(), "robot.fault")
-    _AddCamera(builder, scenario, buses)
     diagram = builder.Build()
     diagram.set_name("station")
     return diagram
@@ -544,20 +527,21 @@ def _AddArm(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, side:
     return gate
 
 
-def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet) -> None:
-    """The camera's frames (Drake's lcmt_image_array over LCM, or a
-    RealSense on this PC) through a FrameGate, exported as the station's."""
+def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet):
+    """The camera's frames (Drake's lcmt_image_array over LCM, each checked
+    where it is decoded: `shaping.hardware.frames`, or a RealSense on this
+    PC) through a FrameGate, exported as the station's; returns the port of
+    the camera's fault (LCM), else None."""
     cam, h = scenario.camera, scenario.hardware
+    fault = None
     if cam.source in ("auto", "lcm"):
-        lcm = buses[cam.lcm_bus]
-        sub = builder.AddSystem(LcmSubscriberSystem.Make(
-            cam.lcm_channel, drake.lcmt_image_array, lcm, use_cpp_serializer=True,
-            wait_for_message_on_initialization_timeout=h.connect_timeout_s))
-        sub.set_name("camera_subscriber")
-        images = builder.AddSystem(LcmImageArrayToImages())
-        builder.Connect(sub.get_output_port(), images.GetInputPort("image_array_t"))
-        rgb_port, depth_port = images.GetOutputPort("color_image"), images.GetOutputPort("depth_image")
-        clock = ArrivalClock(lcm, cam.lcm_channel)
+        key = ("frames", cam.lcm_bus, cam.lcm_channel)
+        if key not in buses.listeners:
+            buses.listeners[key] = FrameMonitor(buses[cam.lcm_bus], cam.lcm_channel, cam.width, cam.height)
+        frames = builder.AddSystem(CameraInput(buses.listeners[key]))
+        frames.set_name("camera_frames")
+        rgb_port, depth_port, fault = (frames.GetOutputPort(p) for p in ("rgb_image", "depth_image", "fault"))
+        clock = frames.clock
     elif cam.source == "realsense":
         from shaping.hardware.realsense import RealSenseCamera
 
@@ -572,6 +556,7 @@ def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet) ->
     builder.Connect(depth_port, gate.GetInputPort("depth_image"))
     builder.ExportOutput(gate.GetOutputPort("rgb_image"), f"{cam.name}.rgb_image")
     builder.ExportOutput(gate.GetOutputPort("depth_image"), f"{cam.name}.depth_image")
+    return fault
 
 
 def command_gates(station: Diagram) -> list:
@@ -692,6 +677,8 @@ class HardwareLink:
         `stop_detail` for a robot fault)."""
         words = [g.GetOutputPort("fault_detail").Eval(station.GetSubsystemContext(g, station_context))
                  for g in command_gates(station)]
+        if station.HasSubsystemNamed("camera_frames"):
+            words.append(station.GetSubsystemByName("camera_frames").clock.detail)
         return "; ".join(w for w in words if w)
 
     @staticmethod

@@ -25,7 +25,7 @@ _PIPELINES: dict = {}
 
 
 class FrameClock:
-    """When the last new frame came (wall clock), as ArrivalClock does for
+    """When the last new frame came (wall clock), as FrameMonitor does for
     LCM; `poll` takes a frame if the device has one."""
 
     def __init__(self, camera: "RealSenseCamera"):
