@@ -170,6 +170,7 @@ def main(argv=None) -> int:
         frame_meshcat_view(meshcat, scenario)  # the preview fills the view, as the run will
         scenario = pick_target(scenario, meshcat)
     png = Path(args.camera_png) if args.camera_png else None
+    from shaping.cell.model import CellModelError
     from shaping.controller.reconstruction import ReconstructionError
 
     if args.reconstruct:
@@ -190,6 +191,9 @@ def main(argv=None) -> int:
     except ReconstructionError as e:  # model_mesh.from_camera: no run starts with a wrong model
         print(f"error: the object's model from the camera: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except CellModelError as e:  # on hardware: the first measurements refuse the model's placement; nothing moved
+        print(f"refused before moving: {e}", file=sys.stderr)
+        return EXIT_NOT_REACHED
     except ScenarioError as e:  # a goal file that cannot be a goal (shaping.cell.goal.GoalError)
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

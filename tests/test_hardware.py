@@ -674,3 +674,26 @@ def test_a_malformed_camera_message_mid_run_holds_the_arms_and_keeps_the_report(
     assert r["controller_rc"] == 3
     late = [t for t in r["commands_after_event"] if t > 1.0]
     assert not late, late
+
+
+def test_a_placement_the_camera_does_not_confirm_is_refused_before_anything_moves():
+    """Empty grippers: perception takes the table between them for the
+    object. The placement ICP finds nothing of the model there (fitness 0)
+    and the cell model is refused with words that say why."""
+    from shaping.cell.model import CellModelError, align_to_cloud, scenario_mesh
+    from shaping.cell.registration import SurfaceSampler
+
+    sc = Scenario()
+    mesh = scenario_mesh(sc.object, sc.model_mesh).transformed(np.eye(3), np.array([0.6, 0.0, 0.9]))
+    surface = SurfaceSampler(mesh, 0.004).points_normals(mesh.visual_positions(mesh.nodes))[0]
+    top = surface[surface[:, 2] > surface[:, 2].max() - 0.002]  # what a camera above sees: the top face
+    placed, icp = align_to_cloud(mesh, top, 0.03, np.radians(10.0), min_fitness=0.5)
+    assert icp["icp_fitness"] > 0.9
+    lo = mesh.nodes[:, 2].min()
+    xs, ys = np.meshgrid(np.linspace(0.45, 0.75, 40), np.linspace(-0.1, 0.1, 30))
+    table = np.c_[xs.ravel(), ys.ravel(), np.full(xs.size, lo - 0.08)]  # 8 cm under the (absent) object
+    with pytest.raises(CellModelError, match=r"the camera does not confirm the object between the grippers: 0 %"):
+        align_to_cloud(mesh, table, 0.03, np.radians(10.0), min_fitness=0.5)
+    assert load_scenario(scenario_text="{}").vision.min_placement_fitness == 0.5
+    with pytest.raises(ScenarioError, match="vision.min_placement_fitness"):
+        load_scenario(scenario_text="{vision: {min_placement_fitness: 1.5}}")

@@ -492,10 +492,15 @@ class VisionConfig:
     # error's default threshold (D435: about 0.0026).
     expected_depth_noise_at_1m: float = 0.0026
     min_coverage: float = 0.5  # of the target's visible surface that the cloud must cover to converge
+    # On hardware, the first cloud must confirm the object where the measured joints place it: at least
+    # this fraction of its points within the placement ICP's fitness distance of the model (1.0 with the
+    # object held; 0.0 when the grippers hold nothing and the table between them was taken for it)
+    min_placement_fitness: float = 0.5
     max_blind_iterations: int = 10  # in a row without a cloud: stop (no_observation)
 
     def check(self, at: str) -> None:
         _in(self.fitness_threshold, 0, 1, f"{at}.fitness_threshold", open_lo=True)
+        _in(self.min_placement_fitness, 0, 1, f"{at}.min_placement_fitness")
         for name in ("fitness_distance", "max_icp_translation", "max_icp_rotation_deg", "depth_margin"):
             if not getattr(self, name) > 0:
                 raise ScenarioError(f"{at}.{name} must be positive, got {getattr(self, name)}")

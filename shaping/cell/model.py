@@ -110,7 +110,8 @@ def MakeCellModel(scenario: Scenario, *, grasp_plan: GraspPlan | None = None, q_
                      planned.X_WG["left"].translation() - planned.X_WG["right"].translation()))}
     if cloud_W is not None:
         mesh_W, icp = align_to_cloud(mesh_W, cloud_W, scenario.vision.max_icp_translation,
-                                     np.radians(scenario.vision.max_icp_rotation_deg))
+                                     np.radians(scenario.vision.max_icp_rotation_deg),
+                                     min_fitness=scenario.vision.min_placement_fitness)
         placement.update(icp)
     return CellModel(arms_plant, Grasp(X_WG=X_WG, box=planned.box), q, mesh_W, info, X_WC, scenario.camera.name,
                      placement)
@@ -118,7 +119,7 @@ def MakeCellModel(scenario: Scenario, *, grasp_plan: GraspPlan | None = None, q_
 
 def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: float,
                    max_rotation: float, min_translation: float = 0.002,
-                   min_rotation: float = np.radians(1.0)) -> tuple[ObjectMesh, dict]:
+                   min_rotation: float = np.radians(1.0), min_fitness: float = 0.0) -> tuple[ObjectMesh, dict]:
     """The rest mesh moved rigidly onto a cloud of the object by
     point-to-plane ICP (Open3D, through `shaping.cell.registration`); a motion beyond the
     bounds is refused with the reason (the cloud is not of this object, or
@@ -127,7 +128,9 @@ def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: flo
     exactly where planned (simulation) one D435-like frame's noise and
     partial view move it 0.35 mm and 0.03 deg, which over 579 nodes is
     0.008 m of e, and the loop's own correction (holding offsets) takes
-    care of a few mm."""
+    care of a few mm. A fit of under `min_fitness` (the fraction of the
+    cloud near the placed model) refuses the placement: the camera does not
+    confirm an object there."""
     cloud = np.asarray(cloud_W, float).reshape(-1, 3)
     cloud = cloud[np.isfinite(cloud).all(axis=1)]
     if len(cloud) < 50:
@@ -141,6 +144,11 @@ def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: flo
         raise CellModelError(f"ICP would move the model more than {100 * max_translation:.0f} cm or "
                              f"{np.degrees(max_rotation):.0f} deg to fit the first cloud: the object is not held "
                              f"as the scenario says")
+    if not fit >= min_fitness:  # NaN too
+        raise CellModelError(f"the camera does not confirm the object between the grippers: {100 * fit:.0f} % of "
+                             f"the first cloud's {len(cloud)} points lie within {1e3 * p.fitness_distance:.0f} mm "
+                             f"of the model placed from the measured joints (vision.min_placement_fitness "
+                             f"{100 * min_fitness:.0f} %): is the object held, and is it the scenario's?")
     # T takes the cloud onto the model: the model goes the other way
     angle = float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
     shift = float(np.linalg.norm(T[:3, 3]))
