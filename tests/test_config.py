@@ -177,3 +177,34 @@ def test_drake_config_types_and_yaml_tags_from_a_file(tmp_path):
 def test_drake_config_types_are_checked_by_name(overlay, message):
     with pytest.raises(ScenarioError, match=message.replace("(", r"\(").replace("[", r"\[")):
         load_scenario(scenario_text=overlay)
+
+
+@pytest.mark.parametrize("overlay, message", [
+    ("{model_mesh: {target_nodes: null, element_size: 0.0005}}", r"model_mesh.element_size must be in \[0.003, 1\] m"),
+    ("{plant_mesh: {target_nodes: 500000}}", r"plant_mesh.target_nodes must be in \[20, 20000\]"),
+    ("{controller: {error_threshold: 2.0}}", r"controller.error_threshold must be in \(0, 0.5\] m"),
+    ("{camera: {width: 20000}}", r"camera.width must be in \[16, 1920\] px"),
+    ("{camera: {height: 100000}}", r"camera.height must be in \[16, 1080\] px"),
+])
+def test_sizes_counts_and_thresholds_are_bounded(overlay, message):
+    """Bounds that keep a run within minutes and memory, and a claim
+    meaningful: a finer mesh hung the mesher for minutes, a huge threshold
+    claimed success with nothing moved, a huge camera exhausted memory."""
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(scenario_text=overlay)
+
+
+def test_duplicate_keys_and_deep_nesting_are_refused_with_the_line(tmp_path):
+    f = tmp_path / "dup.yaml"
+    f.write_text("task:\n  object: {kind: sponge}\n  controller: {num_samples: 10}\n  controller: {num_samples: 30}\n")
+    with pytest.raises(ScenarioError, match=r"dup.yaml: line 4, column 3: .*'controller' is given twice "
+                                            r"\(first on line 3\)"):
+        load_scenario(f, "task")
+    with pytest.raises(ScenarioError, match=r"--scenario_text: .*'num_samples' is given twice"):
+        load_scenario(scenario_text="{controller: {num_samples: 10, num_samples: 20}}")
+    deep = "{a: " * 40 + "1" + "}" * 40
+    with pytest.raises(ScenarioError, match="YAML nested more than 32 levels deep"):
+        load_scenario(scenario_text=deep)
+    very_deep = "[" * 5000 + "]" * 5000  # past Python's recursion limit inside PyYAML
+    with pytest.raises(ScenarioError, match="nested too deeply|nested more than"):
+        load_scenario(scenario_text=very_deep)

@@ -43,6 +43,12 @@ def _vec(value, n: int, name: str) -> np.ndarray:
     return a
 
 
+MAX_MESH_NODES = 20000  # a tet mesh's nodes (Drake's deformable simulation and our FEM stay within minutes)
+MIN_ELEMENT_SIZE = 0.003  # m: finer than this a catalogue object meshes to hundreds of thousands of nodes
+MAX_ERROR_THRESHOLD = 0.5  # m of e (eq. 28): above it any shape is "there" and a claim means nothing
+MAX_IMAGE_SIDE = (1920, 1080)  # a RealSense D435's largest colour frame
+
+
 def _in(value, lo, hi, name: str, unit: str = "", open_lo: bool = False, open_hi: bool = False) -> None:
     """value in [lo, hi] (or open at either end), else an error naming the key and the range."""
     ok = (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
@@ -89,10 +95,11 @@ class MeshConfig:
     def check(self, at: str) -> None:
         if self.target_nodes is not None and self.element_size is not None:
             raise ScenarioError(f"{at}: give target_nodes or element_size, not both")
+        # bounds that keep meshing and the FEM within minutes and memory on a 2-core machine
         if self.target_nodes is not None:
-            _in(self.target_nodes, 20, 200000, f"{at}.target_nodes")
-        if self.element_size is not None and not self.element_size > 0:
-            raise ScenarioError(f"{at}.element_size must be positive, got {self.element_size}")
+            _in(self.target_nodes, 20, MAX_MESH_NODES, f"{at}.target_nodes")
+        if self.element_size is not None:
+            _in(self.element_size, MIN_ELEMENT_SIZE, 1.0, f"{at}.element_size", "m")
 
 
 @dataclasses.dataclass
@@ -186,6 +193,8 @@ class CameraSettings:
     def check(self, at: str) -> None:
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
             raise ScenarioError(f"{at} width, height, fx and fy must be positive")
+        _in(self.width, 16, MAX_IMAGE_SIDE[0], f"{at}.width", "px")
+        _in(self.height, 16, MAX_IMAGE_SIDE[1], f"{at}.height", "px")
         if not 0 < self.z_near < self.z_far:
             raise ScenarioError(f"{at} needs 0 < z_near < z_far")
         p, t = _vec(self.position, 3, f"{at}.position"), _vec(self.look_at, 3, f"{at}.look_at")
@@ -427,6 +436,7 @@ class ControllerConfig:
         for name in positive:
             if not getattr(c, name) > 0:
                 raise ScenarioError(f"{at}.{name} must be positive, got {getattr(c, name)}")
+        _in(c.error_threshold, 0, MAX_ERROR_THRESHOLD, f"{at}.error_threshold", "m", open_lo=True)
         spans = (("sample_translation", 0.1, "m"), ("sample_rotation_deg", 45.0, "deg"), ("sample_max_stretch", 0.05, "m"),
                  ("max_step_translation", 0.05, "m"), ("max_step_rotation_deg", 15.0, "deg"), ("max_gripper_speed", 0.5, "m/s"),
                  ("joint_acceleration_limit", 10.0, "rad/s^2"), ("motion_timeout", 60.0, "s"), ("diffik_period", 0.1, "s"))

@@ -34,8 +34,24 @@ class _Tagged:
         self.tag, self.value = tag, value
 
 
+MAX_YAML_DEPTH = 32  # a scenario nests about 6 deep; far deeper is a mistake (PyYAML recurses)
+
+
 class _TagLoader(yaml.SafeLoader):
-    pass
+    def construct_mapping(self, node, deep=False):
+        """A mapping whose keys are unique: a key given twice is refused
+        with its line (YAML's loaders keep the last one silently)."""
+        if isinstance(node, yaml.MappingNode):
+            first = {}
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode):
+                    key = key_node.value
+                    if key in first:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"the key '{key}' is given twice (first on line {first[key] + 1})",
+                            key_node.start_mark)
+                    first[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep)
 
 
 class _TagDumper(yaml.SafeDumper):
@@ -175,13 +191,37 @@ def _unoptional(tp):
 def _parse_yaml(text: str, where: str):
     """YAML text (Drake's tags kept), with errors that name where, the line and the problem."""
     try:
-        return yaml.load(text, Loader=_TagLoader)
+        loader = _TagLoader(text)
+        try:
+            node = loader.get_single_node()
+            if node is None:
+                return None
+            _check_depth(node, where)
+            return loader.construct_document(node)
+        finally:
+            loader.dispose()
+    except RecursionError:
+        raise ScenarioError(f"{where}: YAML nested too deeply (a scenario needs fewer than {MAX_YAML_DEPTH} "
+                            "levels)") from None
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         at = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
         raise ScenarioError(f"{where}: {at}: malformed YAML: {e.problem or e.context}") from None
     except yaml.YAMLError as e:
         raise ScenarioError(f"{where}: malformed YAML: {e}") from None
+
+
+def _check_depth(root, where: str) -> None:
+    stack = [(root, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > MAX_YAML_DEPTH:
+            raise ScenarioError(f"{where}: line {node.start_mark.line + 1}: YAML nested more than {MAX_YAML_DEPTH} "
+                                "levels deep")
+        if isinstance(node, yaml.MappingNode):
+            stack.extend((v, depth + 1) for _, v in node.value)
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend((v, depth + 1) for v in node.value)
 
 
 def _read_yaml(path: Path):
