@@ -14,6 +14,7 @@ name. `run_shaping` runs it and returns a `ShapingReport`
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 
 import numpy as np
@@ -304,9 +305,13 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     detail = failure or _stop_detail(s, state, stop, st_ctx)
     report = _report(scenario, scenario_name, s, state, stop, detail, truth, margin.least, t_stop,
                      wall, build_s, _refits(s, root))
-    if camera_png is not None:
-        _save_camera_png(s, scenario, root, camera_png)
-        report.camera_png = str(camera_png)
+    if camera_png is not None:  # a picture that cannot be written does not cost the report
+        try:
+            _save_camera_png(s, scenario, root, camera_png)
+            report.camera_png = str(camera_png)
+        except OSError as e:
+            print(f"error: the camera frame could not be written to {camera_png}: {e.strerror or e}",
+                  file=sys.stderr)
     return report
 
 

@@ -83,8 +83,10 @@ def _stop_on_signals() -> None:
 def main(argv=None) -> int:
     """Exit status: 0 the object reached the target (success) or the user
     interrupted the run; 3 the run ended without success (any other stop
-    reason); 2 bad input (scenario, flags, an unwritable report path); 1 an
-    internal error."""
+    reason, or refused before moving); 2 bad input (scenario, flags, an
+    output path that cannot be written, checked before the run); 1 an
+    internal error, or an output that could not be written after the run
+    (the others are written)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario_file", default=None, help="scenario YAML (default: the packaged shaping.yaml, "
                                                           "diagrams/shaping.yaml in a checkout)")
@@ -148,7 +150,9 @@ def main(argv=None) -> int:
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    for what, path in (("the report", args.report), ("the HTML replay", args.html)):
+    outputs = (("the report", args.report), ("the HTML replay", args.html), ("the camera frame", args.camera_png),
+               ("the plots", args.plots))
+    for what, path in outputs:  # before the run: a finished run must not lose what it made
         if path:
             try:
                 _check_writable(Path(path))
@@ -218,11 +222,20 @@ def main(argv=None) -> int:
     print(json.dumps(strict_json(summary), indent=1))
     if "camera_png" in report:
         print(f"camera frame: {report['camera_png']}")
+    # each output on its own: one that cannot be written (a full disk) does not cost the others
+    lost = []
+
+    def output(what: str, write) -> None:
+        try:
+            print(f"{what}: {write()}")
+        except OSError as e:
+            lost.append(what)
+            print(f"error: {what} could not be written: {e.strerror or e}", file=sys.stderr)
+
     if args.report:
-        write_report(Path(args.report), report)
-        print(f"report: {args.report}")
+        output("report", lambda: (write_report(Path(args.report), report), args.report)[1])
     if args.html:
-        print(f"HTML replay: {args.html} ({save_html(meshcat, Path(args.html)) / 1e6:.1f} MB)")
+        output("HTML replay", lambda: f"{args.html} ({save_html(meshcat, Path(args.html)) / 1e6:.1f} MB)")
     if scenario.target is not None:
         plots = args.plots
         if plots is None:
@@ -230,7 +243,7 @@ def main(argv=None) -> int:
         if plots:
             from shaping.plots import save_plots
 
-            print(f"plots: {save_plots(report, plots)}")
+            output("plots", lambda: save_plots(report, plots))
     keep_open = args.keep_open
     if keep_open is None:  # a newcomer at a terminal gets time to open the page; scripts and CI do not wait
         keep_open = sys.stdin.isatty() and sys.stdout.isatty()
@@ -242,6 +255,8 @@ def main(argv=None) -> int:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
+    if lost:
+        return EXIT_ERROR
     if scenario.target is not None and not report["success"] and report["stop_reason"] != "interrupted":
         return EXIT_NOT_REACHED
     return EXIT_SUCCESS

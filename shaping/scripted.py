@@ -7,6 +7,8 @@ runs this when a scenario has no target, and the shaping loop
 
 from __future__ import annotations
 
+import sys
+
 import time
 from pathlib import Path
 
@@ -111,8 +113,12 @@ def run_scripted(
     )
     final = st.GetOutputPort("object.sim_ground_truth_positions").Eval(st_ctx).reshape(-1, 3)
     report["object_max_displacement_m"] = float(np.linalg.norm(final - scoring.plant_mesh.nodes, axis=1).max())
-    if camera_png is not None:
+    if camera_png is not None:  # a picture that cannot be written does not cost the report
         rgb = rgb_array(st.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(st_ctx))
-        save_png(camera_png, rgb)
-        report["camera_png"] = str(camera_png)
+        try:
+            save_png(camera_png, rgb)
+            report["camera_png"] = str(camera_png)
+        except OSError as e:
+            print(f"error: the camera frame could not be written to {camera_png}: {e.strerror or e}",
+                  file=sys.stderr)
     return report

@@ -71,6 +71,9 @@ def test_exit_status_and_report_path_are_checked_first(tmp_path):
     # an unwritable report path fails before the run, naming it
     r = _run("--no-meshcat", "--report", "/proc/no/such/r.json", "--camera_png", "")
     assert r.returncode == 2 and "cannot write the report" in r.stderr
+    for flag, what in (("--camera_png", "the camera frame"), ("--plots", "the plots"), ("--html", "the HTML replay")):
+        r = _run("--no-meshcat", flag, "/proc/no/such/x.png")  # every output, before anything runs
+        assert r.returncode == 2 and f"cannot write {what} to /proc/no/such/x.png" in r.stderr, (flag, r.stderr)
     # a bad duration is refused by argparse
     r = _run("--no-meshcat", "--duration", "nan")
     assert r.returncode == 2 and "duration" in r.stderr
