@@ -84,6 +84,19 @@ def _gate_sim(timeout=0.05):
     return lcm, d, gate
 
 
+def _gate_running(timeout: float, q0: float, realtime: bool = False):
+    """The gate diagram with a fake arm at q0 on every joint, commanded q0, initialized."""
+    lcm, d, gate = _gate_sim(timeout=timeout)
+    robot = _Robot(lcm, np.full(7, q0))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    d.GetInputPort("position").FixValue(ctx, np.full(7, q0))
+    if realtime:
+        sim.set_target_realtime_rate(1.0)
+    sim.Initialize()
+    return d, gate, robot, sim, ctx
+
+
 def test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fast():
     lim = np.full(7, 2.0)
     gate = IiwaCommandGate(DrakeLcm("memq://"), "CMD", _monitor(DrakeLcm("memq://")), -lim, lim,
@@ -98,13 +111,7 @@ def test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fa
 
 
 def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops():
-    lcm, d, gate = _gate_sim(timeout=0.05)
-    robot = _Robot(lcm, np.full(7, 0.3))
-    sim = Simulator(d)
-    ctx = sim.get_mutable_context()
-    d.GetInputPort("position").FixValue(ctx, np.full(7, 0.3))
-    sim.set_target_realtime_rate(1.0)
-    sim.Initialize()
+    d, gate, robot, sim, ctx = _gate_running(0.05, 0.3, realtime=True)
     t = 0.0
     while t < 0.2:  # the robot answers for 0.2 s
         robot.status(t)
@@ -222,12 +229,8 @@ def test_a_clock_that_stands_still_while_statuses_keep_coming_is_a_fault():
 
 
 def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_fault():
-    lcm, d, gate = _gate_sim(timeout=1.0)
-    robot = _Robot(lcm, np.full(7, 0.3))
-    sim = Simulator(d)
-    ctx = sim.get_mutable_context()
-    d.GetInputPort("position").FixValue(ctx, np.full(7, 0.3))
-    sim.Initialize()
+    d, gate, robot, sim, ctx = _gate_running(1.0, 0.3)
+    lcm = robot.lcm
     t = 0.0
     for _ in range(10):
         robot.status(t)
@@ -253,13 +256,8 @@ def test_commands_keep_to_the_velocity_limits_on_the_robots_clock():
     are within the limits on its own clock, but what the robot receives must
     be within them on the robot's clock, status period by status period,
     and nothing may change under a stamp that did not advance."""
-    lcm, d, gate = _gate_sim(timeout=1.0)
-    robot = _Robot(lcm, np.full(7, 0.0))
-    sim = Simulator(d)
-    ctx = sim.get_mutable_context()
+    d, gate, robot, sim, ctx = _gate_running(1.0, 0.0)
     port = d.GetInputPort("position")
-    port.FixValue(ctx, np.zeros(7))
-    sim.Initialize()
     t, t_robot, q = 0.0, 0.0, np.zeros(7)
     for k in range(120):
         if k > 4:
