@@ -35,7 +35,7 @@ from shaping.controller.diagnostics import medians
 from shaping.controller.diagram import MakeController, MakeEstimator
 from shaping.controller.servo import ServoState, initial_window
 from shaping.controller.observation import default_threshold
-from shaping.controller.target import TargetPlan, fit_starts, plan_goal, plan_target
+from shaping.controller.target import TargetPlan, fit_starts, plan_goal, plan_target, refuse_near_obstacles
 from shaping.plots import overlay, project_points
 from shaping.report import ShapingReport, progress_line, stats
 from shaping.station import MakeStation
@@ -142,8 +142,9 @@ def plan_and_window(scenario: Scenario, cell: CellModel, estimator):
     margin = np.radians(scenario.station.ik_joint_margin_deg)
     rng = np.random.default_rng(scenario.random_seed)
     goal = load_goal(scenario.target, cell.X_WC, scenario.object.position)
+    clearance = scenario.controller.obstacle_clearance
     if goal is None:
-        plan = plan_target(cell, estimator.predict, scenario.target, margin)
+        plan = refuse_near_obstacles(plan_target(cell, estimator.predict, scenario.target, margin), cell, clearance)
         return (plan, *initial_window(estimator.predict, cell.X_WG(), scenario.controller, rng))
     window, discarded = initial_window(estimator.predict, cell.X_WG(), scenario.controller, rng)
     cfg = scenario.controller
@@ -152,7 +153,8 @@ def plan_and_window(scenario: Scenario, cell: CellModel, estimator):
         depth = float(np.median(np.linalg.norm(goal.points_W - cell.X_WC.translation(), axis=1)))
         tolerance = default_threshold(cfg.error_threshold, cell.model_mesh.num_nodes,
                                       scenario.vision.expected_depth_noise_at_1m, depth, 16)
-    return plan_goal(cell, estimator.predict, goal, margin, fit_starts(cell, goal, window), tolerance), window, discarded
+    plan = plan_goal(cell, estimator.predict, goal, margin, fit_starts(cell, goal, window), tolerance)
+    return refuse_near_obstacles(plan, cell, clearance), window, discarded
 
 
 def _kinematic_bound(scenario: Scenario, cell: CellModel, plan: TargetPlan) -> float | None:

@@ -4,6 +4,7 @@ ground truth."""
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
@@ -146,3 +147,30 @@ def test_a_stalled_run_never_claims_success():
     assert r["stop_reason"] == "stalled", r["stop_reason"]
     assert not r["success"]
     assert r["final_true_error_m"] > 0.001 and not r["true_success"]
+
+
+def test_a_target_into_the_table_is_refused_naming_it():
+    """The IK reaches gripper poses in the table's plane (it does not know
+    the table): the plan refuses a target whose shape or grippers come
+    within controller.obstacle_clearance of a fixed obstacle, before moving."""
+    from shaping.cell.config import Scenario
+    from shaping.cell.obstacles import cell_obstacles
+    from shaping.closed_loop import build_shaping_diagram
+    from shaping.scenarios import scenario_path
+
+    table = cell_obstacles(Scenario().station.directives_file)
+    assert set(table.names.values()) == {"table::top"}
+    d, name, i = table.nearest(np.array([[0.6, 0.0, 0.3], [0.6, 0.0, 0.004], [0.6, 0.1, -0.01]]))
+    assert (d, name, i) == (pytest.approx(-0.01), "table::top", 2)
+
+    def plan(dz: float, extra: str = ""):
+        sc = load_scenario(scenario_path("shaping.yaml"), "sponge_bend_z",
+                           "{target: {left: {translation: [0, 0, %g]}, right: {translation: [0, 0, %g]}}%s}"
+                           % (dz, dz, extra))
+        return build_shaping_diagram(sc).plan
+
+    low = plan(-0.33)  # the sponge's underside 5 mm into the table top
+    assert low.refused == "target_unreachable"
+    assert "the target puts the object 0.5 cm into the obstacle table::top" in low.detail
+    assert plan(-0.30).accepted  # 2 cm above it
+    assert not plan(-0.30, ", controller: {obstacle_clearance: 0.03}").accepted  # a wider clearance refuses it

@@ -383,6 +383,8 @@ class ControllerConfig:
     # (benchmarks/heldout.py)
     interpolation_steps: int = 1
     error_threshold: float = 0.05
+    # a target's shape and gripper poses keep this clear of the cell's fixed obstacles (the table) [m]
+    obstacle_clearance: float = 0.01
     max_iterations: int = 200
     stall_iterations: int = 20
     max_step_translation: float = 0.01
@@ -437,6 +439,7 @@ class ControllerConfig:
             if not getattr(c, name) > 0:
                 raise ScenarioError(f"{at}.{name} must be positive, got {getattr(c, name)}")
         _in(c.error_threshold, 0, MAX_ERROR_THRESHOLD, f"{at}.error_threshold", "m", open_lo=True)
+        _in(c.obstacle_clearance, 0, 0.2, f"{at}.obstacle_clearance", "m")
         spans = (("sample_translation", 0.1, "m"), ("sample_rotation_deg", 45.0, "deg"), ("sample_max_stretch", 0.05, "m"),
                  ("max_step_translation", 0.05, "m"), ("max_step_rotation_deg", 15.0, "deg"), ("max_gripper_speed", 0.5, "m/s"),
                  ("joint_acceleration_limit", 10.0, "rad/s^2"), ("motion_timeout", 60.0, "s"), ("diffik_period", 0.1, "s"))

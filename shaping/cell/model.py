@@ -37,6 +37,7 @@ from shaping.cell.grasp import Grasp, GraspPlan, compute_grasp, forward_kinemati
 from shaping.cell.mesh import ObjectMesh
 from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, robust_align
 from shaping.cell.objects import scenario_mesh
+from shaping.cell.obstacles import Obstacles, cell_obstacles
 from shaping.cell.poses import camera_pose
 
 
@@ -55,6 +56,7 @@ class CellModel:
     X_WC: RigidTransform  # the camera's pose (calibrated)
     camera_name: str = "camera"
     placement: dict = dataclasses.field(default_factory=dict)  # how the model was placed (report)
+    obstacles: Obstacles | None = None  # the cell's fixed obstacles (the table): targets keep clear of them
 
     def X_WG(self) -> dict:
         """The grasp frames at the start, from the kinematics."""
@@ -94,7 +96,7 @@ def MakeCellModel(scenario: Scenario, *, grasp_plan: GraspPlan | None = None, q_
         mesh_W = mesh_O.transformed(R0, p0)
         R, p = _offset(scenario, X)
         return CellModel(arms_plant, plan.grasp, plan.q_grasp, mesh_W.transformed(R, p), info, X_WC,
-                         scenario.camera.name, {"source": "scenario"})
+                         scenario.camera.name, {"source": "scenario"}, cell_obstacles(scenario.station.directives_file))
     q = np.asarray(q_measured, float).ravel()
     if q.shape != (14,) or not np.isfinite(q).all():
         raise CellModelError(f"the measured joints must be 14 finite numbers (left then right), got {q}")
@@ -114,7 +116,7 @@ def MakeCellModel(scenario: Scenario, *, grasp_plan: GraspPlan | None = None, q_
                                      min_fitness=scenario.vision.min_placement_fitness)
         placement.update(icp)
     return CellModel(arms_plant, Grasp(X_WG=X_WG, box=planned.box), q, mesh_W, info, X_WC, scenario.camera.name,
-                     placement)
+                     placement, cell_obstacles(scenario.station.directives_file))
 
 
 def align_to_cloud(mesh_W: ObjectMesh, cloud_W: np.ndarray, max_translation: float,

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from shaping.cell.goal import GoalShape
 from shaping.cell.grasp import UnreachableError, solve_ik, target_poses
 from shaping.cell.model import CellModel
-from shaping.cell.poses import apply_pose_step
+from shaping.cell.poses import SIDES, apply_pose_step
 from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler, signed_distances, smoothed_rms
 from shaping.cell.signals import StopReason
 from shaping.controller.estimator import NO_MEMORY
@@ -76,6 +76,25 @@ def plan_target(cell: CellModel, predict, target, joint_margin: float) -> Target
                           f"the target gripper poses give the model no equilibrium shape ({e}); "
                           "choose a target that does not buckle or crush the object")
     return TargetPlan(X, m_star, float(np.max(vm_star)))
+
+
+def refuse_near_obstacles(plan: TargetPlan, cell: CellModel, clearance: float) -> TargetPlan:
+    """The plan, refused (target_unreachable, naming the obstacle) when its
+    shape m* or its gripper poses come within `clearance` [m] of one of the
+    cell's fixed obstacles (`cell.obstacles`: the table): the arms would
+    press the object into it. An IK that reaches the poses does not know
+    the table."""
+    if not plan.accepted or cell.obstacles is None:
+        return plan
+    grippers = np.array([plan.X_WG[s].translation() for s in SIDES])
+    for what, points in (("the object", plan.m_star), ("a gripper", grippers)):
+        d, name, i = cell.obstacles.nearest(points)
+        if d < clearance:
+            depth = f"{100 * -d:.1f} cm into" if d < 0 else f"{100 * d:.1f} cm from"
+            return dataclasses.replace(plan, refused=StopReason.TARGET_UNREACHABLE, detail=(
+                f"the target puts {what} {depth} the obstacle {name} (at {np.round(points[i], 3).tolist()} m; "
+                f"controller.obstacle_clearance {100 * clearance:.1f} cm)"))
+    return plan
 
 
 # rotations weighed at 0.1 m per rad in the fit's pose coordinates (as the servo's settling does)
