@@ -176,6 +176,7 @@ def main(argv=None) -> int:
     png = Path(args.camera_png) if args.camera_png else None
     from shaping.cell.model import CellModelError
     from shaping.controller.reconstruction import ReconstructionError
+    from shaping.hardware.errors import HardwareError
 
     if args.reconstruct:
         return reconstruct_only(scenario, scenario_name or "", meshcat, args.report)
@@ -195,7 +196,7 @@ def main(argv=None) -> int:
     except ReconstructionError as e:  # model_mesh.from_camera: no run starts with a wrong model
         print(f"error: the object's model from the camera: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except CellModelError as e:  # on hardware: the first measurements refuse the model's placement; nothing moved
+    except (CellModelError, HardwareError) as e:  # on hardware, at connect: nothing moved
         print(f"refused before moving: {e}", file=sys.stderr)
         return EXIT_NOT_REACHED
     except ScenarioError as e:  # a goal file that cannot be a goal (shaping.cell.goal.GoalError)

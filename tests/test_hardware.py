@@ -461,7 +461,7 @@ def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
 
 def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
     r = _rehearse("no_robot", tmp_path)
-    assert r["controller_rc"] == 1 and r["report"] is None
+    assert r["controller_rc"] == 3 and r["report"] is None  # refused before moving
     err = r["controller_stderr"]
     assert "nothing received within hardware.connect_timeout_s = 1 s on iiwa_left status on IIWA_STATUS_LEFT" in err
     assert "iiwa_right status on IIWA_STATUS_RIGHT" in err and "camera frames on" in err  # each one missing, named
