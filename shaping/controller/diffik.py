@@ -217,6 +217,9 @@ class DualArmDiffIk(LeafSystem):
             return np.zeros_like(v), REACHED, 0
         V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed)
         J = stacked_jacobian(self._plant, self._ctx)
+        bounds = self._velocity_bounds(q)  # the QP plans within what can still stop before the limits
+        self._params.set_joint_velocity_limits(bounds)
+        self._hold_params.set_joint_velocity_limits(bounds)
         if at_goal:  # brake in the QP, holding the pose (no posture pull)
             self._hold_params.set_nominal_joint_position(q)
             result = DoDifferentialInverseKinematics(q, v, V, J, self._hold_params)
@@ -234,9 +237,28 @@ class DualArmDiffIk(LeafSystem):
             stuck = stuck + 1 if progress < 0.01 else 0
         return self._within_limits(v_next, v, q), STUCK if stuck >= 10 else MOVING, stuck
 
+    def _velocity_bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The joint velocities from which the arm can still stop before its
+        position limits within its acceleration limit, ticking at `period`
+        (and within v_max). A joint at v = n a dt covers a dt^2 n (n + 1) / 2
+        before it stops, so v <= a dt (sqrt(1 + 8 d / (a dt^2)) - 1) / 2 at a
+        distance d from the limit. Without it the QP met a position limit at
+        full speed and stopped in one tick: 0.215 rad/s to 0 in 10 ms, 21
+        rad/s^2 against a hard 10."""
+        a, dt = self.limits.a_max, self.period
+
+        def brake(d):
+            return a * dt * (np.sqrt(1.0 + 8.0 * np.maximum(d, 0.0) / (a * dt * dt)) - 1.0) / 2.0
+
+        return (np.maximum(-self.limits.v_max, -brake(q - self.limits.q_lower)),
+                np.minimum(self.limits.v_max, brake(self.limits.q_upper - q)))
+
     def _within_limits(self, v_next: np.ndarray, v: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The QP solver meets its constraints to a tolerance; clip so that the
-        limits hold exactly (velocity, acceleration, and position next tick)."""
+        limits hold exactly (velocity, braking distance to the position
+        limits, acceleration, and position next tick)."""
         a_dt = self.limits.a_max * self.period
+        lo, hi = self._velocity_bounds(q)
+        v_next = np.clip(v_next, lo, hi)
         v_next = np.clip(v_next, np.maximum(-self.limits.v_max, v - a_dt), np.minimum(self.limits.v_max, v + a_dt))
         return np.clip(v_next, (self.limits.q_lower - q) / self.period, (self.limits.q_upper - q) / self.period)
