@@ -64,14 +64,15 @@ def colour_fraction(rgb: np.ndarray, colour: str, min_saturation: int = 110, min
 
 def colour_box(rgb: np.ndarray, colour: str, percentile: float = 2.0) -> np.ndarray:
     """The part of the image around the pixels of `colour` (between their
-    2nd and 98th percentiles in x and y); raises if there are none."""
+    2nd and 98th percentiles in x and y); an empty image if there are none."""
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     hit = (hsv[..., 1] >= 110) & (hsv[..., 2] >= 60)
     hue = np.zeros(hit.shape, bool)
     for lo, hi in HUES[colour]:
         hue |= (hsv[..., 0] >= lo) & (hsv[..., 0] <= hi)
     ys, xs = np.nonzero(hit & hue)
-    assert len(xs) > 50, f"no {colour} in the image"
+    if len(xs) <= 50:
+        return rgb[:0, :0]
     x0, x1 = np.percentile(xs, [percentile, 100 - percentile]).astype(int)
     y0, y1 = np.percentile(ys, [percentile, 100 - percentile]).astype(int)
     return rgb[y0:y1 + 1, x0:x1 + 1]
@@ -89,6 +90,21 @@ def wait_rendered(page, timeout_s: float = 60.0, settle_s: float = 1.5) -> np.nd
         last = img
         time.sleep(settle_s)
     return last
+
+
+def wait_until(page, holds, what: str, timeout_s: float = 90.0, poll_s: float = 0.5) -> np.ndarray:
+    """Screenshots until `holds(image)` is true (the scene drawn as
+    expected: a loaded machine draws late); returns that image, or fails
+    saying what never showed."""
+    page.wait_for_selector("canvas", timeout=timeout_s * 1000)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        img = screenshot(page)
+        if holds(img):
+            return img
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the page never showed {what} in {timeout_s:.0f} s")
+        time.sleep(poll_s)
 
 
 def open_controls(page) -> None:

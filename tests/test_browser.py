@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from browser import browser_page, click_button, colour_box, colour_fraction, open_controls, set_slider, wait_rendered
+from browser import (browser_page, click_button, colour_box, colour_fraction, open_controls, set_slider,
+                     wait_rendered, wait_until)
 
 ROOT = Path(__file__).resolve().parent.parent
 SHOTS = ROOT / "out" / "browser"
@@ -62,15 +63,6 @@ def _scene(rgb: np.ndarray) -> np.ndarray:
     return rgb[:, : int(rgb.shape[1] * 0.74)]
 
 
-def _changed_until(page, before: np.ndarray, timeout_s: float = 30.0) -> np.ndarray:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        img = wait_rendered(page, settle_s=0.5)
-        if np.abs(img.astype(int) - before.astype(int)).mean() > 0.5:
-            return img
-    raise AssertionError("the page did not change")
-
-
 def test_the_target_picker_previews_in_stress_colours_and_shape_it_starts_the_loop(tmp_path):
     report = tmp_path / "report.json"
     cmd = _Command("-m", "shaping.run", "--pick_target", "--realtime_rate", "0", "--no-keep_open", "--camera_png", "",
@@ -80,20 +72,21 @@ def test_the_target_picker_previews_in_stress_colours_and_shape_it_starts_the_lo
         url = cmd.wait_for(r"Move the sliders in Meshcat \((http://\S+)\)").group(1)
         with browser_page() as page:
             page.goto(url)
+            warm = lambda img: colour_fraction(img, "green") + colour_fraction(img, "red")  # noqa: E731
+            # at rest the preview is unstressed: blue, nothing near the limit
+            rest = _scene(wait_until(page, lambda img: colour_fraction(_scene(img), "blue") > 0.003,
+                                     "the blue preview at rest"))
             rest = _scene(wait_rendered(page))
             _save("picker_rest", rest)
-            # at rest the preview is unstressed: blue, nothing near the limit
             assert colour_fraction(rest, "blue") > 0.003
             assert colour_fraction(rest, "red") < 0.2 * colour_fraction(rest, "blue")
             open_controls(page)
-            opened = wait_rendered(page)
             set_slider(page, "right yaw", 30)
             set_slider(page, "left yaw", -30)
-            _changed_until(page, opened)
+            # the preview moved and its colours followed the stress: blue at rest, green to red where it bends
+            wait_until(page, lambda img: warm(_scene(img)) > max(0.003, 3 * warm(rest)), "the stressed preview")
             bent = _scene(wait_rendered(page))
             _save("picker_bent", bent)
-            # the preview moved and its colours followed the stress: blue at rest, green to red where it bends
-            warm = lambda img: colour_fraction(img, "green") + colour_fraction(img, "red")  # noqa: E731
             assert warm(bent) > 0.003
             assert warm(bent) > 3 * warm(rest)
             assert colour_fraction(bent, "blue") < colour_fraction(rest, "blue")
@@ -126,15 +119,15 @@ def _run_with_meshcat(tmp_path):
     return meshcat, report, html, size
 
 
-def _shows_object_estimate_and_target(rgb: np.ndarray) -> None:
+def _shows_object_estimate_and_target(rgb: np.ndarray) -> bool:
     """Where the target is drawn (red wireframe), the controller's estimate
     (blue wireframe) and the plant's object (yellow: simulation ground
     truth, for the picture) are drawn too."""
-    assert colour_fraction(rgb, "red") > 0.002
+    if colour_fraction(rgb, "red") <= 0.002:
+        return False
     there = colour_box(rgb, "red")
-    assert there.shape[0] > 40 and there.shape[1] > 80  # the object fills a good part of the view
-    assert colour_fraction(there, "blue") > 0.015
-    assert colour_fraction(there, "yellow") > 0.02
+    return (there.shape[0] > 40 and there.shape[1] > 80  # the object fills a good part of the view
+            and colour_fraction(there, "blue") > 0.015 and colour_fraction(there, "yellow") > 0.02)
 
 
 def test_the_replay_page_and_its_static_html_show_the_object_the_estimate_and_the_target(tmp_path):
@@ -142,17 +135,15 @@ def test_the_replay_page_and_its_static_html_show_the_object_the_estimate_and_th
     assert report["iterations"] >= 1
     with browser_page() as page:
         page.goto(meshcat.web_url())
-        live = wait_rendered(page)
+        live = wait_until(page, _shows_object_estimate_and_target, "the object, the estimate and the target")
         _save("replay_live", live)
-        _shows_object_estimate_and_target(live)
         assert page.locator("li.title", has_text="Animations").count() == 1
     del meshcat  # the server is gone: the file must stand alone
     assert size > 100_000 and "<html" in html.read_text()[:2000].lower()
     with browser_page() as page:
         page.goto(html.as_uri())
-        static = wait_rendered(page)
+        static = wait_until(page, _shows_object_estimate_and_target, "the object, the estimate and the target")
         _save("replay_static_html", static)
-        _shows_object_estimate_and_target(static)
 
 
 def test_the_teach_tools_record_button_in_a_browser_records_where_the_sliders_put_the_grippers(tmp_path):
