@@ -18,18 +18,20 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import yaml
 
 from shaping.closed_loop import build_shaping_diagram, run_shaping
 from shaping.cell.config import ScenarioError
 from shaping.cell.loading import load_scenario
 from shaping.report import strict_json
+from shaping.suites import overlay_onto
 from shaping.controller.servo import STOP_REASONS
 
 SMALL = ("target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "
          "right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -10]}}, "
          "model_mesh: {target_nodes: 135}, controller: {num_samples: 13, max_iterations: 25}")
 
-# name -> (overlay added to SMALL, what must be true of the stop)
+# name -> (overlay merged onto SMALL, what must be true of the stop)
 FAULTS = {
     "none": ("", None),
     "blind_camera": ("camera: {look_at: [2.0, 2.0, 0.95]}, vision: {max_blind_iterations: 4}", "no_observation"),
@@ -61,9 +63,15 @@ def _hard_limits(setup):
 def run_fault(name: str, overlay: str | None = None) -> dict:
     """Runs the loop under one fault; returns the row of checks."""
     extra, expect = FAULTS[name] if overlay is None else (overlay, None)
-    text = "{" + SMALL + (", " + extra if extra else "") + "}"
+    # the fault's keys merged onto SMALL's, key by key one level down (a key given twice is refused)
     row = {"fault": name, "expected": expect}
     try:
+        text = "{" + SMALL + "}"
+        if extra:
+            try:
+                text = overlay_onto(text, "{" + extra + "}")
+            except yaml.YAMLError as e:
+                raise ScenarioError(f"the fault's overlay is not YAML: {e}") from None
         sc = load_scenario(scenario_text=text)
     except ScenarioError as e:
         row.update(stop_reason="ScenarioError", detail=str(e), success=False, commands_checked=0,
