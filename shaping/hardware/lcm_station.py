@@ -285,11 +285,12 @@ class IiwaCommandGate(LeafSystem):
     `max_step_time`: the controller's QP period); a larger one is a broken
     controller: refused, UNSAFE_COMMAND. What is published is then held to
     the robot's clock too: from one tick's published command to the next,
-    |dq| <= v_max * min(stamp - stamp_last, `period`) * 1.05 per joint
-    (stamp: the latest status's time; stamp_last: the one the last tick
-    saw), so nothing moves under a stamp that has not advanced, and a
-    command further than that moves only that far this tick, the rest with
-    the next statuses. So no joint moves further between two
+    |dq| <= v_max * min(stamp - stamp_last, `max_step_time`) * 1.05 per
+    joint (stamp: the latest status's time; stamp_last: the one the last
+    tick saw), so nothing moves under a stamp that has not advanced, a tick
+    that sees two new statuses may move for both, and a command further
+    than that moves only that far this tick, the rest with the next
+    statuses. So no joint moves further between two
     of the robot's status periods than its limit allows, whichever clock
     runs ahead (the controller sent several changes under one status
     stamp, and the robot took them in one step)."""
@@ -365,7 +366,7 @@ class IiwaCommandGate(LeafSystem):
                         x[11:18], x[7] = q, t
                     stamp = float(self._time.Eval(context)[0])
                     if np.any(q != x[:7]):  # follow it as fast as the robot's clock allows (class doc)
-                        allowed = self._v * min(max(stamp - x[10], 0.0), self._period) * 1.05
+                        allowed = self._v * min(max(stamp - x[10], 0.0), self._max_dt) * 1.05
                         x[:7] = x[:7] + np.clip(q - x[:7], -allowed, allowed)
                     x[10] = max(x[10], stamp)
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
