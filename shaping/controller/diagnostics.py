@@ -38,6 +38,19 @@ class Diagnostics:
     correction_ms: float = float("nan")  # the correction's pass
     model_rebuilt: bool = False  # the pass built the FEM model of a new material (a refactorisation)
 
+    def __eq__(self, other) -> bool:
+        """Field by field, a stage that did not run (NaN) equal to one that
+        did not run: Python 3.13's dataclass equality compares the fields
+        with ==, and NaN == NaN is false (3.11 compared tuples, which check
+        identity first)."""
+        if not isinstance(other, Diagnostics):
+            return NotImplemented
+        return all(a == b or (a != a and b != b) for a, b in
+                   zip(dataclasses.astuple(self), dataclasses.astuple(other)))
+
+    def __hash__(self) -> int:
+        return hash(tuple(None if v != v else v for v in dataclasses.astuple(self)))
+
 
 class StageDiagnostics(LeafSystem):
     """The stages' instrumentation as one `Diagnostics` value (module doc)."""
