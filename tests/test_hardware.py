@@ -250,34 +250,6 @@ def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_faul
     assert late and all(np.allclose(c.joint_position, 0.3) for c in late)  # holding, not following
 
 
-def test_commands_keep_to_the_velocity_limits_on_the_robots_clock():
-    """A robot whose clock runs at half the controller's (a simulated cell
-    slower than real time, or stamps that lag): the controller's commands
-    are within the limits on its own clock, but what the robot receives must
-    be within them on the robot's clock, status period by status period,
-    and nothing may change under a stamp that did not advance."""
-    d, gate, robot, sim, ctx = _gate_running(1.0, 0.0)
-    port = d.GetInputPort("position")
-    t, t_robot, q = 0.0, 0.0, np.zeros(7)
-    for k in range(120):
-        if k > 4:
-            q = q + 0.9 * 1.0 * 0.005  # 0.9 of the 1 rad/s limit on the controller's clock
-        port.FixValue(ctx, q)
-        robot.status(t_robot)
-        if k % 2 == 0:
-            t_robot += 0.005  # the robot's clock: one new stamp every other tick
-        t += 0.005
-        sim.AdvanceTo(t)
-    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.NONE  # the controller did nothing wrong
-    sent = np.array([c.joint_position for c in robot.commands])
-    stamps = 1e-6 * np.array([c.utime for c in robot.commands])
-    dq, du = np.abs(np.diff(sent, axis=0)).max(axis=1), np.diff(stamps)
-    assert (dq <= 1.0 * np.maximum(du, 0.0) * 1.05 + 1e-9).all(), np.c_[dq, du][dq > du * 1.05 + 1e-9][:5]
-    assert dq[du == 0].max() == 0.0  # nothing changes under one stamp
-    assert sent[-1, 0] > 0.1  # and yet it follows, at the robot's pace
-    assert sent[-1, 0] <= stamps[-1] * 1.05 + 1e-9
-
-
 def _frame_bytes(w=4, h=3, depth_mm=800, compress=True, **change):
     """An lcmt_image_array as a RealSense driver over LCM sends it: RGBA and
     16-bit depth in mm, zlib-compressed."""

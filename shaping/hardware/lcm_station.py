@@ -283,17 +283,14 @@ class IiwaCommandGate(LeafSystem):
     when |dq| <= v_max * min(t - t_change, `max_step_time`) * 1.05 per joint
     (t_change: when the controller's command last changed, on its clock;
     `max_step_time`: the controller's QP period); a larger one is a broken
-    controller: refused, UNSAFE_COMMAND. What is published is then held to
-    the robot's clock too: from one tick's published command to the next,
-    |dq| <= v_max * min(stamp - stamp_last, `max_step_time`) * 1.05 per
-    joint (stamp: the latest status's time; stamp_last: the one the last
-    tick saw), so nothing moves under a stamp that has not advanced, a tick
-    that sees two new statuses may move for both, and a command further
-    than that moves only that far this tick, the rest with the next
-    statuses. So no joint moves further between two
-    of the robot's status periods than its limit allows, whichever clock
-    runs ahead (the controller sent several changes under one status
-    stamp, and the robot took them in one step)."""
+    controller: refused, UNSAFE_COMMAND. The command is then published as
+    the controller gave it, echoing the latest status stamp. (Holding each
+    published step to the robot's clock as well, v_max times the stamps'
+    advance, was built and taken out again: the published command then
+    trailed the QP's, the QP said reached while the arm still moved, and
+    the default task over LCM ended up to 3.6 mm of true e from the run in
+    process on a loaded machine. It needs the QP to integrate what was
+    published; issue 26.)"""
 
     def __init__(self, lcm, channel: str, status_clock: StatusMonitor, q_lo: np.ndarray, q_hi: np.ndarray,
                  v_max: np.ndarray, status_timeout: float, max_step_time: float,
@@ -364,11 +361,8 @@ class IiwaCommandGate(LeafSystem):
                 else:
                     if np.any(q != x[11:18]):
                         x[11:18], x[7] = q, t
-                    stamp = float(self._time.Eval(context)[0])
-                    if np.any(q != x[:7]):  # follow it as fast as the robot's clock allows (class doc)
-                        allowed = self._v * min(max(stamp - x[10], 0.0), self._max_dt) * 1.05
-                        x[:7] = x[:7] + np.clip(q - x[:7], -allowed, allowed)
-                    x[10] = max(x[10], stamp)
+                    x[:7] = q  # published as the controller commanded it (class doc: the robot's clock)
+                    x[10] = max(x[10], float(self._time.Eval(context)[0]))
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
         if detail:
             state.get_mutable_abstract_state(self._detail).set_value(detail)
