@@ -37,6 +37,19 @@ def _drive(ik, q, goal, ticks):
     return np.array(qs), np.array(vs), status
 
 
+def _system_at_rest(plant, q0):
+    """The DualArmDiffIk system in a simulator, measured at q0 with its goals where the grippers are."""
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    ctx = ik.CreateDefaultContext()
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    for i, s in enumerate(SIDES):
+        ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
+        ik.GetInputPort(f"X_WG_goal_{s}").FixValue(ctx, X0[s])
+    sim = Simulator(ik, ctx)
+    sim.Initialize()
+    return ik, ctx, sim, X0
+
+
 def _assert_within_limits(ik, qs, vs):
     lim = ik.limits
     assert np.isfinite(qs).all() and np.isfinite(vs).all()
@@ -82,14 +95,7 @@ def test_an_unreachable_goal_is_met_as_far_as_the_limits_allow(arms):
 
 def test_the_system_holds_on_a_nan_goal_and_starts_from_the_measured_joints(arms):
     plant, q0 = arms
-    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
-    ctx = ik.CreateDefaultContext()
-    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
-    for i, s in enumerate(SIDES):
-        ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
-        ik.GetInputPort(f"X_WG_goal_{s}").FixValue(ctx, X0[s])
-    sim = Simulator(ik, ctx)
-    sim.Initialize()
+    ik, ctx, sim, X0 = _system_at_rest(plant, q0)
     sim.AdvanceTo(0.05)
     q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
     np.testing.assert_allclose(q, q0, atol=1e-9)
@@ -157,14 +163,7 @@ def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outs
     from shaping.controller.diffik import HARD_ACCELERATION
 
     plant, q0 = arms
-    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
-    ctx = ik.CreateDefaultContext()
-    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
-    for i, s in enumerate(SIDES):
-        ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
-        ik.GetInputPort(f"X_WG_goal_{s}").FixValue(ctx, X0[s])
-    sim = Simulator(ik, ctx)
-    sim.Initialize()
+    ik, ctx, sim, X0 = _system_at_rest(plant, q0)
     axis = X0["left"].rotation().col(2)  # the gripper's own axis: joint 7 turns about it
     qs = []
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
