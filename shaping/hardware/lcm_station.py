@@ -275,11 +275,11 @@ class IiwaCommandGate(LeafSystem):
         - fault
         - fault_detail
 
-    State: [q_last (7), t_change, fault, started, stamp_last, q_ctrl (7)]
+    State: [q_last (7), t_change, fault, started, stamp_last]
     and the fault's words (`fault_detail`, for the report). Before the first status
     nothing is published; one tick after it q_last starts at the measured
     joints.
-    A step of |dq| from the controller's last command (q_ctrl) is allowed
+    A step of |dq| from the last published command is allowed
     when |dq| <= v_max * min(t - t_change, `max_step_time`) * 1.05 per joint
     (t_change: when the controller's command last changed, on its clock;
     `max_step_time`: the controller's QP period); a larger one is a broken
@@ -303,7 +303,7 @@ class IiwaCommandGate(LeafSystem):
         self._q = self.DeclareVectorInputPort("position", 7)
         self._meas = self.DeclareVectorInputPort("position_measured", 7)
         self._time = self.DeclareVectorInputPort("time_measured", 1)
-        self._state = self.DeclareDiscreteState(18)
+        self._state = self.DeclareDiscreteState(11)
         self._detail = self.DeclareAbstractState(AbstractValue.Make(""))  # what the fault was, for the report
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
@@ -348,20 +348,18 @@ class IiwaCommandGate(LeafSystem):
         if x[8] == RobotFault.NONE:
             if x[9] == _SEEN:  # a tick after the first status: the status input has it, start where the arm is
                 x[:7], x[7], x[9], x[10] = self._meas.Eval(context), t, _STARTED, self._time.Eval(context)[0]
-                x[11:18] = x[:7]
             elif x[9] == _WAITING:
                 if self._clock.count > 0:
                     x[9] = _SEEN
             elif self._q.HasValue(context):
                 q = np.asarray(self._q.Eval(context), float)
-                why = self.check(q, x[11:18], t - x[7])
+                why = self.check(q, x[:7], t - x[7])
                 if why:
                     x[8] = RobotFault.UNSAFE_COMMAND  # hold the last published command
                     detail = f"refused on {self._channel}: {why}"
                 else:
-                    if np.any(q != x[11:18]):
-                        x[11:18], x[7] = q, t
-                    x[:7] = q  # published as the controller commanded it (class doc: the robot's clock)
+                    if np.any(q != x[:7]):
+                        x[:7], x[7] = q, t  # published as the controller commanded it (class doc)
                     x[10] = max(x[10], float(self._time.Eval(context)[0]))
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
         if detail:
