@@ -129,9 +129,15 @@ def main(mode: str, out_path: str) -> int:
 
             bad = DrakeLcm(URL)
             channel = "IIWA_STATUS_LEFT" if mode == "malformed" else "CAMERA_IMAGES"
-            for _ in range(5):  # a few times, 20 ms apart: one UDP datagram can be dropped on a busy machine
+            # a broken publisher keeps sending: every 20 ms until the controller stops (at most 5 s), so a
+            # datagram dropped on a busy machine, or one drained in the same pump as a late status, does
+            # not leave the run going on to max_iterations (seen once in CI)
+            sent = 0
+            while ctl.poll() is None and time.monotonic() - event_at < 5.0:
                 bad.Publish(channel, os.urandom(37))
+                sent += 1
                 time.sleep(0.02)
+            result["garbage_messages_sent"] = sent
         else:
             ctl.send_signal(signal.SIGINT)
     try:

@@ -381,6 +381,15 @@ def _rehearse(mode: str, tmp_path) -> dict:
     return json.loads(out.read_text())
 
 
+def _timeline(r: dict) -> dict:
+    """What a rehearsal that stopped for the wrong reason needs to be read."""
+    rep = r["report"] or {}
+    keys = ("event_after_first_command_s", "garbage_messages_sent", "controller_wall_s", "commands",
+            "controller_timed_out")
+    return {**{k: r.get(k) for k in keys}, "stop": rep.get("stop_reason"), "detail": rep.get("stop_detail"),
+            "iterations": rep.get("iterations"), "stderr": r["controller_stderr"][-1500:]}
+
+
 def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     """shaping.sim_server plays the robot; run_diagram.py --hardware shapes
     the default task through LCM to about the in-process result."""
@@ -623,7 +632,7 @@ def test_a_malformed_status_mid_run_holds_the_arms_and_keeps_the_report(tmp_path
     r = _rehearse("malformed", tmp_path)
     rep = r["report"]
     assert rep is not None, r["controller_stderr"]
-    assert rep["stop_reason"] == "robot_message_invalid" and not rep["success"]
+    assert rep["stop_reason"] == "robot_message_invalid" and not rep["success"], _timeline(r)
     assert "iiwa_left status on IIWA_STATUS_LEFT" in rep["stop_detail"]
     assert "does not decode as lcmt_iiwa_status" in rep["stop_detail"]
     assert r["controller_rc"] == 3  # the run ended without success
@@ -639,7 +648,7 @@ def test_a_malformed_camera_message_mid_run_holds_the_arms_and_keeps_the_report(
     r = _rehearse("camera_malformed", tmp_path)
     rep = r["report"]
     assert rep is not None, r["controller_stderr"]
-    assert rep["stop_reason"] == "camera_message_invalid" and not rep["success"]
+    assert rep["stop_reason"] == "camera_message_invalid" and not rep["success"], _timeline(r)
     assert "camera frames on CAMERA_IMAGES" in rep["stop_detail"] and "does not decode" in rep["stop_detail"]
     assert r["controller_rc"] == 3
     late = [t for t in r["commands_after_event"] if t > 1.0]

@@ -340,11 +340,14 @@ class IiwaCommandGate(LeafSystem):
         x = np.array(context.get_discrete_state(self._state).value())
         detail = ""
         t = context.get_time()
+        # age() first: it takes what has arrived, so a bad message already in the buffer is judged as what it
+        # is, not hidden behind the silence it came after (a busy controller drains both in one pump)
+        age = self._clock.age()
         if x[8] == RobotFault.NONE and self._clock.fault != RobotFault.NONE:  # the status itself was wrong
             x[8], detail = self._clock.fault, self._clock.detail
-        if x[8] == RobotFault.NONE and x[9] == _STARTED and self._clock.age() > self._timeout:
+        if x[8] == RobotFault.NONE and x[9] == _STARTED and age > self._timeout:
             x[8] = RobotFault.STATUS_TIMEOUT
-            detail = f"no status on {self._clock.channel} for {self._clock.age():.3f} s"
+            detail = f"no status on {self._clock.channel} for {age:.3f} s"
         if x[8] == RobotFault.NONE:
             if x[9] == _SEEN:  # a tick after the first status: the status input has it, start where the arm is
                 x[:7], x[7], x[9], x[10] = self._meas.Eval(context), t, _STARTED, self._time.Eval(context)[0]
