@@ -388,10 +388,12 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         "iteration": stats(iter_wall),
     }
     return ShapingReport(
-        scenario=name, object=scenario.object.kind, model_nodes=s.cell.model_mesh.num_nodes,
+        scenario=name, object=scenario.object.kind, method=cfg.method, model_nodes=s.cell.model_mesh.num_nodes,
         plant_nodes=s.scoring.plant_mesh.num_nodes if s.scoring else None, hardware=s.hardware is not None,
         model_placement=s.cell.placement, success=stop == StopReason.CONVERGED,
         true_success=None if truth is None else (final_true is not None and final_true <= threshold),
+        true_success_sustained=None if truth is None else truth.sustained(threshold),
+        true_error_samples=None if truth is None else {"time_s": truth.time_s, "error_m": truth.sample_error_m},
         stop_reason=str(stop), stop_detail=detail, iterations=state.iteration,
         error_threshold_m=cfg.error_threshold, observed_error_threshold_m=s.observed_error_threshold,
         estimated_error_m=log.estimated_error_m, measured_at_s=log.time_s, observed_error_m=log.observed_error_m,

@@ -1,23 +1,30 @@
 """Evaluates methods side by side on a suite of tasks: `shaping-evaluate`.
 
-    shaping-evaluate --suite table4 --methods default camera_off paper --out out/eval
-    shaping-evaluate --suite heldout --count 10 --methods default --out out/heldout --workers 2
+    shaping-evaluate --suite table4 --methods default model_jacobian broyden open_loop --out out/eval
+    shaping-evaluate --suite heldout --count 100 --methods default broyden --out out/heldout100
     shaping-evaluate --suite my_tasks.yaml --methods default --out out/mine --resume
+    shaping-evaluate --suite heldout --count 100 --out out/big --address ray://head:10001
 
-Every (task, method) pair is one run of the closed loop in simulation, in
-its own worker process (`--workers`, each single-threaded as
-`shaping.controller.threads` sets), scored on ground truth. A method is a
-product setting, a scenario overlay on every task (`METHODS`). The task
-function (`run_pair`) takes plain data (the task's scenario text and the
-method's name) and returns the report, nothing global.
+Every (task, method) pair is one Ray task: one run of the closed loop in
+simulation, scored on ground truth. Without `--address` Ray runs on this
+machine (`ray.init` on `--workers` CPUs, default all cores, bound to
+127.0.0.1, no dashboard, no usage reporting), and the runtime is shut down
+at the end. With `--address` the pairs go to that Ray cluster, with this
+`shaping` package shipped to its nodes (`py_modules`); its dependencies
+(Drake, Open3D, ...) must be installed there. Each task asks for one CPU and
+runs single-threaded (`shaping.controller.threads`). A method is a product
+setting, a scenario overlay on every task (`METHODS`). The task function
+(`run_pair`) takes plain data (the task's scenario text and the method's
+name) and returns the report's row, nothing global, so any node can run it.
 
 Results stream to `OUT/results.jsonl` as each run ends, one report per line
 with its `suite`, `task`, `object` and `method` (flushed and synced: a
 crash or a kill loses at most the runs in flight); `--resume` keeps what is
 there and runs only the rest. At the end: `OUT/summary.json` (per method:
-tasks, true_success, claimed, false_successes, missed claims, final true
-error median and p90, median iterations and task time over the kinematic
-bound; also per object kind) and `OUT/summary.png`.
+tasks, true_success, sustained_success (Yu et al.: the true error under the
+threshold over the run's last second), claimed, false_successes, missed
+claims, final true error median and p90, median iterations and task time
+over the kinematic bound; also per object kind) and `OUT/summary.png`.
 
 Exit status: 0 when every run ran (whatever its outcome) and no method
 claimed a false success; 3 when a method claimed a false success; 1 when a
@@ -31,8 +38,6 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +47,15 @@ from shaping.suites import SUITES, Task, load_task, suite_tasks
 
 # The methods (product settings) compared: each an overlay on every task.
 METHODS = {
-    "default": "{}",  # the camera-corrected FEM servo (least-squares correction of the whole cloud)
+    "default": "{}",  # pca_servo: PCA features and the sampled L^-1, the whole cloud's least-squares correction
+    "model_jacobian": "{controller: {method: model_jacobian}}",  # Gauss-Newton on the corrected FEM model
+    "broyden": "{controller: {method: broyden}}",  # a model-free interaction matrix, rank-one updated
+    "open_loop": "{controller: {method: open_loop}}",  # straight to the target poses, judged by the camera
     "paper": "{vision: {correction: paper}}",  # the paper's ICP and slice correction
     "camera_off": "{vision: {enabled: false}}",  # the FEM model alone (never claims: a blind run)
 }
 # The report's keys each results row keeps (the per-iteration arrays make the rest large).
-ROW_KEYS = ("scenario", "object", "success", "true_success", "stop_reason", "stop_detail", "iterations",
+ROW_KEYS = ("scenario", "object", "success", "true_success", "true_success_sustained", "stop_reason", "stop_detail", "iterations",
             "final_estimated_error_m", "final_observed_error_m", "final_true_error_m", "error_threshold_m",
             "observed_error_threshold_m", "final_sigma_e_m", "task_time_ratio", "sim_time_s", "wall_time_s",
             "estimated_error_m", "observed_error_m", "true_error_m")
@@ -76,6 +84,64 @@ def run_pair(task: dict, method: str) -> dict:
     return strict_json(row)
 
 
+class RayPairs:
+    """The (task, method) pairs as Ray tasks (module doc): a context that
+    starts Ray on this machine (or joins `address`), and `results(pairs)`,
+    each pair's row as it ends. A task that dies (its worker killed, out of
+    memory) is an error row, not a lost one; on leaving, what is still
+    running is cancelled, and a Ray started here is shut down."""
+
+    def __init__(self, workers: int, address: str | None = None):
+        self.workers, self.address = workers, address
+        self._ray = self._remote = None
+        self._pending: list = []
+
+    def __enter__(self) -> "RayPairs":
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # before Ray is imported: no usage reporting
+        try:
+            import ray
+        except ImportError:
+            raise SystemExit("error: shaping-evaluate runs on Ray, which is not installed: "
+                             "pip install 'shaping[eval]' (or pip install ray)") from None
+
+        package = Path(__file__).resolve().parent
+        threads = {"SHAPING_NUMERIC_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                   "MKL_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+        if self.address:  # a cluster: ship this package to its nodes
+            ray.init(address=self.address, runtime_env={"py_modules": [str(package)], "env_vars": threads},
+                     log_to_driver=False)
+        else:  # this machine only: its loopback, no dashboard; workers import shaping from where we did
+            path = os.pathsep.join(p for p in (str(package.parent), os.environ.get("PYTHONPATH", "")) if p)
+            ray.init(num_cpus=self.workers, include_dashboard=False, _node_ip_address="127.0.0.1",
+                     runtime_env={"env_vars": {**threads, "PYTHONPATH": path}}, log_to_driver=False,
+                     configure_logging=False)
+        self._ray = ray
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(run_pair)
+        return self
+
+    def results(self, pairs: list[tuple[dict, str]]):
+        ray = self._ray
+        refs = {self._remote.remote(task, method): (task, method) for task, method in pairs}
+        self._pending = list(refs)
+        while self._pending:
+            done, self._pending = ray.wait(self._pending, num_returns=1)
+            ref = done[0]
+            try:
+                yield ray.get(ref)
+            except (ray.exceptions.RayError, ray.exceptions.RayTaskError) as e:
+                task, method = refs[ref]
+                yield strict_json({"suite": task["suite"], "task": task["name"], "object": task["object"],
+                                   "method": method, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"})
+
+    def __exit__(self, *exc) -> None:
+        ray = self._ray
+        if ray is None:
+            return
+        for ref in self._pending:
+            ray.cancel(ref, force=True)
+        ray.shutdown()
+
+
 def read_rows(path: Path) -> list[dict]:
     """The complete rows of a results file; a line cut short by a kill is dropped."""
     rows = []
@@ -97,6 +163,7 @@ def _summary_of(rows: list[dict]) -> dict:
     return {
         "tasks": len(rows), "errors": len(rows) - len(ran),
         "true_success": sum(bool(r.get("true_success")) for r in ran),
+        "sustained_success": sum(bool(r.get("true_success_sustained")) for r in ran),  # Yu et al.'s measure
         "claimed": sum(bool(r.get("success")) for r in ran),
         "false_successes": sum(bool(r.get("success")) and not r.get("true_success") for r in ran),
         "missed_claims": sum(bool(r.get("true_success")) and not r.get("success") for r in ran),
@@ -162,7 +229,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="folder for results.jsonl, summary.json, summary.png")
     ap.add_argument("--resume", action="store_true", help="keep the rows in OUT/results.jsonl, run only the rest")
     ap.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1),
-                    help="runs in parallel, each in its own single-threaded process (default: the cores)")
+                    help="this machine's CPUs for Ray: runs in parallel, each single-threaded (default: the cores)")
+    ap.add_argument("--address", default=None,
+                    help="an existing Ray cluster's address (ray://host:10001, or auto); default: Ray on this machine")
     args = ap.parse_args(argv)
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
@@ -197,41 +266,45 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     done = {(r["suite"], r["task"], r["method"]) for r in kept}
     todo = [(t, m) for t in tasks for m in args.methods if (t.suite, t.name, m) not in done]
-    print(f"{len(tasks)} tasks x {len(args.methods)} methods: {len(done)} done, {len(todo)} to run on "
-          f"{min(args.workers, max(len(todo), 1))} workers -> {results}", flush=True)
+    where = args.address or f"Ray on this machine, {min(args.workers, max(len(todo), 1))} CPUs"
+    print(f"{len(tasks)} tasks x {len(args.methods)} methods: {len(done)} done, {len(todo)} to run on {where} "
+          f"-> {results}", flush=True)
 
     from shaping.progress import Progress
 
     rows = list(kept)
     interrupted = False
-    with open(results, "a") as f, Progress(len(todo), "evaluate") as bar, \
-            ProcessPoolExecutor(max_workers=min(args.workers, max(len(todo), 1)), mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_pair, t.as_dict(), m) for t, m in todo]
-        try:
-            for fut in as_completed(futures):
-                row = fut.result()
-                f.write(json.dumps(row) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-                rows.append(row)
-                what = row.get("error") or f"{row['stop_reason']}, true e {row.get('final_true_error_m')}"
-                bar.step(f"{row['task']} / {row['method']}: {what}")
-        except KeyboardInterrupt:
-            interrupted = True
-            for fut in futures:
-                fut.cancel()
-            print("interrupted: the finished runs are in the results; --resume runs the rest", file=sys.stderr)
+    try:
+        with open(results, "a") as f, Progress(len(todo), "evaluate") as bar:
+            if todo:
+                with RayPairs(min(args.workers, len(todo)), args.address) as runner:
+                    for row in runner.results([(t.as_dict(), m) for t, m in todo]):
+                        f.write(json.dumps(row) + "\n")
+                        f.flush()
+                        os.fsync(f.fileno())
+                        rows.append(row)
+                        what = row.get("error") or f"{row['stop_reason']}, true e {row.get('final_true_error_m')}"
+                        bar.step(f"{row['task']} / {row['method']}: {what}")
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: the finished runs are in the results; --resume runs the rest", file=sys.stderr)
+    except ConnectionError as e:
+        print(f"error: cannot reach the Ray cluster at {args.address}: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     selected = {(t.suite, t.name) for t in tasks}
     rows = [r for r in rows if (r["suite"], r["task"]) in selected and r["method"] in args.methods]
     summary = {"suite": args.suite, "count": args.count, "first": args.first, "methods_run": args.methods,
                "complete": not interrupted and len(rows) == len(tasks) * len(args.methods), **summarize(rows)}
     write_text_atomically(out / "summary.json", json.dumps(strict_json(summary), indent=1) + "\n")
     save_summary_png(rows, summary, out / "summary.png")
-    print(f"{'method':12s} {'tasks':>5} {'true':>5} {'claimed':>7} {'false':>5} {'med true e':>10} {'p90':>7}")
+    print(f"{'method':14s} {'tasks':>5} {'true':>5} {'1s':>5} {'claimed':>7} {'false':>5} {'med true e':>10} "
+          f"{'p90':>7} {'time ratio':>10}")
     for m, s in summary["methods"].items():
-        med, p90 = s["final_true_error_median_m"], s["final_true_error_p90_m"]
-        print(f"{m:12s} {s['tasks']:5d} {s['true_success']:5d} {s['claimed']:7d} {s['false_successes']:5d} "
-              f"{med if med is not None else float('nan'):10.4f} {p90 if p90 is not None else float('nan'):7.4f}")
+        med, p90, ratio = (s[k] if s[k] is not None else float("nan") for k in (
+            "final_true_error_median_m", "final_true_error_p90_m", "task_time_ratio_median"))
+        print(f"{m:14s} {s['tasks']:5d} {s['true_success']:5d} {s['sustained_success']:5d} {s['claimed']:7d} "
+              f"{s['false_successes']:5d} {med:10.4f} {p90:7.4f} {ratio:10.2f}")
+    print("(true: the final true error under the threshold; 1s: under it over the run's last second, Yu et al.)")
     print(f"summary: {out / 'summary.json'}, {out / 'summary.png'}")
     if interrupted:
         return EXIT_OK

@@ -38,6 +38,11 @@ class ShapingReport:
     model_placement: dict
     success: bool  # a claim about the object: the model AND the camera say it is there
     true_success: bool | None  # simulation only: the plant's ground truth meets the threshold
+    # simulation only: Yu et al.'s measure, the ground truth under the threshold over the run's last second
+    # (every measurement in it and the final hold sampled every 0.1 s: GroundTruthMonitor.sustained)
+    true_success_sustained: bool | None
+    # simulation only: what true_success_sustained judged, the ground truth's samples {time_s, error_m}
+    true_error_samples: dict | None
     stop_reason: str
     stop_detail: str
     iterations: int
@@ -93,6 +98,7 @@ class ShapingReport:
     timing_ms: dict  # median, p95 and count of reading the shape, the servo, a QP tick, a whole iteration
     stages_s: dict  # the paper's Table 5 stages (SIM, IMPROC, CORREC, CTRL), medians per iteration
     # the target: gripper_displacements, or a goal shape (point_cloud, mesh, taught) and its fit
+    method: str = "pca_servo"  # controller.method: how the pose step was chosen
     goal_kind: str = "gripper_displacements"
     goal_source: str | None = None
     goal_fit_residual_m: float | None = None  # the goal's smoothed RMS distance from the reachable m*

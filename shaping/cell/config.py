@@ -327,6 +327,9 @@ class TargetConfig:
             raise ScenarioError(f"{at}.frame: a taught goal is recorded in the world frame")
 
 
+SERVO_METHODS = ("pca_servo", "model_jacobian", "broyden", "open_loop")  # controller.method
+
+
 @dataclasses.dataclass
 class ControllerConfig:
     """The shape servo (paper eq. 6-8, 15-22, 28) and its dual-arm QP (eq. 23-24).
@@ -349,6 +352,11 @@ class ControllerConfig:
     at 0.1 m per rad), at most `max_settle_time` [s]; `diffik_period` [s]
     is the QP rate."""
 
+    # How the pose step is chosen (DESIGN "servo methods", shaping.controller.baselines): pca_servo (the
+    # paper's PCA features and sampled L^-1), model_jacobian (Gauss-Newton on the corrected FEM model's pose
+    # sensitivities), broyden (a model-free interaction matrix, rank-one updated from every step),
+    # open_loop (straight to the target poses). The rest of the loop and the stop test are the same
+    method: str = "pca_servo"
     num_samples: int = 17
     num_features: int = 12
     # The camera's cloud against the target's visible surface (shaping.controller.observation)
@@ -416,6 +424,8 @@ class ControllerConfig:
 
     def check(self, at: str = "controller") -> None:
         c = self
+        if c.method not in SERVO_METHODS:
+            raise ScenarioError(f"{at}.method {c.method!r} is not one of {', '.join(SERVO_METHODS)}")
         if c.goal_reach_tolerance is not None:
             _in(c.goal_reach_tolerance, 0, 0.1, f"{at}.goal_reach_tolerance", "m", open_lo=True)
         if c.num_samples < 2:

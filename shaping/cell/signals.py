@@ -26,6 +26,9 @@ class StopReason(enum.StrEnum):
     # e + k sigma_e stayed over the threshold for controller.confirm_iterations measurements. Not a success
     # (the object may well be there: nothing says so)
     UNCONFIRMED = "unconfirmed"
+    # controller.method open_loop: the arms are at the target poses and the stop test did not claim the
+    # target there (not a success; with the claim it stops `converged` like every method)
+    OPEN_LOOP_DONE = "open_loop_done"
     TARGET_UNREACHABLE = "target_unreachable"
     FAULT = "fault"  # no model shape (the FEM found no equilibrium), or the arms stopped short
     INTERRUPTED = "interrupted"  # Ctrl-C: the arms hold, the report is written

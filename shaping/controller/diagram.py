@@ -45,6 +45,7 @@ from shaping.cell.config import Scenario
 from shaping.cell.model import CellModel
 from shaping.cell.poses import SIDES
 from shaping.cell.registration import SurfaceSampler
+from shaping.controller.baselines import MakeServo
 from shaping.controller.cloud_fit import FitParams
 from shaping.controller.correction import CloudCorrection, CorrectionParams
 from shaping.controller.diagnostics import StageDiagnostics
@@ -52,7 +53,7 @@ from shaping.controller.diffik import DiffIkLimits, DualArmDiffIk
 from shaping.controller.estimator import FemShapeEstimator, GripperPoses
 from shaping.controller.observation import GoalView, ObservedShapeError, TargetView, default_threshold
 from shaping.controller.perception import CameraPerception, PerceptionParams
-from shaping.controller.servo import DataWindow, PcaServo
+from shaping.controller.servo import DataWindow
 from shaping.controller.target import GoalRefit, TargetPlan
 
 
@@ -117,10 +118,11 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
                                else target_view(scenario, cell, estimator, plan, sampler))
     estimator = builder.AddNamedSystem("estimator", estimator)
     poses = builder.AddNamedSystem("gripper_poses", GripperPoses(cell.arms_plant))
-    servo = builder.AddNamedSystem("servo", PcaServo(
-        plan.m_star, window, servo_config(scenario, hardware), predict=estimator.predict, stop_reason=plan.refused,
-        error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets, observe=v.enabled,
-        observed_threshold=obs_threshold, min_coverage=v.min_coverage, max_blind=v.max_blind_iterations))
+    servo = builder.AddNamedSystem("servo", MakeServo(
+        cfg.method, plan.m_star, window, servo_config(scenario, hardware), predict=estimator.predict,
+        stop_reason=plan.refused, error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets,
+        observe=v.enabled, observed_threshold=obs_threshold, min_coverage=v.min_coverage,
+        max_blind=v.max_blind_iterations, sensitivity=estimator.pose_sensitivities, target_poses=plan.X_WG))
     margin = np.radians(scenario.station.ik_joint_margin_deg)
     limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)

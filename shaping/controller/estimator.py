@@ -360,6 +360,30 @@ class FemShapeEstimator(LeafSystem):
         x, _ = fem.solve(nodes, pos, x0=x0, loads=c.loads)
         return x, fem.stress(x)[0]
 
+    def pose_sensitivities(self, X_WG: dict, x: np.ndarray, correction: ShapeCorrection | None = None,
+                           iterations: int = 10) -> np.ndarray:
+        """How the model's equilibrium x (n, 3) at poses X_WG moves, to first
+        order, per unit of each pose-step coordinate (12, `shaping.cell.poses`:
+        [p_l, rho_l, p_r, rho_r], rotations applied in the world frame about
+        the grasp point): dx/dr (3n, 12). Each gripper's holding nodes move
+        rigidly (dx_h = dp + drho x (x_h - p)); a correction's own nodes stay
+        where it puts them; the rest follow through the tangent at x
+        (`CorotatedFem.sensitivities`, `iterations` of preconditioned CG).
+        For the `model_jacobian` servo: a Gauss-Newton step on the model."""
+        c = correction or ShapeCorrection()
+        x = np.asarray(x, float).reshape(-1, 3)
+        nodes, _ = self.dirichlet(X_WG, c)
+        D = np.zeros((x.size, 12))
+        for i, s in enumerate(SIDES):
+            h = self.holding[s]
+            rel = x[h] - X_WG[s].translation()  # (nh, 3): the nodes about the grasp point
+            for k in range(3):
+                D[3 * h + k, 6 * i + k] = 1.0
+                axis = np.zeros(3)
+                axis[k] = 1.0
+                D[(3 * h[:, None] + np.arange(3)).ravel(), 6 * i + 3 + k] = np.cross(axis, rel).ravel()
+        return self.fem_for(c).sensitivities(x, nodes, None, D, iterations=iterations)
+
     def fem_for(self, correction: ShapeCorrection) -> CorotatedFem:
         """The FEM model with the correction's material (the estimator's own
         where the correction names none); built once per material."""

@@ -243,18 +243,26 @@ class ServoState:
     # bound e + k sigma_e among them, and how many since it last improved
     best_bound: float = float("inf")
     unconfirmed_run: int = 0
+    # what the method keeps from step to step (the Broyden servo's interaction matrix); replaced, never
+    # changed in place (a state is copied shallowly at each tick)
+    method_state: object = None
 
 
-class PcaServo(LeafSystem):
+class ShapeServo(LeafSystem):
     """The shape servo loop (paper Fig. 2 without vision): at each
     iteration, once the arms have finished the last step and settled, it
     reads the shape estimate and the measured gripper poses, refreshes the
-    data window (eq. 6-8), recomputes PCA and L^-1 (eq. 15-19), and either
-    stops or sets new goal poses delta_r away (eq. 20-22) for the QP.
+    data window (eq. 6-8), judges the stop test, and either stops or sets
+    new goal poses delta_r away for the QP. How delta_r is chosen is the
+    method's (`controller.method`): `PcaServo` (the paper's, eq. 15-22) and
+    the baselines in `shaping.controller.baselines`, each a subclass that
+    supplies `_propose` (and `_learn`, what it takes from a step made).
+    Everything else (ports, phases, the stop test, the look-ahead, the log)
+    is this class's, so the methods compare on the same loop.
 
     .. pydrake_system::
 
-        name: PcaServo
+        name: ShapeServo
         input_ports:
         - shape
         - von_mises
@@ -313,6 +321,8 @@ class PcaServo(LeafSystem):
     camera and the FEM again). `servo_state` carries the iteration,
     the stop reason and the log (a ServoState).
     """
+
+    method = ""  # controller.method's name (each subclass's own)
 
     @property
     def observed_threshold(self) -> float:
@@ -479,6 +489,7 @@ class PcaServo(LeafSystem):
             # settling back) although the arms are at the goal
             remaining = float(np.linalg.norm(w * pose_step(X, st.goal)) / max(np.linalg.norm(c), 1e-300))
             st.window.push(m, X)
+            self._learn(st)
         m_seen = m
         if X_MC is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
             X_CM = X_MC.inverse()
@@ -562,13 +573,16 @@ class PcaServo(LeafSystem):
             return self._stop_settled(st, StopReason.STALLED)
         if st.iteration >= cfg.max_iterations:
             return self._stop_settled(st, StopReason.MAX_ITERATIONS)
-        raw = control_step(m, self._m_star_of(st), p, L_inv, self._gains, cfg.interpolation_steps)
+        proposal = self._propose(st, m, X, p, L_inv)
+        if isinstance(proposal, StopReason):  # the method has nothing more to do
+            return self._stop_settled(st, proposal)
+        raw, forward = proposal
         max_t, max_r = step_bounds(cfg, st.step_scale)
         dr = bound_step(raw, max_t, max_r)
         if not np.isfinite(dr).all():
             return self._stop(st, StopReason.FAULT, X)
         st.e_before_step, st.step_clipped = e, bool(np.linalg.norm(dr) < 0.999 * np.linalg.norm(raw))
-        st.e_predicted = predicted_error(m, self._m_star_of(st), p, st.window, dr)
+        st.e_predicted = forward(dr)
         # The step is added to the last goal, not to the measured pose: under
         # the object's load the arms sit a little off their commands, and
         # re-basing on the measurement would undo that much of every step.
@@ -584,6 +598,36 @@ class PcaServo(LeafSystem):
         st.phase, st.t_phase = "moving", t
         st.iteration += 1
 
+    # -- what a method supplies --------------------------------------------------
+
+    def _propose(self, st: ServoState, m: np.ndarray, X: dict, p: Pca, L_inv: np.ndarray):
+        """The method's step: (delta_r unbounded (12), forward) where
+        forward(dr) is e after the bounded step dr as the method's own model
+        predicts it (NaN: no prediction, the trust region keeps its scale);
+        or a StopReason when the method has nothing more to command. `p`
+        and `L_inv` are the window's PCA and inverse interaction matrix
+        (computed for every method: the log's explained variance)."""
+        raise NotImplementedError(f"{type(self).__name__} does not say how to step")
+
+    def _learn(self, st: ServoState) -> None:
+        """What the method takes from the step just made (the window has
+        just been pushed: its last column is the shape measured after it,
+        `dR[:, -1]` the pose change measured). Nothing by default."""
+
 
 def copy_log(log: ServoLog) -> ServoLog:
     return ServoLog(**{f.name: list(getattr(log, f.name)) for f in dataclasses.fields(ServoLog)})
+
+
+class PcaServo(ShapeServo):
+    """`controller.method: pca_servo`, the paper's (eq. 15-22): PCA features
+    of the sliding data window and its inverse interaction matrix L^-1 =
+    Delta R Delta S^+, refreshed with every measured shape; delta_r =
+    Lambda L^-1 (s*_i - s_i)."""
+
+    method = "pca_servo"
+
+    def _propose(self, st, m, X, p, L_inv):
+        m_star = self._m_star_of(st)
+        raw = control_step(m, m_star, p, L_inv, self._gains, self.cfg.interpolation_steps)
+        return raw, lambda dr: predicted_error(m, m_star, p, st.window, dr)

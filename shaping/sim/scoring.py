@@ -122,6 +122,10 @@ class GoalScoring:
 # final score [s]: the object's own motion has settled (the LCM server's
 # truth report, written when the rehearsal ends, scores the same way).
 SCORING_HOLD_S = 0.5
+# Yu et al.'s success (DLO shape control): the error stays under the threshold over the run's last second.
+# Sampled at the controller's measurements in that second and every HOLD_SAMPLE_S of the final hold
+SUSTAIN_WINDOW_S = 1.0
+HOLD_SAMPLE_S = 0.1
 
 
 class GroundTruthMonitor:
@@ -145,14 +149,28 @@ class GroundTruthMonitor:
         self.final_true_rms_m: float | None = None
         self.final_goal_error_m: float | None = None
         self.hold_s: float | None = None
+        self.time_s: list[float] = []  # sim time of each record (a measurement) and each hold sample
+        self.sample_error_m: list[float] = []  # the true error then: against the goal with one, else m*
+
+    def _sample(self, station_context, gt, e: float | None = None) -> None:
+        if e is None:
+            e = self.goal.error(gt) if self.goal is not None else self.scoring.true_error(gt, self._m_star)[0]
+        self.time_s.append(float(station_context.get_time()))
+        self.sample_error_m.append(float(e))
 
     def hold_and_score(self, simulator, station_context) -> None:
         """Holds the arms still for SCORING_HOLD_S (the servo has stopped and
-        its goals hold), then scores the object once more: `final_*`, the
-        instant both the runner and the LCM server (its truth report, after
-        the controller stops) score."""
+        its goals hold), sampling the true error every HOLD_SAMPLE_S, then
+        scores the object once more: `final_*`, the instant both the runner
+        and the LCM server (its truth report, after the controller stops)
+        score."""
         simulator.clear_monitor()
-        simulator.AdvanceTo(simulator.get_context().get_time() + SCORING_HOLD_S)
+        t0 = simulator.get_context().get_time()
+        for k in range(1, int(round(SCORING_HOLD_S / HOLD_SAMPLE_S)) + 1):
+            simulator.AdvanceTo(t0 + min(k * HOLD_SAMPLE_S, SCORING_HOLD_S))
+            gt = self._port.Eval(station_context)
+            self._sample(station_context, gt)
+        simulator.AdvanceTo(t0 + SCORING_HOLD_S)
         gt = self._port.Eval(station_context)
         self.final_true_error_m, self.final_true_rms_m = self.scoring.true_error(gt, self._m_star)
         self.final_goal_error_m = self.goal.error(gt) if self.goal is not None else None
@@ -168,4 +186,15 @@ class GroundTruthMonitor:
         self.model_vs_truth_m.append(float(np.linalg.norm(truth - np.ravel(model_shape))))
         if self.goal is not None:
             self.true_goal_error_m.append(self.goal.error(gt))
+        self._sample(station_context, gt, self.true_goal_error_m[-1] if self.goal is not None else e)
         return e
+
+    def sustained(self, threshold: float, window_s: float = SUSTAIN_WINDOW_S) -> bool | None:
+        """Yu et al.'s success: every sample of the last `window_s` seconds
+        (the measurements in it and the final hold's) under `threshold`;
+        None before anything was sampled."""
+        if not self.time_s:
+            return None
+        t = np.asarray(self.time_s)
+        last = np.asarray(self.sample_error_m)[t >= t[-1] - window_s - 1e-9]
+        return bool(np.isfinite(last).all() and (last <= threshold).all())
