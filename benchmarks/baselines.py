@@ -1,0 +1,76 @@
+"""The field's baselines side by side (issue 23; DESIGN "servo methods"):
+every `controller.method` and the camera-off row on the same tasks, through
+`shaping-evaluate` (each (task, method) pair a Ray task on this machine).
+
+    python benchmarks/baselines.py [--suites table4 heldout] [--count 10]
+        [--methods default model_jacobian broyden open_loop camera_off] [--workers 2]
+
+`--count` is the held-out tasks per object kind (sponge, thin convoluted
+foam, noodle; the 100-goal protocol is `--count 100`). The runs stream to
+benchmarks/results/baselines/<suite>/results.jsonl (`--resume` there goes
+on with them); the tables are printed and written, with their provenance,
+to benchmarks/results/baselines.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from provenance import provenance
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+COLUMNS = ("tasks", "errors", "true_success", "sustained_success", "claimed", "false_successes", "missed_claims",
+           "final_true_error_median_m", "final_true_error_p90_m", "iterations_median", "task_time_ratio_median")
+
+
+def table(summary: dict) -> str:
+    head = (f"{'method':14s} {'object':22s} {'tasks':>5} {'true':>5} {'1s':>4} {'claim':>5} {'false':>5} "
+            f"{'med e':>7} {'p90 e':>7} {'iters':>5} {'time x':>6}")
+    lines = [head]
+    for m, s in summary["methods"].items():
+        for obj, o in [("all", s), *s["by_object"].items()]:
+            f = [o[k] if o[k] is not None else float("nan") for k in COLUMNS]
+            lines.append(f"{m:14s} {obj:22s} {f[0]:5d} {f[2]:5d} {f[3]:4d} {f[4]:5d} {f[5]:5d} {f[7]:7.4f} "
+                         f"{f[8]:7.4f} {f[9]:5.0f} {f[10]:6.2f}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", nargs="+", default=["table4", "heldout"])
+    ap.add_argument("--count", type=int, default=10, help="held-out tasks per object kind")
+    ap.add_argument("--methods", nargs="+", default=["default", "model_jacobian", "broyden", "open_loop",
+                                                      "camera_off"])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--out", default=str(HERE / "results" / "baselines.json"))
+    args = ap.parse_args()
+    out = {"provenance": provenance(), "count_per_object": args.count, "methods": args.methods, "suites": {}}
+    rc = 0
+    for suite in args.suites:
+        folder = HERE / "results" / "baselines" / suite
+        cmd = [sys.executable, "-m", "shaping.evaluate", "--suite", suite, "--methods", *args.methods,
+               "--out", str(folder), "--workers", str(args.workers)]
+        if suite == "heldout":
+            cmd += ["--count", str(args.count)]
+        if args.resume or (folder / "results.jsonl").exists():
+            cmd.append("--resume")
+        p = subprocess.run(cmd, cwd=ROOT)
+        rc = max(rc, p.returncode)
+        summary = json.loads((folder / "summary.json").read_text())
+        out["suites"][suite] = {"command": " ".join(cmd[1:]), "exit": p.returncode, **summary}
+        print(f"\n== {suite} ==\n{table(summary)}", flush=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    print(f"\n(true: final true error under the threshold; 1s: under it over the last second, Yu et al.; "
+          f"time x: task time over the arms' kinematic bound)\nwrote {args.out}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
