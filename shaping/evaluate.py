@@ -84,6 +84,26 @@ def run_pair(task: dict, method: str) -> dict:
     return strict_json(row)
 
 
+def shippable(package: Path) -> str:
+    """What a Ray cluster's nodes are sent of `shaping` (`py_modules`): from
+    a checkout, a wheel built from it (its models and scenario files sit
+    outside the package directory there, and the wheel puts them in); an
+    installed package as it is."""
+    root = package.parent
+    if not ((root / "pyproject.toml").is_file() and (root / "models").is_dir()):
+        return str(package)
+    import subprocess
+    import tempfile
+
+    out = Path(tempfile.mkdtemp(prefix="shaping_wheel_"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(root)],
+                       capture_output=True, text=True)
+    wheels = list(out.glob("shaping-*.whl"))
+    if r.returncode or not wheels:
+        raise RuntimeError(f"building the wheel to ship to the cluster failed: {r.stderr[-500:]}")
+    return str(wheels[0])
+
+
 class RayPairs:
     """The (task, method) pairs as Ray tasks (module doc): a context that
     starts Ray on this machine (or joins `address`), and `results(pairs)`,
@@ -108,7 +128,7 @@ class RayPairs:
         threads = {"SHAPING_NUMERIC_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                    "MKL_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
         if self.address:  # a cluster: ship this package to its nodes
-            ray.init(address=self.address, runtime_env={"py_modules": [str(package)], "env_vars": threads},
+            ray.init(address=self.address, runtime_env={"py_modules": [shippable(package)], "env_vars": threads},
                      log_to_driver=False)
         else:  # this machine only: its loopback, no dashboard; workers import shaping from where we did
             path = os.pathsep.join(p for p in (str(package.parent), os.environ.get("PYTHONPATH", "")) if p)

@@ -188,3 +188,37 @@ def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outs
     acc = np.abs(np.diff(vs, axis=0)) / ik.period
     k, j = np.unravel_index(acc.argmax(), acc.shape)
     assert (acc <= HARD_ACCELERATION + 1e-6).all(), (acc.max(), k, j, vs[k - 3:k + 4, j], qs[k - 3:k + 5, j])
+
+
+def test_a_fast_goal_is_followed_no_faster_than_the_joints_allow(arms):
+    """The system itself, its commands read from its output ports: grippers
+    allowed 2 m/s and 3 rad/s toward goals 25 cm and 0.6 rad away, so the
+    joints' own limits are what bind. Every commanded joint moves within the
+    QP's velocity limit and accelerates within its acceleration limit, and
+    the motion comes near the velocity limit (the test exercises it)."""
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), max_speed=2.0, max_angular_speed=3.0, q_nominal=q0)
+    ctx = ik.CreateDefaultContext()
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    for i, s in enumerate(SIDES):
+        ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q0[7 * i:7 * i + 7])
+    goal = apply_pose_step(X0, np.r_[0.0, 0.25, -0.05, 0.0, 0.0, 0.6, 0.0, -0.25, -0.05, 0.0, 0.0, -0.6])
+    for s in SIDES:
+        ik.GetInputPort(f"X_WG_goal_{s}").FixValue(ctx, goal[s])
+    sim = Simulator(ik, ctx)
+    sim.Initialize()
+    qs = []
+    for k in range(1, 150):
+        sim.AdvanceTo(k * ik.period)
+        q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
+        for i, s in enumerate(SIDES):  # a stiff position-controlled arm is where it was commanded
+            ik.GetInputPort(f"iiwa_{s}.position_measured").FixValue(ctx, q[7 * i:7 * i + 7])
+        qs.append(q)
+    qs = np.array([q0, *qs])
+    vs = np.vstack([np.zeros(len(q0)), np.diff(qs, axis=0) / ik.period])  # from rest
+    lim = ik.limits
+    ratio = np.abs(vs) / lim.v_max
+    assert ratio.max() <= 1.0 + 1e-9, (ratio.max(), np.unravel_index(ratio.argmax(), ratio.shape))
+    assert ratio.max() > 0.5  # the joints' limit was what bound the motion
+    acc = np.abs(np.diff(vs, axis=0)) / ik.period
+    assert (acc <= lim.a_max + 1e-6).all(), acc.max()

@@ -52,3 +52,25 @@ def test_a_report_that_cannot_be_written_leaves_the_old_one_whole(tmp_path):
         write_report(path, {"a": object()})  # not JSON: nothing is written
     assert json.loads(path.read_text()) == {"a": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]
+
+
+def test_a_report_cut_short_by_a_full_disk_leaves_the_old_one_whole(tmp_path, monkeypatch):
+    """The disk fills half way through writing the new report: the old one
+    is still there, whole, and nothing half-written is left beside it."""
+    import errno
+    import pathlib
+
+    path = tmp_path / "report.json"
+    write_report(path, {"a": 1})
+    real = pathlib.Path.write_text
+
+    def half_then_full(self, text, *args, **kw):
+        real(self, text[: len(text) // 2], *args, **kw)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pathlib.Path, "write_text", half_then_full)
+    with pytest.raises(OSError, match="No space left"):
+        write_report(path, {"a": 2, "b": "x" * 1000})
+    monkeypatch.undo()
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["report.json"]
