@@ -4,10 +4,11 @@ through the loop, with what was checked.
 
     python benchmarks/faults.py
 
-Columns: fault, stop reason, QP commands checked (every tick, against the
+Columns: fault, stop reason (one of those the fault names), QP commands checked (every tick, against the
 robot's hard position and velocity limits), NaN / out-of-limit commands,
 the least margin of a command to the hard position limits, success, true
-success (ground truth) and the final true error. Writes
+success (ground truth), the final true error and `ok` (every check held, and
+the row differs from `none`'s: the fault injected something). Writes
 benchmarks/results/faults.json.
 """
 
@@ -23,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> None:
-    from shaping.faults import FAULTS, run_fault
+    from shaping.faults import FAULTS, run_fault, signature
     from shaping.report import strict_json
 
     rows = []
@@ -32,6 +33,10 @@ def main() -> None:
         row = run_fault(name)
         row["wall_time_s"] = time.perf_counter() - t0
         rows.append(row)
+    reference = signature(rows[0]) if rows and rows[0]["fault"] == "none" else None
+    for r in rows:  # a fault whose row is none's injected nothing (shaping.faults.Fault)
+        r["differs_from_none"] = r["fault"] == "none" or signature(r) != reference
+        r["ok"] = bool(r["ok"] and r["differs_from_none"])
     print(f"{'fault':20s} {'stop reason':>17} {'commands':>8} {'NaN':>4} {'outside':>7} {'min margin rad':>14} "
           f"{'success':>7} {'true ok':>7} {'true e m':>8} {'ok':>4}")
     for r in rows:

@@ -15,6 +15,7 @@ Used by tests/test_faults.py and benchmarks/faults.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -31,28 +32,63 @@ SMALL = ("target: {left: {translation: [0, -0.005, 0], rpy_deg: [0, 0, 10]}, "
          "right: {translation: [0, 0.005, 0], rpy_deg: [0, 0, -10]}}, "
          "model_mesh: {target_nodes: 135}, controller: {num_samples: 13, max_iterations: 25}")
 
-# name -> (overlay merged onto SMALL, what must be true of the stop)
+@dataclasses.dataclass(frozen=True)
+class Fault:
+    """One fault: its overlay (merged onto SMALL) and the stop reasons it may
+    end in (`ScenarioError`: refused when the scenario is read). Every fault
+    but `none` must change what the run did: a row that matches `none`'s in
+    every observable (`signature`) injected nothing, and the suite fails it."""
+
+    overlay: str
+    stops: tuple
+
+
 FAULTS = {
-    "none": ("", None),
-    "blind_camera": ("camera: {look_at: [2.0, 2.0, 0.95]}, vision: {max_blind_iterations: 4}", "no_observation"),
-    "green_object": ("object: {color: [0.1, 0.8, 0.1, 1.0]}, vision: {max_blind_iterations: 4}", None),
-    "grey_object": ("object: {color: [0.5, 0.5, 0.5, 1.0]}, vision: {max_blind_iterations: 4}", None),
-    "dropout": ("camera: {depth_dropout: 0.95}, vision: {max_blind_iterations: 4}", None),
-    "large_noise": ("camera: {depth_noise_std_at_1m: 0.02}", None),
-    "model_offset": ("model_offset: {translation: [0, 0, 0.01]}", None),
-    "blind_and_offset": ("camera: {look_at: [2.0, 2.0, 0.95]}, model_offset: {translation: [0, 0, 0.03]}, "
-                         "vision: {max_blind_iterations: 4}", "no_observation"),
-    "icp_divergence": ("vision: {max_icp_translation: 0.001, max_icp_rotation_deg: 0.1}", None),
-    "unreachable": ("target: {left: {translation: [0, 0, 1.2]}}", "target_unreachable"),
-    "crushing": ("target: {left: {translation: [0, -0.25, 0]}, right: {translation: [0, 0.25, 0]}}",
-                 "target_unreachable"),
-    "stress_limit": ("controller: {von_mises_limit: 2.0e5}", None),
-    "negative_ik_margin": ("station: {ik_joint_margin_deg: -30}", "ScenarioError"),
-    "nan_material": ("plant_material: {mass_damping: .nan}", "ScenarioError"),
-    "inf_density": ("plant_material: {mass_density: .inf}", "ScenarioError"),
-    "huge_samples": ("controller: {sample_translation: 0.5, sample_rotation_deg: 170, sample_max_stretch: 1.0}",
-                     "ScenarioError"),
+    "none": Fault("", ("converged",)),  # and it must succeed: the suite's reference
+    "blind_camera": Fault("camera: {look_at: [2.0, 2.0, 0.95]}, vision: {max_blind_iterations: 4}",
+                          ("no_observation",)),
+    # the object the grippers' green: perception removes it with them, nothing is seen
+    "green_object": Fault("object: {color: [0.1, 0.8, 0.1, 1.0]}, vision: {max_blind_iterations: 4}",
+                          ("no_observation",)),
+    # no hue to segment: nothing is taken for the object
+    "grey_object": Fault("object: {color: [0.5, 0.5, 0.5, 1.0]}, vision: {max_blind_iterations: 4}",
+                         ("no_observation",)),
+    # 95 % of the depth pixels gone: the cloud thins (its coverage shows it); the claim may still be made
+    "dropout": Fault("camera: {depth_dropout: 0.95}, vision: {max_blind_iterations: 4}",
+                     ("converged", "unconfirmed", "no_observation", "stalled")),
+    # 8x a D435's noise: the fit's residual never settles under the claim
+    "large_noise": Fault("camera: {depth_noise_std_at_1m: 0.02}", ("stalled", "unconfirmed", "max_iterations")),
+    # the model 1 cm off the object: the correction takes it back
+    "model_offset": Fault("model_offset: {translation: [0, 0, 0.01]}", ("converged", "unconfirmed")),
+    "blind_and_offset": Fault("camera: {look_at: [2.0, 2.0, 0.95]}, model_offset: {translation: [0, 0, 0.03]}, "
+                              "vision: {max_blind_iterations: 4}", ("no_observation",)),
+    # the ICP transform used for the error (eq. 28 as printed) and bounded to 1 mm / 0.1 deg: every larger
+    # one is rejected for the identity. With use_icp_transform off (the default) the transform is reported
+    # only, and this fault would change nothing
+    "icp_divergence": Fault("vision: {use_icp_transform: true, max_icp_translation: 0.001, "
+                            "max_icp_rotation_deg: 0.1}", ("converged", "unconfirmed", "stalled")),
+    "unreachable": Fault("target: {left: {translation: [0, 0, 1.2]}}", ("target_unreachable",)),
+    "crushing": Fault("target: {left: {translation: [0, -0.25, 0]}, right: {translation: [0, 0.25, 0]}}",
+                      ("target_unreachable",)),
+    "stress_limit": Fault("controller: {von_mises_limit: 2.0e5}", ("stress_limit",)),
+    "negative_ik_margin": Fault("station: {ik_joint_margin_deg: -30}", ("ScenarioError",)),
+    "nan_material": Fault("plant_material: {mass_damping: .nan}", ("ScenarioError",)),
+    "inf_density": Fault("plant_material: {mass_density: .inf}", ("ScenarioError",)),
+    "huge_samples": Fault("controller: {sample_translation: 0.5, sample_rotation_deg: 170, sample_max_stretch: 1.0}",
+                          ("ScenarioError",)),
 }
+# what a row is compared on against `none`'s (a fault that changes none of them injected nothing)
+SIGNATURE = ("stop_reason", "success", "true_error_m", "commands_checked", "iterations", "iterations_blind",
+             "observed_error_m", "observed_coverage", "icp_translation_m")
+
+
+def signature(row: dict) -> tuple:
+    return tuple(row.get(k) for k in SIGNATURE)
+
+
+def _last_finite(values):
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    return float(finite[-1]) if finite else None
 
 
 def _hard_limits(setup):
@@ -62,9 +98,10 @@ def _hard_limits(setup):
 
 def run_fault(name: str, overlay: str | None = None) -> dict:
     """Runs the loop under one fault; returns the row of checks."""
-    extra, expect = FAULTS[name] if overlay is None else (overlay, None)
+    fault = FAULTS[name] if overlay is None else Fault(overlay, tuple(STOP_REASONS))
+    extra, stops = fault.overlay, fault.stops
     # the fault's keys merged onto SMALL's, key by key one level down (a key given twice is refused)
-    row = {"fault": name, "expected": expect}
+    row = {"fault": name, "expected": list(stops)}
     try:
         text = "{" + SMALL + "}"
         if extra:
@@ -75,7 +112,7 @@ def run_fault(name: str, overlay: str | None = None) -> dict:
         sc = load_scenario(scenario_text=text)
     except ScenarioError as e:
         row.update(stop_reason="ScenarioError", detail=str(e), success=False, commands_checked=0,
-                   min_margin_rad=None, true_error_m=None, ok=expect == "ScenarioError")
+                   min_margin_rad=None, true_error_m=None, ok="ScenarioError" in stops)
         return row
     setup = build_shaping_diagram(sc)
     lo, hi, vmax = _hard_limits(setup)
@@ -107,7 +144,10 @@ def run_fault(name: str, overlay: str | None = None) -> dict:
                min_margin_rad=None if not np.isfinite(worst["margin"]) else worst["margin"],
                min_measured_margin_rad=report["min_joint_limit_margin_rad"], true_error_m=true_e,
                iterations=report["iterations"], iterations_blind=report["iterations_blind"],
+               observed_error_m=report["final_observed_error_m"],
+               observed_coverage=report["observed_coverage"][-1] if report["observed_coverage"] else None,
+               icp_translation_m=_last_finite(report["icp_translation_m"]),
                report_bytes=len(text_json))
     row["ok"] = bool(ok_reason and honest and worst["nan"] == 0 and worst["outside"] == 0 and worst["speed"] == 0
-                     and (expect is None or report["stop_reason"] == expect))
+                     and report["stop_reason"] in stops and (name != "none" or report["success"]))
     return row
