@@ -17,7 +17,11 @@ Each task draws:
   end of nu (0.40-0.45) and the plant stops behaving like a continuum (the
   three failures of the 135-vertex run all had nu >= 0.40).
 
-    python benchmarks/heldout.py [--count 30] [--first 0]
+    python benchmarks/heldout.py [--count 30] [--split dev|test] [--first N]
+
+Two splits: `dev` (seeds 0-999, with Table 4 what every tuning choice was
+judged on) and `test` (seeds 1000 and up, which no choice has seen; run
+once per change meant to generalise, and reported as it falls).
 
 Prints a table and the summary (true-error success rate, success claimed,
 false successes, median iterations and task sim time) and writes
@@ -42,6 +46,10 @@ sys.path.insert(0, str(ROOT))
 # The draws live in the package (shaping.suites), so `shaping-evaluate --suite heldout` runs the same tasks.
 from shaping.suites import HELDOUT_KINDS as KINDS, HELDOUT_OBJECTS as OBJECTS  # noqa: E402,F401
 from shaping.suites import heldout_task as task, overlay_onto  # noqa: E402,F401
+
+
+# The test split's first seed: tasks from here on have never been run while a choice was made
+TEST_SEEDS = 1000
 
 
 def run_task(i: int, overlay: str = "") -> dict:
@@ -73,11 +81,20 @@ def run_task(i: int, overlay: str = "") -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--count", type=int, default=30)
-    ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--first", type=int, default=None,
+                    help="the first task's seed (default: the split's, 0 for dev and 1000 for test)")
+    ap.add_argument("--split", choices=("dev", "test"), default="dev",
+                    help="dev: seeds from 0, what choices have been tuned on (with Table 4); test: seeds from "
+                         f"{TEST_SEEDS}, which no tuning has seen: run once per change that is meant to "
+                         "generalise, and reported as it falls")
     ap.add_argument("--overlay", default="", help="a YAML overlay on every task (e.g. the camera off)")
     ap.add_argument("--out", default="heldout",
                     help="a name under benchmarks/results/ (.json added), or a path ending in .json")
     args = ap.parse_args()
+    if args.first is None:
+        args.first = TEST_SEEDS if args.split == "test" else 0
+    elif (args.split == "test") != (args.first >= TEST_SEEDS):
+        ap.error(f"--first {args.first} is not in the {args.split} split (test: {TEST_SEEDS} and up)")
     from shaping.report import strict_json
 
     from shaping.progress import Progress
@@ -110,6 +127,7 @@ def main() -> None:
           f"{summary['median_sim_time_s']:.1f} s, median CORREC {summary['median_correc_ms']:.0f} ms")
     print("  " + ", ".join(f"{k}: {v}" for k, v in by.items()))
     out = {"benchmark": "heldout", "date": time.strftime("%Y-%m-%d"), "overlay": args.overlay,
+           "split": args.split, "first": args.first, "count": args.count,
            **provenance(),
            "summary": summary, "rows": rows}
     path = Path(args.out) if args.out.endswith(".json") else ROOT / "benchmarks" / "results" / f"{args.out}.json"

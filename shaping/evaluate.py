@@ -194,10 +194,12 @@ def _summary_of(rows: list[dict]) -> dict:
     }
 
 
-def summarize(rows: list[dict]) -> dict:
-    """`methods: {name: {...counts..., by_object: {kind: {...}}}}` from the rows."""
+def summarize(rows: list[dict], order: list[str] | None = None) -> dict:
+    """`methods: {name: {...counts..., by_object: {kind: {...}}}}` from the
+    rows, the methods in `order` (default: as they first appear)."""
     out = {}
-    for m in dict.fromkeys(r["method"] for r in rows):
+    seen = list(dict.fromkeys(r["method"] for r in rows))
+    for m in [m for m in (order or []) if m in seen] + [m for m in seen if m not in (order or [])]:
         sel = [r for r in rows if r["method"] == m]
         s = _summary_of(sel)
         s["by_object"] = {o: _summary_of([r for r in sel if r["object"] == o])
@@ -314,7 +316,8 @@ def main(argv=None) -> int:
     selected = {(t.suite, t.name) for t in tasks}
     rows = [r for r in rows if (r["suite"], r["task"]) in selected and r["method"] in args.methods]
     summary = {"suite": args.suite, "count": args.count, "first": args.first, "methods_run": args.methods,
-               "complete": not interrupted and len(rows) == len(tasks) * len(args.methods), **summarize(rows)}
+               "complete": not interrupted and len(rows) == len(tasks) * len(args.methods),
+               **summarize(rows, args.methods)}
     write_text_atomically(out / "summary.json", json.dumps(strict_json(summary), indent=1) + "\n")
     save_summary_png(rows, summary, out / "summary.png")
     print(f"{'method':14s} {'tasks':>5} {'true':>5} {'1s':>5} {'claimed':>7} {'false':>5} {'med true e':>10} "

@@ -180,6 +180,18 @@ def strict_json(value):
     return value
 
 
+def refusal_report(scenario_name: str, object_kind: str, hardware: bool, refused_by: str, detail: str) -> dict:
+    """The report of a run refused before anything moved (on hardware: the
+    robot or the camera not answering at connect, a joint past its limit, a
+    placement the camera does not confirm): what a reader of reports needs
+    to tell it from a run, with the same keys a run's report has for them."""
+    return {"scenario": scenario_name, "object": object_kind, "hardware": hardware, "success": False,
+            "true_success": None, "true_success_sustained": None, "stop_reason": "refused_before_moving",
+            "stop_detail": detail, "refused_by": refused_by, "iterations": 0, "estimated_error_m": [],
+            "observed_error_m": [], "true_error_m": [], "final_estimated_error_m": None,
+            "final_observed_error_m": None, "final_true_error_m": None, "sim_time_s": 0.0}
+
+
 def write_report(path: Path, report) -> None:
     """Writes a report (a `ShapingReport` or a dict) as strict JSON,
     atomically: a reader sees the old file or the whole new one."""

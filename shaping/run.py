@@ -198,6 +198,16 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except (CellModelError, HardwareError) as e:  # on hardware, at connect: nothing moved
         print(f"refused before moving: {e}", file=sys.stderr)
+        if args.report:  # the refusal is a result too: a report that says so, with the reason
+            from shaping.report import refusal_report
+
+            refused_by = "the robot or the camera at connect" if isinstance(e, HardwareError) else "the cell model"
+            try:
+                write_report(Path(args.report), refusal_report(scenario_name or "", scenario.object.kind,
+                                                               scenario.hardware.enabled, refused_by, str(e)))
+                print(f"report: {args.report}")
+            except OSError as w:
+                print(f"error: the report could not be written: {w.strerror or w}", file=sys.stderr)
         return EXIT_NOT_REACHED
     except ScenarioError as e:  # a goal file that cannot be a goal (shaping.cell.goal.GoalError)
         print(f"error: {e}", file=sys.stderr)

@@ -442,7 +442,11 @@ def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
 
 def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
     r = _rehearse("no_robot", tmp_path)
-    assert r["controller_rc"] == 3 and r["report"] is None  # refused before moving
+    assert r["controller_rc"] == 3  # refused before moving
+    rep = r["report"]  # and the report says so, with why
+    assert rep["stop_reason"] == "refused_before_moving" and not rep["success"] and rep["iterations"] == 0
+    assert rep["hardware"] is True and rep["true_success"] is None
+    assert rep["refused_by"] == "the robot or the camera at connect" and "IIWA_STATUS_LEFT" in rep["stop_detail"]
     err = r["controller_stderr"]
     assert "nothing received within hardware.connect_timeout_s = 1 s on iiwa_left status on IIWA_STATUS_LEFT" in err
     assert "iiwa_right status on IIWA_STATUS_RIGHT" in err and "camera frames on" in err  # each one missing, named

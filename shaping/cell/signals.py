@@ -30,6 +30,9 @@ class StopReason(enum.StrEnum):
     # target there (not a success; with the claim it stops `converged` like every method)
     OPEN_LOOP_DONE = "open_loop_done"
     TARGET_UNREACHABLE = "target_unreachable"
+    # a run refused before anything moved by the cell model or the hardware at connect (the report
+    # of shaping.report.refusal_report: no loop ran)
+    REFUSED_BEFORE_MOVING = "refused_before_moving"
     FAULT = "fault"  # no model shape (the FEM found no equilibrium), or the arms stopped short
     INTERRUPTED = "interrupted"  # Ctrl-C: the arms hold, the report is written
     SIM_TIME_LIMIT = "sim_time_limit"
