@@ -78,8 +78,10 @@ def main(argv=None) -> int:
         if root.get_time() < args.camera_stops_at:
             pub.ForcedPublish(pub_ctx)
         simulator.AdvanceTo(min(root.get_time() + CAMERA_PERIOD, args.duration))
-    for relay in status_relays(diagram):  # the robot goes silent
+    relays = status_relays(diagram)
+    for relay in relays:  # the robot goes silent
         relay.stop()
+    relays[0].publisher.close()  # its status process stops, its board is removed
     if truth is not None:
         truth.write(truth.GetMyContextFromRoot(simulator.get_context()))
     t = simulator.get_context().get_time()

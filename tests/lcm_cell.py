@@ -29,6 +29,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 URL = "udpm://239.255.76.67:7667?ttl=0"
 PY = sys.executable
@@ -41,7 +43,7 @@ class CommandListener:
     def __init__(self):
         from pydrake.lcm import DrakeLcm
 
-        self.times = {"IIWA_COMMAND_LEFT": [], "IIWA_COMMAND_RIGHT": []}
+        self.times = {"IIWA_COMMAND_LEFT": [], "IIWA_COMMAND_RIGHT": [], "IIWA_STATUS_LEFT": []}
         self._lcm = DrakeLcm(URL)
         for ch in self.times:
             self._lcm.Subscribe(ch, lambda data, ch=ch: self.times[ch].append(time.monotonic()))
@@ -91,6 +93,8 @@ def main(mode: str, out_path: str) -> int:
     truth, report = work / "truth.json", work / "report.json"
     result = {"mode": mode}
     listener = CommandListener()
+    # LCM_CELL_BUSY=N: N processes that only burn a core, beside the cell (a loaded machine)
+    busy = [subprocess.Popen([PY, "-c", "while True: pass"]) for _ in range(int(os.environ.get("LCM_CELL_BUSY", "0")))]
     srv = None
     if mode != "no_robot":
         srv = server(truth, ["--camera_stops_at", "0.3"] if mode == "camera_stops" else [])
@@ -154,6 +158,10 @@ def main(mode: str, out_path: str) -> int:
         result["server_output"] = srv.communicate(timeout=60)[0][-2000:]
         result["server_rc"] = srv.returncode
     listener.stop()
+    for p in busy:
+        p.kill()
+        p.wait()
+    result["busy_processes"] = len(busy)
     if mode == "teach" and (work / "goal.yaml").is_file():
         import yaml
 
@@ -161,6 +169,9 @@ def main(mode: str, out_path: str) -> int:
         result["goal_dir"] = str(work)
     result.update(controller_rc=ctl.returncode, controller_stdout=stdout[-4000:], controller_stderr=stderr[-4000:],
                   report=_read(report), truth=_read(truth))
+    status = np.diff(listener.times["IIWA_STATUS_LEFT"])  # the simulated robot's status rate, as heard
+    result["status_gap_s"] = {"max": float(status.max()), "p99": float(np.percentile(status, 99)),
+                              "median": float(np.median(status)), "count": int(len(status) + 1)} if len(status) else None
     cmds = listener.times["IIWA_COMMAND_LEFT"] + listener.times["IIWA_COMMAND_RIGHT"]
     result["commands"] = len(cmds)
     if event_at is not None:

@@ -3,6 +3,7 @@ two-process rehearsals against shaping.sim_server (LCM inside a private
 network namespace the test makes: nothing reaches the host's network)."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -372,11 +373,14 @@ def test_the_simulated_station_refuses_a_hardware_camera():
         MakeStation(load_scenario(scenario_text="{camera: {source: lcm}}"))
 
 
-def _rehearse(mode: str, tmp_path) -> dict:
+def _rehearse(mode: str, tmp_path, busy: int = 0) -> dict:
+    """One rehearsal (tests/lcm_cell.py) in a private network namespace;
+    `busy` processes burning a core each run beside it."""
     out = tmp_path / f"{mode}.json"
     proc = subprocess.run(["unshare", "--net", "bash", str(ROOT / "tests" / "netns.sh"), sys.executable,
                            str(ROOT / "tests" / "lcm_cell.py"), mode, str(out)],
-                          capture_output=True, text=True, timeout=400)
+                          capture_output=True, text=True, timeout=400,
+                          env={**os.environ, "LCM_CELL_BUSY": str(busy)})
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -392,10 +396,15 @@ def _timeline(r: dict) -> dict:
 
 def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     """shaping.sim_server plays the robot; run_diagram.py --hardware shapes
-    the default task through LCM to about the in-process result."""
+    the default task through LCM to about the in-process result, with two
+    processes burning a core each beside it on this machine: the simulated
+    robot's status keeps its 200 Hz (its own process publishes it, not a
+    thread that waits for the physics' interpreter)."""
     from shaping.closed_loop import run_shaping
 
-    r = _rehearse("converge", tmp_path)
+    r = _rehearse("converge", tmp_path, busy=2)
+    gap = r["status_gap_s"]  # as the bus heard it; measured beside 4 busy processes: median 5.0 ms, max 23 ms
+    assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["max"] < 0.1, gap
     rep = r["report"]
     assert r["controller_rc"] == 0, r["controller_stderr"]
     assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]

@@ -10,12 +10,15 @@ the arm holds where it is until the first command) and publishes
 Hz of sim time as one `lcmt_image_array` (`ImageToLcmImageArrayT`,
 zlib-compressed, depth in millimetres as a RealSense driver sends it).
 
-The status goes out at 200 Hz of *wall* time, from a thread, with the
-simulated arm's latest state (`StatusRelay`): rendering a 640x480 frame
-and compressing it costs ~60 ms here, so the simulated cell runs at about
-0.4 of real time, and a status paced by the simulation would stall for
-that long at every frame, where a real robot's FRI loop never does (the
-controller would stop, rightly, with robot_status_timeout).
+The status goes out at 200 Hz of *wall* time, from a process of its own
+(`shaping.sim.status_publisher`), with the simulated arm's latest state
+(`StatusRelay` writes it there): rendering a 640x480 frame and compressing
+it costs ~60 ms here, so the simulated cell runs at about 0.4 of real time,
+and a status paced by the simulation would stall for that long at every
+frame, where a real robot's FRI loop never does (the controller would
+stop, rightly, with robot_status_timeout). A thread beside the physics was
+not enough: it needs the interpreter the physics holds, and on a loaded
+2-core machine it was starved past 50 ms.
 Channels are the scenario's `hardware` keys, on the buses its
 `model_drivers` and `camera.lcm_bus` name (`lcm_buses`; `--lcm_url` puts
 them all on one URL).
@@ -31,8 +34,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import threading
-import time
 from pathlib import Path
 
 import drake
@@ -47,6 +48,7 @@ from shaping.cell.config import Scenario
 from shaping.cell.grasp import ARM
 from shaping.cell.poses import SIDES
 from shaping.sim.camera import DepthInMillimetres
+from shaping.sim.status_publisher import StatusPublisher
 from shaping.sim.station import MakeSimulatedStation
 
 CAMERA_PERIOD = 1.0 / 30.0
@@ -54,8 +56,8 @@ CAMERA_PERIOD = 1.0 / 30.0
 
 class StatusRelay(LeafSystem):
     """One arm's `lcmt_iiwa_status`, encoded every `period` of sim time from
-    the station's signals and published by a thread every `period` of
-    wall time (module doc).
+    the station's signals into its slot of a `StatusPublisher`, whose own
+    process publishes it every `period` of wall time (module doc).
 
     .. pydrake_system::
 
@@ -70,18 +72,21 @@ class StatusRelay(LeafSystem):
 
     SIGNALS = ("position_commanded", "position_measured", "velocity_estimated", "torque_measured", "torque_external")
 
-    def __init__(self, lcm, channel: str, period: float = kIiwaLcmStatusPeriod):
+    def __init__(self, publisher: StatusPublisher, slot: int, period: float = kIiwaLcmStatusPeriod):
         super().__init__()
-        self._lcm, self._channel, self._period = lcm, channel, period
+        self._publisher, self._slot, self._period = publisher, slot, period
         self._ports = {n: self.DeclareVectorInputPort(n, 7) for n in self.SIGNALS}
         self.DeclarePeriodicPublishEvent(period, 0.0, self._encode)
         self.DeclareInitializationPublishEvent(self._encode)
-        self._latest: bytes | None = None
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name=f"status:{channel}")
+        self._silent = False
+
+    @property
+    def publisher(self) -> StatusPublisher:
+        return self._publisher
 
     def _encode(self, context):
+        if self._silent:
+            return
         v = {n: [float(x) for x in p.Eval(context)] for n, p in self._ports.items()}
         msg = drake.lcmt_iiwa_status()
         msg.utime = int(round(context.get_time() * 1e6))
@@ -93,25 +98,12 @@ class StatusRelay(LeafSystem):
         msg.joint_torque_measured = v["torque_measured"]
         msg.joint_torque_commanded = v["torque_measured"]  # position mode: the driver's own
         msg.joint_torque_external = v["torque_external"]
-        with self._lock:
-            self._latest = msg.encode()
-        if not self._thread.is_alive() and not self._stop.is_set():
-            self._thread.start()
-
-    def _run(self):
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            with self._lock:
-                data = self._latest
-            if data is not None:
-                self._lcm.Publish(self._channel, data)
-            next_t += self._period
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+        self._publisher.write(self._slot, msg.encode())
 
     def stop(self):
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join()
+        """The arm goes silent: nothing more is published on its channel."""
+        self._silent = True
+        self._publisher.silence(self._slot)
 
 
 class TruthReport(LeafSystem):
@@ -159,6 +151,8 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None, 
     are found by name: `camera_publisher`, `iiwa_{left,right}_status_relay`."""
     h = scenario.hardware
     buses = server_buses(scenario, lcm)
+    publisher = StatusPublisher([(buses[arm_bus(scenario, side)].get_lcm_url(), h.channels(side)[1])
+                                 for side in SIDES], kIiwaLcmStatusPeriod)
     builder = DiagramBuilder()
     station = builder.AddSystem(MakeSimulatedStation(scenario))
     for i, bus_lcm in enumerate(buses.unique()):
@@ -172,7 +166,7 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None, 
         builder.Connect(sub.get_output_port(), rec.GetInputPort("lcmt_iiwa_command"))
         builder.Connect(station.GetOutputPort(f"{ARM[side]}.position_measured"), rec.GetInputPort("position_measured"))
         builder.Connect(rec.GetOutputPort("position"), station.GetInputPort(f"{ARM[side]}.position"))
-        relay = builder.AddSystem(StatusRelay(lcm, status_ch))
+        relay = builder.AddSystem(StatusRelay(publisher, SIDES.index(side)))
         relay.set_name(f"{ARM[side]}_status_relay")
         for signal_name in StatusRelay.SIGNALS:
             builder.Connect(station.GetOutputPort(f"{ARM[side]}.{signal_name}"), relay.GetInputPort(signal_name))
@@ -208,6 +202,6 @@ def build_sim_server(scenario: Scenario, lcm, truth_report: Path | None = None, 
 
 
 def status_relays(diagram) -> list:
-    """The arms' status relays of a `build_sim_server` diagram (their
-    threads are stopped when the robot goes silent)."""
+    """The arms' status relays of a `build_sim_server` diagram (stopped when
+    the robot goes silent; their publisher is closed at the end)."""
     return [diagram.GetSubsystemByName(f"{ARM[side]}_status_relay") for side in SIDES]
