@@ -151,3 +151,49 @@ def run_fault(name: str, overlay: str | None = None) -> dict:
     row["ok"] = bool(ok_reason and honest and worst["nan"] == 0 and worst["outside"] == 0 and worst["speed"] == 0
                      and report["stop_reason"] in stops and (name != "none" or report["success"]))
     return row
+
+
+# -- on the wire (hardware mode over LCM) -------------------------------------------
+# Each is injected into a rehearsal: shaping.sim_server plays the robot, the controller runs with
+# --hardware, both in a private network namespace (tests/lcm_cell.py, run by tests/test_hardware.py and
+# benchmarks/faults.py --hardware). A mid-run fault comes 1.5 s after the first command; a rogue message
+# is sent every 5 ms from then until the controller stops. Name -> the stop reasons it may end in.
+WIRE_FAULTS = {
+    "server_killed": ("robot_status_timeout",),  # the robot process killed (SIGKILL)
+    "interrupt": ("interrupted",),  # Ctrl-C to the controller
+    "malformed": ("robot_message_invalid",),  # random bytes on an arm's status channel
+    "camera_malformed": ("camera_message_invalid",),  # random bytes on the camera's channel
+    # a stale second source on an arm's status channel: its clock goes back (or its joints jump back)
+    "duplicate": ("duplicate_publisher", "robot_message_invalid"),
+    "nan_status": ("robot_message_invalid",),  # a status with a NaN joint
+    "wrong_joints": ("robot_message_invalid",),  # a status of 6 joints
+    "joint_limit": ("robot_joint_limit",),  # a status with a joint past its hard limit
+    "camera_stops": ("no_observation",),  # no frame after 0.3 s of sim time
+    "no_robot": ("refused_before_moving",),  # nothing answers at connect
+}
+# what the gate may still publish after a mid-run fault: the hold (the last command again), then nothing
+HOLD_WINDOW_S = 1.0
+
+
+def judge_wire(name: str, result: dict) -> dict:
+    """The row of one wire fault from its rehearsal's record (tests/lcm_cell.py's
+    JSON): the named stop, the report written, and what the gate *published*
+    checked (every command decodes and is finite, inside the hard position
+    limits, no joint stepping further between two commands than its
+    velocity limit allows in the time between their status stamps, and
+    nothing but the hold after the fault)."""
+    rep = result.get("report") or {}
+    checks = result.get("command_checks") or {}
+    late = [t for t in result.get("commands_after_event") or [] if t > HOLD_WINDOW_S]
+    row = {"fault": name, "expected": list(WIRE_FAULTS[name]), "stop_reason": rep.get("stop_reason"),
+           "stop_detail": rep.get("stop_detail"), "success": rep.get("success"), "report_written": bool(rep),
+           "controller_rc": result.get("controller_rc"), "commands": checks.get("count", 0),
+           "bad_commands": checks.get("bad", 0), "commands_outside": checks.get("outside", 0),
+           "max_step_per_stamp": checks.get("max_step_per_stamp"), "late_commands": len(late),
+           "status_gap_max_s": (result.get("status_gap_s") or {}).get("max")}
+    step = row["max_step_per_stamp"]
+    rc_ok = row["controller_rc"] == (0 if name == "interrupt" else 3)  # README: 0 interrupted, 3 no success
+    row["ok"] = bool(rc_ok and row["report_written"] and row["stop_reason"] in WIRE_FAULTS[name]
+                     and not row["success"] and row["bad_commands"] == 0 and row["commands_outside"] == 0
+                     and (step is None or step <= 1.0 + 1e-6) and not late)
+    return row

@@ -13,9 +13,15 @@ MODE:
   teach         python -m shaping.teach --hardware: a bend taught on the robot
   malformed     random bytes on the left arm's status channel mid-run
   camera_malformed  random bytes on the camera's channel mid-run
+  duplicate     a stale second publisher on the left arm's status channel mid-run
+  nan_status    left statuses with a NaN joint mid-run
+  wrong_joints  left statuses of 6 joints mid-run
+  joint_limit   left statuses with joint 1 past its hard limit mid-run
 
 Writes what happened (exit codes, the controller's report, the server's
-truth report, when commands were seen on the bus) as JSON to OUT.json.
+truth report, when commands were seen on the bus, what the gate published
+checked against the hard limits, the status rate as heard) as JSON to
+OUT.json. LCM_CELL_BUSY=N runs N processes burning a core beside it.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import threading
 import time
 from pathlib import Path
 
+import drake
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,18 +45,36 @@ SCENARIO = ["--scenario_file", str(ROOT / "diagrams" / "shaping.yaml"), "--scena
 
 
 class CommandListener:
-    """Records the wall time of every IIWA command on the bus."""
+    """Records every IIWA command on the bus (when it was heard, its stamp,
+    its positions: what the controller's gate published), when the left
+    arm's status was heard, and the latest left status itself (what a
+    rogue publisher replays)."""
 
     def __init__(self):
         from pydrake.lcm import DrakeLcm
 
         self.times = {"IIWA_COMMAND_LEFT": [], "IIWA_COMMAND_RIGHT": [], "IIWA_STATUS_LEFT": []}
+        self.commands = {"IIWA_COMMAND_LEFT": [], "IIWA_COMMAND_RIGHT": []}  # (wall s, utime, q)
+        self.first_status = self.last_status = None
         self._lcm = DrakeLcm(URL)
         for ch in self.times:
-            self._lcm.Subscribe(ch, lambda data, ch=ch: self.times[ch].append(time.monotonic()))
+            self._lcm.Subscribe(ch, lambda data, ch=ch: self._heard(ch, data))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
+
+    def _heard(self, ch: str, data: bytes) -> None:
+        now = time.monotonic()
+        self.times[ch].append(now)
+        if ch in self.commands:
+            try:
+                msg = drake.lcmt_iiwa_command.decode(data)
+                self.commands[ch].append((now, msg.utime, list(msg.joint_position)))
+            except Exception:  # the gate published something that is not a command: recorded as such
+                self.commands[ch].append((now, -1, None))
+        else:
+            self.first_status = self.first_status or data
+            self.last_status = data
 
     def _run(self):
         while not self._stop.is_set():
@@ -58,6 +83,82 @@ class CommandListener:
     def stop(self):
         self._stop.set()
         self._thread.join()
+
+
+def command_checks(commands: dict) -> dict:
+    """What the gate published, against the IIWA14's hard limits: commands
+    that do not decode or are not finite, positions outside the limits,
+    and the largest joint step over what the velocity limit allows in the
+    time between two commands' stamps (the robot's clock) and in the time
+    between their arrivals (ratios: 1 is the limit)."""
+    from shaping.cell.config import Scenario
+    from shaping.cell.grasp import make_arms_plant
+
+    plant = make_arms_plant(Scenario().station.directives_file)
+    lo, hi, vmax = (np.asarray(a)[:7] for a in (plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits(),
+                                                 plant.GetVelocityUpperLimits()))
+    out = {"count": 0, "bad": 0, "outside": 0, "max_step_per_stamp": 0.0, "max_step_per_arrival": 0.0}
+    for ch, rows in commands.items():
+        prev = None
+        for wall, utime, q in rows:
+            out["count"] += 1
+            if q is None or len(q) != 7 or not np.isfinite(q).all():
+                out["bad"] += 1
+                continue
+            q = np.asarray(q)
+            out["outside"] += int(((q < lo - 1e-9) | (q > hi + 1e-9)).any())
+            if prev is not None:
+                dq = np.abs(q - prev[2])
+                dt_stamp = max(1e-6 * (utime - prev[1]), 0.005)  # a status period at least
+                dt_wall = max(wall - prev[0], 0.005)
+                out["max_step_per_stamp"] = max(out["max_step_per_stamp"], float((dq / (vmax * dt_stamp)).max()))
+                out["max_step_per_arrival"] = max(out["max_step_per_arrival"], float((dq / (vmax * dt_wall)).max()))
+            prev = (wall, utime, q)
+    return out
+
+
+def _status(data: bytes):
+    return drake.lcmt_iiwa_status.decode(data)
+
+
+def _nan_status(listener) -> bytes:
+    msg = _status(listener.last_status)
+    q = list(msg.joint_position_measured)
+    q[3] = float("nan")
+    msg.joint_position_measured = q
+    return msg.encode()
+
+
+def _six_joints(listener) -> bytes:
+    msg = _status(listener.last_status)
+    msg.num_joints = 6
+    for f in ("joint_position_measured", "joint_position_commanded", "joint_position_ipo", "joint_velocity_estimated",
+              "joint_torque_measured", "joint_torque_commanded", "joint_torque_external"):
+        setattr(msg, f, list(getattr(msg, f))[:6])
+    return msg.encode()
+
+
+def _past_the_limit(listener) -> bytes:
+    msg = _status(listener.last_status)
+    q = list(msg.joint_position_measured)
+    q[0] = 3.0  # the IIWA14's joint 1 stops at 170 deg (2.967 rad)
+    msg.joint_position_measured = q
+    msg.utime += 1000
+    return msg.encode()
+
+
+# Faults on the wire: a rogue message on the left arm's status channel, sent every 5 ms from 1.5 s after
+# the first command until the controller stops (at most 5 s), made from what the arm last said
+WIRE_FAULTS = {
+    "malformed": ("IIWA_STATUS_LEFT", lambda listener: os.urandom(37)),
+    "camera_malformed": ("CAMERA_IMAGES", lambda listener: os.urandom(37)),
+    # a stale second source: the arm's first status again (its clock goes back, its joints jump back)
+    "duplicate": ("IIWA_STATUS_LEFT", lambda listener: listener.first_status),
+    "nan_status": ("IIWA_STATUS_LEFT", _nan_status),
+    "wrong_joints": ("IIWA_STATUS_LEFT", _six_joints),
+    "joint_limit": ("IIWA_STATUS_LEFT", _past_the_limit),
+}
+MID_RUN = ("server_killed", "interrupt", *WIRE_FAULTS)
 
 
 def server(out: Path, extra=()):
@@ -111,14 +212,14 @@ def main(mode: str, out_path: str) -> int:
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
-    elif mode in ("server_killed", "interrupt", "malformed", "camera_malformed"):
+    elif mode in MID_RUN:
         # a target it cannot meet and no stall stop: the event comes mid-run however fast the
         # controller is
         ctl = controller(report, other="controller: {error_threshold: 0.001, stall_iterations: 0}")
     else:
         ctl = controller(report, other=os.environ.get("LCM_CELL_OVERLAY", ""))
     event_at = None
-    if mode in ("server_killed", "interrupt", "malformed", "camera_malformed"):
+    if mode in MID_RUN:
         # mid-run: once the controller is commanding the arms
         while time.monotonic() - t0 < 120 and not listener.times["IIWA_COMMAND_LEFT"]:
             time.sleep(0.05)
@@ -128,19 +229,19 @@ def main(mode: str, out_path: str) -> int:
         result["event_after_first_command_s"] = event_at - first[0] if first else None
         if mode == "server_killed":
             srv.kill()
-        elif mode in ("malformed", "camera_malformed"):
+        elif mode in WIRE_FAULTS:
             from pydrake.lcm import DrakeLcm
 
             bad = DrakeLcm(URL)
-            channel = "IIWA_STATUS_LEFT" if mode == "malformed" else "CAMERA_IMAGES"
-            # a broken publisher keeps sending: every 20 ms until the controller stops (at most 5 s), so a
+            channel, make = WIRE_FAULTS[mode]
+            # a broken publisher keeps sending: every 5 ms until the controller stops (at most 5 s), so a
             # datagram dropped on a busy machine, or one drained in the same pump as a late status, does
             # not leave the run going on to max_iterations (seen once in CI)
             sent = 0
             while ctl.poll() is None and time.monotonic() - event_at < 5.0:
-                bad.Publish(channel, os.urandom(37))
+                bad.Publish(channel, make(listener))
                 sent += 1
-                time.sleep(0.02)
+                time.sleep(0.005)
             result["garbage_messages_sent"] = sent
         else:
             ctl.send_signal(signal.SIGINT)
@@ -171,7 +272,12 @@ def main(mode: str, out_path: str) -> int:
                   report=_read(report), truth=_read(truth))
     status = np.diff(listener.times["IIWA_STATUS_LEFT"])  # the simulated robot's status rate, as heard
     result["status_gap_s"] = {"max": float(status.max()), "p99": float(np.percentile(status, 99)),
-                              "median": float(np.median(status)), "count": int(len(status) + 1)} if len(status) else None
+                              "median": float(np.median(status)), "count": int(len(status) + 1),
+                              # where the long ones were: seconds after the first status, and how long
+                              "long": [[float(listener.times["IIWA_STATUS_LEFT"][i] - listener.times["IIWA_STATUS_LEFT"][0]),
+                                        float(status[i])] for i in np.flatnonzero(status > 0.05)[:20]]
+                              } if len(status) else None
+    result["command_checks"] = command_checks(listener.commands)
     cmds = listener.times["IIWA_COMMAND_LEFT"] + listener.times["IIWA_COMMAND_RIGHT"]
     result["commands"] = len(cmds)
     if event_at is not None:

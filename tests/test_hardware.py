@@ -385,6 +385,16 @@ def _rehearse(mode: str, tmp_path, busy: int = 0) -> dict:
     return json.loads(out.read_text())
 
 
+def _assert_wire_row(name: str, r: dict) -> None:
+    """shaping.faults' judgement of a wire fault: the named stop, the report,
+    and what the gate published (finite, inside the hard limits, no step past
+    the velocity limits on the status clock, nothing but the hold after)."""
+    from shaping.faults import judge_wire
+
+    row = judge_wire(name, r)
+    assert row["ok"], (row, _timeline(r))
+
+
 def _timeline(r: dict) -> dict:
     """What a rehearsal that stopped for the wrong reason needs to be read."""
     rep = r["report"] or {}
@@ -429,6 +439,7 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
 
 def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
     r = _rehearse("server_killed", tmp_path)
+    _assert_wire_row("server_killed", r)
     rep = r["report"]
     assert r["controller_rc"] == 3
     assert rep["stop_reason"] == "robot_status_timeout" and not rep["success"]
@@ -442,6 +453,7 @@ def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
 
 def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
     r = _rehearse("interrupt", tmp_path)
+    _assert_wire_row("interrupt", r)
     assert r["controller_rc"] == 0, (r["controller_stderr"], r["event_after_first_command_s"], r["commands"],
                                      r["report"] and (r["report"]["stop_reason"], r["report"]["iterations"]))
     assert r["report"]["stop_reason"] == "interrupted"
@@ -451,6 +463,7 @@ def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):
 
 def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
     r = _rehearse("no_robot", tmp_path)
+    _assert_wire_row("no_robot", r)
     assert r["controller_rc"] == 3  # refused before moving
     rep = r["report"]  # and the report says so, with why
     assert rep["stop_reason"] == "refused_before_moving" and not rep["success"] and rep["iterations"] == 0
@@ -464,6 +477,7 @@ def test_over_lcm_no_robot_is_a_clear_error(tmp_path):
 
 def test_over_lcm_a_camera_that_stops_means_no_cloud_and_no_success(tmp_path):
     r = _rehearse("camera_stops", tmp_path)
+    _assert_wire_row("camera_stops", r)
     rep = r["report"]
     assert rep["stop_reason"] == "no_observation" and not rep["success"]
     assert "no_cloud" in rep["vision_status"]
@@ -643,6 +657,7 @@ def test_a_malformed_status_mid_run_holds_the_arms_and_keeps_the_report(tmp_path
     arms hold (the last command is sent again, then nothing), and the
     report is written."""
     r = _rehearse("malformed", tmp_path)
+    _assert_wire_row("malformed", r)
     rep = r["report"]
     assert rep is not None, r["controller_stderr"]
     assert rep["stop_reason"] == "robot_message_invalid" and not rep["success"], _timeline(r)
@@ -659,6 +674,7 @@ def test_a_malformed_camera_message_mid_run_holds_the_arms_and_keeps_the_report(
     `camera_message_invalid` naming the channel, the arms hold, the report
     is written."""
     r = _rehearse("camera_malformed", tmp_path)
+    _assert_wire_row("camera_malformed", r)
     rep = r["report"]
     assert rep is not None, r["controller_stderr"]
     assert rep["stop_reason"] == "camera_message_invalid" and not rep["success"], _timeline(r)
@@ -689,3 +705,18 @@ def test_a_placement_the_camera_does_not_confirm_is_refused_before_anything_move
     assert load_scenario(scenario_text="{}").vision.min_placement_fitness == 0.5
     with pytest.raises(ScenarioError, match="vision.min_placement_fitness"):
         load_scenario(scenario_text="{vision: {min_placement_fitness: 1.5}}")
+
+
+@pytest.mark.parametrize("fault", ["duplicate", "nan_status", "wrong_joints", "joint_limit"])
+def test_a_rogue_status_on_the_wire_is_a_named_stop_with_the_arms_held(fault, tmp_path):
+    """A second, stale publisher on an arm's status channel; statuses with a
+    NaN joint, with 6 joints, with a joint past its hard limit: each caught
+    where the status is decoded, named, the arms held with the last safe
+    command and the report written (shaping.faults.WIRE_FAULTS)."""
+    from shaping.faults import WIRE_FAULTS
+
+    r = _rehearse(fault, tmp_path)
+    _assert_wire_row(fault, r)
+    rep = r["report"]
+    assert rep["stop_reason"] in WIRE_FAULTS[fault] and "IIWA_STATUS_LEFT" in rep["stop_detail"]
+    assert r["garbage_messages_sent"] >= 1
