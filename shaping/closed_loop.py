@@ -346,6 +346,8 @@ def _stop_detail(s: ShapingSetup, state: ServoState, stop: StopReason, station_c
     failure, or what the robot's command gates refused or missed."""
     if s.plan.detail:
         return s.plan.detail
+    if state.detail:
+        return state.detail
     if stop == StopReason.FAULT and _fem_error(state):
         return _fem_error(state)
     return s.hardware.fault_detail(s.station_system, station_context) if s.hardware is not None else ""

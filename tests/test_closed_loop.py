@@ -149,6 +149,40 @@ def test_a_stalled_run_never_claims_success():
     assert r["final_true_error_m"] > 0.001 and not r["true_success"]
 
 
+def test_a_step_into_the_table_is_refused_before_it_moves_naming_it():
+    """The servo's next goal poses are checked as the plan's are: a step that
+    takes the grippers, or (on the model's prediction at the goal) the object,
+    within controller.obstacle_clearance of the table is refused, named; a
+    step well clear costs no FEM solve."""
+    from shaping.cell.config import Scenario
+    from shaping.cell.model import MakeCellModel
+    from shaping.cell.poses import apply_pose_step
+    from shaping.controller.diagram import MakeEstimator
+    from shaping.controller.target import step_obstacle_refusal
+
+    sc = Scenario()
+    cell = MakeCellModel(sc)
+    est = MakeEstimator(sc, cell)
+    X = cell.X_WG()
+    x, _ = est.predict(X)
+    solves = []
+
+    def predict(X_goal):
+        solves.append(X_goal)
+        return est.predict(X_goal)
+
+    def down(dz):
+        return apply_pose_step(X, np.r_[0, 0, -dz, 0, 0, 0, 0, 0, -dz, 0, 0, 0])
+
+    check = lambda g: step_obstacle_refusal(cell.obstacles, 0.01, predict, g, x, X)  # noqa: E731
+    assert check(down(0.01)) == "" and not solves  # 31 cm above the table: no solve needed
+    why = check(down(0.33))  # the grippers 2 cm above the top, the sponge's underside into it
+    assert why.startswith("the next step puts the object") and "into the obstacle table::top" in why, why
+    assert len(solves) == 1
+    why = check(down(0.36))
+    assert why.startswith("the next step puts a gripper") and "table::top" in why, why
+
+
 def test_a_target_into_the_table_is_refused_naming_it():
     """The IK reaches gripper poses in the table's plane (it does not know
     the table): the plan refuses a target whose shape or grippers come

@@ -453,3 +453,36 @@ def test_a_target_the_camera_cannot_confirm_stops_unconfirmed():
         servo.GetInputPort("model_sigma").FixValue(ctx, [1.5e-3])
         _tick(servo, ctx)
     assert servo.GetOutputPort("servo_state").Eval(ctx).phase != "stopped"
+
+
+def test_a_step_the_obstacle_check_refuses_stops_the_servo_with_its_words():
+    """The servo asks its obstacle check about every goal before it commands
+    it: a refusal stops it target_unreachable, settled where it is, with the
+    check's words kept for the report."""
+    from shaping.controller.diffik import REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
+    predict = _fake_predictor()
+    asked = []
+
+    def check(X_goal, m, X_from):
+        asked.append(X_goal)
+        return "the next step puts a gripper 1.0 cm into the obstacle table::top" if len(asked) > 2 else ""
+
+    target_dr = np.r_[0.03, 0, 0, 0, 0, 0.05, 0, -0.03, 0, 0, 0, 0]
+    servo, _ = _servo(cfg, predict, target_dr, observe=True, observed_threshold=0.002, obstacle_check=check)
+    ctx = servo.CreateDefaultContext()
+    X = X0
+    for _ in range(10):
+        m, vm = predict(X)
+        _fix(servo, ctx, m, vm, X, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [0.01, 0.9, 500])
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        if st.phase == "stopped":
+            break
+        X = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+    assert st.stop_reason == "target_unreachable" and "table::top" in st.detail
+    assert len(asked) == 3 and st.iteration == 2  # two steps made, the third refused
+    for s in SIDES:  # it holds the last goal it commanded, not the refused one
+        np.testing.assert_allclose(st.goal[s].GetAsMatrix4(), X[s].GetAsMatrix4())

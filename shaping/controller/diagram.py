@@ -37,6 +37,7 @@ the paper's simulated experiments.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
@@ -54,7 +55,7 @@ from shaping.controller.estimator import FemShapeEstimator, GripperPoses
 from shaping.controller.observation import GoalView, ObservedShapeError, TargetView, default_threshold
 from shaping.controller.perception import CameraPerception, PerceptionParams
 from shaping.controller.servo import DataWindow
-from shaping.controller.target import GoalRefit, TargetPlan
+from shaping.controller.target import GoalRefit, TargetPlan, step_obstacle_refusal
 
 
 def MakeEstimator(scenario: Scenario, cell: CellModel) -> FemShapeEstimator:
@@ -122,7 +123,9 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
         cfg.method, plan.m_star, window, servo_config(scenario, hardware), predict=estimator.predict,
         stop_reason=plan.refused, error_in_cloud_frame=v.use_icp_transform, num_stress_values=mesh.num_tets,
         observe=v.enabled, observed_threshold=obs_threshold, min_coverage=v.min_coverage,
-        max_blind=v.max_blind_iterations, sensitivity=estimator.pose_sensitivities, target_poses=plan.X_WG))
+        max_blind=v.max_blind_iterations, sensitivity=estimator.pose_sensitivities, target_poses=plan.X_WG,
+        obstacle_check=None if cell.obstacles is None else functools.partial(
+            step_obstacle_refusal, cell.obstacles, cfg.obstacle_clearance, estimator.predict)))
     margin = np.radians(scenario.station.ik_joint_margin_deg)
     limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)

@@ -246,6 +246,7 @@ class ServoState:
     # what the method keeps from step to step (the Broyden servo's interaction matrix); replaced, never
     # changed in place (a state is copied shallowly at each tick)
     method_state: object = None
+    detail: str = ""  # the stop in words, where the servo has them (a step refused near an obstacle)
 
 
 class ShapeServo(LeafSystem):
@@ -332,8 +333,10 @@ class ShapeServo(LeafSystem):
     def __init__(self, target_shape: np.ndarray, window: DataWindow, cfg: ControllerConfig,
                  predict: Predictor | None = None, stop_reason: StopReason | None = None, error_in_cloud_frame: bool = False,
                  num_stress_values: int | None = None, observe: bool = False, observed_threshold: float = np.inf,
-                 min_coverage: float = 0.5, max_blind: int = 10):
+                 min_coverage: float = 0.5, max_blind: int = 10, obstacle_check=None):
         super().__init__()
+        # obstacle_check(X_goal, m_now, X_from) -> why the next goal comes too near a fixed obstacle, or ''
+        self._obstacle_check = obstacle_check
         self._observe, self._obs_thr, self._min_cov, self._max_blind = observe, observed_threshold, min_coverage, max_blind
         self._codes = (MotionStatus.REACHED, MotionStatus.STUCK, MotionStatus.FAULT)
         self.cfg = cfg
@@ -587,6 +590,11 @@ class ShapeServo(LeafSystem):
         # the object's load the arms sit a little off their commands, and
         # re-basing on the measurement would undo that much of every step.
         goal = apply_pose_step(st.goal, dr)
+        if self._obstacle_check is not None:
+            why = self._obstacle_check(goal, m, X)
+            if why:  # refused before it moves: the arms hold where they settled
+                st.detail = why
+                return self._stop_settled(st, StopReason.TARGET_UNREACHABLE)
         if self._predict is not None and np.isfinite(limit):
             try:
                 _, vm_next = self._predict(goal)

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from shaping.cell.goal import GoalShape
 from shaping.cell.grasp import UnreachableError, solve_ik, target_poses
 from shaping.cell.model import CellModel
-from shaping.cell.poses import SIDES, apply_pose_step
+from shaping.cell.poses import SIDES, apply_pose_step, pose_step
 from shaping.cell.registration import SURFACE_SPACING, SurfaceSampler, signed_distances, smoothed_rms
 from shaping.cell.signals import StopReason
 from shaping.controller.estimator import NO_MEMORY
@@ -95,6 +95,43 @@ def refuse_near_obstacles(plan: TargetPlan, cell: CellModel, clearance: float) -
                 f"the target puts {what} {depth} the obstacle {name} (at {np.round(points[i], 3).tolist()} m; "
                 f"controller.obstacle_clearance {100 * clearance:.1f} cm)"))
     return plan
+
+
+def _depth_words(d: float) -> str:
+    return f"{100 * -d:.1f} cm into" if d < 0 else f"{100 * d:.1f} cm from"
+
+
+def step_obstacle_refusal(obstacles, clearance: float, predict, X_goal: dict, m_now: np.ndarray,
+                          X_from: dict) -> str:
+    """Why the servo's next goal poses would bring a gripper, or the object,
+    within `clearance` of a fixed obstacle ('' when they do not): the
+    grippers' goal positions are checked at once; the object's shape only
+    where the step could bring it that close (its nodes now, less how far
+    the step moves the grippers, rotations at the farthest node's lever),
+    and then on the model's prediction at the goal (`predict`, one FEM
+    solve). A target the plan accepted can still be reached through a step
+    that dips into the table (a large rotation about a low grasp)."""
+    grippers = np.array([X_goal[s].translation() for s in SIDES])
+    d, name, i = obstacles.nearest(grippers)
+    if d < clearance:
+        return (f"the next step puts a gripper {_depth_words(d)} the obstacle {name} (at "
+                f"{np.round(grippers[i], 3).tolist()} m; controller.obstacle_clearance {100 * clearance:.1f} cm)")
+    x = np.reshape(m_now, (-1, 3))
+    dr = pose_step(X_from, X_goal)
+    reach = max(np.linalg.norm(dr[6 * k:6 * k + 3]) + np.linalg.norm(dr[6 * k + 3:6 * k + 6])
+                * float(np.linalg.norm(x - X_from[s].translation(), axis=1).max()) for k, s in enumerate(SIDES))
+    d, name, i = obstacles.nearest(x)
+    if d - 2.0 * reach >= clearance:  # twice: free nodes may swing further than the grippers move them
+        return ""
+    try:
+        x_next, _ = predict(X_goal)
+    except FemError:
+        return ""  # no shape there: the stress look-ahead refuses such a step by its own rule
+    d, name, i = obstacles.nearest(x_next)
+    if d < clearance:
+        return (f"the next step puts the object {_depth_words(d)} the obstacle {name} (the model's node at "
+                f"{np.round(x_next[i], 3).tolist()} m; controller.obstacle_clearance {100 * clearance:.1f} cm)")
+    return ""
 
 
 # rotations weighed at 0.1 m per rad in the fit's pose coordinates (as the servo's settling does)
