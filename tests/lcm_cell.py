@@ -17,6 +17,7 @@ MODE:
   nan_status    left statuses with a NaN joint mid-run
   wrong_joints  left statuses of 6 joints mid-run
   joint_limit   left statuses with joint 1 past its hard limit mid-run
+  drake_robot   tests/drake_robot.py (Drake's ApplyDriverConfigs and ApplyCameraConfig) plays the robot
 
 Writes what happened (exit codes, the controller's report, the server's
 truth report, when commands were seen on the bus, what the gate published
@@ -175,10 +176,12 @@ STATUS_TIMEOUT_S = 0.25
 CLOCK_STALL_S = 5.0
 
 
-def controller(report: Path, hardware: str = "", other: str = ""):
+def controller(report: Path, hardware: str = "", other: str = "", one_url: bool = True,
+               status_timeout: float = STATUS_TIMEOUT_S):
     text = "{hardware: {status_timeout_s: %g, clock_stall_s: %g%s}%s}" % (
-        STATUS_TIMEOUT_S, CLOCK_STALL_S, (", " + hardware) if hardware else "", (", " + other) if other else "")
-    return subprocess.Popen([PY, str(ROOT / "run_diagram.py"), *SCENARIO, "--hardware", "--lcm_url", URL,
+        status_timeout, CLOCK_STALL_S, (", " + hardware) if hardware else "", (", " + other) if other else "")
+    return subprocess.Popen([PY, str(ROOT / "run_diagram.py"), *SCENARIO, "--hardware",
+                             *(["--lcm_url", URL] if one_url else []),
                              "--no-meshcat", "--quiet", "--report", str(report), "--camera_png", "", "--plots", "",
                              "--scenario_text", text],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -197,7 +200,11 @@ def main(mode: str, out_path: str) -> int:
     # LCM_CELL_BUSY=N: N processes that only burn a core, beside the cell (a loaded machine)
     busy = [subprocess.Popen([PY, "-c", "while True: pass"]) for _ in range(int(os.environ.get("LCM_CELL_BUSY", "0")))]
     srv = None
-    if mode != "no_robot":
+    if mode == "drake_robot":  # a robot of Drake's own drivers (tests/drake_robot.py), not shaping.sim_server
+        srv = subprocess.Popen([PY, str(ROOT / "tests" / "drake_robot.py"), str(work / "robot.json"), "120"],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        time.sleep(0.5)
+    elif mode != "no_robot":
         srv = server(truth, ["--camera_stops_at", "0.3"] if mode == "camera_stops" else [])
         time.sleep(0.5)
     t0 = time.monotonic()
@@ -210,6 +217,17 @@ def main(mode: str, out_path: str) -> int:
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     elif mode == "no_robot":
         ctl = controller(report, hardware="connect_timeout_s: 1.0")
+    elif mode == "drake_robot":
+        sys.path.insert(0, str(ROOT / "tests"))
+        import drake_robot
+
+        from shaping.cell.config import Scenario
+
+        # Drake's simulated driver publishes its status on the simulation's clock: at a real-time factor of
+        # 0.2 (its renderer on 2 cores) a 5 ms period is 25 ms of wall time, and a rendered frame holds
+        # it for 60 ms more (the point of shaping.sim.status_publisher for our own robot)
+        ctl = controller(report, hardware=drake_robot.HARDWARE_KEYS + ", connect_timeout_s: 60",
+                         other=drake_robot.OTHER_KEYS % Scenario().camera.name, one_url=False, status_timeout=1.0)
     elif mode == "camera_stops":
         ctl = controller(report, other="vision: {max_blind_iterations: 2}")
     elif mode in MID_RUN:
@@ -263,6 +281,13 @@ def main(mode: str, out_path: str) -> int:
         p.kill()
         p.wait()
     result["busy_processes"] = len(busy)
+    if mode == "drake_robot" and (work / "robot.json").is_file():
+        robot = json.loads((work / "robot.json").read_text())
+        result["robot"] = {k: robot[k] for k in ("sim_time_s", "realtime_factor", "true_error_m")}
+        # what the robot received, checked as the gate's output is; stamps against the robot's own
+        result["robot_command_checks"] = command_checks({f"IIWA_COMMAND_{s.upper()}": robot["commands"][s]
+                                                         for s in robot["commands"]})
+        result["robot_commands"] = {s: len(v) for s, v in robot["commands"].items()}
     if mode == "teach" and (work / "goal.yaml").is_file():
         import yaml
 

@@ -720,3 +720,24 @@ def test_a_rogue_status_on_the_wire_is_a_named_stop_with_the_arms_held(fault, tm
     rep = r["report"]
     assert rep["stop_reason"] in WIRE_FAULTS[fault] and "IIWA_STATUS_LEFT" in rep["stop_detail"]
     assert r["garbage_messages_sent"] >= 1
+
+
+def test_against_a_robot_of_drakes_own_drivers_the_task_converges_within_the_limits(tmp_path):
+    """tests/drake_robot.py plays the robot with nothing of ours: Drake's
+    ApplyDriverConfigs (an IiwaDriver per arm, each on its own bus, Drake's
+    channel names) and ApplyCameraConfig, the sponge a Drake deformable body
+    held by fixed constraints. The controller connects by a scenario overlay
+    alone and shapes the default task; the commands the robot received
+    never step a joint further than its velocity limit allows between two
+    status stamps, nor leave the hard limits."""
+    r = _rehearse("drake_robot", tmp_path)
+    rep = r["report"]
+    assert rep is not None, r["controller_stderr"]
+    assert r["controller_rc"] == 0 and rep["stop_reason"] == "converged" and rep["success"], _timeline(r)
+    assert rep["true_success"] is None  # on hardware the controller has no ground truth
+    robot = r["robot"]
+    assert robot["true_error_m"] <= rep["error_threshold_m"], robot  # the robot's own scoring agrees
+    received = r["robot_command_checks"]
+    assert min(r["robot_commands"].values()) > 50, r["robot_commands"]  # both arms were driven
+    assert received["bad"] == 0 and received["outside"] == 0, received
+    assert received["max_step_per_stamp"] <= 1.0 + 1e-6, received
