@@ -39,8 +39,10 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the errors fell steadily and every step was made by the arms
     assert all(b < a + 1e-3 for a, b in zip(r["estimated_error_m"], r["estimated_error_m"][1:]))
     assert min(r["step_fraction"][1:]) > 0.8
-    for stage in ("shape", "servo", "diffik_tick", "iteration"):
-        assert r["timing_ms"][stage]["median"] > 0
+    t = r["timing_ms"]  # wall times: an iteration holds its shape reading and its servo step, a QP tick is short
+    assert 0 < t["shape"]["median"] <= t["shape"]["p95"] < t["iteration"]["p95"] < 60_000
+    assert 0 < t["servo"]["median"] < t["iteration"]["median"]
+    assert 0 < t["diffik_tick"]["median"] < 100
     # the camera was in the loop: a fitness and a vision status every iteration
     assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
     assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
