@@ -111,8 +111,8 @@ class RayPairs:
     memory) is an error row, not a lost one; on leaving, what is still
     running is cancelled, and a Ray started here is shut down."""
 
-    def __init__(self, workers: int, address: str | None = None):
-        self.workers, self.address = workers, address
+    def __init__(self, workers: int, address: str | None = None, ship: bool = True):
+        self.workers, self.address, self.ship = workers, address, ship
         self._ray = self._remote = None
         self._pending: list = []
 
@@ -128,8 +128,8 @@ class RayPairs:
         threads = {"SHAPING_NUMERIC_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                    "MKL_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
         if self.address:  # a cluster: ship this package to its nodes
-            ray.init(address=self.address, runtime_env={"py_modules": [shippable(package)], "env_vars": threads},
-                     log_to_driver=False)
+            env = {"env_vars": threads, **({"py_modules": [shippable(package)]} if self.ship else {})}
+            ray.init(address=self.address, runtime_env=env, log_to_driver=False)
         else:  # this machine only: its loopback, no dashboard; workers import shaping from where we did
             path = os.pathsep.join(p for p in (str(package.parent), os.environ.get("PYTHONPATH", "")) if p)
             ray.init(num_cpus=self.workers, include_dashboard=False, _node_ip_address="127.0.0.1",
@@ -254,6 +254,9 @@ def main(argv=None) -> int:
                     help="this machine's CPUs for Ray: runs in parallel, each single-threaded (default: the cores)")
     ap.add_argument("--address", default=None,
                     help="an existing Ray cluster's address (ray://host:10001, or auto); default: Ray on this machine")
+    ap.add_argument("--no-ship", dest="ship", action="store_false",
+                    help="with --address: the nodes import their own installed shaping (of this version); "
+                         "default: this checkout is built into a wheel and shipped to them")
     args = ap.parse_args(argv)
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
@@ -299,7 +302,7 @@ def main(argv=None) -> int:
     try:
         with open(results, "a") as f, Progress(len(todo), "evaluate") as bar:
             if todo:
-                with RayPairs(min(args.workers, len(todo)), args.address) as runner:
+                with RayPairs(min(args.workers, len(todo)), args.address, args.ship) as runner:
                     for row in runner.results([(t.as_dict(), m) for t, m in todo]):
                         f.write(json.dumps(row) + "\n")
                         f.flush()
