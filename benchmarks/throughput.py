@@ -5,8 +5,10 @@ Ray cluster started here (`ray start --head` and a second `ray start
 
     python benchmarks/throughput.py [--suite table4] [--count 6] [--methods default]
 
-Each cluster node is a `ray start --block` process of ours, stopped by its
-process id at the end (never a machine-wide `ray stop`). Prints tasks per
+It runs itself in a private network namespace (loopback only: `unshare
+--net`, as the LCM tests do), so the cluster reaches nothing outside this
+machine. Each cluster node is a `ray start --block` process of ours,
+stopped by its process id at the end (never a machine-wide `ray stop`). Prints tasks per
 minute for each and whether the three agree (same stop reason, claim and
 true success per row; final true error within 1 mm), and writes
 benchmarks/results/throughput.json.
@@ -59,6 +61,11 @@ def stop_node(p: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
+    # a stopped head leaves its address in Ray's current-cluster file, which a later bare ray.init() would
+    # try to join: ours is removed (anyone else's is left alone)
+    current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    if current.is_file() and current.read_text().strip().endswith(f":{PORT}"):
+        current.unlink()
 
 
 def agree(a: list[dict], b: list[dict]) -> list[str]:
@@ -76,7 +83,20 @@ def agree(a: list[dict], b: list[dict]) -> list[str]:
     return out
 
 
+def in_private_network() -> bool:
+    """Whether this process sees no network but loopback (a namespace of
+    its own): a Ray cluster started here then cannot be reached from, or
+    reach, the host's network."""
+    names = [p.name for p in Path("/sys/class/net").iterdir()] if Path("/sys/class/net").is_dir() else []
+    return names == ["lo"]
+
+
 def main() -> int:
+    if not in_private_network() and os.environ.get("THROUGHPUT_NETNS") != "1":
+        # the cluster's nodes talk over the network: run them in a namespace with loopback only
+        netns = ROOT / "tests" / "netns.sh"
+        os.environ["THROUGHPUT_NETNS"] = "1"
+        os.execvp("unshare", ["unshare", "--net", "bash", str(netns), sys.executable, *sys.argv])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="table4")
     ap.add_argument("--count", type=int, default=6)

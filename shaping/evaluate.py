@@ -132,7 +132,9 @@ class RayPairs:
             ray.init(address=self.address, runtime_env=env, log_to_driver=False)
         else:  # this machine only: its loopback, no dashboard; workers import shaping from where we did
             path = os.pathsep.join(p for p in (str(package.parent), os.environ.get("PYTHONPATH", "")) if p)
-            ray.init(num_cpus=self.workers, include_dashboard=False, _node_ip_address="127.0.0.1",
+            # address="local": a new Ray of our own, never a cluster some other `ray start` left recorded
+            # in /tmp/ray/ray_current_cluster (seen: a stale one from a stopped head made ray.init join it)
+            ray.init(address="local", num_cpus=self.workers, include_dashboard=False, _node_ip_address="127.0.0.1",
                      runtime_env={"env_vars": {**threads, "PYTHONPATH": path}}, log_to_driver=False,
                      configure_logging=False)
         self._ray = ray
