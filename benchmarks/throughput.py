@@ -9,7 +9,8 @@ It runs itself in a private network namespace (loopback only: `unshare
 --net`, as the LCM tests do), so the cluster reaches nothing outside this
 machine. Each cluster node is a `ray start --block` process of ours,
 stopped by its process id at the end (never a machine-wide `ray stop`). Prints tasks per
-minute for each and whether the three agree (same stop reason, claim and
+minute for each (the cluster with this checkout shipped as a wheel, and
+with its nodes importing this machine's own `shaping`) and whether they agree (same stop reason, claim and
 true success per row; final true error within 1 mm), and writes
 benchmarks/results/throughput.json.
 """
@@ -119,6 +120,9 @@ def main() -> int:
             time.sleep(8)
             walls["ray_two_nodes"], results["ray_two_nodes"] = evaluate(
                 work / "cluster", args, ["--address", f"127.0.0.1:{PORT}"])
+            # the same nodes importing this machine's own shaping: what shipping the wheel costs
+            walls["ray_two_nodes_no_ship"], results["ray_two_nodes_no_ship"] = evaluate(
+                work / "cluster_no_ship", args, ["--address", f"127.0.0.1:{PORT}", "--no-ship"])
         finally:
             for p in reversed(nodes):
                 stop_node(p)
@@ -126,7 +130,7 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     n = len(results["serial"])
     table = {k: {"tasks": n, "wall_s": walls[k], "tasks_per_minute": 60.0 * n / walls[k]} for k in walls}
-    diffs = {k: agree(results["serial"], results[k]) for k in ("ray_local", "ray_two_nodes")}
+    diffs = {k: agree(results["serial"], results[k]) for k in results if k != "serial"}
     print(f"{'how':15s} {'tasks':>5} {'wall s':>8} {'tasks/min':>9} {'speed-up':>8}")
     for k, t in table.items():
         print(f"{k:15s} {t['tasks']:5d} {t['wall_s']:8.1f} {t['tasks_per_minute']:9.2f} "
