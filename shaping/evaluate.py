@@ -85,23 +85,29 @@ def run_pair(task: dict, method: str) -> dict:
 
 
 def shippable(package: Path) -> str:
-    """What a Ray cluster's nodes are sent of `shaping` (`py_modules`): from
-    a checkout, a wheel built from it (its models and scenario files sit
-    outside the package directory there, and the wheel puts them in); an
-    installed package as it is."""
+    """What a Ray cluster's nodes are sent of `shaping` (`py_modules`): the
+    package directory as a wheel of it lays it out (its models and scenario
+    files inside it: in a checkout they sit beside it, mapped in by
+    pyproject). Not the wheel itself: Ray pip-installs a shipped wheel with
+    its dependencies, which fetches Drake and Open3D from the index on every
+    node (a minute per node here, and a failure on a node without the
+    internet), where the nodes have them already."""
     root = package.parent
     if not ((root / "pyproject.toml").is_file() and (root / "models").is_dir()):
-        return str(package)
+        return str(package)  # installed: already laid out so
     import subprocess
     import tempfile
+    import zipfile
 
-    out = Path(tempfile.mkdtemp(prefix="shaping_wheel_"))
+    out = Path(tempfile.mkdtemp(prefix="shaping_ship_"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(root)],
                        capture_output=True, text=True)
     wheels = list(out.glob("shaping-*.whl"))
     if r.returncode or not wheels:
-        raise RuntimeError(f"building the wheel to ship to the cluster failed: {r.stderr[-500:]}")
-    return str(wheels[0])
+        raise RuntimeError(f"building the package to ship to the cluster failed: {r.stderr[-500:]}")
+    with zipfile.ZipFile(wheels[0]) as z:
+        z.extractall(out / "unpacked", [n for n in z.namelist() if n.startswith("shaping/")])
+    return str(out / "unpacked" / "shaping")
 
 
 class RayPairs:
@@ -115,6 +121,7 @@ class RayPairs:
         self.workers, self.address, self.ship = workers, address, ship
         self._ray = self._remote = None
         self._pending: list = []
+        self._shipped: str | None = None
 
     def __enter__(self) -> "RayPairs":
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # before Ray is imported: no usage reporting
@@ -128,7 +135,9 @@ class RayPairs:
         threads = {"SHAPING_NUMERIC_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                    "MKL_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
         if self.address:  # a cluster: ship this package to its nodes
-            env = {"env_vars": threads, **({"py_modules": [shippable(package)]} if self.ship else {})}
+            if self.ship:
+                self._shipped = shippable(package)
+            env = {"env_vars": threads, **({"py_modules": [self._shipped]} if self.ship else {})}
             ray.init(address=self.address, runtime_env=env, log_to_driver=False)
         else:  # this machine only: its loopback, no dashboard; workers import shaping from where we did
             path = os.pathsep.join(p for p in (str(package.parent), os.environ.get("PYTHONPATH", "")) if p)
@@ -162,6 +171,10 @@ class RayPairs:
         for ref in self._pending:
             ray.cancel(ref, force=True)
         ray.shutdown()
+        if self._shipped and "shaping_ship_" in self._shipped:  # the copy built to ship (shippable)
+            import shutil
+
+            shutil.rmtree(Path(self._shipped).parents[1], ignore_errors=True)
 
 
 def read_rows(path: Path) -> list[dict]:
