@@ -251,11 +251,13 @@ class IiwaStatusInput(LeafSystem):
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
 
 
-# The gate's start (state[9]): no status yet; a status seen by the clock (the
-# subscriber takes it at its next update, which may come after this tick:
-# the clock can see a message first when its pump runs inside the gate's
-# update); started from the measured joints one tick later.
-_WAITING, _SEEN, _STARTED = 0.0, 0.5, 1.0
+# The gate's start (state[9]): no status yet; started, from the measured
+# joints of the monitor's first checked status. Not from the status input's
+# port: its state takes a message a tick after the monitor has it, or two
+# when the gate's own pump brought it in (updates at one time all read the
+# context from before them), and a gate started from that port started at
+# zeros and refused the controller's first command as a 0.3 rad jump.
+_WAITING, _STARTED = 0.0, 1.0
 
 
 class IiwaCommandGate(LeafSystem):
@@ -277,8 +279,8 @@ class IiwaCommandGate(LeafSystem):
 
     State: [q_last (7), t_change, fault, started, stamp_last]
     and the fault's words (`fault_detail`, for the report). Before the first status
-    nothing is published; one tick after it q_last starts at the measured
-    joints.
+    nothing is published; at the tick that sees it q_last starts at its
+    measured joints (read from the monitor).
     A step of |dq| from the last published command is allowed
     when |dq| <= v_max * min(t - t_change, `max_step_time`) * 1.05 per joint
     (t_change: when the controller's command last changed, on its clock;
@@ -349,11 +351,11 @@ class IiwaCommandGate(LeafSystem):
             x[8] = RobotFault.STATUS_TIMEOUT
             detail = f"no status on {self._clock.channel} for {age:.3f} s"
         if x[8] == RobotFault.NONE:
-            if x[9] == _SEEN:  # a tick after the first status: the status input has it, start where the arm is
-                x[:7], x[7], x[9], x[10] = self._meas.Eval(context), t, _STARTED, self._time.Eval(context)[0]
-            elif x[9] == _WAITING:
-                if self._clock.count > 0:
-                    x[9] = _SEEN
+            if x[9] == _WAITING:
+                first = self._clock.latest
+                if first is not None:  # start where the arm is, from the checked status itself
+                    x[:7], x[7], x[9], x[10] = np.asarray(first.joint_position_measured, float), t, _STARTED, \
+                        1e-6 * first.utime
             elif self._q.HasValue(context):
                 q = np.asarray(self._q.Eval(context), float)
                 why = self.check(q, x[:7], t - x[7])
