@@ -137,8 +137,10 @@ def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool
     builder = DiagramBuilder()
     st = builder.AddSystem(station)
     goals = builder.AddSystem(SliderGoals(meshcat, cell.grasp))
+    # the sliders are the user's hands on the arms: no step check stands between them and the table, the QP does
     qp = builder.AddSystem(DualArmDiffIk(cell.arms_plant, limits, period=cfg.diffik_period, max_speed=max_speed,
-                                         q_nominal=cell.q_grasp))
+                                         q_nominal=cell.q_grasp, obstacles=cell.obstacles,
+                                         clearance=cfg.obstacle_clearance))
     for s in SIDES:
         builder.Connect(goals.GetOutputPort(f"X_WG_goal_{s}"), qp.GetInputPort(f"X_WG_goal_{s}"))
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), qp.GetInputPort(f"iiwa_{s}.position_measured"))

@@ -222,3 +222,37 @@ def test_a_fast_goal_is_followed_no_faster_than_the_joints_allow(arms):
     assert ratio.max() > 0.5  # the joints' limit was what bound the motion
     acc = np.abs(np.diff(vs, axis=0)) / ik.period
     assert (acc <= lim.a_max + 1e-6).all(), acc.max()
+
+
+def test_a_goal_below_the_table_stops_the_gripper_at_the_clearance(arms):
+    """A goal 1 m down through the table: given the cell's obstacles, the QP
+    brings the left grasp frame to rest no nearer the table than
+    controller.obstacle_clearance (within a millimetre), still moves it
+    sideways as asked, keeps every joint limit and ends STUCK; without them
+    the same goal takes the gripper through the table (the guard is what
+    stops it)."""
+    from shaping.cell.obstacles import cell_obstacles
+
+    plant, q0 = arms
+    table, clearance = cell_obstacles(Scenario().station.directives_file), 0.02
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    d0, name, _ = table.nearest_to(X0["left"].translation())
+    assert name.startswith("table") and 0.05 < d0 < 0.5, (name, d0)
+    down = {"left": RigidTransform(X0["left"].rotation(), X0["left"].translation() + [0.0, 0.05, -1.0]),
+            "right": X0["right"]}
+    guarded = DualArmDiffIk(plant, _limits(plant), q_nominal=q0, obstacles=table, clearance=clearance)
+    qs, vs, status = _drive(guarded, q0, down, 3000)
+    _assert_within_limits(guarded, qs, vs)
+    assert status[-1] == STUCK
+    gaps = [table.nearest_to(forward_kinematics(plant, plant.CreateDefaultContext(), q)["left"].translation())[0]
+            for q in qs[::5]] + [table.nearest_to(forward_kinematics(plant, plant.CreateDefaultContext(),
+                                                                       qs[-1])["left"].translation())[0]]
+    assert min(gaps) > clearance - 1e-3, min(gaps)
+    assert gaps[-1] < clearance + 5e-3  # it went down to the clearance, not short of it
+    X = forward_kinematics(plant, plant.CreateDefaultContext(), qs[-1])
+    assert X["left"].translation()[1] - X0["left"].translation()[1] > 0.04  # the sideways part was kept
+    np.testing.assert_allclose(X["right"].translation(), X0["right"].translation(), atol=2e-3)
+    free = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    qs, _, _ = _drive(free, q0, down, 3000)
+    ctx = plant.CreateDefaultContext()
+    assert min(table.nearest_to(forward_kinematics(plant, ctx, q)["left"].translation())[0] for q in qs) < 0.0

@@ -44,9 +44,19 @@ class Obstacles:
         within REACH."""
         best = (np.inf, "", -1)
         for i, p in enumerate(np.asarray(points, float).reshape(-1, 3)):
-            for d in self._query.ComputeSignedDistanceToPoint(p, REACH):
-                if d.id_G in self.names and d.distance < best[0]:
-                    best = (float(d.distance), self.names[d.id_G], i)
+            d, name, _ = self.nearest_to(p)
+            if d < best[0]:
+                best = (d, name, i)
+        return best
+
+    def nearest_to(self, point: np.ndarray) -> tuple[float, str, np.ndarray]:
+        """(the signed distance [m] from one point to its nearest obstacle,
+        its name, the distance's gradient in the world: the unit direction
+        away from it); (inf, "", 0) when none is within REACH."""
+        best = (np.inf, "", np.zeros(3))
+        for d in self._query.ComputeSignedDistanceToPoint(np.asarray(point, float), REACH):
+            if d.id_G in self.names and d.distance < best[0]:
+                best = (float(d.distance), self.names[d.id_G], np.asarray(d.grad_W, float).ravel())
         return best
 
 

@@ -129,8 +129,9 @@ def MakeController(scenario: Scenario, cell: CellModel, plan: TargetPlan, estima
     margin = np.radians(scenario.station.ik_joint_margin_deg)
     limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
-    diffik = builder.AddNamedSystem("diffik", DualArmDiffIk(cell.arms_plant, limits, period=cfg.diffik_period,
-                                                            max_speed=cfg.max_gripper_speed, q_nominal=cell.q_grasp))
+    diffik = builder.AddNamedSystem("diffik", DualArmDiffIk(
+        cell.arms_plant, limits, period=cfg.diffik_period, max_speed=cfg.max_gripper_speed, q_nominal=cell.q_grasp,
+        obstacles=cell.obstacles, clearance=cfg.obstacle_clearance))
     _ConnectArms(builder, poses, estimator, servo, diffik)
     diagnostics = builder.AddNamedSystem("diagnostics", StageDiagnostics())
     builder.Connect(estimator.GetOutputPort("solution"), diagnostics.GetInputPort("fem_solution"))

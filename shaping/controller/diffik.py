@@ -13,7 +13,12 @@ so the grippers move along the commanded direction, as far as the limits
 allow and never beyond them; the nullspace is pulled toward a nominal
 posture (the grasp's). (The newer `DifferentialInverseKinematicsSystem` handles many
 frames too but has no acceleration limit, which the paper asks for.)
-V is the remaining pose error over dt, capped at a gripper speed. The
+V is the remaining pose error over dt, capped at a gripper speed; with the
+cell's obstacles given, the error first loses what would bring a grasp
+frame nearer its nearest obstacle than the clearance (`keep_clear`: Drake
+1.51's QP takes no extra constraint from Python, and its direction
+constraint J v = alpha V keeps the frames on the line to the cut goal),
+and an arm at rest short of its goal for that is STUCK. The
 commanded positions integrate v; the plant's measured positions are read
 only to start from where the arms are.
 """
@@ -91,6 +96,29 @@ def desired_velocity(err: np.ndarray, dt: float, max_speed: float, max_angular_s
     return V * scale
 
 
+def keep_clear(err: np.ndarray, X_cur: dict, obstacles, clearance: float) -> tuple[np.ndarray, bool]:
+    """The pose error with each gripper's goal moved back to where it stays
+    `clearance` [m] off its nearest fixed obstacle: of the error's linear
+    part, the component toward the obstacle is cut to the gap left (none
+    when the gripper is already inside the clearance); the rest (along it,
+    away from it, the rotation) stays. The QP then carries the grippers on
+    a straight line, braking as at any goal, to a point that keeps clear.
+    Also whether a cut was made (the goal is blocked)."""
+    err = np.array(err, float)
+    blocked = False
+    for k, s in enumerate(SIDES):
+        d, _, n = obstacles.nearest_to(X_cur[s].translation())
+        if not np.isfinite(d):
+            continue
+        gap = max(d - clearance, 0.0)
+        lin = err[6 * k + 3:6 * k + 6]  # a view: edited in place
+        approach = -float(n @ lin)
+        if approach > gap:
+            lin += (approach - gap) * n
+            blocked = True
+    return err, blocked
+
+
 def _qp_parameters(nq: int, period: float, limits: DiffIkLimits, centering_gain: float):
     """Drake's differential-IK parameters at the QP's limits."""
     p = DifferentialInverseKinematicsParameters(nq, nq)
@@ -132,8 +160,10 @@ class DualArmDiffIk(LeafSystem):
     def __init__(self, arms_plant: MultibodyPlant, limits: DiffIkLimits, period: float = 0.01,
                  max_speed: float = 0.1, max_angular_speed: float = 0.5, position_tolerance: float = 1e-4,
                  angle_tolerance: float = 1e-3, centering_gain: float = 1.0,
-                 q_nominal: np.ndarray | None = None):
+                 q_nominal: np.ndarray | None = None, obstacles=None, clearance: float = 0.0):
         super().__init__()
+        # the cell's fixed obstacles (`cell.obstacles.Obstacles`): the grasp frames keep `clearance` [m] from them
+        self._obstacles, self._clearance = obstacles, float(clearance)
         self._plant = arms_plant
         self._ctx = arms_plant.CreateDefaultContext()
         self.limits = limits
@@ -209,12 +239,14 @@ class DualArmDiffIk(LeafSystem):
         self._plant.SetPositions(self._ctx, q)
         X_cur = {s: self._plant.CalcRelativeTransform(self._ctx, self._plant.world_frame(), grasp_frame(self._plant, s))
                  for s in SIDES}
-        err = pose_error(X_cur, goal)
+        err, blocked = pose_error(X_cur, goal), False
+        if self._obstacles is not None:
+            err, blocked = keep_clear(err, X_cur, self._obstacles, self._clearance)
         lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
         ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
         at_goal = lin < self.tol[0] and ang < self.tol[1]
-        if at_goal and np.abs(v).max() < REST_SPEED:
-            return np.zeros_like(v), REACHED, 0
+        if at_goal and np.abs(v).max() < REST_SPEED:  # at the goal, or as near as the obstacles let it come
+            return np.zeros_like(v), STUCK if blocked else REACHED, 0
         V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed)
         J = stacked_jacobian(self._plant, self._ctx)
         bounds = self._velocity_bounds(q)  # the QP plans within what can still stop before the limits
