@@ -7,6 +7,23 @@ import pytest
 # Generated meshes are cached per test session, outside the repository.
 os.environ.setdefault("SHAPING_CACHE_DIR", os.path.join(tempfile.gettempdir(), "shaping-test-cache"))
 
+# The suite runs in two xdist workers (pyproject's addopts: `-n 2 --dist
+# loadgroup`). The modules that own processes, ports, a browser or the wall
+# clock (LCM rehearsals in their network namespaces, Ray, Chromium, a pip
+# install, Ctrl-C timing) run one at a time, all in one worker: each then has
+# one in-process test beside it, as a robot PC has other work beside the
+# controller, and never another of its kind. `-n 0` runs everything in one
+# process.
+ONE_AT_A_TIME = frozenset({"test_hardware.py", "test_evaluate.py", "test_browser.py", "test_package.py",
+                           "test_run_diagram.py"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in ONE_AT_A_TIME:
+            item.add_marker(pytest.mark.xdist_group("one_at_a_time"))
+
 
 @dataclasses.dataclass
 class SimCell:

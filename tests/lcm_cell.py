@@ -307,6 +307,11 @@ def main(mode: str, out_path: str) -> int:
     result["commands"] = len(cmds)
     if event_at is not None:
         result["commands_after_event"] = sorted(t - event_at for t in cmds if t > event_at)
+        # ... and after the last status the bus heard (a killed server's status process stops when the kernel
+        # has torn the server down, tens of ms after the signal on a loaded machine)
+        heard = [t for t in listener.times["IIWA_STATUS_LEFT"] if t <= event_at + 5.0]
+        last = heard[-1] if heard else event_at
+        result["commands_after_last_status"] = sorted(t - last for t in cmds if t > last)
     Path(out_path).write_text(json.dumps(result, indent=1))
     return 0
 

@@ -445,10 +445,12 @@ def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
     assert rep["stop_reason"] == "robot_status_timeout" and not rep["success"]
     assert "no status on IIWA_STATUS" in rep["stop_detail"]
     assert r["commands"] > 100  # the arms were commanded until then
-    # nothing published once the status is older than the timeout (on the robot's clock the controller's
-    # time stops with the robot's status, so commands stop at once: measured none after the kill)
-    after = r["commands_after_event"]
-    assert not after or max(after) <= 0.25 + 0.05
+    # nothing published once the status is older than the timeout (0.25 s): counted from the last status
+    # the bus heard, not from the kill (its status process outlives the server by the kernel's teardown,
+    # 0.09 s once beside a second test worker), with 0.1 s for a controller tick that a loaded machine
+    # runs late
+    after = r["commands_after_last_status"]
+    assert not after or max(after) <= 0.25 + 0.1, (after[-5:], r["commands_after_event"][-5:])
 
 
 def test_over_lcm_ctrl_c_holds_the_arms_and_keeps_the_report(tmp_path):

@@ -20,8 +20,9 @@ REQUIRED = {"qp_position_limits", "qp_velocity_limits", "qp_acceleration_limits"
 
 
 @pytest.fixture(scope="module")
-def scratch():
-    return mutations.scratch_folder()
+def scratch(tmp_path_factory):
+    # one scratch copy per test process: the suite's xdist workers would edit one shared copy at once
+    return tmp_path_factory.mktemp("mutation_scratch")
 
 
 def test_the_mutations_cover_every_guard_the_promises_rest_on():

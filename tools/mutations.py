@@ -12,7 +12,8 @@ match the code exactly once: a refactor that moves a guard makes the
 mutation fail loudly ("no longer in ..."), so the list follows the code.
 
 The scratch copy (`shaping/`, `tests/`, `models/`, `diagrams/`,
-`pyproject.toml`) is one folder for all mutations, resynchronised from the
+`pyproject.toml`; the command's is one per user, the test suite's one per
+test process) is one folder for all mutations, resynchronised from the
 checkout before each, so compiled caches (numba's, of files no mutation
 touches) survive from one mutation to the next. Only the named tests run
 (`-x`: the first failure is enough), which keeps the whole check to a
@@ -178,7 +179,8 @@ def run(m: Mutation, scratch: Path, timeout: float = 600.0) -> Outcome:
     try:
         apply(scratch, m)
         env = {**os.environ, "PYTHONPATH": str(scratch), "PYTHONDONTWRITEBYTECODE": "1"}
-        p = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *m.tests],
+        # -n 0: the few tests of one mutation in one process (the suite's two workers would only add start-up)
+        p = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider", *m.tests],
                            cwd=scratch, env=env, capture_output=True, text=True, timeout=timeout)
         return Outcome(m.name, p.returncode == 1, p.returncode, time.perf_counter() - t0,
                        (p.stdout + p.stderr)[-3000:])
