@@ -151,6 +151,26 @@ def test_a_stalled_run_never_claims_success():
     assert r["final_true_error_m"] > 0.001 and not r["true_success"]
 
 
+def test_a_nearly_incompressible_object_is_claimed_only_where_the_models_uncertainty_allows():
+    """Issue 26's false success at the edge of the material range: a sponge
+    of nu 0.499 and a model told so. Bounded by the fit's sigma_e (the
+    default, claim_sigmas 1) the run does not claim: it stops unconfirmed,
+    and the object is indeed off the target. The same run with the claim
+    on e alone (claim_sigmas 0) says success where the truth is over the
+    threshold (measured: e 0.037, sigma_e 0.016, true e 0.053): the bound
+    is what stops the false claim."""
+    text = "{plant_material: {poissons_ratio: 0.499}, estimator_material: {poissons_ratio: 0.499}%s}"
+    task = (Path(__file__).resolve().parent.parent / "diagrams" / "shaping.yaml", "sponge_bend_z")  # the demo's
+    bounded = run_shaping(load_scenario(*task, text % ""), "nu0499")
+    assert not bounded["success"] and bounded["stop_reason"] == "unconfirmed", bounded["stop_reason"]
+    assert bounded["final_true_error_m"] > bounded["error_threshold_m"]  # the refusal was right
+    e, sigma = bounded["final_estimated_error_m"], bounded["final_sigma_e_m"]
+    assert e < bounded["error_threshold_m"] < e + sigma  # e alone would have claimed
+    unbounded = run_shaping(load_scenario(*task, text % ", controller: {claim_sigmas: 0}"), "nu0499_e")
+    assert unbounded["success"] and not unbounded["true_success"], (unbounded["stop_reason"],
+                                                                   unbounded["final_true_error_m"])
+
+
 def test_a_step_into_the_table_is_refused_before_it_moves_naming_it():
     """The servo's next goal poses are checked as the plan's are: a step that
     takes the grippers, or (on the model's prediction at the goal) the object,
