@@ -24,10 +24,12 @@ the libraries' defaults (`--threads 0`).
 
     python benchmarks/controller_rate.py                  # both thread settings, all sizes
     python benchmarks/controller_rate.py --threads 1 --nodes 579
+    python benchmarks/controller_rate.py --threads 1 --nodes 579 --runs 3   # the README's figure
 
 Prints the table and writes benchmarks/results/controller_rate.json
 (`rows[].nodes`, `rows[].threads`, `rows[].total_ms_median`, `rows[].total_ms_p95`,
-`rows[].stages_ms_median`).
+`rows[].stages_ms_median`; with `--runs N`, `rows[].total_ms_run_medians`: each
+run's median, sorted).
 """
 
 from __future__ import annotations
@@ -175,6 +177,9 @@ def main():
                     help="numeric threads (shaping.controller.threads): 0 the libraries' defaults, 1 the controller's")
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=1,
+                    help="measure each configuration this many times, each in a fresh process: the row's median is "
+                         "the median of the runs' medians, with their spread")
     ap.add_argument("--no-busy", action="store_true", help="no busy process beside the controller")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(HERE / "results" / "controller_rate.json"))
@@ -194,19 +199,23 @@ def main():
                 else:
                     for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
                         env.pop(k, None)
-                out = subprocess.run([sys.executable, __file__, "--worker", "1", "--nodes", str(n),
-                                      "--frames", str(args.frames), "--repeats", str(args.repeats)],
-                                     capture_output=True, text=True, env=env, timeout=1200)
-                if out.returncode != 0:
-                    print(out.stderr[-3000:])
-                    raise SystemExit(f"worker failed at {n} nodes, threads {threads}")
-                row = json.loads(out.stdout.strip().splitlines()[-1])
+                runs = []
+                for _ in range(max(args.runs, 1)):
+                    out = subprocess.run([sys.executable, __file__, "--worker", "1", "--nodes", str(n),
+                                          "--frames", str(args.frames), "--repeats", str(args.repeats)],
+                                         capture_output=True, text=True, env=env, timeout=1200)
+                    if out.returncode != 0:
+                        print(out.stderr[-3000:])
+                        raise SystemExit(f"worker failed at {n} nodes, threads {threads}")
+                    runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+                row = _combine(runs)
                 row.update(threads=threads, busy_neighbour=busy is not None)
                 rows.append(row)
                 st = row["stages_ms_median"]
+                lo, hi = row["total_ms_run_medians"][0], row["total_ms_run_medians"][-1]
                 print(f"threads {threads}  nodes {row['nodes']:5d}  total {row['total_ms_median']:7.1f} ms "
-                      f"(p95 {row['total_ms_p95']:7.1f})  " + "  ".join(f"{k} {st[k]:6.1f}" for k in STAGES),
-                      flush=True)
+                      f"(runs {lo:.1f}-{hi:.1f}, p95 {row['total_ms_p95']:7.1f}, {row['samples']} samples)  "
+                      + "  ".join(f"{k} {st[k]:6.1f}" for k in STAGES), flush=True)
     finally:
         if busy:
             busy.terminate()
@@ -215,6 +224,23 @@ def main():
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
     print(f"wrote {args.out}")
+
+
+def _combine(runs: list) -> dict:
+    """One row of several runs of a configuration: the median of the runs'
+    medians (total and per stage), the runs' medians sorted (their spread),
+    the largest p95, and the samples in all."""
+    import numpy as np
+
+    row = dict(runs[0])
+    row["runs"] = len(runs)
+    row["total_ms_run_medians"] = sorted(r["total_ms_median"] for r in runs)
+    row["total_ms_median"] = float(np.median(row["total_ms_run_medians"]))
+    row["total_ms_p95"] = max(r["total_ms_p95"] for r in runs)
+    row["samples"] = sum(r["samples"] for r in runs)
+    row["stages_ms_median"] = {k: float(np.median([r["stages_ms_median"][k] for r in runs])) for k in STAGES}
+    row["stages_ms_p95"] = {k: max(r["stages_ms_p95"][k] for r in runs) for k in STAGES}
+    return row
 
 
 def worker(args):
@@ -230,7 +256,7 @@ def worker(args):
     frames = record(sc, args.frames)
     times, nodes = replay(sc, frames, args.repeats)
     total = np.sum([times[k] for k in STAGES], axis=0)
-    row = {"nodes": nodes, "frames": len(frames), "total_ms_median": float(np.median(total)),
+    row = {"nodes": nodes, "frames": len(frames), "samples": int(len(total)), "total_ms_median": float(np.median(total)),
            "total_ms_p95": float(np.percentile(total, 95)),
            "stages_ms_median": {k: float(np.median(v)) for k, v in times.items()},
            "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in times.items()}}
