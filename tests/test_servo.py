@@ -169,6 +169,31 @@ def _fix(servo, ctx, m, vm, X, status):
     servo.GetInputPort("motion_status").FixValue(ctx, AbstractValue.Make(MotionStatus(status)))
 
 
+def _run_until_stopped(servo, predict, observed_e, ticks, each=None, moving_between=False):
+    """Measures the model's shape at the arms' poses, ticks the servo and
+    makes its step exactly (the arms at its goal), until it stops or
+    `ticks` run out; `each(state, ctx, m)` after every step it made. The
+    last servo state, and the poses the arms were last at."""
+    from shaping.controller.diffik import MOVING, REACHED
+
+    ctx = servo.CreateDefaultContext()
+    X = X0
+    for _ in range(ticks):
+        m, vm = predict(X)
+        _fix(servo, ctx, m, vm, X, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [observed_e, 0.9, 500])
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        if st.phase == "stopped":
+            break
+        if each is not None:
+            each(st, ctx, m)
+        X = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+        if moving_between:
+            _fix(servo, ctx, m, vm, X, MOVING)
+    return st, X
+
+
 def _tick(servo, ctx):
     """One periodic update of the servo, applied to its context."""
     servo.CalcForcedUnrestrictedUpdate(ctx, ctx.get_mutable_state())
@@ -231,22 +256,14 @@ def test_servo_system_steps_toward_the_target_and_stops_converged():
     predict = _fake_predictor()
     target_dr = np.r_[0.01, 0, 0, 0, 0, 0.02, 0, -0.01, 0, 0, 0, 0]
     servo, m_star = _servo(cfg, predict, target_dr, observe=True, observed_threshold=0.002)
-    ctx = servo.CreateDefaultContext()
-    X = X0
     errors = []
-    for _ in range(40):
-        m, vm = predict(X)
-        _fix(servo, ctx, m, vm, X, REACHED)
-        servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
-        _tick(servo, ctx)
-        st = servo.GetOutputPort("servo_state").Eval(ctx)
-        if st.phase == "stopped":
-            break
+
+    def each(st, ctx, m):
         if st.iteration > 1:  # the window's newest shape is the one just measured
             np.testing.assert_allclose(servo.GetOutputPort("last_shape").Eval(ctx), np.ravel(m))
-        X = {s: servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx) for s in SIDES}  # the arms make the step exactly
         errors.append(st.log.estimated_error_m[-1])
-        _fix(servo, ctx, m, vm, X, MOVING)
+
+    st, _ = _run_until_stopped(servo, predict, 0.001, 40, each=each, moving_between=True)
     assert st.stop_reason == "converged"
     assert st.log.estimated_error_m[-1] < 0.8e-3  # under the threshold with the convergence margin
     assert errors[-1] < 0.1 * errors[0]
@@ -471,17 +488,7 @@ def test_a_step_the_obstacle_check_refuses_stops_the_servo_with_its_words():
 
     target_dr = np.r_[0.03, 0, 0, 0, 0, 0.05, 0, -0.03, 0, 0, 0, 0]
     servo, _ = _servo(cfg, predict, target_dr, observe=True, observed_threshold=0.002, obstacle_check=check)
-    ctx = servo.CreateDefaultContext()
-    X = X0
-    for _ in range(10):
-        m, vm = predict(X)
-        _fix(servo, ctx, m, vm, X, REACHED)
-        servo.GetInputPort("observed_error").FixValue(ctx, [0.01, 0.9, 500])
-        _tick(servo, ctx)
-        st = servo.GetOutputPort("servo_state").Eval(ctx)
-        if st.phase == "stopped":
-            break
-        X = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+    st, X = _run_until_stopped(servo, predict, 0.01, 10)
     assert st.stop_reason == "target_unreachable" and "table::top" in st.detail
     assert len(asked) == 3 and st.iteration == 2  # two steps made, the third refused
     for s in SIDES:  # it holds the last goal it commanded, not the refused one
