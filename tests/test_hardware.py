@@ -416,7 +416,7 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     gap = r["status_gap_s"]  # as the bus heard it; measured beside 4 busy processes: median 5.0 ms, max 23 ms
     assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["max"] < 0.1, gap
     rep = r["report"]
-    assert r["controller_rc"] == 0, r["controller_stderr"]
+    assert r["controller_rc"] == 0, (r["controller_stderr"], _timeline(r))
     assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
     assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth

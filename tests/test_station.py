@@ -214,3 +214,45 @@ def test_the_camera_sees_the_fine_visual_surface():
     assert np.abs(emb - pm_O.visual_nodes).max() < 5e-5
     _, wts = barycentric_coordinates(pm_O.nodes, pm_O.tets, emb)
     assert wts.min() > -1e-9
+
+
+def _board_writer(path: str, count: int) -> None:
+    from shaping.sim.status_publisher import StatusBoard
+
+    board = StatusBoard(path, 2, create=False)
+    for k in range(count):
+        n = 40 + (k * 37) % 460  # lengths change every write, as a torn head would show
+        board.write(k % 2, bytes([k % 251]) * n + n.to_bytes(2, "little"))
+    board.close()
+
+
+def test_the_status_board_never_hands_the_publisher_a_torn_or_empty_status():
+    """The simulated robot's status board (sim/status_publisher.py) read
+    while another process writes it as fast as it can: every read is
+    nothing or a whole status one write made (non-empty, its length and its
+    bytes agreeing), never a mix of two and never 0 bytes (a head written
+    with struct.pack_into, which zero-fills it first, once put an empty
+    message on the bus)."""
+    import multiprocessing
+
+    from shaping.sim.status_publisher import StatusBoard
+
+    board = StatusBoard.create(2)
+    try:
+        writer = multiprocessing.get_context("spawn").Process(target=_board_writer, args=(str(board.path), 300_000))
+        writer.start()
+        reads = whole = 0
+        while writer.is_alive() or reads == 0:
+            for slot in (0, 1):
+                data = board.read(slot)
+                reads += 1
+                if data is None:
+                    continue
+                assert len(data) >= 42, len(data)
+                n = int.from_bytes(data[-2:], "little")
+                assert len(data) == n + 2 and data[:n] == bytes([data[0]]) * n, (len(data), n)
+                whole += 1
+        writer.join()
+        assert writer.exitcode == 0 and whole > 1000, (writer.exitcode, whole, reads)
+    finally:
+        board.close(unlink=True)

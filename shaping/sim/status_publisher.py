@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import mmap
 import os
-import struct
 import subprocess
 import sys
 import tempfile
@@ -35,8 +34,13 @@ import time
 from pathlib import Path
 
 SLOT_BYTES = 2048  # an lcmt_iiwa_status of 7 joints encodes to under 500 bytes
-_HEAD = struct.Struct("<QBxxxI")  # sequence, silent, length
-_STRIDE = _HEAD.size + SLOT_BYTES
+# A slot's head, 16 bytes: the sequence number (8, at 0), the silent byte (at 8), the length (4, at 12).
+# Each is stored by itself, in one aligned machine word (a memoryview cast: one store), never by
+# struct.pack_into: that zero-fills the whole head before it writes the fields, and a reader between
+# the two saw an even sequence with a length of 0, so an empty message went on the bus (CI: the
+# controller stopped robot_message_invalid, "a message of 0 bytes", beside a second test worker).
+_HEAD_BYTES = 16
+_STRIDE = _HEAD_BYTES + SLOT_BYTES  # a multiple of 8: every slot's words stay aligned
 
 
 class StatusBoard:
@@ -52,6 +56,8 @@ class StatusBoard:
                 f.write(b"\0" * size)
         self._file = open(self.path, "r+b")
         self._map = mmap.mmap(self._file.fileno(), size)
+        self._words = memoryview(self._map).cast("Q")  # 8-byte words: the sequence numbers
+        self._halves = memoryview(self._map).cast("I")  # 4-byte words: the lengths
 
     @classmethod
     def create(cls, slots: int) -> "StatusBoard":
@@ -66,33 +72,33 @@ class StatusBoard:
         return 8 + slot * _STRIDE
 
     def write(self, slot: int, data: bytes) -> None:
-        if len(data) > SLOT_BYTES:
+        if not 0 < len(data) <= SLOT_BYTES:
             raise ValueError(f"a status of {len(data)} bytes does not fit a {SLOT_BYTES}-byte slot")
         at = self._at(slot)
-        seq, silent, _ = _HEAD.unpack_from(self._map, at)
-        _HEAD.pack_into(self._map, at, seq + 1, silent, len(data))  # odd: being written
-        self._map[at + _HEAD.size:at + _HEAD.size + len(data)] = data
-        _HEAD.pack_into(self._map, at, seq + 2, silent, len(data))
+        seq = self._words[at // 8]
+        self._words[at // 8] = seq + 1  # odd: being written
+        self._halves[(at + 12) // 4] = len(data)
+        self._map[at + _HEAD_BYTES:at + _HEAD_BYTES + len(data)] = data
+        self._words[at // 8] = seq + 2
 
     def read(self, slot: int) -> bytes | None:
         """The slot's latest status, or None (nothing yet, silent, or being
         written twice over while we read: the next period reads it)."""
         at = self._at(slot)
         for _ in range(3):
-            seq, silent, n = _HEAD.unpack_from(self._map, at)
-            if silent or seq == 0:
+            seq = self._words[at // 8]
+            if self._map[at + 8] or seq == 0:
                 return None
-            if seq % 2:
+            n = self._halves[(at + 12) // 4]
+            if seq % 2 or not 0 < n <= SLOT_BYTES:
                 continue
-            data = bytes(self._map[at + _HEAD.size:at + _HEAD.size + n])
-            if _HEAD.unpack_from(self._map, at)[0] == seq:
+            data = bytes(self._map[at + _HEAD_BYTES:at + _HEAD_BYTES + n])
+            if self._words[at // 8] == seq:
                 return data
         return None
 
     def silence(self, slot: int) -> None:
-        at = self._at(slot)
-        seq, _, n = _HEAD.unpack_from(self._map, at)
-        _HEAD.pack_into(self._map, at, seq, 1, n)
+        self._map[self._at(slot) + 8] = 1
 
     @property
     def stopped(self) -> bool:
@@ -102,6 +108,8 @@ class StatusBoard:
         self._map[0] = 1
 
     def close(self, unlink: bool = False) -> None:
+        self._words.release()
+        self._halves.release()
         self._map.close()
         self._file.close()
         if unlink:
