@@ -152,26 +152,28 @@ def test_a_step_comes_to_rest_at_its_goal_without_hunting(arms):
     assert np.abs(err[[0, 1, 2, 6, 7, 8]]).max() < 1e-4 and np.abs(err[[3, 4, 5, 9, 10, 11]]).max() < 1e-3
 
 
-def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outside_it(arms):
+@pytest.mark.parametrize("side", SIDES)
+def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outside_it(arms, side):
     """The system itself, in a simulator, its commanded positions read from
     its output ports (no clip of ours between): a goal that keeps winding
-    the left gripper about its axis drives joint 7 into its limit. The
-    commands come close to the hard limit and never pass it, and their
-    velocities and accelerations stay within the hard ones."""
+    one gripper about its axis drives that arm's joint 7 into its limit,
+    on either arm. The commands come close to the hard limit and never
+    pass it, and their velocities and accelerations stay within the hard
+    ones."""
     from pydrake.math import RotationMatrix
 
     from shaping.controller.diffik import HARD_ACCELERATION
 
     plant, q0 = arms
     ik, ctx, sim, X0 = _system_at_rest(plant, q0)
-    axis = X0["left"].rotation().col(2)  # the gripper's own axis: joint 7 turns about it
+    axis = X0[side].rotation().col(2)  # the gripper's own axis: joint 7 turns about it
     qs = []
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     for k in range(1, 1400):
         a = 0.004 * k  # 0.4 rad/s, about the QP's pace for joint 7: the goal is never more than pi ahead
         turn = RotationMatrix(np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K)  # Rodrigues
-        ik.GetInputPort("X_WG_goal_left").FixValue(ctx, RigidTransform(turn @ X0["left"].rotation(),
-                                                                       X0["left"].translation()))
+        ik.GetInputPort(f"X_WG_goal_{side}").FixValue(ctx, RigidTransform(turn @ X0[side].rotation(),
+                                                                          X0[side].translation()))
         sim.AdvanceTo(k * ik.period)
         q = np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
         for i, s in enumerate(SIDES):  # the arm is where it was commanded (a stiff position-controlled arm)
@@ -181,7 +183,7 @@ def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outs
     lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
     assert np.isfinite(qs).all()
     assert (qs >= lo).all() and (qs <= hi).all(), (qs.min(axis=0) - lo, hi - qs.max(axis=0))
-    j7 = 6
+    j7 = 7 * SIDES.index(side) + 6
     assert min(hi[j7] - qs[:, j7].max(), qs[:, j7].min() - lo[j7]) < 0.15  # the limit was reached for
     vs = np.diff(qs, axis=0) / ik.period
     assert (np.abs(vs) <= plant.GetVelocityUpperLimits() + 1e-9).all()
