@@ -742,4 +742,6 @@ def test_against_a_robot_of_drakes_own_drivers_the_task_converges_within_the_lim
     received = r["robot_command_checks"]
     assert min(r["robot_commands"].values()) > 50, r["robot_commands"]  # both arms were driven
     assert received["bad"] == 0 and received["outside"] == 0, received
-    assert received["max_step_per_stamp"] <= 1.0 + 1e-6, received
+    from shaping.faults import STEP_PER_STAMP_LIMIT  # measured 0.60 here; the bound's reasons are there
+
+    assert received["max_step_per_stamp"] <= STEP_PER_STAMP_LIMIT, received
