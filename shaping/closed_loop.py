@@ -32,7 +32,7 @@ from shaping.cell.poses import SIDES
 from shaping.cell.signals import VisionStatus, StopReason
 from shaping.cell.visualization import DeformableMeshcatVisualizer
 from shaping.controller.diagnostics import medians
-from shaping.controller.diagram import MakeController, MakeEstimator
+from shaping.controller.diagram import OPTIONAL_INPUTS, MakeController, MakeEstimator
 from shaping.controller.servo import ServoState, initial_window
 from shaping.controller.observation import default_threshold
 from shaping.controller.target import TargetPlan, fit_starts, plan_goal, plan_target, refuse_near_obstacles
@@ -208,10 +208,13 @@ def build_shaping_diagram(scenario: Scenario, meshcat: Meshcat | None = None, *,
 
 
 def _ConnectByName(builder: DiagramBuilder, station: Diagram, controller: Diagram) -> None:
-    """Every controller input from the station output of the same name, and
-    every controller output that the station takes, to it."""
+    """Every controller input from the station output of the same name (an
+    optional one only where the station has it), and every controller
+    output that the station takes, to it."""
     for i in range(controller.num_input_ports()):
         port = controller.get_input_port(i)
+        if port.get_name() in OPTIONAL_INPUTS and not station.HasOutputPort(port.get_name()):
+            continue
         builder.Connect(station.GetOutputPort(port.get_name()), port)
     for i in range(controller.num_output_ports()):
         port = controller.get_output_port(i)

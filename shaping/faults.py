@@ -174,12 +174,11 @@ WIRE_FAULTS = {
 # what the gate may still publish after a mid-run fault: the hold (the last command again), then nothing
 HOLD_WINDOW_S = 1.0
 # The largest joint step between two published commands, over what the velocity limit allows in the time
-# between their status stamps. The QP moves at most 0.3 of the limit per 10 ms tick and the gate publishes
-# every 5 ms, so a rehearsal reads 0.58-0.60. Once in about 120 rehearsals on a loaded 2-core machine it read
-# 1.19: two QP ticks of motion under 5 ms of stamps, while the simulated robot's status arrived late. The gate
-# bounds each step on the controller's clock, not on the stamps it echoes (issue 26 stays open for that);
-# until it does, a step past 1.25 of the limit per stamp is a failure, and a smaller excess is reported.
-STEP_PER_STAMP_LIMIT = 1.25
+# between their status stamps (a status period at least), may not pass 1: the gate holds each published step
+# to v_max times the stamps' advance (IiwaCommandGate). The QP moves at most 0.3 of the limit per 10 ms tick
+# and the gate publishes every 5 ms, so a rehearsal reads about 0.6; before the gate held steps to the stamps,
+# one rehearsal in about 120 on a loaded 2-core machine read 1.19 (two QP ticks under one stamp).
+STEP_PER_STAMP_LIMIT = 1.0 + 1e-9
 
 
 def judge_wire(name: str, result: dict) -> dict:
@@ -191,7 +190,11 @@ def judge_wire(name: str, result: dict) -> dict:
     nothing but the hold after the fault)."""
     rep = result.get("report") or {}
     checks = result.get("command_checks") or {}
-    late = [t for t in result.get("commands_after_event") or [] if t > HOLD_WINDOW_S]
+    # a killed robot's fault begins where it falls silent: its status process outlives the server by the
+    # kernel's teardown (3.1 s once, on a 2-core machine running four other processes), and it is the
+    # silence that the gates must see; every other fault begins when it is injected
+    after = result.get("commands_after_last_status" if name == "server_killed" else "commands_after_event")
+    late = [t for t in after or [] if t > HOLD_WINDOW_S]
     row = {"fault": name, "expected": list(WIRE_FAULTS[name]), "stop_reason": rep.get("stop_reason"),
            "stop_detail": rep.get("stop_detail"), "success": rep.get("success"), "report_written": bool(rep),
            "controller_rc": result.get("controller_rc"), "commands": checks.get("count", 0),

@@ -145,6 +145,9 @@ def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool
         builder.Connect(goals.GetOutputPort(f"X_WG_goal_{s}"), qp.GetInputPort(f"X_WG_goal_{s}"))
         builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_measured"), qp.GetInputPort(f"iiwa_{s}.position_measured"))
         builder.Connect(qp.GetOutputPort(f"iiwa_{s}.position"), st.GetInputPort(f"iiwa_{s}.position"))
+        if st.HasOutputPort(f"iiwa_{s}.position_published"):  # over LCM: what the gate sent (DualArmDiffIk)
+            builder.Connect(st.GetOutputPort(f"iiwa_{s}.position_published"),
+                            qp.GetInputPort(f"iiwa_{s}.position_published"))
     add_displacement_sliders(meshcat)
     if scenario.target is not None and not scenario.target.goal_file:  # the sliders start at the scenario's target
         set_displacement_sliders(meshcat, scenario.target)

@@ -258,3 +258,39 @@ def test_a_goal_below_the_table_stops_the_gripper_at_the_clearance(arms):
     qs, _, _ = _drive(free, q0, down, 3000)
     ctx = plant.CreateDefaultContext()
     assert min(table.nearest_to(forward_kinematics(plant, ctx, q)["left"].translation())[0] for q in qs) < 0.0
+
+
+def test_the_qp_integrates_from_what_the_station_sent(arms):
+    """Over LCM the gate may send less than the QP asked for (each step held
+    to the robot's clock). With `position_published` connected the QP steps
+    from what went out, so it never runs ahead of the arm, and it says
+    reached only when what was sent is at the goal."""
+    plant, q0 = arms
+    ik, ctx, sim, X0 = _system_at_rest(plant, q0)
+    goal = apply_pose_step(X0, np.r_[np.zeros(3), 0.0, 0.0, 0.03, np.zeros(6)])  # the left gripper up 3 cm
+    ik.GetInputPort("X_WG_goal_left").FixValue(ctx, goal["left"])
+    sent = [ik.GetInputPort(f"iiwa_{s}.position_published") for s in SIDES]
+
+    def command():
+        return np.concatenate([ik.GetOutputPort(f"iiwa_{s}.position").Eval(ctx) for s in SIDES])
+
+    sim.AdvanceTo(0.2)  # unconnected: the QP integrates its own command
+    q_moving = command()
+    assert np.abs(q_moving - q0).max() > 1e-3
+    for i in range(2):  # the station says it sent only where the arms were at 0.1 s less
+        sent[i].FixValue(ctx, q0[7 * i:7 * i + 7])
+    sim.AdvanceTo(0.21)  # one tick
+    q_next = command()
+    v = ctx.get_discrete_state(0).value()[14:28]
+    np.testing.assert_allclose(q_next, np.clip(q0 + v * ik.period, ik.limits.q_lower, ik.limits.q_upper), atol=1e-12)
+    assert np.abs(q_next - q0).max() < np.abs(q_moving - q0).max()  # from what went out, not from its own
+    # what was sent stays put: the QP is not at the goal, however long it runs
+    sim.AdvanceTo(3.0)
+    assert ik.GetOutputPort("motion_status").Eval(ctx) != REACHED
+    np.testing.assert_allclose(command(), np.clip(q0 + ctx.get_discrete_state(0).value()[14:28] * ik.period,
+                                                  ik.limits.q_lower, ik.limits.q_upper), atol=1e-12)
+    # a station that has sent nothing yet (NaN) leaves the QP on its own command
+    for i in range(2):
+        sent[i].FixValue(ctx, np.full(7, np.nan))
+    sim.AdvanceTo(6.0)
+    assert ik.GetOutputPort("motion_status").Eval(ctx) == REACHED

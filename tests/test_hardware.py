@@ -37,7 +37,10 @@ def test_hardware_and_simulated_stations_export_the_same_ports(default_station):
     assert ports(hw, False) == ports(sim, False) == {"iiwa_left.position", "iiwa_right.position"}
     # the simulation adds its ground truth, for scoring only
     assert ports(sim, True) - ports(hw, True) == {"object.sim_ground_truth_positions"}
-    assert ports(hw, True) <= ports(sim, True)
+    # the hardware's gates say what they sent (each step held to the robot's clock): the controller's optional inputs
+    from shaping.controller.diagram import OPTIONAL_INPUTS
+
+    assert ports(hw, True) - ports(sim, True) == OPTIONAL_INPUTS
     assert {"robot.fault", "camera.rgb_image", "camera.depth_image", "iiwa_left.position_measured"} <= ports(hw, True)
 
 
@@ -109,6 +112,41 @@ def test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fa
     assert "velocity limit" in gate.check(q + 0.1, q, 5.0)
     assert "outside" in gate.check(np.r_[2.5, np.zeros(6)], np.r_[2.5, np.zeros(6)], 0.01)
     assert "not finite" in gate.check(np.r_[np.nan, np.zeros(6)], q, 0.01)
+
+
+def test_no_published_step_outruns_the_robots_clock():
+    """A command that moves within the velocity limit on the controller's
+    clock, while the robot's status stamps advance unevenly (a status every
+    10 ms for a while: two gate ticks under one stamp): each published step
+    is held to v_max times the stamps' advance (at most one status period),
+    so the command trails without a fault and catches up once the stamps
+    come every period again; `position_published` says what went out."""
+    lcm, d, gate = _gate_sim(timeout=1.0)
+    robot = _Robot(lcm, np.zeros(7))
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    port = d.GetInputPort("position")
+    port.FixValue(ctx, np.zeros(7))
+    sim.Initialize()
+    gctx = gate.GetMyContextFromRoot(ctx)
+    t, lag = 0.0, []
+    for k in range(120):
+        q = np.full(7, 0.004 * min(k, 60))  # 0.8 rad/s (limit 1.0) on the controller's clock, then a stop
+        port.FixValue(ctx, q)
+        if k >= 60 or k % 2 == 0:  # for 0.3 s a status every other tick, then every tick
+            robot.status(t)
+        t += 0.005
+        sim.AdvanceTo(t)
+        lag.append(float(np.abs(q - gate.GetOutputPort("position_published").Eval(gctx)).max()))
+    assert d.GetOutputPort("fault").Eval(ctx) == RobotFault.NONE, d.GetOutputPort("fault_detail").Eval(ctx)
+    sent = np.array([c.joint_position for c in robot.commands])
+    stamps = 1e-6 * np.array([c.utime for c in robot.commands])
+    per_stamp = np.abs(np.diff(sent, axis=0)).max(axis=1) / (1.0 * np.maximum(np.diff(stamps), 0.005))
+    assert per_stamp.max() <= 1.0 + 1e-9
+    assert (np.abs(np.diff(sent, axis=0)).max(axis=1)[np.diff(stamps) == 0] == 0).all()  # no stamp, no step
+    assert max(lag[:60]) > 0.05  # it trailed (0.008 asked, 0.005 allowed per 10 ms)
+    assert lag[-1] == 0.0  # and caught up
+    np.testing.assert_allclose(sent[-1], 0.24)
 
 
 def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops():
@@ -742,6 +780,6 @@ def test_against_a_robot_of_drakes_own_drivers_the_task_converges_within_the_lim
     received = r["robot_command_checks"]
     assert min(r["robot_commands"].values()) > 50, r["robot_commands"]  # both arms were driven
     assert received["bad"] == 0 and received["outside"] == 0, received
-    from shaping.faults import STEP_PER_STAMP_LIMIT  # measured 0.60 here; the bound's reasons are there
+    from shaping.faults import STEP_PER_STAMP_LIMIT  # 1: the gate holds each step to the stamps
 
     assert received["max_step_per_stamp"] <= STEP_PER_STAMP_LIMIT, received

@@ -115,6 +115,16 @@ MUTATIONS = (
           "over = np.zeros(len(q_cmd), bool)"),),
         ("tests/test_hardware.py::test_the_gate_refuses_commands_that_are_not_finite_past_the_limits_or_too_fast",)),
     Mutation(
+        "gate_robot_clock", "no joint past its limit per status period: the gate's step on the robot's clock unbounded",
+        (("shaping/hardware/lcm_station.py", "budget = self._v * min(max(stamp_advance, 0.0), self._period)",
+          "budget = np.full(7, np.inf)"),),
+        ("tests/test_hardware.py::test_no_published_step_outruns_the_robots_clock",)),
+    Mutation(
+        "qp_ignores_what_was_sent", "a reached pose was sent: the QP integrating its own command, not the gate's",
+        (("shaping/controller/diffik.py", "        if sent is not None:  # integrate from what went out",
+          "        if False:  # integrate from what went out"),),
+        ("tests/test_diffik.py::test_the_qp_integrates_from_what_the_station_sent",)),
+    Mutation(
         "ctrl_c_reraised", "Ctrl-C holds the arms and keeps the report: the interrupt re-raised",
         (("shaping/closed_loop.py", "    except KeyboardInterrupt:\n        interrupted, wall = True,",
           "    except KeyboardInterrupt:\n        raise\n        interrupted, wall = True,"),),

@@ -11,6 +11,8 @@ commands.
     - iiwa_left.velocity_estimated
     - iiwa_right.position_measured
     - iiwa_right.velocity_estimated
+    - iiwa_left.position_published (optional)
+    - iiwa_right.position_published (optional)
     - robot.fault
     - camera.rgb_image (with the camera on)
     - camera.depth_image (with the camera on)
@@ -56,6 +58,10 @@ from shaping.controller.observation import GoalView, ObservedShapeError, TargetV
 from shaping.controller.perception import CameraPerception, PerceptionParams
 from shaping.controller.servo import DataWindow
 from shaping.controller.target import GoalRefit, TargetPlan, step_obstacle_refusal
+
+# the inputs a station may not have: a station over LCM says what it sent (its command gates hold each
+# step to the robot's clock); the simulated one sends the command itself
+OPTIONAL_INPUTS = frozenset(f"iiwa_{s}.position_published" for s in SIDES)
 
 
 def MakeEstimator(scenario: Scenario, cell: CellModel) -> FemShapeEstimator:
@@ -171,6 +177,8 @@ def _ConnectArms(builder: DiagramBuilder, poses, estimator, servo, diffik) -> No
         q, v = f"iiwa_{s}.position_measured", f"iiwa_{s}.velocity_estimated"
         builder.ExportInput(poses.GetInputPort(q), q)
         builder.ConnectInput(q, diffik.GetInputPort(q))
+        sent = f"iiwa_{s}.position_published"
+        builder.ExportInput(diffik.GetInputPort(sent), sent)
         builder.ExportInput(poses.GetInputPort(v), v)
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), estimator.GetInputPort(f"X_WG_{s}"))
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), servo.GetInputPort(f"X_WG_{s}"))

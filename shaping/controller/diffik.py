@@ -142,6 +142,8 @@ class DualArmDiffIk(LeafSystem):
         - X_WG_goal_right
         - iiwa_left.position_measured
         - iiwa_right.position_measured
+        - iiwa_left.position_published (optional)
+        - iiwa_right.position_published (optional)
         output_ports:
         - iiwa_left.position
         - iiwa_right.position
@@ -155,6 +157,15 @@ class DualArmDiffIk(LeafSystem):
     mrad) sit under what the arms hold under load (about 0.5 mm off their
     commands); at 20 um the QP's joint-centering term and the acceleration
     limit made the last ticks of a step creep for up to 0.7 s (measured).
+
+    `iiwa_*.position_published` (optional): what the station last sent to
+    the robot. A station over LCM holds each published step to what the
+    robot's clock allows (`IiwaCommandGate`), so what went out may trail
+    the QP's command for a tick or two of wire jitter; connected, each tick
+    integrates from what went out, so the QP never runs ahead of the arm
+    nor calls a pose reached that was not sent. Its velocity state stays the
+    QP's own (the plan: a stall of the robot's clock does not make the QP
+    accelerate again from rest).
     """
 
     def __init__(self, arms_plant: MultibodyPlant, limits: DiffIkLimits, period: float = 0.01,
@@ -183,6 +194,9 @@ class DualArmDiffIk(LeafSystem):
         self._goals = [self.DeclareAbstractInputPort(f"X_WG_goal_{s}", AbstractValue.Make(RigidTransform()))
                        for s in SIDES]
         self._q_meas = [self.DeclareVectorInputPort(f"iiwa_{s}.position_measured", 7) for s in SIDES]
+        # what the station sent to the robot, where it may trail the command (class doc); unconnected: the
+        # command itself went out
+        self._q_sent = [self.DeclareVectorInputPort(f"iiwa_{s}.position_published", 7) for s in SIDES]
         # state: q_cmd (14), v_cmd (14), status, stuck ticks, and the last QP's solve time [ms]
         # (instrumentation: no computation reads it)
         self._state = self.DeclareDiscreteState(2 * nq + 3)
@@ -214,6 +228,9 @@ class DualArmDiffIk(LeafSystem):
         nq = self._plant.num_positions()
         x = context.get_discrete_state(self._state).value().copy()
         q, v = x[:nq], x[nq:2 * nq]
+        sent = self.published(context)
+        if sent is not None:  # integrate from what went out, not from what was asked for (class doc)
+            q = np.clip(sent, self.limits.q_lower, self.limits.q_upper)
         goal = {s: p.Eval(context) for s, p in zip(SIDES, self._goals)}
         t0 = time.perf_counter()
         v_next, status, stuck = self.step(q, v, goal, int(x[2 * nq + 1]))
@@ -226,6 +243,14 @@ class DualArmDiffIk(LeafSystem):
         v_next = np.clip(v_next, -vmax, vmax)
         x[:nq], x[nq:2 * nq], x[2 * nq], x[2 * nq + 1] = q_next, v_next, status, stuck
         state.get_mutable_vector(self._state).SetFromVector(x)
+
+    def published(self, context) -> np.ndarray | None:
+        """Both arms' commands as the station last sent them (14), or None
+        where it does not say (the ports unconnected, or nothing sent yet)."""
+        if not all(p.HasValue(context) for p in self._q_sent):
+            return None
+        q = np.concatenate([p.Eval(context) for p in self._q_sent])
+        return q if np.isfinite(q).all() else None
 
     def decelerate(self, v: np.ndarray) -> np.ndarray:
         """The velocity one tick closer to rest within the acceleration limit."""

@@ -276,23 +276,33 @@ class IiwaCommandGate(LeafSystem):
         output_ports:
         - fault
         - fault_detail
+        - position_published
 
-    State: [q_last (7), t_change, fault, started, stamp_last]
-    and the fault's words (`fault_detail`, for the report). Before the first status
-    nothing is published; at the tick that sees it q_last starts at its
-    measured joints (read from the monitor).
-    A step of |dq| from the last published command is allowed
-    when |dq| <= v_max * min(t - t_change, `max_step_time`) * 1.05 per joint
-    (t_change: when the controller's command last changed, on its clock;
-    `max_step_time`: the controller's QP period); a larger one is a broken
-    controller: refused, UNSAFE_COMMAND. The command is then published as
-    the controller gave it, echoing the latest status stamp. (Holding each
-    published step to the robot's clock as well, v_max times the stamps'
-    advance, was built and taken out again: the published command then
-    trailed the QP's, the QP said reached while the arm still moved, and
-    the default task over LCM ended up to 3.6 mm of true e from the run in
-    process on a loaded machine. It needs the QP to integrate what was
-    published; issue 26.)"""
+    State: [q_published (7), t_change, fault, started, stamp_published,
+    q_controller (7)] and the fault's words (`fault_detail`, for the
+    report). Before the first status nothing is published; at the tick that
+    sees it both commands start at its measured joints (read from the
+    monitor).
+
+    Two checks, on two clocks:
+
+    - the controller's: a step of |dq| from the controller's last command
+      is allowed when |dq| <= v_max * min(t - t_change, `max_step_time`) *
+      1.05 per joint (t_change: when the controller's command last changed;
+      `max_step_time`: the controller's QP period). A larger one is a broken
+      controller: refused, UNSAFE_COMMAND, the last published command held.
+    - the robot's: what is published moves no joint further from the last
+      published command than v_max times the advance of the status stamps
+      since it (at most one status period), so the robot, which takes the
+      latest command each period, never steps a joint past its velocity
+      limit, whatever the controller's clock did. A command further than
+      that is published as far as the stamps allow (it trails, it is not a
+      fault: a late status, or two QP ticks under one stamp, is the wire's
+      jitter), and `position_published` says what went out: the QP
+      integrates from it (DualArmDiffIk), so a trailing command is not
+      believed reached. Without that feedback the QP ran ahead of the arm
+      and said reached while it still moved (3.6 mm of true e on the
+      default task over LCM on a loaded machine)."""
 
     def __init__(self, lcm, channel: str, status_clock: StatusMonitor, q_lo: np.ndarray, q_hi: np.ndarray,
                  v_max: np.ndarray, status_timeout: float, max_step_time: float,
@@ -305,7 +315,7 @@ class IiwaCommandGate(LeafSystem):
         self._q = self.DeclareVectorInputPort("position", 7)
         self._meas = self.DeclareVectorInputPort("position_measured", 7)
         self._time = self.DeclareVectorInputPort("time_measured", 1)
-        self._state = self.DeclareDiscreteState(11)
+        self._state = self.DeclareDiscreteState(18)
         self._detail = self.DeclareAbstractState(AbstractValue.Make(""))  # what the fault was, for the report
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
@@ -317,6 +327,9 @@ class IiwaCommandGate(LeafSystem):
             "fault_detail", lambda: AbstractValue.Make(""),
             lambda c, o: o.set_value(c.get_abstract_state(self._detail).get_value()),
             prerequisites_of_calc={self.xa_ticket()})
+        # what was published (NaN before the first status: nothing was)
+        self.DeclareVectorOutputPort("position_published", 7, self._calc_published,
+                                     prerequisites_of_calc={self.xd_ticket()})
 
     @property
     def status_clock(self) -> "StatusMonitor":
@@ -338,6 +351,23 @@ class IiwaCommandGate(LeafSystem):
                     f"velocity limit {self._v[j]:.3f} rad/s")
         return ""
 
+    def _calc_published(self, context, out) -> None:
+        x = context.get_discrete_state(self._state).value()
+        out.SetFromVector(x[:7] if x[9] == _STARTED else np.full(7, np.nan))
+
+    def robot_step(self, q_cmd: np.ndarray, q_last: np.ndarray, stamp_advance: float) -> np.ndarray:
+        """q_cmd, or as far toward it from q_last as the robot's clock allows:
+        v_max times the status stamps' advance since q_last went out, at most
+        one status period (class doc)."""
+        budget = self._v * min(max(stamp_advance, 0.0), self._period)
+        return q_last + np.clip(q_cmd - q_last, -budget, budget)
+
+    def _latest_stamp(self, context) -> float:
+        """The newest checked status's stamp [s]: the monitor's, fresher than
+        the status input's port (a tick behind it)."""
+        msg = self._clock.latest
+        return 1e-6 * msg.utime if msg is not None else float(self._time.Eval(context)[0])
+
     def _update(self, context, state):
         x = np.array(context.get_discrete_state(self._state).value())
         detail = ""
@@ -356,16 +386,19 @@ class IiwaCommandGate(LeafSystem):
                 if first is not None:  # start where the arm is, from the checked status itself
                     x[:7], x[7], x[9], x[10] = np.asarray(first.joint_position_measured, float), t, _STARTED, \
                         1e-6 * first.utime
+                    x[11:18] = x[:7]
             elif self._q.HasValue(context):
                 q = np.asarray(self._q.Eval(context), float)
-                why = self.check(q, x[:7], t - x[7])
+                why = self.check(q, x[11:18], t - x[7])
                 if why:
                     x[8] = RobotFault.UNSAFE_COMMAND  # hold the last published command
                     detail = f"refused on {self._channel}: {why}"
                 else:
-                    if np.any(q != x[:7]):
-                        x[:7], x[7] = q, t  # published as the controller commanded it (class doc)
-                    x[10] = max(x[10], float(self._time.Eval(context)[0]))
+                    if np.any(q != x[11:18]):
+                        x[7], x[11:18] = t, q  # the controller's command changed
+                    stamp = max(x[10], self._latest_stamp(context))
+                    x[:7] = self.robot_step(q, x[:7], stamp - x[10])  # as far as the robot's clock allows
+                    x[10] = stamp
         state.get_mutable_discrete_state(self._state).SetFromVector(x)
         if detail:
             state.get_mutable_abstract_state(self._detail).set_value(detail)
@@ -520,6 +553,7 @@ def _AddArm(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, side:
                                              h.status_timeout_s, scenario.controller.diffik_period))
     gate.set_name(f"{ARM[side]}_command_gate")
     builder.ExportInput(gate.GetInputPort("position"), f"{ARM[side]}.position")
+    builder.ExportOutput(gate.GetOutputPort("position_published"), f"{ARM[side]}.position_published")
     builder.Connect(status.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
     builder.Connect(status.GetOutputPort("time_measured"), gate.GetInputPort("time_measured"))
     return gate
