@@ -46,8 +46,17 @@ def provenance() -> dict:
         # uncommitted changes to the code; results files (this or an earlier benchmark of the same run
         # rewriting them) do not make the code dirty
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!benchmarks/results")),
-        "command": " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
+        "command": " ".join(["python", _script(), *sys.argv[1:]]),
     }
+
+
+def _script() -> str:
+    """The script's path from the repository's root, wherever it was run from."""
+    path = Path(sys.argv[0]).resolve()
+    try:
+        return path.relative_to(ROOT).as_posix()
+    except ValueError:
+        return Path(sys.argv[0]).as_posix()
 
 
 def _drake_version() -> str:

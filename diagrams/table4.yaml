@@ -7,9 +7,9 @@
 #
 # Every plant here has 400 vertices, not the default 135: with nu = 0.45 a
 # coarse linear-tet plant locks, and behaves unlike the continuum that a real
-# foam is (benchmarks/reachability.py: camera off, sponge_2 ends at true e
-# 0.168 m on a 135-vertex plant, 0.094 on 400, where the continuum model with
-# the plant's material reaches 0.031 at the target poses).
+# foam is (benchmarks/reachability.py at 792258b: camera off, sponge_2 ends at
+# true e 0.143 m on a 135-vertex plant, 0.064 on 400, where the continuum model
+# with the plant's material reaches 0.031 at the target poses).
 
 sponge_1_bending:
   object: {kind: sponge}
