@@ -61,6 +61,9 @@ def scenario_for(extent: float) -> Scenario:
     return s
 
 
+BLURS_PX = (0.0, 1.0)
+
+
 def rod_cases(rng):
     cases = []
     for radius in (0.003, 0.005, 0.01, 0.02, 0.03, 0.04):
@@ -76,7 +79,7 @@ def rod_cases(rng):
     return cases
 
 
-def run_rod(case, seed):
+def run_rod(case, seed, blur_px=0.0):
     R = RollPitchYaw(0, 0, np.radians(case["yaw_deg"])).ToRotationMatrix().matrix()
     axis = R @ np.array([0.0, 1.0, 0.0])
     towards = R @ (case["towards"] if case["towards"] is not None else np.array([1.0, 0.0, 0.0]))
@@ -86,8 +89,8 @@ def run_rod(case, seed):
     X_WG = grasps_on_curve(c, GRASP_DEPTH, x0=x0)
     kind = "rope" if case["radius"] <= 0.005 else "foam_noodle"
     view = render(v, t, objects.default_color(kind), X_WG, scenario_for(float(np.ptp(c, axis=0).max())),
-                  noise=DepthNoiseParams(0.0026, 0.02, seed))
-    row = dict(case, towards=None, kind=kind)
+                  noise=DepthNoiseParams(0.0026, 0.02, seed), blur_px=blur_px)
+    row = dict(case, towards=None, kind=kind, blur_px=blur_px)
     try:
         rec = reconstruct(view.rgb, view.depth, view.info, view.X_WC, view.X_WG, GRASP_DEPTH)
     except ReconstructionError as e:
@@ -178,17 +181,18 @@ def main():
     ap.add_argument("--out", default=str(HERE / "results" / "reconstruction.json"))
     args = ap.parse_args()
     rng = np.random.default_rng(11)
-    rods = [run_rod(c, 100 + i) for i, c in enumerate(rod_cases(rng))]
+    # each rod twice: the render's hard edges, and a lens blur of 1 px (shaping.sim.synthetic_view)
+    rods = [run_rod(c, 100 + i, blur) for i, c in enumerate(rod_cases(rng)) for blur in BLURS_PX]
     blocks = [run_block(c, 500 + i) for i, c in enumerate(block_cases(rng))]
-    print(f"{'rod':>6s} {'r mm':>6s} {'L m':>5s} {'bend':>12s} {'yaw':>5s} {'r err':>7s} {'L err':>7s} "
+    print(f"{'rod':>6s} {'r mm':>6s} {'L m':>5s} {'bend':>12s} {'yaw':>5s} {'blur':>4s} {'r err':>7s} {'L err':>7s} "
           f"{'align mm':>8s} {'total s':>7s}")
     for r in rods:
         if "error" in r or r.get("found") != "rod":
             print(f"{r['kind'][:6]:>6s} {1e3 * r['radius']:6.1f} {r['length']:5.2f} {r['bend']:>12s} "
-                  f"{r['yaw_deg']:5.1f}  FAILED: {r.get('error') or 'seen as ' + r['found']}")
+                  f"{r['yaw_deg']:5.1f} {r['blur_px']:4.1f}  FAILED: {r.get('error') or 'seen as ' + r['found']}")
             continue
         print(f"{r['kind'][:6]:>6s} {1e3 * r['radius']:6.1f} {r['length']:5.2f} {r['bend']:>12s} {r['yaw_deg']:5.1f} "
-              f"{100 * r['radius_error']:+6.1f}% {100 * r['length_error']:+6.1f}% {1e3 * r['align_rms_m']:8.2f} "
+              f"{r['blur_px']:4.1f} {100 * r['radius_error']:+6.1f}% {100 * r['length_error']:+6.1f}% {1e3 * r['align_rms_m']:8.2f} "
               f"{r['total_s']:7.2f}")
     print(f"{'block':>22s} {'true size (m)':>22s} {'errors w / L / t':>24s}")
     for b in blocks:
@@ -197,8 +201,10 @@ def main():
             continue
         print(f"{b['kind']:>22s} {str(np.round(b['true_size_m'], 3).tolist()):>22s} "
               + " ".join(f"{100 * e:+6.1f}%" for e in b["size_error"]))
-    general = [r for r in rods if not r["aligned"]]
-    aligned = [r for r in rods if r["aligned"]]
+    general = [r for r in rods if not r["aligned"] and r["blur_px"] == 0.0]
+    aligned = [r for r in rods if r["aligned"] and r["blur_px"] == 0.0]
+    blurred = [r for r in rods if not r["aligned"] and r["blur_px"] > 0.0]
+    blurred_aligned = [r for r in rods if r["aligned"] and r["blur_px"] > 0.0]
     summary = {
         "rods_failed": sum(1 for r in rods if r.get("found") != "rod"),
         "blocks_failed": sum(1 for b in blocks if "size_error" not in b),
@@ -206,6 +212,9 @@ def main():
         "length_error": _stats(r.get("length_error") for r in general),
         "radius_error_distance_transform": _stats(r.get("radius_error_distance_transform") for r in general),
         "radius_error_grid_aligned": _stats(r.get("radius_error") for r in aligned),
+        "radius_error_blurred": _stats(r.get("radius_error") for r in blurred),
+        "length_error_blurred": _stats(r.get("length_error") for r in blurred),
+        "radius_error_blurred_grid_aligned": _stats(r.get("radius_error") for r in blurred_aligned),
         "length_error_grid_aligned": _stats(r.get("length_error") for r in aligned),
         "block_size_error": _stats(e for b in blocks for e in b.get("size_error", [])),
         "alignments_not_converged": sum(1 for r in rods if r.get("align_converged") is False),
@@ -214,9 +223,13 @@ def main():
         "seconds_with_mesh_and_alignment_max": float(np.max([r["total_s"] for r in rods if "total_s" in r])),
     }
     print(json.dumps(summary, indent=1))
+    for label, key in (("random yaw", "radius_error"), ("random yaw, 1 px lens blur", "radius_error_blurred"),
+                       ("along the pixel rows", "radius_error_grid_aligned"),
+                       ("along the pixel rows, 1 px lens blur", "radius_error_blurred_grid_aligned")):
+        st = summary[key]
+        print(f"radius, {label:38s} mean |err| {100 * st['mean']:5.1f}%  worst {100 * st['worst']:5.1f}%  (n={st['n']})")
     loop = [] if args.no_loop else closed_loop()
-    out = {**provenance(),
-           "command": "python benchmarks/reconstruction.py", "summary": summary, "rods": rods, "blocks": blocks,
+    out = {**provenance(), "summary": summary, "rods": rods, "blocks": blocks,
            "closed_loop": loop}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=float))

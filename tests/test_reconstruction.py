@@ -33,12 +33,12 @@ NOISE = DepthNoiseParams(0.0026, 0.02, 3)
 
 
 def _rod_view(radius, length, bend_deg=0.0, towards=(1.0, 0.0, 0.0), yaw_deg=5.0, noise=NOISE, scenario=None,
-              color=(0.95, 0.5, 0.1, 1.0)):
+              color=(0.95, 0.5, 0.1, 1.0), blur_px=0.0):
     R = RollPitchYaw(0, 0, np.radians(yaw_deg)).ToRotationMatrix().matrix()
     x0 = R @ [1.0, 0.0, 0.0]
     c = arc_centreline(length, bend_deg, CENTRE, axis_W=R @ [0.0, 1.0, 0.0], bend_towards=R @ np.asarray(towards))
     v, t = tube_surface(c, radius, x0=x0)
-    return render(v, t, color, grasps_on_curve(c, 0.03, x0=x0), scenario, noise=noise), c
+    return render(v, t, color, grasps_on_curve(c, 0.03, x0=x0), scenario, noise=noise, blur_px=blur_px), c
 
 
 def _block_view(kind, size, yaw_deg=4.0, noise=NOISE):
@@ -82,6 +82,36 @@ def test_thin_rope_radius_from_the_silhouette_area():
     assert rec.kind == "rod"
     assert rec.radius == pytest.approx(0.004, rel=0.08)
     assert rec.length == pytest.approx(0.5, rel=0.02)
+
+
+@pytest.mark.parametrize("radius, length, blur", [(0.003, 0.5, 1.0), (0.02, 0.3, 0.0), (0.02, 0.3, 1.0)],
+                         ids=["rope_3mm_blurred", "noodle_20mm_short", "noodle_20mm_short_blurred"])
+def test_the_radius_holds_with_a_lens_blur_and_clear_of_the_jaws(radius, length, blur):
+    """A real lens blurs an edge over a pixel or so (the view's colour is
+    rendered finer, blurred and averaged down over each pixel), and on a
+    short thick rod the jaws hide part of the section near them: the
+    radius is measured where the rod is clear of the jaws (it was 6-9 %
+    over on the 20 mm rod, 0.3 m long)."""
+    view, _ = _rod_view(radius, length, yaw_deg=3.9, color=(0.8, 0.15, 0.1, 1.0), blur_px=blur)
+    rec = _rec(view)
+    assert rec.kind == "rod"
+    assert rec.radius == pytest.approx(radius, rel=0.03)
+    assert rec.length == pytest.approx(length, rel=0.02)
+
+
+def test_a_lens_blur_blurs_the_colour_and_keeps_the_depth():
+    sharp, _ = _rod_view(0.01, 0.5, noise=None)
+    soft, _ = _rod_view(0.01, 0.5, noise=None, blur_px=1.0)
+    assert sharp.rgb.shape == soft.rgb.shape and soft.rgb.dtype == np.uint8
+    # the depth is the render's at each pixel's centre, as without the blur (but for a rasteriser's tie on an
+    # edge pixel or two: measured 2 of 246,000)
+    assert (np.isfinite(sharp.depth) == np.isfinite(soft.depth)).all()
+    both = np.isfinite(sharp.depth)
+    assert np.mean(both) > 0.5 and np.mean(np.abs(sharp.depth[both] - soft.depth[both]) > 1e-3) < 1e-4
+    # the colour's edges are softer: fewer distinct-neighbour jumps, the same mean colour within a level
+    jump = lambda im: np.abs(np.diff(im.astype(float), axis=1)).max(axis=2)  # noqa: E731
+    assert (jump(soft.rgb) > 60).sum() < 0.5 * (jump(sharp.rgb) > 60).sum()
+    assert abs(soft.rgb.astype(float).mean() - sharp.rgb.astype(float).mean()) < 1.0
 
 
 def test_skeleton_path_is_the_longest_path_without_spurs():

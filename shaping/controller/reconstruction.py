@@ -345,12 +345,14 @@ def object_frame(X_WG: dict) -> RigidTransform:
 
 
 def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface_depth: np.ndarray,
-               info: CameraInfo, r: ReconstructionParams) -> tuple[float, float]:
+               info: CameraInfo, r: ReconstructionParams,
+               grippers: np.ndarray | None = None) -> tuple[float, float, float]:
     """Radius [m] from the silhouette's area over the centreline's central
     length (module doc, step 3), the width's variation along it (std over
     mean of the local widths), and the inscribed circle's radius (the
     distance transform's median on the central centreline, eq. 14), which
-    is kept for comparison only."""
+    is kept for comparison only. `grippers`: their pixels; the central
+    part is then also kept a width clear of them (`central_span`)."""
     h, w = mask.shape
     pts = np.round(path_uv).astype(np.int32)
     seeds = np.ones((h, w), np.uint8)
@@ -372,9 +374,10 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
     at_depth = valid & (np.abs(depth - zn) < np.maximum(3 * 0.5 * width_px * zn / info.focal_x(), 0.01))
     sil = corridor & (mask | at_depth)
     n = len(pts)
-    # the middle part: at least 1.5 widths from each end (the skeleton forks into the corners there)
-    trim = max(int(n * (1 - r.central_fraction) / 2), int(1.5 * width_px))
-    i0, i1 = trim, n - trim
+    # the radius where the rod is clear of the jaws; its width's variation over the whole middle part (a
+    # dog-bone's wide ends sit near the jaws)
+    i0, i1 = central_span(pts, width_px, r, grippers)
+    v0, v1 = central_span(pts, width_px, r)
     if i1 - i0 < 3:
         raise ReconstructionError("the object's centreline is too short in view to measure its radius")
     # the central length on a smoothed 2-D curve (a pixel staircase overstates it)
@@ -391,12 +394,12 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
         length = float(np.sum(steps * scale[cidx[:-1]]))
         rad = 0.5 * area / max(length, 1e-9)
     # the width's variation along the object (metres: perspective does not count), bins of about two widths
-    nb = max(3, min(12, int((i1 - i0) / max(2 * width_px, 1))))
-    edges = np.linspace(i0, i1, nb + 1).astype(int)
+    nb = max(3, min(12, int((v1 - v0) / max(2 * width_px, 1))))
+    edges = np.linspace(v0, v1, nb + 1).astype(int)
     px_area = scale * (z + rad) / info.focal_y()  # a pixel's area at each centreline pixel's axis depth
     widths = []
     for a, b in zip(edges[:-1], edges[1:]):
-        in_bin = sel & (nearest >= a) & (nearest < b)
+        in_bin = sil & (nearest >= a) & (nearest < b)
         steps = np.linalg.norm(np.diff(path_uv[a:b + 1], axis=0), axis=1) * scale[a:b]
         if steps.sum() > 0:
             widths.append(px_area[nearest[in_bin]].sum() / steps.sum())
@@ -408,6 +411,33 @@ def rod_radius(mask: np.ndarray, depth: np.ndarray, path_uv: np.ndarray, surface
     c_idx = np.arange(i0, i1)
     r_dt = float(np.median(dt[pts[c_idx, 1], pts[c_idx, 0]] * scale[c_idx]))
     return float(rad), variation, r_dt
+
+
+def central_span(pts: np.ndarray, width_px: float, r: ReconstructionParams,
+                 grippers: np.ndarray | None = None) -> tuple[int, int]:
+    """The centreline's part [i0, i1) that the radius is measured on: its
+    middle `central_fraction`, at least 1.5 widths from each end (the
+    skeleton forks into the corners there), and, where the grippers'
+    pixels are given, the longest run of it at least a width clear of
+    them. Where a jaw hides part of the rod's section the silhouette
+    narrows and the skeleton steps; on a short thick rod (20 mm by 0.3 m)
+    the middle 70 % reached into that and measured the radius 6-9 % over,
+    1 % once clear of the jaws."""
+    n = len(pts)
+    trim = max(int(n * (1 - r.central_fraction) / 2), int(1.5 * width_px))
+    i0, i1 = trim, n - trim
+    if grippers is None or not grippers.any() or i1 - i0 < 3:
+        return i0, i1
+    away = cv2.distanceTransform((~grippers).astype(np.uint8), cv2.DIST_L2, 5)
+    clear = np.zeros(n, bool)
+    clear[i0:i1] = away[pts[i0:i1, 1], pts[i0:i1, 0]] > width_px + 2.0
+    if not clear.any():
+        return i0, i0  # no part of it is clear of the jaws: too short to measure
+    # the longest run of clear centreline pixels
+    edges = np.flatnonzero(np.diff(np.r_[0, clear.astype(np.int8), 0]))
+    starts, stops = edges[0::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
 
 
 def rod_centreline(path_uv: np.ndarray, surface_depth: np.ndarray, radius: float, info: CameraInfo,
@@ -493,7 +523,7 @@ def reconstruct(rgb: np.ndarray, depth: np.ndarray, info: CameraInfo, X_WC: Rigi
         raise ReconstructionError(f"the scenario's object is a {expect}, but the camera sees a {kind} "
                                   f"(section fits {section}); check object.kind")
     if kind == "rod":
-        radius, variation, r_dt = rod_radius(mask, depth, path, z, info, params)
+        radius, variation, r_dt = rod_radius(mask, depth, path, z, info, params, grippers)
         _check_variation(variation, params)
         trim = 1.5 * radius * info.focal_x() / np.nanmedian(z)
         c = rod_centreline(path, z, radius, info, X_WC, X_WG, grasp_depth, params, trim, grippers)

@@ -119,10 +119,22 @@ class View:
     X_WG: dict
 
 
+# the colour's supersampling for a lens blur (odd: a pixel's centre is one of its samples, for the depth)
+SUPERSAMPLE = 5
+
+
 def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenario: Scenario | None = None,
-           noise: DepthNoiseParams | None = DepthNoiseParams(), table: bool = True) -> View:
+           noise: DepthNoiseParams | None = DepthNoiseParams(), table: bool = True, blur_px: float = 0.0) -> View:
     """Renders the surface (world frame) with the grippers at X_WG from the
-    scenario's camera (default: the default scenario's)."""
+    scenario's camera (default: the default scenario's). `blur_px`: a lens
+    blur of the colour image, the Gaussian's standard deviation [px] (a
+    render's edges are hard, a real lens's are not). A blur of the rendered
+    image would only smear whole pixels: the colour is rendered at
+    `SUPERSAMPLE` times the resolution, blurred there and averaged down
+    over each pixel's area, so an edge pixel's colour holds how much of
+    it the object covers, as a real sensor's does. The depth stays the
+    render's at each pixel's centre (a depth camera does not average
+    across an edge)."""
     from shaping.cell.model import camera_intrinsics
     from shaping.cell.poses import camera_pose
     from shaping.sim.station import camera_config
@@ -145,7 +157,13 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
     plant.RegisterVisualGeometry(plant.world_body(), RigidTransform(), Mesh(str(path)), "object", np.asarray(rgba))
     plant.Finalize()
     sg.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
-    color, depth_cam = camera_config(scenario).MakeCameras()
+    cfg = camera_config(scenario)
+    k = SUPERSAMPLE if blur_px > 0.0 else 1
+    if k > 1:  # the same camera at k times the pixels (VTK's principal point is OpenCV's + 0.5: it scales by k)
+        cfg.width, cfg.height = k * cfg.width, k * cfg.height
+        cfg.focal = type(cfg.focal)(x=k * scenario.camera.fx, y=k * scenario.camera.fy)
+        cfg.center_x, cfg.center_y = k * cfg.center_x, k * cfg.center_y
+    color, depth_cam = cfg.MakeCameras()
     X_WC = camera_pose(scenario.camera)
     sensor = builder.AddSystem(RgbdSensor(sg.world_frame_id(), X_WC, color, depth_cam))
     builder.Connect(sg.get_query_output_port(), sensor.query_object_input_port())
@@ -154,6 +172,14 @@ def render(vertices: np.ndarray, triangles: np.ndarray, rgba, X_WG: dict, scenar
     sctx = sensor.GetMyContextFromRoot(ctx)
     rgb = np.array(sensor.color_image_output_port().Eval(sctx).data, copy=True)[:, :, :3]
     d = np.array(sensor.depth_image_32F_output_port().Eval(sctx).data, copy=True)[:, :, 0]
+    if k > 1:
+        import cv2
+
+        h, w = scenario.camera.height, scenario.camera.width
+        blurred = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), sigmaX=k * float(blur_px),
+                                   borderType=cv2.BORDER_REPLICATE)
+        rgb = np.clip(np.rint(cv2.resize(blurred, (w, h), interpolation=cv2.INTER_AREA)), 0, 255).astype(np.uint8)
+        d = np.ascontiguousarray(d[(k - 1) // 2::k, (k - 1) // 2::k][:h, :w])  # each pixel's centre
     if noise is not None:
         d = noisy_depth(d, noise, np.random.default_rng(noise.seed))
     return View(np.ascontiguousarray(rgb), d, camera_intrinsics(scenario.camera), X_WC, X_WG)
