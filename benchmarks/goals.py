@@ -36,19 +36,9 @@ from provenance import provenance
 import numpy as np
 
 from heldout import task as heldout_task
+from shaping.suites import GOAL_SEEDS as SEED0, target_keyframes, without_target  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-SEED0 = 2000  # the goals' own task seeds: the held-out set's tuning never saw them
-
-
-def _keyframes(target: dict) -> str:
-    l, r = target["left"], target["right"]
-    return (f"scripted_motion: {{keyframes: [{{time: 2.0, left: {{translation: {l['translation']}, "
-            f"rpy_deg: {l['rpy_deg']}}}, right: {{translation: {r['translation']}, rpy_deg: {r['rpy_deg']}}}}}]}}")
-
-
-def _without_target(text: str) -> str:
-    return text[:text.index(", target:")] + "}"
 
 
 def _row(r, **extra) -> dict:
@@ -70,10 +60,10 @@ def taught_task(i: int, folder: Path) -> dict:
 
     for attempt in range(20):
         text, meta = heldout_task(SEED0 + i, attempt)
-        base = _without_target(text)
+        base = without_target(text)
         try:
             t0 = time.perf_counter()
-            written = teach(load_scenario(scenario_text=base[:-1] + ", " + _keyframes(meta["target"]) + "}"),
+            written = teach(load_scenario(scenario_text=base[:-1] + ", " + target_keyframes(meta["target"]) + "}"),
                             folder / f"goal_{i}.ply")
             break
         except (ValueError, RuntimeError) as e:  # the arms cannot make these displacements: draw again

@@ -6,6 +6,13 @@ for every method and on every machine (`shaping-evaluate`, the benchmarks).
 * `heldout`: tasks no scenario file names, drawn with fixed seeds
   (`heldout_task`): object, deformation, plant material the controller
   does not know, depth noise and dropout;
+* `goals`: goal shapes, not displacements: held-out draws from their own
+  seeds (`GOAL_SEEDS` and up, which no tuning has seen), each target
+  taught in simulation first (`shaping.teach`: the arms carry the plant's
+  object there and the camera's fused cloud is the goal, one view), then
+  shaped to from rest (`target: {taught: ...}`). The teaching runs where
+  the task runs (a Ray worker) and is kept in a per-machine cache, so the
+  methods of one goal share it;
 * a YAML file of named scenario overlays (`{name: {overlay...}}`), each on
   the packaged `shaping.yaml` defaults.
 
@@ -24,7 +31,8 @@ from shaping.scenarios import scenario_path
 
 HELDOUT_OBJECTS = ("sponge", "thin_convoluted_foam", "foam_noodle")
 HELDOUT_KINDS = ("bending", "torsion", "compression", "stretching", "mix")
-SUITES = ("table4", "shaping", "heldout")
+SUITES = ("table4", "shaping", "heldout", "goals")
+GOAL_SEEDS = 2000  # the goals' held-out seeds (benchmarks/goals.py draws the same)
 MAX_DRAWS = 20  # a held-out task whose target the arms cannot reach is drawn again, at most this often
 
 
@@ -40,6 +48,7 @@ class Task:
     scenario_file: str | None = None
     scenario_name: str | None = None
     heldout_index: int | None = None  # a held-out task: redrawn (attempt 1, 2, ...) while unreachable
+    goal_index: int | None = None  # a goal task: its target taught first (`taught_goal`)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -147,6 +156,11 @@ def suite_tasks(suite: str, count: int | None = None, first: int = 0) -> list[Ta
         n = len(HELDOUT_OBJECTS) * (10 if count is None else count)
         return [Task(suite, f"heldout_{i}", HELDOUT_OBJECTS[i % len(HELDOUT_OBJECTS)], heldout_task(i)[0],
                      heldout_index=i) for i in range(first, first + n)]
+    elif suite == "goals":  # as many per object kind as the held-out set (default 10: 30 goals)
+        n = len(HELDOUT_OBJECTS) * (10 if count is None else count)
+        return [Task(suite, f"goal_{i}", HELDOUT_OBJECTS[(GOAL_SEEDS + i) % len(HELDOUT_OBJECTS)],
+                     without_target(heldout_task(GOAL_SEEDS + i)[0]), goal_index=i)
+                for i in range(first, first + n)]
     else:
         path = Path(suite)
         if not path.is_file():
@@ -175,6 +189,10 @@ def load_task(task: Task, overlay: str = "{}"):
     from shaping.cell.loading import load_scenario
     from shaping.closed_loop import build_shaping_diagram
 
+    if task.goal_index is not None:
+        base, goal_yaml = taught_goal(task.goal_index)
+        text = overlay_onto(base[:-1] + ", target: {taught: %s}}" % goal_yaml, overlay)
+        return load_scenario(scenario_text=text), None, text
     if task.heldout_index is None:
         text = overlay_onto(task.scenario_text, overlay)
         return load_scenario(task.scenario_file, task.scenario_name, text), None, text
@@ -185,3 +203,67 @@ def load_task(task: Task, overlay: str = "{}"):
         if not setup.target_check:
             return sc, setup, text
     raise RuntimeError(f"held-out task {task.heldout_index}: no reachable target in {MAX_DRAWS} draws")
+
+
+def without_target(text: str) -> str:
+    """A held-out task's scenario text without its target (the last key)."""
+    return text[:text.index(", target:")] + "}"
+
+
+def target_keyframes(target: dict) -> str:
+    """The held-out target's displacements as one scripted keyframe (at 2 s)."""
+    l, r = target["left"], target["right"]
+    return (f"scripted_motion: {{keyframes: [{{time: 2.0, left: {{translation: {l['translation']}, "
+            f"rpy_deg: {l['rpy_deg']}}}, right: {{translation: {r['translation']}, rpy_deg: {r['rpy_deg']}}}}}]}}")
+
+
+def goal_cache() -> Path:
+    """Where taught goals are kept on this machine: $SHAPING_GOAL_CACHE, else
+    a folder in the system's temporary directory."""
+    import os
+    import tempfile
+
+    return Path(os.environ.get("SHAPING_GOAL_CACHE") or Path(tempfile.gettempdir()) / "shaping_goals")
+
+
+def taught_goal(i: int) -> tuple[str, str]:
+    """Goal task i: (its scenario text without a target, the taught goal's
+    YAML). The held-out draw GOAL_SEEDS + i (the next attempt where the arms
+    cannot make its displacements) is taught in simulation once per machine:
+    a goal is the same on every machine (the simulation is deterministic),
+    and each is taught into a private folder and renamed into the cache, so
+    two workers teaching it at once both end with one whole goal."""
+    import hashlib
+    import shutil
+    import tempfile
+
+    from shaping.cell.loading import load_scenario
+    from shaping.teach import teach
+
+    cache = goal_cache()
+    cache.mkdir(parents=True, exist_ok=True)
+    last = None
+    for attempt in range(MAX_DRAWS):
+        text, meta = heldout_task(GOAL_SEEDS + i, attempt)
+        base = without_target(text)
+        teach_text = base[:-1] + ", " + target_keyframes(meta["target"]) + "}"
+        key = hashlib.sha256(teach_text.encode()).hexdigest()[:16]
+        done = cache / f"goal_{i}_{key}"
+        if (done / "goal.yaml").is_file():
+            return base, str(done / "goal.yaml")
+        if (cache / f"goal_{i}_{key}.unteachable").is_file():
+            continue
+        work = Path(tempfile.mkdtemp(prefix=f"goal_{i}_", dir=cache))
+        try:
+            teach(load_scenario(scenario_text=teach_text), work / "goal.ply")
+        except (ValueError, RuntimeError) as e:  # the arms cannot make these displacements: the next draw
+            shutil.rmtree(work, ignore_errors=True)
+            (cache / f"goal_{i}_{key}.unteachable").write_text(str(e))
+            last = e
+            continue
+        try:
+            work.rename(done)
+        except OSError:  # another worker taught it first: theirs is as good
+            shutil.rmtree(work, ignore_errors=True)
+        return base, str(done / "goal.yaml")
+    raise RuntimeError(f"goal task {i}: nothing teachable in {MAX_DRAWS} draws ({last})")

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from shaping.evaluate import read_rows, summarize
-from shaping.suites import heldout_task, suite_tasks
+from shaping.suites import heldout_task, load_task, suite_tasks
 
 ROOT = Path(__file__).resolve().parent.parent
 # Two small tasks on the default sponge: a bend and a twist, a few iterations each.
@@ -144,3 +144,37 @@ def test_progress_is_plain_lines_in_a_log_and_a_bar_in_a_terminal():
         p.step()
         p.step("done")
     assert "100%" in term.getvalue() and "2/2" in term.getvalue() and "\r" in term.getvalue()  # tqdm's bar
+
+
+def test_a_goal_task_is_taught_once_per_machine_then_shaped_to(tmp_path, monkeypatch):
+    """The goals suite: held-out draws from their own seeds, each target
+    taught in simulation where the task runs (the camera's fused cloud, one
+    view, with the plant's true shape kept for scoring), cached so that the
+    methods of one goal share it, then shaped to from rest; the open loop
+    ends where the target fit's poses put it and claims nothing the camera
+    contradicts."""
+    from shaping.evaluate import run_pair
+
+    monkeypatch.setenv("SHAPING_GOAL_CACHE", str(tmp_path / "goals"))
+    tasks = suite_tasks("goals", count=1)
+    assert [t.name for t in tasks] == ["goal_0", "goal_1", "goal_2"]
+    assert sorted(t.object for t in tasks) == ["foam_noodle", "sponge", "thin_convoluted_foam"]
+    assert all("target:" not in t.scenario_text for t in tasks)  # the target is what gets taught
+    sponge = next(t for t in tasks if t.object == "sponge")
+    t0 = time.perf_counter()
+    scenario, _, text = load_task(sponge)
+    first_s = time.perf_counter() - t0
+    goal = Path(scenario.target.taught)
+    assert goal.is_file() and goal.parent.parent == tmp_path / "goals"
+    taught = __import__("yaml").safe_load(goal.read_text())
+    assert taught["frame"] == "world" and (goal.parent / taught["ground_truth_file"]).is_file()
+    # the second method of the same goal reads it from the cache: nothing taught again
+    before = sorted(p.name for p in (tmp_path / "goals").iterdir())
+    t0 = time.perf_counter()
+    again = load_task(sponge, "{controller: {method: open_loop}}")
+    assert again[0].target.taught == str(goal) and time.perf_counter() - t0 < 0.5 * first_s
+    assert sorted(p.name for p in (tmp_path / "goals").iterdir()) == before
+    row = run_pair(sponge.as_dict(), "open_loop")
+    assert "error" not in row, row.get("error")
+    assert row["suite"] == "goals" and row["task"] == sponge.name and row["final_true_error_m"] is not None
+    assert not row["success"] or row["true_success"]  # never a false claim
