@@ -2,11 +2,13 @@
 every `controller.method` and the camera-off row on the same tasks, through
 `shaping-evaluate` (each (task, method) pair a Ray task on this machine).
 
-    python benchmarks/baselines.py [--suites table4 heldout] [--count 10]
+    python benchmarks/baselines.py [--suites table4 heldout goals] [--count 10]
         [--methods default model_jacobian broyden open_loop camera_off] [--workers 2]
 
-`--count` is the held-out tasks per object kind (sponge, thin convoluted
-foam, noodle; the 100-goal protocol is `--count 100`). The runs stream to
+`--count` is the held-out tasks (or goal shapes, `goals`) per object kind
+(sponge, thin convoluted foam, noodle; the 100-goal protocol is `--count
+100`). Each suite's entry in the JSON keeps its own provenance: a run of
+some suites updates theirs and leaves the others as they were. The runs stream to
 benchmarks/results/baselines/<suite>/results.jsonl (`--resume` there goes
 on with them); the tables are printed and written, with their provenance,
 to benchmarks/results/baselines.json.
@@ -51,20 +53,22 @@ def main() -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", default=str(HERE / "results" / "baselines.json"))
     args = ap.parse_args()
-    out = {"provenance": provenance(), "count_per_object": args.count, "methods": args.methods, "suites": {}}
+    old = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+    out = {"provenance": provenance(), "suites": old.get("suites", {})}
     rc = 0
     for suite in args.suites:
         folder = HERE / "results" / "baselines" / suite
         cmd = [sys.executable, "-m", "shaping.evaluate", "--suite", suite, "--methods", *args.methods,
                "--out", str(folder), "--workers", str(args.workers)]
-        if suite == "heldout":
+        if suite in ("heldout", "goals"):
             cmd += ["--count", str(args.count)]
         if args.resume or (folder / "results.jsonl").exists():
             cmd.append("--resume")
         p = subprocess.run(cmd, cwd=ROOT)
         rc = max(rc, p.returncode)
         summary = json.loads((folder / "summary.json").read_text())
-        out["suites"][suite] = {"command": " ".join(cmd[1:]), "exit": p.returncode, **summary}
+        out["suites"][suite] = {"provenance": provenance(), "count_per_object": args.count, "methods": args.methods,
+                                "command": " ".join(cmd[1:]), "exit": p.returncode, **summary}
         print(f"\n== {suite} ==\n{table(summary)}", flush=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"\n(true: final true error under the threshold; 1s: under it over the last second, Yu et al.; "

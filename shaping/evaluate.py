@@ -2,6 +2,7 @@
 
     shaping-evaluate --suite table4 --methods default model_jacobian broyden open_loop --out out/eval
     shaping-evaluate --suite heldout --count 100 --methods default broyden --out out/heldout100
+    shaping-evaluate --suite goals --count 3 --methods default open_loop --out out/goals
     shaping-evaluate --suite my_tasks.yaml --methods default --out out/mine --resume
     shaping-evaluate --suite heldout --count 100 --out out/big --address ray://head:10001
 
