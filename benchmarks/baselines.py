@@ -55,6 +55,10 @@ def main() -> int:
     args = ap.parse_args()
     old = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
     out = {"provenance": provenance(), "suites": old.get("suites", {})}
+    for entry in out["suites"].values():  # a suite from before each kept its own: the file's then
+        entry.setdefault("provenance", old.get("provenance"))
+        entry.setdefault("count_per_object", old.get("count_per_object"))
+        entry.setdefault("methods", old.get("methods"))
     rc = 0
     for suite in args.suites:
         folder = HERE / "results" / "baselines" / suite
