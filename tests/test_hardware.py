@@ -121,13 +121,8 @@ def test_no_published_step_outruns_the_robots_clock():
     is held to v_max times the stamps' advance (at most one status period),
     so the command trails without a fault and catches up once the stamps
     come every period again; `position_published` says what went out."""
-    lcm, d, gate = _gate_sim(timeout=1.0)
-    robot = _Robot(lcm, np.zeros(7))
-    sim = Simulator(d)
-    ctx = sim.get_mutable_context()
+    d, gate, robot, sim, ctx = _gate_running(1.0, 0.0)
     port = d.GetInputPort("position")
-    port.FixValue(ctx, np.zeros(7))
-    sim.Initialize()
     gctx = gate.GetMyContextFromRoot(ctx)
     t, lag = 0.0, []
     for k in range(120):
@@ -173,13 +168,8 @@ def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops()
 
 
 def test_the_gate_holds_the_last_safe_command_on_a_jump():
-    lcm, d, gate = _gate_sim(timeout=1.0)
-    robot = _Robot(lcm, np.zeros(7))
-    sim = Simulator(d)
-    ctx = sim.get_mutable_context()
+    d, gate, robot, sim, ctx = _gate_running(1.0, 0.0)
     port = d.GetInputPort("position")
-    port.FixValue(ctx, np.zeros(7))
-    sim.Initialize()
     t = 0.0
     for k in range(40):
         q = np.full(7, 0.005 * min(k, 10))  # 0.5 rad/s, then a stop
