@@ -242,14 +242,15 @@ def save_summary_png(rows: list[dict], summary: dict, path: Path) -> None:
             s = summary["methods"][m]["by_object"].get(o)
             rates.append(s["true_success"] / s["tasks"] if s and s["tasks"] else 0.0)
         a.bar(np.arange(len(methods)) + (j - (len(objects) - 1) / 2) * w, rates, w, label=o)
-    a.set_xticks(range(len(methods)), methods)
+    # the methods' names are long beside each other: slanted, they do not run together
+    a.set_xticks(range(len(methods)), methods, rotation=25, ha="right")
     a.set_ylim(0, 1.05)
     a.set_ylabel("true success rate")
     a.legend(fontsize=8)
     data = [[r["final_true_error_m"] for r in rows if r["method"] == m and r.get("final_true_error_m") is not None]
             for m in methods]
     b.boxplot([d if d else [np.nan] for d in data])
-    b.set_xticks(range(1, len(methods) + 1), methods)
+    b.set_xticks(range(1, len(methods) + 1), methods, rotation=25, ha="right")
     b.set_ylabel("final true error [m]")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
