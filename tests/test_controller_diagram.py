@@ -46,11 +46,43 @@ def test_the_controllers_ports_are_the_stations_in_simulation_and_over_lcm(built
     scenario, _, _, controller = built
     sim = MakeStation(scenario, hardware=False)
     lcm = MakeLcmStation(scenario, lcm=DrakeLcm("memq://"))
+    from shaping.controller.diagram import OPTIONAL_INPUTS
+
     for station in (sim, lcm):
-        assert _ports(controller, "in") <= _ports(station, "out")  # every input is a station output, by name
+        # every input is a station output, by name, but for the optional ones that a station may not have
+        assert _ports(controller, "in") - OPTIONAL_INPUTS <= _ports(station, "out")
         assert _ports(station, "in") <= _ports(controller, "out")  # every station input is commanded
+    # what the gates sent: the LCM station says, and the QP integrates from it; the simulation sends the command
+    assert OPTIONAL_INPUTS <= _ports(controller, "in") and OPTIONAL_INPUTS <= _ports(lcm, "out")
+    assert not OPTIONAL_INPUTS & _ports(sim, "out")
     assert "object.sim_ground_truth_positions" not in _ports(controller, "in")  # it never reads ground truth
     assert {"camera.rgb_image", "camera.depth_image", "robot.fault"} <= _ports(controller, "in")
+
+
+def test_over_lcm_the_qp_reads_what_the_gates_sent_and_in_simulation_nothing(built):
+    """The optional inputs are connected by name where the station has them:
+    over LCM the QP integrates from the gates' published commands; the
+    simulated station has no such port and the QP integrates its own."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from shaping.closed_loop import _ConnectByName
+    from shaping.controller.diagram import OPTIONAL_INPUTS
+
+    scenario, cell, plan, _ = built
+    for hardware in (False, True):
+        estimator = MakeEstimator(scenario, cell)
+        window, _ = initial_window(estimator.predict, cell.X_WG(), scenario.controller, np.random.default_rng(0))
+        controller = MakeController(scenario, cell, plan, estimator, window)
+        station = MakeLcmStation(scenario, lcm=DrakeLcm("memq://")) if hardware else MakeStation(scenario,
+                                                                                                hardware=False)
+        b = DiagramBuilder()
+        b.AddSystem(station)
+        b.AddSystem(controller)
+        _ConnectByName(b, station, controller)
+        for name in OPTIONAL_INPUTS:
+            assert b.IsConnectedOrExported(controller.GetInputPort(name)) == hardware, (name, hardware)
+        assert b.IsConnectedOrExported(controller.GetInputPort("iiwa_left.position_measured"))
+        b.Build()  # an optional input left open is allowed
 
 
 def test_the_controllers_subsystems_are_found_by_name(built):

@@ -16,7 +16,8 @@ import mutations  # noqa: E402
 # The guards the audit broke, and the ones issue 27 adds: the list must keep naming them all.
 REQUIRED = {"qp_position_limits", "qp_velocity_limits", "qp_acceleration_limits", "stalled_claims_success",
             "observed_gate_open", "model_error_ignored", "no_observation_rule", "gate_position_check",
-            "gate_velocity_check", "gate_robot_clock", "qp_ignores_what_was_sent", "ctrl_c_reraised",
+            "gate_velocity_check", "gate_robot_clock", "qp_ignores_what_was_sent", "published_left_open",
+            "ctrl_c_reraised",
             "report_written_in_place"}
 
 

@@ -125,6 +125,12 @@ MUTATIONS = (
           "        if False:  # integrate from what went out"),),
         ("tests/test_diffik.py::test_the_qp_integrates_from_what_the_station_sent",)),
     Mutation(
+        "published_left_open", "a reached pose was sent: the station's published commands never wired to the QP",
+        (("shaping/closed_loop.py",
+          "if port.get_name() in OPTIONAL_INPUTS and not station.HasOutputPort(port.get_name()):",
+          "if port.get_name() in OPTIONAL_INPUTS:"),),
+        ("tests/test_controller_diagram.py::test_over_lcm_the_qp_reads_what_the_gates_sent_and_in_simulation_nothing",)),
+    Mutation(
         "ctrl_c_reraised", "Ctrl-C holds the arms and keeps the report: the interrupt re-raised",
         (("shaping/closed_loop.py", "    except KeyboardInterrupt:\n        interrupted, wall = True,",
           "    except KeyboardInterrupt:\n        raise\n        interrupted, wall = True,"),),
