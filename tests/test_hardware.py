@@ -326,6 +326,42 @@ def test_camera_frames_are_decoded_and_checked_where_they_arrive():
     assert RobotFault.CAMERA_MESSAGE_INVALID.stop_reason == "camera_message_invalid"
 
 
+def test_the_first_frame_is_the_newest_that_arrived_however_long_the_connect_took(monkeypatch):
+    """The connect check takes the first measurements once both arms and the
+    camera have spoken. A frame that arrived earlier than camera_timeout_s
+    before that (the camera first, a slow status next, on a loaded machine)
+    is still the scene before anything moved: it is the first frame, not
+    the station's blanked stale one (which once refused a rehearsal before
+    moving: "no object between the grippers")."""
+    from shaping.cell.buses import LcmBusSet, arm_bus
+    from shaping.hardware.lcm_station import HardwareLink
+
+    sc = load_scenario(scenario_text="{hardware: {enabled: true, connect_timeout_s: 5.0}, "
+                                     "camera: {width: 16, height: 16}}")
+    buses = LcmBusSet(sc, DrakeLcm("memq://"))
+    real_pump, calls = buses.pump, [0]
+    q0 = {"left": 0.1, "right": -0.1}
+
+    def pump(timeout_ms):  # the camera speaks first; both arms 0.4 s later (twice camera_timeout_s)
+        calls[0] += 1
+        lcm = buses[sc.camera.lcm_bus]
+        if calls[0] == 1:
+            lcm.Publish(sc.camera.lcm_channel, _frame_bytes(w=16, h=16, depth_mm=800))
+        elif calls[0] == 2:
+            time.sleep(2 * sc.hardware.camera_timeout_s)
+            for side in ("left", "right"):
+                status = _status_bytes(0.0, np.full(7, q0[side]))
+                buses[arm_bus(sc, side)].Publish(sc.hardware.channels(side)[1], status)
+        real_pump(timeout_ms)
+
+    monkeypatch.setattr(buses, "pump", pump)
+    link = HardwareLink.connect(sc, buses)
+    first = link.first
+    np.testing.assert_allclose(first.depth, 0.8, atol=1e-6)  # the frame itself, not a blank
+    assert (first.rgb == 200).all()
+    np.testing.assert_allclose(first.q, np.r_[np.full(7, 0.1), np.full(7, -0.1)])
+
+
 def test_a_stale_camera_frame_goes_on_without_depth():
     from shaping.hardware.frames import FrameMonitor
 

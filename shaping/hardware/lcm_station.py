@@ -652,8 +652,14 @@ class HardwareLink:
             rs = probe.GetSubsystemByName("realsense")
             (rgb, depth), info = rs.latest(), rs.info
         else:
-            rgb = np.array(probe.GetOutputPort(f"{cam}.rgb_image").Eval(ctx).data, copy=True)[:, :, :3]
-            depth = np.array(probe.GetOutputPort(f"{cam}.depth_image").Eval(ctx).data, copy=True)[:, :, 0]
+            # the newest frame as it arrived, not through the station's FrameGate: the gate blanks a frame
+            # older than camera_timeout_s (0.2 s), and building this probe's context on a loaded machine took
+            # longer than that once, so the first frame came out empty and the run was refused before moving
+            # ("no object between the grippers"); before anything moves, the newest frame is the arms' pose
+            frames = probe.GetSubsystemByName("camera_frames")
+            fctx = frames.GetMyContextFromRoot(ctx)
+            rgb = np.array(frames.GetOutputPort("rgb_image").Eval(fctx).data, copy=True)[:, :, :3]
+            depth = np.array(frames.GetOutputPort("depth_image").Eval(fctx).data, copy=True)[:, :, 0]
         c = scenario.camera
         if rgb.shape[:2] != (c.height, c.width) or depth.shape != (c.height, c.width):
             raise HardwareError(f"the camera sends {rgb.shape[1]}x{rgb.shape[0]} colour and "
