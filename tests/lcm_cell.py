@@ -85,6 +85,21 @@ class CommandListener:
         self._stop.set()
         self._thread.join()
 
+    def wait_until_running(self, sim_s: float = 0.1, timeout_s: float = 120.0) -> float:
+        """Waits until the left arm's status clock has passed `sim_s` (a real
+        robot runs before its controller connects; the simulated one first
+        builds, renders and steps its cell, which in a fresh clone on a
+        loaded 2-core machine held its clock at 0.01 s for 5.9 s, past
+        clock_stall_s, and the controller stopped robot_clock_stalled before
+        its first command). Returns the wall seconds waited."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            last = self.last_status
+            if last is not None and 1e-6 * drake.lcmt_iiwa_status.decode(last).utime >= sim_s:
+                break
+            time.sleep(0.05)
+        return time.monotonic() - t0
+
 
 def command_checks(commands: dict) -> dict:
     """What the gate published, against the IIWA14's hard limits: commands
@@ -207,6 +222,9 @@ def main(mode: str, out_path: str) -> int:
     elif mode != "no_robot":
         srv = server(truth, ["--camera_stops_at", "0.3"] if mode == "camera_stops" else [])
         time.sleep(0.5)
+        if mode != "camera_stops":  # (its camera stops at 0.3 s of the server's clock: the controller must be
+            # connecting by then, as it was before this wait)
+            result["robot_start_wait_s"] = listener.wait_until_running()
     t0 = time.monotonic()
     if mode == "teach":
         ctl = subprocess.Popen([PY, "-m", "shaping.teach", "--scenario_file", str(ROOT / "diagrams" / "teach.yaml"),
