@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from shaping.evaluate import read_rows, summarize
 from shaping.suites import heldout_task, load_task, suite_tasks
@@ -166,7 +167,7 @@ def test_a_goal_task_is_taught_once_per_machine_then_shaped_to(tmp_path, monkeyp
     first_s = time.perf_counter() - t0
     goal = Path(scenario.target.taught)
     assert goal.is_file() and goal.parent.parent == tmp_path / "goals"
-    taught = __import__("yaml").safe_load(goal.read_text())
+    taught = yaml.safe_load(goal.read_text())
     assert taught["frame"] == "world" and (goal.parent / taught["ground_truth_file"]).is_file()
     # the second method of the same goal reads it from the cache: nothing taught again
     before = sorted(p.name for p in (tmp_path / "goals").iterdir())
