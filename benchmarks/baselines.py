@@ -7,7 +7,7 @@ every `controller.method` and the camera-off row on the same tasks, through
 
 `--count` is the held-out tasks (or goal shapes, `goals`) per object kind
 (sponge, thin convoluted foam, noodle; the 100-goal protocol is `--count
-100`). Each suite's entry in the JSON keeps its own provenance: a run of
+100`; a count other than 10 is an entry and a folder of its own, `heldout100`). Each suite's entry in the JSON keeps its own provenance: a run of
 some suites updates theirs and leaves the others as they were. The runs stream to
 benchmarks/results/baselines/<suite>/results.jsonl (`--resume` there goes
 on with them); the tables are printed and written, with their provenance,
@@ -61,7 +61,9 @@ def main() -> int:
         entry.setdefault("methods", old.get("methods"))
     rc = 0
     for suite in args.suites:
-        folder = HERE / "results" / "baselines" / suite
+        # a held-out set or goal set of another size is an entry of its own (`heldout100`: the 100-goal protocol)
+        name = f"{suite}{args.count}" if suite in ("heldout", "goals") and args.count != 10 else suite
+        folder = HERE / "results" / "baselines" / name
         cmd = [sys.executable, "-m", "shaping.evaluate", "--suite", suite, "--methods", *args.methods,
                "--out", str(folder), "--workers", str(args.workers)]
         if suite in ("heldout", "goals"):
@@ -71,9 +73,9 @@ def main() -> int:
         p = subprocess.run(cmd, cwd=ROOT)
         rc = max(rc, p.returncode)
         summary = json.loads((folder / "summary.json").read_text())
-        out["suites"][suite] = {"provenance": provenance(), "count_per_object": args.count, "methods": args.methods,
+        out["suites"][name] = {"provenance": provenance(), "count_per_object": args.count, "methods": args.methods,
                                 "command": " ".join(cmd[1:]), "exit": p.returncode, **summary}
-        print(f"\n== {suite} ==\n{table(summary)}", flush=True)
+        print(f"\n== {name} ==\n{table(summary)}", flush=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"\n(true: final true error under the threshold; 1s: under it over the last second, Yu et al.; "
           f"time x: task time over the arms' kinematic bound)\nwrote {args.out}")
