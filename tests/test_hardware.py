@@ -494,9 +494,20 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     # The runs may part by one iteration: the cloud over LCM is taken a camera frame later, so a measured
     # e crosses a threshold (the claim's bound, the trust region's agreement, a material switch) a step
     # apart. Measured: 4, 4 and 5 iterations over LCM against 5 in process, true e 0.0141-0.0149 against
-    # 0.0140. The object ends in the same place either way.
+    # 0.0140; once, on a loaded CI machine, a claim one step early at true e 0.033 (the claim's bound met
+    # with four iterations, under the 0.05 threshold: a true claim). So when both took as many steps the
+    # object ends in the same place; else it is where the in-process run had it at the measurements
+    # about that step (true_error_m[i] is the true e after i steps): between its e after one step fewer
+    # and after that step, the last step cut short or not.
     assert abs(rep["iterations"] - inproc["iterations"]) <= 1, why
-    assert abs(e_lcm - inproc["final_true_error_m"]) <= max(0.10 * inproc["final_true_error_m"], 0.003), why
+    if rep["iterations"] == inproc["iterations"]:
+        ref = inproc["final_true_error_m"]
+        assert abs(e_lcm - ref) <= max(0.10 * ref, 0.003), why
+    else:
+        path = inproc["true_error_m"]
+        i = min(rep["iterations"], len(path) - 1)
+        lo, hi = sorted((path[i - 1], path[i]))
+        assert lo - max(0.10 * lo, 0.003) <= e_lcm <= hi + max(0.10 * hi, 0.003), ((lo, hi), why)
     # the hold at the end does not move the object
     assert abs(history[-1][1] - history[-3][1]) < 0.003
 
