@@ -61,6 +61,8 @@ ROW_KEYS = ("scenario", "object", "success", "true_success", "true_success_susta
             "observed_error_threshold_m", "final_sigma_e_m", "task_time_ratio", "sim_time_s", "wall_time_s",
             "estimated_error_m", "observed_error_m", "true_error_m")
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FALSE_SUCCESS = 0, 1, 2, 3
+# Runs one worker process makes before Ray replaces it (RayPairs): a fresh one costs its imports (about 3 s)
+RUNS_PER_WORKER = 20
 
 
 def run_pair(task: dict, method: str) -> dict:
@@ -82,6 +84,7 @@ def run_pair(task: dict, method: str) -> dict:
     except Exception as e:  # one broken task must not take the evaluation with it
         row.update(error=f"{type(e).__name__}: {e}")
     row["worker_wall_s"] = time.perf_counter() - t0
+    row["worker_pid"] = os.getpid()
     return strict_json(row)
 
 
@@ -118,8 +121,10 @@ class RayPairs:
     memory) is an error row, not a lost one; on leaving, what is still
     running is cancelled, and a Ray started here is shut down."""
 
-    def __init__(self, workers: int, address: str | None = None, ship: bool = True):
+    def __init__(self, workers: int, address: str | None = None, ship: bool = True,
+                 runs_per_worker: int = RUNS_PER_WORKER):
         self.workers, self.address, self.ship = workers, address, ship
+        self.runs_per_worker = runs_per_worker
         self._ray = self._remote = None
         self._pending: list = []
         self._shipped: str | None = None
@@ -148,7 +153,9 @@ class RayPairs:
                      runtime_env={"env_vars": {**threads, "PYTHONPATH": path}}, log_to_driver=False,
                      configure_logging=False)
         self._ray = ray
-        self._remote = ray.remote(num_cpus=1, max_retries=0)(run_pair)
+        # a worker process is replaced after runs_per_worker runs: what a run leaves behind in it (measured:
+        # 75 MB a run, 4.9 GB after 60 held-out runs in one worker) does not pile up over a long evaluation
+        self._remote = ray.remote(num_cpus=1, max_retries=0, max_calls=self.runs_per_worker)(run_pair)
         return self
 
     def results(self, pairs: list[tuple[dict, str]]):
@@ -271,6 +278,8 @@ def main(argv=None) -> int:
                     help="this machine's CPUs for Ray: runs in parallel, each single-threaded (default: the cores)")
     ap.add_argument("--address", default=None,
                     help="an existing Ray cluster's address (ray://host:10001, or auto); default: Ray on this machine")
+    ap.add_argument("--runs-per-worker", type=int, default=RUNS_PER_WORKER,
+                    help="runs one worker process makes before it is replaced (its memory freed)")
     ap.add_argument("--no-ship", dest="ship", action="store_false",
                     help="with --address: the nodes import their own installed shaping (of this version); "
                          "default: this checkout is built into a wheel and shipped to them")
@@ -281,6 +290,9 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     if args.count is not None and not 1 <= args.count <= 10_000:
         print(f"error: --count must be in [1, 10000], got {args.count}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not 1 <= args.runs_per_worker <= 10_000:
+        print(f"error: --runs-per-worker must be in [1, 10000], got {args.runs_per_worker}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if not 1 <= args.workers <= 256:
         print(f"error: --workers must be in [1, 256], got {args.workers}", file=sys.stderr)
@@ -319,7 +331,7 @@ def main(argv=None) -> int:
     try:
         with open(results, "a") as f, Progress(len(todo), "evaluate") as bar:
             if todo:
-                with RayPairs(min(args.workers, len(todo)), args.address, args.ship) as runner:
+                with RayPairs(min(args.workers, len(todo)), args.address, args.ship, args.runs_per_worker) as runner:
                     for row in runner.results([(t.as_dict(), m) for t, m in todo]):
                         f.write(json.dumps(row) + "\n")
                         f.flush()

@@ -55,9 +55,11 @@ def test_two_tasks_by_two_methods_stream_rows_and_a_summary_that_counts_them(tmp
     suite = tmp_path / "small.yaml"
     suite.write_text(SUITE)
     r = _evaluate("--suite", str(suite), "--methods", "default", "camera_off", "--out", str(tmp_path / "ev"),
-                  "--workers", "2")
+                  "--workers", "2", "--runs-per-worker", "1")
     assert r.returncode == 0, r.stdout + r.stderr
     rows, summary = _check_summary(tmp_path / "ev", ["default", "camera_off"], 2)
+    # each run in a worker process of its own: a replaced worker frees what its runs left behind
+    assert len({row["worker_pid"] for row in rows}) == 4
     by = {(row["task"], row["method"]): row for row in rows}
     for task in ("bend_small", "twist_small"):
         assert by[(task, "default")]["success"] is True  # the camera confirms these small shapes
@@ -105,6 +107,7 @@ def test_a_killed_evaluation_keeps_its_finished_rows_and_resume_runs_only_the_re
     (["--suite", "table4", "--methods", "default", "magic"], "unknown method(s) ['magic']"),
     (["--suite", "heldout", "--count", "0"], "--count must be in [1, 10000]"),
     (["--suite", "table4", "--first", "11"], "has no tasks"),
+    (["--suite", "table4", "--runs-per-worker", "0"], "--runs-per-worker must be in [1, 10000]"),
 ])
 def test_bad_arguments_are_refused_by_name(tmp_path, args, words):
     r = _evaluate(*args, "--out", str(tmp_path / "ev"))
