@@ -152,6 +152,31 @@ def test_a_step_comes_to_rest_at_its_goal_without_hunting(arms):
     assert np.abs(err[[0, 1, 2, 6, 7, 8]]).max() < 1e-4 and np.abs(err[[3, 4, 5, 9, 10, 11]]).max() < 1e-3
 
 
+def test_a_small_turn_brakes_as_late_as_the_joints_allow_without_overshoot(arms):
+    """A 3 degree turn of each gripper from rest (a first servo step): the
+    braking is planned from the joints' own acceleration limit along the
+    path (`path_acceleration`), so the step takes within 1.2x of the
+    slowest joint's time-optimal motion (accelerate, brake) and the grippers
+    do not pass the goal. (Braking at a fixed 2 rad/s^2 of the grippers
+    took 1.27x: on sponge_bend_z, a fifth of the task's time.)"""
+    plant, q0 = arms
+    ik = DualArmDiffIk(plant, _limits(plant), q_nominal=q0)
+    X0 = forward_kinematics(plant, plant.CreateDefaultContext(), q0)
+    turn = np.radians(3.0)
+    goal = apply_pose_step(X0, np.r_[0, 0, 0, 0, 0, turn, 0, 0, 0, 0, 0, -turn])
+    e0 = pose_step(X0, goal)
+    qs, vs, status = _drive(ik, q0, goal, 200)
+    assert status[-1] == REACHED
+    _assert_within_limits(ik, qs, vs)
+    d, a, vm = np.abs(qs[-1] - q0), ik.limits.a_max, ik.limits.v_max
+    optimal = float(np.max(np.where(d < vm ** 2 / a, 2 * np.sqrt(d / a), d / vm + vm / a)))
+    took = len(status) * ik.period
+    assert took <= 1.2 * optimal + ik.period, (took, optimal)
+    past = min(float(pose_step(forward_kinematics(plant, plant.CreateDefaultContext(), q), goal) @ e0) / float(e0 @ e0)
+               for q in qs)
+    assert past > -0.01, past  # at most 1 % of the step beyond the goal, along it
+
+
 @pytest.mark.parametrize("side", SIDES)
 def test_the_qps_commands_stay_inside_the_hard_limits_with_nothing_clipping_outside_it(arms, side):
     """The system itself, in a simulator, its commanded positions read from

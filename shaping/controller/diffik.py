@@ -13,7 +13,10 @@ so the grippers move along the commanded direction, as far as the limits
 allow and never beyond them; the nullspace is pulled toward a nominal
 posture (the grasp's). (The newer `DifferentialInverseKinematicsSystem` handles many
 frames too but has no acceleration limit, which the paper asks for.)
-V is the remaining pose error over dt, capped at a gripper speed; with the
+V is the remaining pose error over dt, capped at a gripper speed and at
+the speed from which the joints can still stop at the goal (the path's
+braking acceleration from the joints' own limits through J^+, not a fixed
+gripper acceleration: `DualArmDiffIk.path_acceleration`); with the
 cell's obstacles given, the error first loses what would bring a grasp
 frame nearer its nearest obstacle than the clearance (`keep_clear`: Drake
 1.51's QP takes no extra constraint from Python, and its direction
@@ -49,6 +52,8 @@ MOVING, REACHED, STUCK, FAULT = (MotionStatus.MOVING, MotionStatus.REACHED, Moti
 # The arms' hard acceleration ceiling [rad/s^2]: the data sheet gives none;
 # no scenario may ask the QP for more.
 HARD_ACCELERATION = 10.0
+# Of the joints' acceleration, what braking along the path may plan with (DualArmDiffIk.path_acceleration)
+BRAKE_MARGIN = 0.8
 REST_SPEED = 1e-3  # [rad/s] at its goal, an arm this slow (every joint) is at rest: the step is REACHED
 
 
@@ -82,17 +87,26 @@ def stacked_jacobian(plant: MultibodyPlant, context) -> np.ndarray:
 
 
 def desired_velocity(err: np.ndarray, dt: float, max_speed: float, max_angular_speed: float,
-                     max_acceleration: float = 0.5, max_angular_acceleration: float = 2.0) -> np.ndarray:
+                     max_acceleration: float | None = None, max_angular_acceleration: float | None = None,
+                     path_acceleration: float | None = None) -> np.ndarray:
     """err / dt, scaled down uniformly so that no gripper exceeds the speeds,
-    nor the speed from which it can still stop at the goal
-    (sqrt(2 a d), a trapezoidal profile): the arms arrive without overshoot."""
+    nor the speed from which it can still stop at the goal (sqrt(2 a d), a
+    trapezoidal profile): the arms arrive without overshoot. The braking
+    acceleration is the joints' own along the path (`path_acceleration`
+    [1/s^2], of the path's fraction: `DualArmDiffIk.path_acceleration`),
+    and/or fixed gripper accelerations [m/s^2, rad/s^2]."""
     V = err / dt
     d_lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
     d_ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
-    cap_lin = min(max_speed, np.sqrt(2 * max_acceleration * d_lin))
-    cap_ang = min(max_angular_speed, np.sqrt(2 * max_angular_acceleration * d_ang))
+    cap_lin, cap_ang = max_speed, max_angular_speed
+    if max_acceleration is not None:
+        cap_lin = min(cap_lin, np.sqrt(2 * max_acceleration * d_lin))
+    if max_angular_acceleration is not None:
+        cap_ang = min(cap_ang, np.sqrt(2 * max_angular_acceleration * d_ang))
     lin, ang = d_lin / dt, d_ang / dt
     scale = min(1.0, cap_lin / lin if lin > 0 else np.inf, cap_ang / ang if ang > 0 else np.inf)
+    if path_acceleration is not None:  # the rest of the path is err itself: lambda' <= sqrt(2 A (1 - 0))
+        scale = min(scale, dt * np.sqrt(2.0 * max(path_acceleration, 0.0)))
     return V * scale
 
 
@@ -272,8 +286,9 @@ class DualArmDiffIk(LeafSystem):
         at_goal = lin < self.tol[0] and ang < self.tol[1]
         if at_goal and np.abs(v).max() < REST_SPEED:  # at the goal, or as near as the obstacles let it come
             return np.zeros_like(v), STUCK if blocked else REACHED, 0
-        V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed)
         J = stacked_jacobian(self._plant, self._ctx)
+        V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed,
+                             path_acceleration=self.path_acceleration(J, err))
         bounds = self._velocity_bounds(q)  # the QP plans within what can still stop before the limits
         self._params.set_joint_velocity_limits(bounds)
         self._hold_params.set_joint_velocity_limits(bounds)
@@ -293,6 +308,22 @@ class DualArmDiffIk(LeafSystem):
             progress = float(V @ (J @ v_next)) / max(float(V @ V), 1e-300)
             stuck = stuck + 1 if progress < 0.01 else 0
         return self._within_limits(v_next, v, q), STUCK if stuck >= 10 else MOVING, stuck
+
+    def path_acceleration(self, J: np.ndarray, err: np.ndarray) -> float:
+        """How fast [1/s^2] the arms can brake along the straight path that
+        closes the pose error `err`, as the path's fraction lambda (err =
+        the rest of the path): the least-norm joint motion that closes it,
+        dq = J^+ err, and each joint within its acceleration limit,
+        lambda'' <= min_i a_i / |dq_i|, with `BRAKE_MARGIN` left for the
+        posture's pull and the Jacobian's change along the way."""
+        try:
+            dq = J.T @ np.linalg.solve(J @ J.T, err)
+        except np.linalg.LinAlgError:
+            return 0.0
+        need = np.abs(dq)
+        if not np.isfinite(need).all() or need.max() <= 0.0:
+            return 0.0
+        return BRAKE_MARGIN * float(np.min(self.limits.a_max[need > 0] / need[need > 0]))
 
     def _velocity_bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The joint velocities from which the arm can still stop before its
