@@ -153,8 +153,10 @@ class RayPairs:
                      runtime_env={"env_vars": {**threads, "PYTHONPATH": path}}, log_to_driver=False,
                      configure_logging=False)
         self._ray = ray
-        # a worker process is replaced after runs_per_worker runs: what a run leaves behind in it (measured:
-        # 75 MB a run, 4.9 GB after 60 held-out runs in one worker) does not pile up over a long evaluation
+        # a worker process is replaced after runs_per_worker runs: a run's whole diagram stays alive in it
+        # (pydrake: a Python LeafSystem's bound-method event callbacks make a cycle through C++ that the
+        # collector cannot see, Drake #23930; measured 50-75 MB a run, 4.9 GB after 60 held-out runs),
+        # and that must not pile up over a long evaluation
         self._remote = ray.remote(num_cpus=1, max_retries=0, max_calls=self.runs_per_worker)(run_pair)
         return self
 
