@@ -97,6 +97,33 @@ def test_a_sequence_of_solves_repeats_exactly(sponge):
         assert ca == cb and np.array_equal(xa, xb)
 
 
+def test_a_model_of_another_material_from_a_sibling_is_the_constructors_to_the_bit(sponge):
+    """`with_material` (an identified nu's model, built from the estimator's
+    own) shares what does not depend on the material and gives the same
+    solves and sensitivities, bit for bit, as a model built from scratch;
+    the first model is left as it was."""
+    m, g, H = sponge
+    base = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3, mass_density=30.0, gravity=[0, 0, -9.81])
+    Xr = g.X_WG["right"]
+    X = RigidTransform(RollPitchYaw(0.1, 0.05, 0).ToRotationMatrix() @ Xr.rotation(), Xr.translation() + [0.01, 0, 0])
+    x_base, _ = base.solve(*_targets(m, g, H, g.X_WG["left"], X))  # the base has its patterns and factors now
+    sibling = base.with_material(1.2e5, 0.42)
+    fresh = CorotatedFem(m.nodes, m.tets, 1.2e5, 0.42, mass_density=30.0, gravity=[0, 0, -9.81])
+    assert sibling._patterns is base._patterns  # the mesh's, made once
+    assert np.array_equal(sibling.Ke, fresh.Ke) and np.array_equal(sibling.f_ext, fresh.f_ext)
+    for fem in (sibling, fresh):
+        fem.x, _ = fem.solve(*_targets(m, g, H, g.X_WG["left"], X))
+        fem.G = fem.sensitivities(fem.x, np.concatenate([H["left"], H["right"]]), None,
+                                  np.eye(3 * m.num_nodes)[:, :4], material=True)
+    assert np.array_equal(sibling.x, fresh.x) and np.array_equal(sibling.G, fresh.G)
+    assert not np.allclose(sibling.x, x_base, atol=1e-4)  # another material, another shape
+    assert (base.lam, base.mu, base.poissons_ratio) != (sibling.lam, sibling.mu, sibling.poissons_ratio)
+    x_again, _ = base.solve(*_targets(m, g, H, g.X_WG["left"], X))
+    assert np.allclose(x_again, x_base, atol=1e-6)
+    with pytest.raises(FemError, match="material"):
+        base.with_material(1e5, 0.5)
+
+
 def test_a_preconditioner_is_refreshed_once_its_drift_pays_for_it():
     import scipy.sparse as sp
 

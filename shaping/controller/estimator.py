@@ -393,8 +393,7 @@ class FemShapeEstimator(LeafSystem):
         if fem is None:
             if len(self._fems) > 8:
                 self._fems.pop(next(k for k in self._fems if self._fems[k] is not self.fem))
-            fem = CorotatedFem(self.mesh.nodes, self.mesh.tets, E, nu, self.material.mass_density,
-                               gravity=[0, 0, -9.81] if self.gravity else None)
+            fem = self.fem.with_material(E, nu)  # the mesh's part shared with the estimator's own model
             self._fems[(E, nu)] = fem
             self._misses += 1
         return fem

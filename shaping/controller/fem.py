@@ -201,15 +201,7 @@ class CorotatedFem:
         g[:, 1:, :] = self.Dm_inv  # row k of Dm^-1 is grad N_k
         g[:, 0, :] = -self.Dm_inv.sum(axis=1)
         self.grads = g
-        V = self.vol[:, None, None, None, None]
-        eye = np.eye(3)
-        ga = g[:, :, None, :, None]  # a, i
-        gb = g[:, None, :, None, :]  # b, j
-        K = V * (self.lam * ga * gb + self.mu * (g[:, None, :, :, None] * g[:, :, None, None, :]))
-        dot = np.einsum("mai,mbi->mab", g, g)
-        K = K + V * self.mu * dot[:, :, :, None, None] * eye
-        # (m, a, b, i, j) -> (m, 3a+i, 3b+j)
-        self.Ke = K.transpose(0, 1, 3, 2, 4).reshape(len(tets), 12, 12)
+        self.Ke = self._element_stiffness()
         self.dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
         rows = np.repeat(self.dofs, 12, axis=1).ravel()
         cols = np.tile(self.dofs, (1, 12)).ravel()
@@ -223,6 +215,36 @@ class CorotatedFem:
             self.f_ext = (nodal[:, None] * np.asarray(gravity, float)[None, :]).ravel()
         self._rest_factors: dict = {}
         self._node_vol = np.bincount(tets.ravel(), weights=np.repeat(np.abs(self.vol), 4), minlength=self.n)
+
+    def _element_stiffness(self) -> np.ndarray:
+        """The elements' rest stiffness (m, 12, 12) at this model's Lame parameters."""
+        g = self.grads
+        V = self.vol[:, None, None, None, None]
+        eye = np.eye(3)
+        ga = g[:, :, None, :, None]  # a, i
+        gb = g[:, None, :, None, :]  # b, j
+        K = V * (self.lam * ga * gb + self.mu * (g[:, None, :, :, None] * g[:, :, None, None, :]))
+        dot = np.einsum("mai,mbi->mab", g, g)
+        K = K + V * self.mu * dot[:, :, :, None, None] * eye
+        # (m, a, b, i, j) -> (m, 3a+i, 3b+j)
+        return K.transpose(0, 1, 3, 2, 4).reshape(len(self.tets), 12, 12)
+
+    def with_material(self, youngs_modulus: float, poissons_ratio: float) -> "CorotatedFem":
+        """The same mesh, density and gravity with another E and nu: what
+        does not depend on the material (the shape functions, volumes, loads,
+        the stiffness's sparsity patterns, which take 11 ms a fixed set at
+        565 nodes) is shared, not made again; the model is the one the
+        constructor makes (the same numbers, to the bit)."""
+        if not youngs_modulus > 0 or not -1 < poissons_ratio < 0.5:
+            raise FemError("material needs E > 0 and -1 < nu < 0.5")
+        other = object.__new__(CorotatedFem)
+        other.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_pre", "_sens_factor")})
+        other.lam, other.mu = lame(youngs_modulus, poissons_ratio)
+        other._nu = float(poissons_ratio)
+        other.youngs_modulus, other.poissons_ratio = youngs_modulus, poissons_ratio
+        other.Ke = other._element_stiffness()
+        other._rest_factors = {}  # the factors are the material's; the patterns (a shared dict) are the mesh's
+        return other
 
     def internal_forces(self, x: np.ndarray) -> np.ndarray:
         """Elastic forces on the nodes (3n), the negative of the residual."""
