@@ -13,6 +13,7 @@ estimator and correction):
 | perception | `CameraPerception`: segmentation, back-projection, voxel grid |
 | fem | `GripperPoses` + `FemShapeEstimator`: the corrected model at the measured poses |
 | correction | `CloudCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
+| sigma | the corrected model's sigma_e (`model_sigma`), read as the servo reads it: where e is under twice the threshold |
 | servo | PCA of the window, L^-1, the pose step (`servo.control_step`) |
 | qp | one `DualArmDiffIk` tick toward the new goal |
 
@@ -48,7 +49,7 @@ from provenance import provenance
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-STAGES = ("perception", "fem", "correction", "servo", "qp")
+STAGES = ("perception", "fem", "correction", "sigma", "servo", "qp")
 
 
 def _busy():
@@ -156,6 +157,9 @@ def replay(scenario, frames, repeats: int = 1):
             memory = icp.GetOutputPort("memory").Eval(c_icp)
             obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
             obs.GetOutputPort("observed_error").Eval(c_obs)
+            t3a = time.perf_counter()
+            if np.linalg.norm(s.target_mesh.ravel() - m) < 2.0 * cfg.error_threshold:  # the servo reads it here
+                icp.GetOutputPort("model_sigma").Eval(c_icp)
             t3 = time.perf_counter()
             window.push(m, X)  # the loop slides the window on every measured shape
             p, L_inv = window.model(cfg.num_features)
@@ -165,7 +169,7 @@ def replay(scenario, frames, repeats: int = 1):
             t4 = time.perf_counter()
             s.diffik.step(np.concatenate(q), np.zeros(14), goal, 0)
             t5 = time.perf_counter()
-            for k, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
+            for k, a, b in zip(STAGES, (t0, t1, t2, t3a, t3, t4), (t1, t2, t3a, t3, t4, t5)):
                 times[k].append(1e3 * (b - a))
     return times, s.cell.model_mesh.num_nodes
 

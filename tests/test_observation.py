@@ -179,6 +179,8 @@ def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_c
         x, state = r.x, r.state
     err, sigma = np.linalg.norm(x - truth), fit.uncertainty(x, cloud, X, state, est.fem_for)
     assert err <= sigma <= 3 * err, (err, sigma)
+    # the fit's own residuals at its x (what the correction hands on) give the same sigma, bit for bit
+    assert fit.uncertainty(x, cloud, X, state, est.fem_for, r.at_x) == sigma
 
     def views(station, estimator, smp):
         X_ = apply_pose_step(forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(),

@@ -117,6 +117,9 @@ class FitResult:
     explained: bool = True  # the fit's systematic residual is under max_unexplained
     # each fitted cloud point's distance to the nearest surface sample at x (the fitness, eq. 10, from them)
     nearest_distance: np.ndarray | None = None
+    # what the fit last found at x, for `uncertainty` at the same x (no second search): the
+    # residuals, each point's sample and its normal, and the points' neighbours in the cloud
+    at_x: tuple | None = None
 
 
 def surface_map(mesh: ObjectMesh, tri_of: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
@@ -248,7 +251,7 @@ class CloudFit:
         r, k, nrm, dist = self.residuals(x, cloud, surface)
         before, systematic, _ = systematic_residual(cloud, r, p.neighbours, idx=nb)
         if not force and systematic <= p.fire_level:
-            return FitResult(x, state, False, before, before, False, nearest_distance=dist)
+            return FitResult(x, state, False, before, before, False, nearest_distance=dist, at_x=(r, k, nrm, nb))
         n = self.mesh.num_nodes
         a, u, v = self._frame(X_WG)
         best_x, best_state, best_cost = x, state, self._cost(r, p)
@@ -330,11 +333,12 @@ class CloudFit:
                 break
         if res_cur is None or best_x is not cur_x:
             res_cur = self.residuals(best_x, cloud)
-        r_best, d_best = res_cur[0], res_cur[3]
+        r_best, k_best, n_best, d_best = res_cur
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
-                         explained=systematic_after <= p.max_unexplained, nearest_distance=d_best)
+                         explained=systematic_after <= p.max_unexplained, nearest_distance=d_best,
+                         at_x=(r_best, k_best, n_best, nb))
 
 
     def _frame(self, X_WG: dict):
@@ -409,7 +413,7 @@ class CloudFit:
         return Prior
 
     def uncertainty(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
-                    fem_for: Callable[[ShapeCorrection], CorotatedFem]) -> float:
+                    fem_for: Callable[[ShapeCorrection], CorotatedFem], at_x: tuple | None = None) -> float:
         """sigma_e [m]: the expected size, in eq. 28's norm (all 3n
         coordinates), of the corrected model's error x_true - x that the
         fit's parameters leave, hidden side included (DESIGN "bounded
@@ -425,7 +429,10 @@ class CloudFit:
         ``systematic_residual``) plus the systematic part, correlated over
         `neighbours` points (counted once per neighbourhood). What the
         camera cannot see (the far side's loads, a round rod's twist and
-        slide along its axis) keeps its prior, and sigma_e says so."""
+        slide along its axis) keeps its prior, and sigma_e says so.
+
+        `at_x`: the fit's own residuals at this x and cloud (`FitResult.at_x`),
+        the same numbers a search here would find."""
         p = self.params
         if len(cloud) > p.max_points:
             cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
@@ -433,9 +440,13 @@ class CloudFit:
         fem = fem_for(state.correction())
         G, scale, nl, _ = self._design(x, fem, a, u, v, "all", state.nu_estimate)
         Gs = G * scale
-        r, k, nrm, _ = self.residuals(x, cloud)
+        if at_x is not None:
+            r, k, nrm, nb = at_x
+        else:
+            r, k, nrm, _ = self.residuals(x, cloud)
+            nb = neighbours(cloud, p.neighbours)
         J = self._jacobian(Gs, k, nrm)
-        _, systematic, noise = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))
+        _, systematic, noise = systematic_residual(cloud, r, p.neighbours, idx=nb)
         var = max(noise, p.point_noise * 0.25) ** 2 + p.neighbours * systematic ** 2
         w = self._huber_weights(r, np.sqrt(var), p)
         A = (J * w[:, None]).T @ J / var + self._prior(Gs, nl, p.identify_material)
