@@ -4,6 +4,7 @@ every `controller.method` and the camera-off row on the same tasks, through
 
     python benchmarks/baselines.py [--suites table4 heldout goals] [--count 10]
         [--methods default model_jacobian broyden open_loop camera_off] [--workers 2]
+    python benchmarks/baselines.py --markdown goals     # an entry's README table, from the JSON
 
 `--count` is the held-out tasks (or goal shapes, `goals`) per object kind
 (sponge, thin convoluted foam, noodle; the 100-goal protocol is `--count
@@ -43,6 +44,31 @@ def table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def markdown(summary: dict) -> str:
+    """The README's table of one suite's summary: per method, true / claimed /
+    false successes, Yu et al.'s sustained successes, the final true error's
+    median and p90, median iterations and task time over the kinematic
+    bound, and true / claimed / false per object kind."""
+    methods = summary["methods"]
+    objects = list(dict.fromkeys(o for s in methods.values() for o in s["by_object"]))
+
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    head = ["method", "tasks", "true / claimed / false", "sustained", "median e", "p90 e", "iterations", "time x",
+            *objects]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for m, s in methods.items():
+        name = "`default` (pca_servo)" if m == "default" else f"`{m}`"
+        per = [f"{o['true_success']} / {o['claimed']} / {o['false_successes']}" if o else "-"
+               for o in (s["by_object"].get(k) for k in objects)]
+        lines.append("| " + " | ".join([
+            name, str(s["tasks"]), f"{s['true_success']} / {s['claimed']} / {s['false_successes']}",
+            str(s["sustained_success"]), f(s["final_true_error_median_m"], ".3f"), f(s["final_true_error_p90_m"], ".3f"),
+            f(s["iterations_median"], ".0f"), f(s["task_time_ratio_median"], ".2f"), *per]) + " |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", nargs="+", default=["table4", "heldout"])
@@ -52,7 +78,16 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", default=str(HERE / "results" / "baselines.json"))
+    ap.add_argument("--markdown", metavar="ENTRY", default=None,
+                    help="print ENTRY's table (a suite of --out, e.g. heldout100) as the README has it; run nothing")
     args = ap.parse_args()
+    if args.markdown:
+        entry = json.loads(Path(args.out).read_text())["suites"].get(args.markdown)
+        if entry is None:
+            print(f"error: {args.out} has no entry {args.markdown!r}", file=sys.stderr)
+            return 2
+        print(markdown(entry))
+        return 0
     old = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
     out = {"provenance": provenance(), "suites": old.get("suites", {})}
     for entry in out["suites"].values():  # a suite from before each kept its own: the file's then

@@ -182,3 +182,23 @@ def test_a_goal_task_is_taught_once_per_machine_then_shaped_to(tmp_path, monkeyp
     assert "error" not in row, row.get("error")
     assert row["suite"] == "goals" and row["task"] == sponge.name and row["final_true_error_m"] is not None
     assert not row["success"] or row["true_success"]  # never a false claim
+
+
+def test_the_readme_table_is_the_summarys_counts():
+    """benchmarks/baselines.py --markdown: the README's table of a suite,
+    made from the summary the evaluation wrote (no figure typed by hand)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from baselines import markdown
+
+    def row(task, obj, method, success, true_success, e):
+        return {"suite": "s", "task": task, "object": obj, "method": method, "success": success,
+                "true_success": true_success, "true_success_sustained": true_success, "final_true_error_m": e,
+                "iterations": 3, "task_time_ratio": 2.0}
+
+    rows = [row("a", "sponge", "default", True, True, 0.01), row("b", "foam_noodle", "default", False, True, 0.03),
+            row("a", "sponge", "open_loop", True, False, 0.06), row("b", "foam_noodle", "open_loop", False, False, 0.2)]
+    lines = markdown(summarize(rows)).splitlines()
+    assert lines[0].split(" | ")[-2:] == ["sponge", "foam_noodle |"]
+    assert lines[2] == ("| `default` (pca_servo) | 2 | 2 / 1 / 0 | 2 | 0.020 | 0.028 | 3 | 2.00 | 1 / 1 / 0 | "
+                        "1 / 0 / 0 |")
+    assert lines[3].startswith("| `open_loop` | 2 | 0 / 1 / 1 |")
