@@ -87,27 +87,18 @@ def stacked_jacobian(plant: MultibodyPlant, context) -> np.ndarray:
 
 
 def desired_velocity(err: np.ndarray, dt: float, max_speed: float, max_angular_speed: float,
-                     max_acceleration: float | None = None, max_angular_acceleration: float | None = None,
-                     path_acceleration: float | None = None) -> np.ndarray:
+                     path_acceleration: float) -> np.ndarray:
     """err / dt, scaled down uniformly so that no gripper exceeds the speeds,
-    nor the speed from which it can still stop at the goal (sqrt(2 a d), a
-    trapezoidal profile): the arms arrive without overshoot. The braking
-    acceleration is the joints' own along the path (`path_acceleration`
-    [1/s^2], of the path's fraction: `DualArmDiffIk.path_acceleration`),
-    and/or fixed gripper accelerations [m/s^2, rad/s^2]."""
+    nor the speed from which the joints can still stop at the goal
+    (sqrt(2 a d), a trapezoidal profile): the arms arrive without overshoot.
+    `path_acceleration` [1/s^2] is the joints' braking along the path, of
+    the path's fraction (`DualArmDiffIk.path_acceleration`)."""
     V = err / dt
-    d_lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12]))
-    d_ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9]))
-    cap_lin, cap_ang = max_speed, max_angular_speed
-    if max_acceleration is not None:
-        cap_lin = min(cap_lin, np.sqrt(2 * max_acceleration * d_lin))
-    if max_angular_acceleration is not None:
-        cap_ang = min(cap_ang, np.sqrt(2 * max_angular_acceleration * d_ang))
-    lin, ang = d_lin / dt, d_ang / dt
-    scale = min(1.0, cap_lin / lin if lin > 0 else np.inf, cap_ang / ang if ang > 0 else np.inf)
-    if path_acceleration is not None:  # the rest of the path is err itself: lambda' <= sqrt(2 A (1 - 0))
-        scale = min(scale, dt * np.sqrt(2.0 * max(path_acceleration, 0.0)))
-    return V * scale
+    lin = max(np.linalg.norm(err[3:6]), np.linalg.norm(err[9:12])) / dt
+    ang = max(np.linalg.norm(err[0:3]), np.linalg.norm(err[6:9])) / dt
+    scale = min(1.0, max_speed / lin if lin > 0 else np.inf, max_angular_speed / ang if ang > 0 else np.inf)
+    # the rest of the path is err itself: lambda' <= sqrt(2 A (1 - 0))
+    return V * min(scale, dt * np.sqrt(2.0 * max(path_acceleration, 0.0)))
 
 
 def keep_clear(err: np.ndarray, X_cur: dict, obstacles, clearance: float) -> tuple[np.ndarray, bool]:
@@ -287,8 +278,7 @@ class DualArmDiffIk(LeafSystem):
         if at_goal and np.abs(v).max() < REST_SPEED:  # at the goal, or as near as the obstacles let it come
             return np.zeros_like(v), STUCK if blocked else REACHED, 0
         J = stacked_jacobian(self._plant, self._ctx)
-        V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed,
-                             path_acceleration=self.path_acceleration(J, err))
+        V = desired_velocity(err, self.period, self.max_speed, self.max_angular_speed, self.path_acceleration(J, err))
         bounds = self._velocity_bounds(q)  # the QP plans within what can still stop before the limits
         self._params.set_joint_velocity_limits(bounds)
         self._hold_params.set_joint_velocity_limits(bounds)
