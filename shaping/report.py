@@ -56,6 +56,7 @@ class ShapingReport:
     iterations_blind: int
     model_explained: list
     material_changed: list  # the fit switched the model's nu at this iteration (no convergence there)
+    remeasured: list  # ... and the claim was otherwise met: the arms held, the shape measured again
     nu_estimate: list
     fit_residual_m: list
     # the corrected model's uncertainty in e's norm, per iteration (NaN: not read, no claim in reach, or no

@@ -338,7 +338,10 @@ def test_no_success_while_the_camera_contradicts_the_model():
 def test_no_success_on_the_measurement_that_re_identified_the_material():
     """The model's e and the camera both say the target is met, but the fit
     switched the model's nu on this measurement: the claim waits for a
-    model that has settled (the next measurement, unchanged)."""
+    model that has settled. The first such measurement is repeated where
+    the arms are (they hold: no step, no iteration); a material that
+    changes again on the repeat gets a step as before; an unchanged one
+    is claimed."""
     from shaping.controller.diffik import REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0)
@@ -346,6 +349,8 @@ def test_no_success_on_the_measurement_that_re_identified_the_material():
     servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
     ctx = servo.CreateDefaultContext()
     m, vm = predict(X0)  # already at the target: e = 0
+    goal0 = servo.GetOutputPort("X_WG_goal_left").Eval(ctx)
+    phases = []
     for changed in (True, True, False):
         _fix(servo, ctx, m, vm, X0, REACHED)
         servo.GetInputPort("observed_error").FixValue(ctx, [0.001, 0.9, 500])
@@ -353,8 +358,14 @@ def test_no_success_on_the_measurement_that_re_identified_the_material():
             1.0, 0, VisionStatus.FITTED, 0.4, 0.0005, True, changed)))
         _tick(servo, ctx)
         st = servo.GetOutputPort("servo_state").Eval(ctx)
-        assert (st.phase == "stopped") == (not changed), (changed, st.phase, st.stop_reason)
+        phases.append((st.phase, st.iteration, st.commanded_step is None))
+    # the repeat: settling again at the same goal, no step commanded, no iteration counted
+    assert phases[0] == ("settling", 0, True), phases
+    assert servo.GetOutputPort("X_WG_goal_left").Eval(ctx).IsExactlyEqualTo(goal0)
+    # changed again on the repeat: no second hold, a step (an iteration) as before
+    assert phases[1][0] == "moving" and phases[1][1] == 1 and not phases[1][2], phases
     assert st.stop_reason == "converged" and st.log.material_changed == [True, True, False]
+    assert st.log.remeasured == [True, False, False]
 
 
 def test_the_shape_is_measured_once_the_grippers_have_come_to_rest():

@@ -199,6 +199,9 @@ class ServoLog:
     blind: list = dataclasses.field(default_factory=list)  # the camera saw nothing this iteration
     model_explained: list = dataclasses.field(default_factory=list)  # the corrected model explains the cloud
     material_changed: list = dataclasses.field(default_factory=list)  # the fit switched the model's nu here
+    # the measurement met the target but for a material just re-identified: the arms held and the
+    # shape was measured again at the same poses (no step followed it)
+    remeasured: list = dataclasses.field(default_factory=list)
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
@@ -243,6 +246,9 @@ class ServoState:
     # bound e + k sigma_e among them, and how many since it last improved
     best_bound: float = float("inf")
     unconfirmed_run: int = 0
+    # the last measurement was held for a re-measurement at the same poses (a material re-identified
+    # where the claim was otherwise met): one in a row at most, then a step as usual
+    holding_to_remeasure: bool = False
     # what the method keeps from step to step (the Broyden servo's interaction matrix); replaced, never
     # changed in place (a state is copied shallowly at each tick)
     method_state: object = None
@@ -306,7 +312,9 @@ class ShapeServo(LeafSystem):
     explains the cloud (shape_quality's `explained`: a model the camera
     contradicts says nothing with its e) AND the model's material was not
     re-identified at this measurement (shape_quality's `material_changed`:
-    the claim waits one step for a settled model); an iteration without a cloud cannot converge,
+    where that alone stands in the claim's way, the arms hold and the shape
+    is measured again at the same poses, once; the log's `remeasured`
+    marks it); an iteration without a cloud cannot converge,
     and `max_blind` of them in a row stop it (`no_observation`). Without
     `observe` (camera off) e under the threshold stops it as
     `model_converged`, never `converged`. With the
@@ -537,12 +545,20 @@ class ShapeServo(LeafSystem):
         # a settled estimate. (Table 4's sponge_5, with interpolation_steps 2,
         # stopped at true e 0.040 on the iteration its nu went 0.365 -> 0.415,
         # its e 6 mm optimistic; one step later the object was at 0.029.)
-        observed_ok = (seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
-                       and not q.material_changed)
+        seen_at_target = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
+        observed_ok = seen_at_target and not q.material_changed
         # the model's uncertainty, where a claim is in reach (it costs a linearisation of the fit)
         sigma = sigma_of() if (sigma_of is not None and e < 2.0 * cfg.error_threshold) else np.nan
         st.log.sigma_e_m.append(sigma)
-        if claim_in_reach(e, sigma, cfg):
+        in_reach = claim_in_reach(e, sigma, cfg)
+        # everything but the material says the target is met: the re-identified model is tested by a
+        # second measurement where the arms are, not by a step away from the target (Table 4's
+        # sponge_3 ended 2 mm worse with the camera than without it when the claim waited a step)
+        remeasure = (self._observe and in_reach and seen_at_target and q.material_changed
+                     and not st.holding_to_remeasure)
+        st.log.remeasured.append(bool(remeasure))
+        st.holding_to_remeasure = bool(remeasure)
+        if in_reach:
             if not self._observe:
                 return self._stop_settled(st, StopReason.MODEL_CONVERGED)
             if observed_ok:
@@ -560,6 +576,10 @@ class ShapeServo(LeafSystem):
             return self._stop_settled(st, StopReason.NO_OBSERVATION)
         if vm.max() > limit:
             return self._stop_settled(st, StopReason.STRESS_LIMIT)
+        if remeasure:  # the arms hold at their goal and settle again: no step, no iteration
+            st.commanded_step = None
+            st.phase, st.t_phase, st.settle_last = "settling", t, dict(X)
+            return
         c = st.commanded_step
         if (c is not None and not st.motion_reached and fraction < 0.1 and remaining > 0.9
                 and max(np.abs(c[[0, 1, 2, 6, 7, 8]]).max() / 1e-3, np.abs(c[[3, 4, 5, 9, 10, 11]]).max() / 3.5e-3) > 1):
