@@ -504,3 +504,35 @@ def test_a_step_the_obstacle_check_refuses_stops_the_servo_with_its_words():
     assert len(asked) == 3 and st.iteration == 2  # two steps made, the third refused
     for s in SIDES:  # it holds the last goal it commanded, not the refused one
         np.testing.assert_allclose(st.goal[s].GetAsMatrix4(), X[s].GetAsMatrix4())
+
+
+def test_the_trust_region_starts_at_the_samples_size_grows_on_agreement_and_shrinks_on_surprise():
+    """The first step may be as large as the initial samples' perturbations
+    (the interaction matrix was measured from them), no smaller than the
+    bounds and no larger than max_step_scale; a clipped step that did what
+    was predicted doubles the scale, one that did under a quarter of it
+    halves it, and an unclipped or unpredicted step leaves it."""
+    from shaping.controller.stop_rules import MIN_STEP_SCALE, initial_step_scale, step_bounds, trust_region
+
+    cfg = ControllerConfig()  # samples 2 cm / 10 deg against bounds 1 cm / 3 deg: translation decides
+    assert initial_step_scale(cfg) == pytest.approx(2.0)
+    assert initial_step_scale(dataclasses.replace(cfg, sample_rotation_deg=4.5)) == pytest.approx(1.5)
+    assert initial_step_scale(dataclasses.replace(cfg, sample_translation=0.005)) == 1.0
+    assert initial_step_scale(dataclasses.replace(cfg, max_step_scale=1.0)) == 1.0
+    t, r = step_bounds(cfg, initial_step_scale(cfg))
+    assert t == pytest.approx(0.02) and np.degrees(r) == pytest.approx(6.0)
+    assert trust_region(2.0, 0.3, 0.2, 0.21, True, cfg) == (4.0, pytest.approx(0.9))
+    assert trust_region(4.0, 0.3, 0.2, 0.2, True, cfg)[0] == cfg.max_step_scale  # capped
+    assert trust_region(2.0, 0.3, 0.2, 0.21, False, cfg)[0] == 2.0  # it did not want more
+    assert trust_region(2.0, 0.3, 0.2, 0.32, True, cfg)[0] == 1.0  # e grew: halved
+    assert trust_region(MIN_STEP_SCALE, 0.3, 0.2, 0.32, True, cfg)[0] == MIN_STEP_SCALE
+    scale, agreement = trust_region(2.0, 0.3, float("nan"), 0.1, True, cfg)
+    assert scale == 2.0 and np.isnan(agreement)
+
+
+def test_a_servo_starts_its_trust_region_at_the_samples_size():
+    predict = _fake_predictor()
+    cfg = ControllerConfig(num_samples=15, sample_translation=0.015)
+    servo, _ = _servo(cfg, predict, np.r_[0.05, 0, 0, 0, 0, 0, 0, -0.05, 0, 0, 0, 0])
+    st = servo.GetOutputPort("servo_state").Eval(servo.CreateDefaultContext())
+    assert st.step_scale == pytest.approx(1.5)

@@ -399,7 +399,9 @@ class ControllerConfig:
     max_step_rotation_deg: float = 3.0
     # The trust region (servo.trust_region): the step bounds above grow up to this many times while the
     # steps do what the interaction matrix predicts, and shrink when they do not (never past 5 cm, 15 deg).
-    # 1: fixed bounds (the paper's)
+    # It starts at the initial samples' size (stop_rules.initial_step_scale: 2x by default); from 1x,
+    # shaping.yaml's median task time over the kinematic bound 2.03 -> 1.97, median true e 0.033 -> 0.031 m
+    # (benchmarks/task_time.py, with the re-measurement on a re-identified material). 1: fixed bounds (the paper's)
     max_step_scale: float = 4.0
     sample_translation: float = 0.02
     sample_rotation_deg: float = 10.0

@@ -32,7 +32,7 @@ from shaping.controller.estimator import NO_MEMORY, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
-from shaping.controller.stop_rules import claim_in_reach, predicted_error, shape_error, step_bounds, trust_region
+from shaping.controller.stop_rules import claim_in_reach, initial_step_scale, predicted_error, shape_error, step_bounds, trust_region
 
 # -- features and the inverse interaction matrix -------------------------------
 
@@ -376,7 +376,7 @@ class ShapeServo(LeafSystem):
         self._target = self.DeclareVectorInputPort("target_shape", n3)
         self._sigma = self.DeclareVectorInputPort("model_sigma", 1)
         init = ServoState(phase="stopped" if stop_reason else "measure", iteration=0, window=window,
-                          goal=dict(window.X_last), stop_reason=stop_reason)
+                          goal=dict(window.X_last), stop_reason=stop_reason, step_scale=initial_step_scale(cfg))
         self._state = self.DeclareAbstractState(AbstractValue.Make(init))
         self.DeclarePeriodicUnrestrictedUpdateEvent(cfg.diffik_period, 0.0, self._update)
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)  # one tick on demand (tests, stepping by hand)

@@ -4,7 +4,8 @@ what the servo measured:
 
 * `claim_in_reach`: the model's part of the stop test, e + k sigma_e under
   the threshold (the fixed margin for a model without a posterior);
-* the trust region on the pose step: `step_bounds` at a scale,
+* the trust region on the pose step: `initial_step_scale` (where it
+  starts: the initial samples' size), `step_bounds` at a scale,
   `predicted_error` (what the window's interaction matrix says a step will
   do) and `trust_region` (the next scale from what the step did).
 """
@@ -60,6 +61,18 @@ def trust_region(scale: float, e_before: float, e_predicted: float, e_now: float
     elif agreement < SHRINK_AGREEMENT:
         scale = max(0.5 * scale, min(MIN_STEP_SCALE, cfg.max_step_scale))
     return scale, float(agreement)
+
+
+def initial_step_scale(cfg: ControllerConfig) -> float:
+    """The trust region's first scale: the step bounds at the size of the
+    initial samples' perturbations (sample_translation, sample_rotation_deg),
+    whichever is the smaller multiple of its bound, at least 1 and at most
+    max_step_scale. The interaction matrix the first step uses was measured
+    from perturbations that large, so a first step of that size is within
+    what it has seen; the trust region then judges it as every later one."""
+    ratio = min(cfg.sample_translation / cfg.max_step_translation,
+                cfg.sample_rotation_deg / cfg.max_step_rotation_deg)
+    return float(min(max(1.0, ratio), cfg.max_step_scale))
 
 
 def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
