@@ -66,6 +66,9 @@ def _scenario(job: tuple, overlay: str):
     from shaping.closed_loop import build_shaping_diagram
 
     kind, name, model = job
+    # sigma_e read wherever e is under twice the threshold, not only where the camera's test passed:
+    # the calibration of k on every such iteration (no decision changes, only the log)
+    overlay = overlay_onto(overlay, "{controller: {sigma_every_iteration: true}}")
     extra = "{model_mesh: {from_camera: true}}" if model == "camera" else "{}"
     if kind == "table4":
         sc = load_scenario(ROOT / "diagrams" / "table4.yaml", name, overlay_onto(overlay, extra))

@@ -13,7 +13,7 @@ estimator and correction):
 | perception | `CameraPerception`: segmentation, back-projection, voxel grid |
 | fem | `GripperPoses` + `FemShapeEstimator`: the corrected model at the measured poses |
 | correction | `CloudCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
-| sigma | the corrected model's sigma_e (`model_sigma`), read as the servo reads it: where e is under twice the threshold |
+| sigma | the corrected model's sigma_e (`model_sigma`), read as the servo reads it: where e is under twice the threshold and the camera's test passed |
 | servo | PCA of the window, L^-1, the pose step (`servo.control_step`) |
 | qp | one `DualArmDiffIk` tick toward the new goal |
 
@@ -152,13 +152,15 @@ def replay(scenario, frames, repeats: int = 1):
                 icp.GetInputPort("memory").FixValue(c_icp, memory)
             icp.GetInputPort("correction_applied").FixValue(c_icp, applied)
             m = np.asarray(icp.GetOutputPort("corrected_positions").Eval(c_icp)).ravel()
-            icp.GetOutputPort("quality").Eval(c_icp)
+            quality = icp.GetOutputPort("quality").Eval(c_icp)
             icp.GetOutputPort("von_mises_element").Eval(c_icp)
             memory = icp.GetOutputPort("memory").Eval(c_icp)
             obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
-            obs.GetOutputPort("observed_error").Eval(c_obs)
+            rms, coverage, _ = obs.GetOutputPort("observed_error").Eval(c_obs)
             t3a = time.perf_counter()
-            if np.linalg.norm(s.target_mesh.ravel() - m) < 2.0 * cfg.error_threshold:  # the servo reads it here
+            # the servo reads sigma_e where it can decide: e under twice the threshold and the camera's test passed
+            passed = rms <= s.servo.observed_threshold and coverage >= scenario.vision.min_coverage and quality.explained
+            if np.linalg.norm(s.target_mesh.ravel() - m) < 2.0 * cfg.error_threshold and passed:
                 icp.GetOutputPort("model_sigma").Eval(c_icp)
             t3 = time.perf_counter()
             window.push(m, X)  # the loop slides the window on every measured shape

@@ -536,3 +536,35 @@ def test_a_servo_starts_its_trust_region_at_the_samples_size():
     servo, _ = _servo(cfg, predict, np.r_[0.05, 0, 0, 0, 0, 0, 0, -0.05, 0, 0, 0, 0])
     st = servo.GetOutputPort("servo_state").Eval(servo.CreateDefaultContext())
     assert st.step_scale == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("every", [False, True])
+def test_sigma_e_is_read_only_where_it_can_decide(every):
+    """sigma_e costs a linearisation of the fit: the servo reads it where e
+    is under twice the threshold and the camera's test passed (the claim
+    and `unconfirmed` both need that), and, with sigma_every_iteration (the
+    claims benchmark's calibration), wherever e is that low. The decisions
+    are the same either way: a camera that disagrees claims nothing."""
+    from shaping.controller.diffik import REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0, sigma_every_iteration=every)
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.zeros(12), observe=True, observed_threshold=0.002)
+    ctx = servo.CreateDefaultContext()
+    m, vm = predict(X0)  # at the target: e = 0
+    servo.GetInputPort("model_sigma").FixValue(ctx, [1e-4])
+    for rms in (0.005, 0.001):  # the camera's test fails, then passes
+        _fix(servo, ctx, m, vm, X0, REACHED)
+        servo.GetInputPort("observed_error").FixValue(ctx, [rms, 0.9, 500])
+        servo.GetInputPort("shape_quality").FixValue(ctx, AbstractValue.Make(ShapeQuality(
+            1.0, 0, VisionStatus.FITTED, 0.3, 0.0005, True)))
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        if st.phase == "moving":  # the step it made: the arms are back at X0 for the test (e stays 0)
+            _fix(servo, ctx, m, vm, X0, REACHED)
+            _tick(servo, ctx)
+            st = servo.GetOutputPort("servo_state").Eval(ctx)
+    first, last = st.log.sigma_e_m[0], st.log.sigma_e_m[-1]
+    assert (first == pytest.approx(1e-4)) if every else np.isnan(first)
+    assert last == pytest.approx(1e-4)
+    assert st.stop_reason == "converged" and not st.log.observed_error_m[0] <= 0.002

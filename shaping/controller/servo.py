@@ -547,8 +547,10 @@ class ShapeServo(LeafSystem):
         # its e 6 mm optimistic; one step later the object was at 0.029.)
         seen_at_target = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
         observed_ok = seen_at_target and not q.material_changed
-        # the model's uncertainty, where a claim is in reach (it costs a linearisation of the fit)
-        sigma = sigma_of() if (sigma_of is not None and e < 2.0 * cfg.error_threshold) else np.nan
+        # the model's uncertainty (it costs a linearisation of the fit), where it can decide: a claim
+        # in reach and the camera's test passed (both the claim and `unconfirmed` need that)
+        read = e < 2.0 * cfg.error_threshold and (seen_at_target or not self._observe or cfg.sigma_every_iteration)
+        sigma = sigma_of() if (sigma_of is not None and read) else np.nan
         st.log.sigma_e_m.append(sigma)
         in_reach = claim_in_reach(e, sigma, cfg)
         # everything but the material says the target is met: the re-identified model is tested by a
