@@ -228,3 +228,31 @@ def test_bad_setups_give_clear_errors(sponge):
         CorotatedFem(m.nodes, bad, 2.5e6, 0.3)
     with pytest.raises(FemError, match="material"):
         CorotatedFem(m.nodes, m.tets, 2.5e6, 0.5)
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_pcg_is_scipys_cg_to_the_bit(warm):
+    """The Newton solve's CG (`fem.pcg`) makes SciPy's iteration without its
+    wrappers: on an SPD system with a preconditioner, from zero and from a
+    start, the same iterate to the bit and the same iteration count."""
+    import scipy.sparse.linalg as spla
+
+    from shaping.controller.fem import pcg
+
+    rng = np.random.default_rng(3)
+    n = 60
+    Q = rng.normal(size=(n, n))
+    A = Q @ Q.T + n * np.eye(n)
+    Minv = np.diag(1.0 / np.diag(A))
+    b = rng.normal(size=n)
+    x0 = rng.normal(size=n) * 0.1 if warm else None
+    for rtol, maxiter in ((1e-3, 200), (1e-12, 5), (0.5, 200)):
+        count = [0]
+        ref, _ = spla.cg(spla.LinearOperator((n, n), matvec=lambda v: A @ v), b, x0=x0, rtol=rtol, atol=0.0,
+                         maxiter=maxiter, M=spla.LinearOperator((n, n), matvec=lambda v: Minv @ v),
+                         callback=lambda _: count.__setitem__(0, count[0] + 1))
+        x, its = pcg(lambda v: A @ v, lambda v: Minv @ v, b, x0, rtol, maxiter)
+        np.testing.assert_array_equal(x, ref)
+        assert its == count[0]
+    x, its = pcg(lambda v: A @ v, lambda v: Minv @ v, np.zeros(n), None, 1e-3, 10)
+    assert its == 0 and not x.any()

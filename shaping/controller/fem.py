@@ -102,6 +102,42 @@ def von_mises(sigma: np.ndarray) -> np.ndarray:
 _FACTORS: "weakref.WeakSet[SpdFactor]" = weakref.WeakSet()
 
 
+def pcg(matvec, psolve, b: np.ndarray, x0: np.ndarray | None, rtol: float, maxiter: int) -> tuple[np.ndarray, int]:
+    """Preconditioned conjugate gradients for an SPD operator: SciPy's
+    `scipy.sparse.linalg.cg` iteration, operation for operation (the same
+    numbers to the bit; tests/test_fem.py compares them), without its
+    LinearOperator wrappers. Those cost the Newton solve 2-3 ms a control
+    step at 565 nodes: each wrapper applies its operator once to a zero
+    vector to learn its dtype (a whole Hessian product and a factor solve
+    per CG call), and every product passes through several Python layers.
+    Stops when ||b - A x|| < rtol ||b||; returns (x, iterations made)."""
+    b = np.asarray(b, float)
+    x = np.zeros_like(b) if x0 is None else np.array(x0, float)
+    bnrm2 = np.linalg.norm(b)
+    if bnrm2 == 0:
+        return b, 0
+    atol = rtol * float(bnrm2)
+    r = b - matvec(x) if x.any() else b.copy()
+    rho_prev, p = None, None
+    for iteration in range(maxiter):
+        if np.linalg.norm(r) < atol:
+            return x, iteration
+        z = psolve(r)
+        rho_cur = np.dot(r, z)
+        if iteration > 0:
+            p *= rho_cur / rho_prev
+            p += z
+        else:
+            p = np.empty_like(r)
+            p[:] = z[:]
+        q = matvec(p)
+        alpha = rho_cur / np.dot(p, q)
+        x += alpha * p
+        r -= alpha * q
+        rho_prev = rho_cur
+    return x, maxiter
+
+
 @atexit.register
 def _release_factors() -> None:
     """Frees the CHOLMOD factors still held at exit (in caches, in systems of
@@ -426,15 +462,10 @@ class CorotatedFem:
                 full[free] = v
                 return self._hessian_vector(state, full, hv, exact)[free]
 
-            count = [0]
-            delta, _ = spla.cg(
-                spla.LinearOperator((nf, nf), matvec=matvec), -rF, x0=d0, rtol=rtol, atol=0.0, maxiter=200,
-                M=spla.LinearOperator((nf, nf), matvec=lu.solve),
-                callback=lambda _: count.__setitem__(0, count[0] + 1),
-            )
-            cg_total += count[0]
+            delta, count = pcg(matvec, lu.solve, -rF, d0, rtol, 200)
+            cg_total += count
             # drifted from the tangent: refresh it (judged on the tight solves; a loose one from d0 takes 1-2)
-            if d0 is None and lu.drifted(count[0]):
+            if d0 is None and lu.drifted(count):
                 lu = self._tangent_factor(state[0], fixed_dofs, at=xf)
                 self._pre = (key, lu)
             if not np.isfinite(delta).all():
