@@ -150,6 +150,8 @@ def progress_line(log, i: int, true_error: float | None, sim_time: float) -> str
     if true_error is not None:
         parts.append(f"(sim truth e {true_error:.4f} m)")
     parts.append(f"t {sim_time:.1f} s")
+    if i < len(getattr(log, "remeasured", [])) and log.remeasured[i]:
+        parts.append("(material re-identified: measured again in place)")
     return "  ".join(parts)
 
 

@@ -35,16 +35,17 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the camera corrects) and is a few millimetres per node.
     assert r["final_true_error_m"] < 0.3 * r["true_error_m"][0]
     assert r["final_true_rms_m"] < 0.004
-    assert len(r["true_error_m"]) == len(r["estimated_error_m"]) == r["iterations"] + 1
+    measurements = r["iterations"] + 1 + sum(r["remeasured"])  # a material confirmed in place adds one
+    assert len(r["true_error_m"]) == len(r["estimated_error_m"]) == measurements
     # the errors fell steadily and every step was made by the arms
     assert all(b < a + 1e-3 for a, b in zip(r["estimated_error_m"], r["estimated_error_m"][1:]))
-    assert min(r["step_fraction"][1:]) > 0.8
+    assert min(f for f in r["step_fraction"][1:] if f == f) > 0.8  # (NaN after a measurement in place)
     t = r["timing_ms"]  # wall times: an iteration holds its shape reading and its servo step, a QP tick is short
     assert 0 < t["shape"]["median"] <= t["shape"]["p95"] < t["iteration"]["p95"] < 60_000
     assert 0 < t["servo"]["median"] < t["iteration"]["median"]
     assert 0 < t["diffik_tick"]["median"] < 100
     # the camera was in the loop: a fitness and a vision status every iteration
-    assert r["vision"] and len(r["icp_fitness"]) == r["iterations"] + 1
+    assert r["vision"] and len(r["icp_fitness"]) == measurements
     assert min(r["icp_fitness"]) > 0.8 and r["iterations_without_cloud"] == 0
     assert set(r["vision_status"]) <= {"aligned", "corrected", "kept", "icp_rejected", "fitted"}
     # the calibrated sim camera: the ICP transform stays small every iteration

@@ -26,14 +26,17 @@ def test_default_cli_shapes_the_sponge(tmp_path):
     for key in ("iterations", "estimated_error_m", "true_error_m", "final_true_error_m", "sim_time_s",
                 "wall_time_s", "timing_ms"):
         assert key in data
-    assert len(data["true_error_m"]) == data["iterations"] + 1
+    # one measurement before each step, one at the end, and one more where a just re-identified material
+    # was confirmed in place (`remeasured`)
+    measurements = data["iterations"] + 1 + sum(data["remeasured"])
+    assert len(data["true_error_m"]) == len(data["remeasured"]) == measurements
     import cv2
 
     img = cv2.imread(str(png))
     assert img is not None and img.shape == (480, 640, 3)
-    # one progress line per iteration, and the plots beside the report
+    # one progress line per measurement, and the plots beside the report
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("iteration")]
-    assert len(lines) == data["iterations"] + 1
+    assert len(lines) == measurements
     assert "e " in lines[-1] and "observed" in lines[-1] and "fitness" in lines[-1]
     plots = cv2.imread(str(report.with_suffix(".png")))
     assert plots is not None and plots.shape[1] > 600

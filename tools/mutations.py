@@ -90,8 +90,8 @@ MUTATIONS = (
         ("tests/test_closed_loop.py::test_a_stalled_run_never_claims_success",)),
     Mutation(
         "observed_gate_open", "no false success: the camera's verdict ignored (the observed-error gate forced open)",
-        (("shaping/controller/servo.py", "observed_ok = (seen and explained and obs[0] <= self._obs_thr",
-          "observed_ok = True or (seen and explained and obs[0] <= self._obs_thr"),),
+        (("shaping/controller/servo.py", "seen_at_target = seen and explained and obs[0] <= self._obs_thr",
+          "seen_at_target = True or seen and explained and obs[0] <= self._obs_thr"),),
         ("tests/test_servo.py::test_success_needs_the_camera_to_see_the_object_at_the_target",)),
     Mutation(
         "model_error_ignored", "no false success: the stop test's model-error condition always holds",
