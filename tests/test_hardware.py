@@ -476,9 +476,17 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     thread that waits for the physics' interpreter)."""
     from shaping.closed_loop import run_shaping
 
+    from lcm_cell import STATUS_TIMEOUT_S
+
     r = _rehearse("converge", tmp_path, busy=2)
-    gap = r["status_gap_s"]  # as the bus heard it; measured beside 4 busy processes: median 5.0 ms, max 23 ms
-    assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["max"] < 0.1, gap
+    # As the bus heard it, by a listener thread in the rehearsal's own process: beside 4 busy processes
+    # median 5.0 ms, max 23 ms; in a full test session (the other pytest worker's tests beside the two
+    # busy ones) p99 18 ms, and twice in a day a single gap of 121 and 154 ms: the listener's own
+    # time off the cores as much as the publisher's. The promise: 200 Hz for all but 1 % of the periods, and
+    # no gap the controller's status timeout would stop on.
+    gap = r["status_gap_s"]
+    assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["p99"] < 0.03, gap
+    assert gap["max"] < STATUS_TIMEOUT_S, gap
     rep = r["report"]
     assert r["controller_rc"] == 0, (r["controller_stderr"], _timeline(r))
     assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
