@@ -174,13 +174,31 @@ def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_c
     fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.0017))
     x, state = est.predict(X)[0], FitState.initial(5, 0.3)
     pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    first = None
     for _ in range(3):
         r = fit.fit(x, cloud, X, state, est.fem_for, pred)
+        first = first or r
         x, state = r.x, r.state
     err, sigma = np.linalg.norm(x - truth), fit.uncertainty(x, cloud, X, state, est.fem_for)
     assert err <= sigma <= 3 * err, (err, sigma)
     # the fit's own residuals at its x (what the correction hands on) give the same sigma, bit for bit
     assert fit.uncertainty(x, cloud, X, state, est.fem_for, r.at_x) == sigma
+    # a fit that switched the material on the way hands on no sensitivities (they are the old model's)
+    assert first.fired and first.state.nu_model != 0.3 and first.design is None
+    # one whose loads pass ran at the material it ends with hands on its last sensitivities (made a
+    # Gauss-Newton step from its x), which give the sigma of a new linearisation to 2 %: every
+    # parameter's column, nu's too (the loads pass leaves it zero, the material pass fills it)
+    # (the same cloud, the material held at the model's: both passes run)
+    for identify in (True, False):
+        f = CloudFit(st.model_mesh, est.holding, sampler, 0.3,
+                     FitParams(point_noise=0.0017, identify_material=identify, material_switch=1.0))
+        r = f.fit(est.predict(X)[0], cloud, X, FitState.initial(5, 0.3), est.fem_for, pred)
+        assert r.fired and r.state.nu_model == 0.3 and r.design is not None, (r.fired, r.state.nu_model)
+        G, scale, nl = r.design
+        assert G.shape[1] == nl + 4 + identify and np.abs(G[:, nl:]).sum(axis=0).min() > 0  # offsets, nu
+        anew = f.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x)
+        reused = f.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x, r.design)
+        assert np.isfinite(anew) and reused != anew and abs(reused - anew) < 0.02 * anew, (identify, reused, anew)
 
     def views(station, estimator, smp):
         X_ = apply_pose_step(forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(),

@@ -147,6 +147,7 @@ class CorrectionResult:
     material_changed: bool = False  # the fit switched the model's nu this iteration
     correct_ms: float = float("nan")  # instrumentation: what the pass took (no computation reads it)
     fit_at_x: tuple | None = None  # the fit's residuals at `corrected` (CloudFit.uncertainty takes them)
+    fit_design: tuple | None = None  # the fit's last sensitivities near `corrected` (likewise)
     model_rebuilt: bool = False  # ... and whether it built the FEM model of a new material (a refactorisation)
 
 
@@ -319,7 +320,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
                      explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
-                     fit_at_x=res.at_x)
+                     fit_at_x=res.at_x, fit_design=res.design)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:
@@ -463,7 +464,8 @@ class CloudCorrection(LeafSystem):
             return
         X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
         try:
-            value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, state, self._fem_for, r.fit_at_x))
+            value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, state, self._fem_for, r.fit_at_x,
+                                                    r.fit_design))
         except FemError:
             value.set_value(float("inf"))  # no tangent at the corrected shape: nothing bounds it
 
