@@ -474,9 +474,8 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     processes burning a core each beside it on this machine: the simulated
     robot's status keeps its 200 Hz (its own process publishes it, not a
     thread that waits for the physics' interpreter)."""
-    from shaping.closed_loop import run_shaping
-
     from lcm_cell import STATUS_TIMEOUT_S
+    from shaping.closed_loop import run_shaping
 
     r = _rehearse("converge", tmp_path, busy=2)
     # As the bus heard it, by a listener thread in the rehearsal's own process: beside 4 busy processes

@@ -185,10 +185,10 @@ def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_c
     assert fit.uncertainty(x, cloud, X, state, est.fem_for, r.at_x) == sigma
     # a fit that switched the material on the way hands on no sensitivities (they are the old model's)
     assert first.fired and first.state.nu_model != 0.3 and first.design is None
-    # one whose loads pass ran at the material it ends with hands on its last sensitivities (made a
-    # Gauss-Newton step from its x), which give the sigma of a new linearisation to 2 %: every
-    # parameter's column, nu's too (the loads pass leaves it zero, the material pass fills it)
-    # (the same cloud, the material held at the model's: both passes run)
+    # one whose loads pass ran at the material it ends with (the same cloud, the material held at the
+    # model's: both passes run) hands on its last sensitivities, made a Gauss-Newton step from its x,
+    # which give the sigma of a new linearisation to 2 %: every parameter's column, nu's too (the
+    # loads pass leaves it zero, the material pass fills it)
     for identify in (True, False):
         f = CloudFit(st.model_mesh, est.holding, sampler, 0.3,
                      FitParams(point_noise=0.0017, identify_material=identify, material_switch=1.0))

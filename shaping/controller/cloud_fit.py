@@ -122,7 +122,8 @@ class FitResult:
     at_x: tuple | None = None
     # the parameters' sensitivities the fit last linearised (G, scale, number of load columns), every
     # parameter free, made within one Gauss-Newton step of x with x's material: `uncertainty` takes them
-    # instead of linearising again (DESIGN "bounded claim"). None: the fit did not make both stages'.
+    # instead of linearising again (DESIGN "bounded claim"). None: the fit did not make both stages', or
+    # made them with a material it then switched from.
     design: tuple | None = None
 
 
@@ -460,8 +461,8 @@ class CloudFit:
         the same numbers a search here would find. `design`: the fit's own
         last sensitivities (`FitResult.design`), made within a Gauss-Newton
         step of x: a linearisation of the FEM (10-20 ms at 565 nodes) is
-        then saved, for a sigma_e within 2 % of a new one's (0.5 % median,
-        201 reads on Table 4 and shaping.yaml)."""
+        then saved, for a sigma_e within 2 % of a new one's (0.5 % median
+        over the 104 reads of Table 4 and shaping.yaml runs that had one)."""
         p = self.params
         if len(cloud) > p.max_points:
             cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
