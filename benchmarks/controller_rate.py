@@ -13,7 +13,7 @@ estimator and correction):
 | perception | `CameraPerception`: segmentation, back-projection, voxel grid |
 | fem | `GripperPoses` + `FemShapeEstimator`: the corrected model at the measured poses |
 | correction | `CloudCorrection` (cloud filter, ICP, the least-squares fit when it fires) + `ObservedShapeError` |
-| sigma | the corrected model's sigma_e (`model_sigma`), read as the servo reads it: where e is under twice the threshold and the camera's test passed |
+| sigma | the corrected model's sigma_e (`model_sigma`), read as the servo reads it (`stop_rules.sigma_decides`): where e is under the threshold and the camera's test passed |
 | servo | PCA of the window, L^-1, the pose step (`servo.control_step`) |
 | qp | one `DualArmDiffIk` tick toward the new goal |
 
@@ -108,6 +108,7 @@ def replay(scenario, frames, repeats: int = 1):
     from shaping.closed_loop import build_shaping_diagram
     from shaping.cell.poses import SIDES, apply_pose_step, bound_step
     from shaping.controller.servo import control_step
+    from shaping.controller.stop_rules import sigma_decides
 
     s = build_shaping_diagram(scenario)
     cfg = scenario.controller
@@ -158,9 +159,10 @@ def replay(scenario, frames, repeats: int = 1):
             obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
             rms, coverage, _ = obs.GetOutputPort("observed_error").Eval(c_obs)
             t3a = time.perf_counter()
-            # the servo reads sigma_e where it can decide: e under twice the threshold and the camera's test passed
+            # the servo reads sigma_e where it can decide (its own rule): e under the threshold and the
+            # camera's test passed
             passed = rms <= s.servo.observed_threshold and coverage >= scenario.vision.min_coverage and quality.explained
-            if np.linalg.norm(s.target_mesh.ravel() - m) < 2.0 * cfg.error_threshold and passed:
+            if sigma_decides(float(np.linalg.norm(s.target_mesh.ravel() - m)), passed, True, cfg):
                 icp.GetOutputPort("model_sigma").Eval(c_icp)
             t3 = time.perf_counter()
             window.push(m, X)  # the loop slides the window on every measured shape

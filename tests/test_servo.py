@@ -538,13 +538,40 @@ def test_a_servo_starts_its_trust_region_at_the_samples_size():
     assert st.step_scale == pytest.approx(1.5)
 
 
+def test_sigma_e_is_read_exactly_where_a_decision_depends_on_it():
+    """`sigma_decides` against the rules that use sigma_e: wherever it does
+    not read, no value of sigma_e (none, zero, any, infinite) changes the
+    claim, and `unconfirmed` needs e under the threshold; wherever e is
+    under the threshold with the camera's test passed (or no camera), it
+    reads, and some sigma_e would claim there. With sigma_every_iteration
+    it reads under twice the threshold, the camera's test or not."""
+    from shaping.controller.stop_rules import claim_in_reach, sigma_decides
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=0.05)
+    thr = cfg.error_threshold
+    sigmas = (np.nan, 0.0, 1e-6, 0.2 * thr, 0.99 * thr, np.inf)
+    for e in np.linspace(0.0, 3.0 * thr, 121):
+        for seen in (False, True):
+            for observe in (False, True):
+                reads = sigma_decides(e, seen, observe, cfg)
+                can_decide = e < thr and (seen or not observe)
+                assert reads == can_decide, (e, seen, observe)
+                if not reads and e >= thr:
+                    assert {claim_in_reach(e, s, cfg) for s in sigmas} == {False}, e
+                if reads:
+                    assert claim_in_reach(e, 0.0, cfg) and not claim_in_reach(e, np.inf, cfg)
+                every = sigma_decides(e, seen, observe, dataclasses.replace(cfg, sigma_every_iteration=True))
+                assert every == (e < 2.0 * thr)
+
+
 @pytest.mark.parametrize("every", [False, True])
 def test_sigma_e_is_read_only_where_it_can_decide(every):
     """sigma_e costs a linearisation of the fit: the servo reads it where e
-    is under twice the threshold and the camera's test passed (the claim
-    and `unconfirmed` both need that), and, with sigma_every_iteration (the
-    claims benchmark's calibration), wherever e is that low. The decisions
-    are the same either way: a camera that disagrees claims nothing."""
+    is under the threshold and the camera's test passed (the claim and
+    `unconfirmed` both need that), and, with sigma_every_iteration (the
+    claims benchmark's calibration), wherever e is under twice the
+    threshold. The decisions are the same either way: a camera that
+    disagrees claims nothing."""
     from shaping.controller.diffik import REACHED
 
     cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0, sigma_every_iteration=every)

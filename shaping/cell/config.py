@@ -376,10 +376,11 @@ class ControllerConfig:
     # many such measurements without the bound improving by 2 %, the run stops `unconfirmed` (no success)
     # rather than servoing on: more steps do not teach the fit what the camera cannot see
     confirm_iterations: int = 5
-    # sigma_e (a linearisation of the fit: 10-20 ms at 565 nodes) is read only where it can decide:
-    # e under twice the threshold and the camera's test passed (the claim and `unconfirmed` both need
-    # it). True: read wherever e is under twice the threshold, camera's test or not, to calibrate k on
-    # more iterations (benchmarks/claims.py); no decision changes, only the log's sigma_e_m
+    # sigma_e (a linearisation of the fit: 15-25 ms at 565 nodes) is read only where it can decide:
+    # e under the threshold and the camera's test passed (the claim and `unconfirmed` both need it;
+    # stop_rules.sigma_decides). True: read wherever e is under twice the threshold, camera's test or
+    # not, to calibrate k on more iterations (benchmarks/claims.py); no decision changes, only the
+    # log's sigma_e_m
     sigma_every_iteration: bool = False
     # A model without a posterior (camera off, no cloud, a model
     # the cloud contradicts) keeps the fixed margin as its floor: e <

@@ -400,9 +400,7 @@ class CloudFit:
         else:
             with_material = material and stage == "all"
             Gd = fem.sensitivities(x, self.fixed, B, D, material=with_material, iterations=p.sensitivity_iterations)
-            G = np.hstack([Gd, np.zeros((3 * n, 2))]) if material and not with_material else Gd
-        if material:
-            G = G[:, :-1]  # the d/d ln E column: E is not fitted (module doc)
+            G = np.hstack([Gd, np.zeros((3 * n, 1))]) if material and not with_material else Gd
         scale = np.ones(G.shape[1])
         if stage != "material":  # in the material pass the loads are frozen: their scale is unused
             rms_cols = np.sqrt((G[:, :nl] ** 2).reshape(n, 3, nl).sum(1).mean(0))

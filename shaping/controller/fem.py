@@ -508,9 +508,12 @@ class CorotatedFem:
           dx = H^-1 b on the free nodes;
         * each column of `prescribed` (3n, P_d): a motion of fixed nodes
           (zero on the free ones), dx = d - H_ff^-1 (H d)_free;
-        * with `material`, d/d nu and d/d ln E: the elastic force is
+        * with `material`, d/d nu: the elastic force is
           lambda f_lambda(x) + mu f_mu(x) (the corotated stress is linear in
           the Lame parameters), so dx = -H^-1 (f_lambda dlambda + f_mu dmu).
+          (No d/d ln E: under prescribed grippers the shape does not depend
+          on E, and the fit does not fit it; the column cost every design
+          1/26 of its solve.)
 
         H is the exact tangent at x, applied matrix-free. All columns are
         solved at once by `iterations` of conjugate gradients preconditioned
@@ -520,7 +523,7 @@ class CorotatedFem:
         x = np.asarray(x, float)
         fixed_nodes = np.sort(np.asarray(fixed_nodes, np.int64).ravel())
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
-        free = np.setdiff1d(np.arange(3 * self.n), fixed_dofs)
+        free = self._pattern(fixed_dofs)[0]  # cached per fixed set (a set difference cost 0.5 ms a call)
         state, _ = self._element_state(x.ravel())
         key = fixed_dofs.tobytes()
         # a warped-tangent factor already at hand, made within 2 cm of x: the
@@ -553,7 +556,6 @@ class CorotatedFem:
             dlam_dnu = E * (1 + 2 * nu * nu) / ((1 + nu) ** 2 * (1 - 2 * nu) ** 2)
             dmu_dnu = -E / (2 * (1 + nu) ** 2)
             rhs.append(-(dlam_dnu * f_lam + dmu_dnu * f_mu)[free])
-            rhs.append(-(self.lam * f_lam + self.mu * f_mu)[free])  # d/d ln E: both scale with E
         if not rhs:
             return np.zeros((3 * self.n, 0))
         R = np.column_stack(rhs)

@@ -32,7 +32,8 @@ from shaping.controller.estimator import NO_MEMORY, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
-from shaping.controller.stop_rules import claim_in_reach, initial_step_scale, predicted_error, shape_error, step_bounds, trust_region
+from shaping.controller.stop_rules import (claim_in_reach, initial_step_scale, predicted_error, shape_error, sigma_decides,
+                                          step_bounds, trust_region)
 
 # -- features and the inverse interaction matrix -------------------------------
 
@@ -547,9 +548,8 @@ class ShapeServo(LeafSystem):
         # its e 6 mm optimistic; one step later the object was at 0.029.)
         seen_at_target = seen and explained and obs[0] <= self._obs_thr and obs[1] >= self._min_cov
         observed_ok = seen_at_target and not q.material_changed
-        # the model's uncertainty (it costs a linearisation of the fit), where it can decide: a claim
-        # in reach and the camera's test passed (both the claim and `unconfirmed` need that)
-        read = e < 2.0 * cfg.error_threshold and (seen_at_target or not self._observe or cfg.sigma_every_iteration)
+        # the model's uncertainty (it costs a linearisation of the fit), only where it can decide
+        read = sigma_decides(e, seen_at_target, self._observe, cfg)
         sigma = sigma_of() if (sigma_of is not None and read) else np.nan
         st.log.sigma_e_m.append(sigma)
         in_reach = claim_in_reach(e, sigma, cfg)

@@ -4,6 +4,8 @@ what the servo measured:
 
 * `claim_in_reach`: the model's part of the stop test, e + k sigma_e under
   the threshold (the fixed margin for a model without a posterior);
+* `sigma_decides`: where sigma_e (a linearisation of the fit) is worth
+  reading, because a decision depends on it;
 * the trust region on the pose step: `initial_step_scale` (where it
   starts: the initial samples' size), `step_bounds` at a scale,
   `predicted_error` (what the window's interaction matrix says a step will
@@ -84,3 +86,20 @@ def claim_in_reach(e: float, sigma: float, cfg: ControllerConfig) -> bool:
     if np.isnan(sigma):
         return e < cfg.error_threshold * (1.0 - cfg.convergence_margin)
     return e + cfg.claim_sigmas * sigma < cfg.error_threshold
+
+
+def sigma_decides(e: float, seen_at_target: bool, observe: bool, cfg: ControllerConfig) -> bool:
+    """Whether the servo reads sigma_e at this measurement (it costs a
+    linearisation of the fit, 15-25 ms at 565 nodes): only where a decision
+    depends on it. The claim (`claim_in_reach`: e + k sigma_e under the
+    threshold) and the `unconfirmed` rule both need e under the threshold
+    and, with the camera, its test passed; at e >= threshold no value of
+    sigma_e changes what the servo does, so it is not read there. (It was
+    read under twice the threshold, which decided nothing more and cost a
+    linearisation on the measurement before most claims: controller_rate's
+    task read it on two of its four measurements, one of them at e 0.055.)
+    With `sigma_every_iteration` (the claims benchmark's calibration) it is
+    read wherever e is under twice the threshold, camera's test or not."""
+    if cfg.sigma_every_iteration:
+        return e < 2.0 * cfg.error_threshold
+    return e < cfg.error_threshold and (seen_at_target or not observe)
