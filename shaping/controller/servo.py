@@ -215,8 +215,8 @@ class ServoLog:
     wall_s: list = dataclasses.field(default_factory=list)
     diagnostics: list = dataclasses.field(default_factory=list)  # the stages' Diagnostics at each measurement
     qp_ms: list = dataclasses.field(default_factory=list)  # the QP's solve time, one per tick
-    # the corrected model's uncertainty in e's norm (CloudCorrection's model_sigma), read where a claim
-    # is in reach (e under twice the threshold); NaN elsewhere and where the model has no posterior
+    # the corrected model's uncertainty in e's norm (CloudCorrection's model_sigma), read where it can
+    # decide (stop_rules.sigma_decides); NaN elsewhere and where the model has no posterior
     sigma_e_m: list = dataclasses.field(default_factory=list)
     step_scale: list = dataclasses.field(default_factory=list)  # the trust region's scale of the step bounds
     step_agreement: list = dataclasses.field(default_factory=list)  # the last step's actual / predicted e drop
