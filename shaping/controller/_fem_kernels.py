@@ -157,6 +157,33 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
 
 
 @nb.njit(**_OPTS)
+def lame_forces(R, S, tets, vol, grads, f_lam, f_mu):
+    """The elastic forces per unit of each Lame parameter at the elements'
+    R and S (from `element_state`, which do not depend on the material):
+    f_lam from sigma = tr(S - I) I, f_mu from sigma = 2 (S - I), each
+    assembled as `element_state` assembles its forces (the same numbers as
+    it gives at lam = 1, mu = 0 and at lam = 0, mu = 1, without its two
+    polar decompositions)."""
+    m = tets.shape[0]
+    f_lam[:] = 0.0
+    f_mu[:] = 0.0
+    sig = np.empty((3, 3))
+    P = np.empty((3, 3))
+    for e in range(m):
+        treps = S[e, 0, 0] + S[e, 1, 1] + S[e, 2, 2] - 3.0
+        for i in range(3):
+            for j in range(3):
+                sig[i, j] = treps if i == j else 0.0
+        _mul(R[e], sig, P, False)
+        _scatter_nodal(P, grads, vol[e], tets, e, f_lam)
+        for i in range(3):
+            for j in range(3):
+                sig[i, j] = 2.0 * (S[e, i, j] - (1.0 if i == j else 0.0))
+        _mul(R[e], sig, P, False)
+        _scatter_nodal(P, grads, vol[e], tets, e, f_mu)
+
+
+@nb.njit(**_OPTS)
 def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exact, out):
     """out = H v, H the exact tangent of the assembled forces: per element
     dF = dDs Dm^-1, Y = R^T dF, omega = Ainv axial(Y - Y^T),

@@ -381,10 +381,11 @@ class CloudFit:
         (loads scaled to 1 mm RMS of node motion, offsets per mm, nu's
         parameter in steps of 0.01): G (unscaled), the scale, the number of
         load columns and the load basis. `stage`: "material" (the loads'
-        columns zero), "loads" (the material's zero) or "all"."""
+        columns zero), "loads" (the material's zero) or "all". The material
+        pass has no load basis (None: its load steps are zero)."""
         p = self.params
         n = self.mesh.num_nodes
-        B = load_basis(x, self.s, fem._node_vol / 4.0, p.stations, a)
+        B = None if stage == "material" else load_basis(x, self.s, fem._node_vol / 4.0, p.stations, a)
         D = np.zeros((3 * n, 4))
         for i, side in enumerate(SIDES):
             for j, dirn in enumerate((u, v)):
@@ -392,7 +393,7 @@ class CloudFit:
                 col[self.holding[side]] = dirn * 1e-3  # 1 mm
                 D[:, 2 * i + j] = col.ravel()
         material = p.identify_material
-        nl = B.shape[1]
+        nl = 4 * p.stations  # load_basis's columns
         # only the columns this pass frees (the frozen ones stay zero)
         if stage == "material":
             Gd = fem.sensitivities(x, self.fixed, None, D, material=True, iterations=p.sensitivity_iterations)
@@ -492,7 +493,9 @@ class CloudFit:
         """The fit state after a (scaled) step dtheta from `state`."""
         p = self.params
         step = dtheta[:nl] * scale[:nl]
-        loads = (state.loads if state.loads is not None else np.zeros((n, 3))) + (B @ step).reshape(n, 3)
+        loads = state.loads.copy() if state.loads is not None else np.zeros((n, 3))
+        if B is not None:  # (the material pass moves no load)
+            loads += (B @ step).reshape(n, 3)
         offsets = state.holding_offsets.copy()
         for i in range(2):
             offsets[i] += 1e-3 * (dtheta[nl + 2 * i] * u + dtheta[nl + 2 * i + 1] * v)

@@ -550,8 +550,8 @@ class CorotatedFem:
             rhs.extend(-HD[free].T)
         if material:
             E = 2 * self.mu * (1 + self._nu)
-            f_lam = self._force_per_lame(x, 1.0, 0.0)
-            f_mu = self._force_per_lame(x, 0.0, 1.0)
+            f_lam, f_mu = np.empty(3 * self.n), np.empty(3 * self.n)
+            _k.lame_forces(state[0], state[1], self.tets, self.vol, self.grads, f_lam, f_mu)
             nu = self._nu
             dlam_dnu = E * (1 + 2 * nu * nu) / ((1 + nu) ** 2 * (1 - 2 * nu) ** 2)
             dmu_dnu = -E / (2 * (1 + nu) ** 2)
@@ -598,15 +598,6 @@ class CorotatedFem:
             Pd = Z + beta * Pd
             rz = rz_new
         return X
-
-    def _force_per_lame(self, x: np.ndarray, lam: float, mu: float) -> np.ndarray:
-        """The elastic force field (3n) at x for Lame parameters (lam, mu)."""
-        m = len(self.tets)
-        R, S, sig, Ainv = (np.empty((m, 3, 3)) for _ in range(4))
-        forces = np.empty(3 * self.n)
-        _k.element_state(np.ascontiguousarray(np.asarray(x, float)).reshape(-1, 3), self.tets, self.Dm_inv, self.vol,
-                         self.grads, lam, mu, R, S, sig, Ainv, forces)
-        return forces
 
     # -- stress ---------------------------------------------------------------
     def stress(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
