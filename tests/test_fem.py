@@ -76,6 +76,29 @@ def test_the_batched_tangent_products_are_the_single_ones(sponge):
         assert np.abs(out[:, j] - single).max() < 1e-12 * np.abs(single).max()
 
 
+def test_the_forces_per_lame_parameter_are_the_element_loops_at_unit_parameters(sponge):
+    """lame_forces (the sensitivities' d/d nu right-hand side, from one
+    element_state's R and S) gives, to the bit, the forces element_state
+    assembles at lam = 1, mu = 0 and at lam = 0, mu = 1, and the model's own
+    forces are lam f_lam + mu f_mu."""
+    from shaping.controller import _fem_kernels as k
+
+    m, _, _ = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rng = np.random.default_rng(3)
+    x = (m.nodes @ RollPitchYaw(-0.4, 0.7, 0.2).ToRotationMatrix().matrix().T
+         + 0.003 * rng.standard_normal(m.nodes.shape)).ravel()
+    state, forces = fem._element_state(x)
+    f_lam, f_mu = np.empty(x.size), np.empty(x.size)
+    k.lame_forces(state[0], state[1], fem.tets, fem.vol, fem.grads, f_lam, f_mu)
+    for lam, mu, f in ((1.0, 0.0, f_lam), (0.0, 1.0, f_mu)):
+        R, S, sig, Ainv = (np.empty((len(fem.tets), 3, 3)) for _ in range(4))
+        ref = np.empty(x.size)
+        k.element_state(x.reshape(-1, 3), fem.tets, fem.Dm_inv, fem.vol, fem.grads, lam, mu, R, S, sig, Ainv, ref)
+        np.testing.assert_array_equal(f, ref)
+    np.testing.assert_allclose(fem.lam * f_lam + fem.mu * f_mu, forces, rtol=0, atol=1e-9 * np.abs(forces).max())
+
+
 def test_a_sequence_of_solves_repeats_exactly(sponge):
     """The preconditioner's refresh follows an iteration count, not a clock:
     the same solves on two fresh models give the same bits (a timed rule had
