@@ -272,8 +272,6 @@ class CloudFit:
             # jointly, smooth loads on the seen faces absorb a nu mismatch and
             # leave the hidden side wrong.
             material_stage = p.identify_material and it % 2 == 0
-            if res_cur is None:  # cur_x moved: its correspondences anew (one KNN search per shape)
-                res_cur = self.residuals(cur_x, cloud)
             if not material_stage and it > 0:
                 if systematic_residual(cloud, res_cur[0], p.neighbours, idx=nb)[1] <= p.fire_level:
                     break  # the material explains what the camera sees: no loads needed
@@ -334,11 +332,15 @@ class CloudFit:
                 if cost < best_cost:
                     best_x, best_state, best_cost, accepted, improved = x_new, cand, cost, True, True
                     cur_x, cur_state, nu_at_x = x_new, cand, cand.nu_estimate
-                    res_cur = None
+                    # the next pass keeps this pass's correspondences (each point's sample and its
+                    # normal, the samples moved with x): ICP's fixed correspondences within a fit,
+                    # no new search (a search is 3-4 ms on a sponge's 6 000 samples, 6-7 ms on a
+                    # convoluted foam's 15 700); the fit's last shape is searched anew below
+                    res_cur = (r_new, k, nrm, None)
                     break
             if not improved:
                 break
-        if res_cur is None or best_x is not cur_x:
+        if res_cur[3] is None:  # x moved since the last search: the final shape's correspondences anew
             res_cur = self.residuals(best_x, cloud)
         r_best, k_best, n_best, d_best = res_cur
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
