@@ -251,10 +251,23 @@ def test_a_second_publisher_is_caught_before_a_command_follows_it():
 
 
 def test_a_clock_that_stands_still_while_statuses_keep_coming_is_a_fault():
-    frozen = [_status_bytes(1.0, np.full(7, 0.1)) for _ in range(15)]
-    mon = _feed(frozen, timeout=0.05, gap_s=0.005)
+    """Statuses every 5 ms whose clock stands: the stall is a fault once it
+    has lasted the stall timeout, while the last status is still fresh (by
+    its age alone the arm looks alive). Fed until the fault latches: the
+    statuses after it are refused, and a fixed count of them after the
+    fault had aged the last accepted one past the timeout on a loaded
+    machine (50.7 ms in CI)."""
+    lcm = DrakeLcm("memq://")
+    mon = _monitor(lcm, timeout=0.05)
+    frozen = _status_bytes(1.0, np.full(7, 0.1))
+    for _ in range(100):
+        lcm.Publish("STATUS", frozen)
+        lcm.HandleSubscriptions(0)
+        if mon.fault != RobotFault.NONE:
+            break
+        time.sleep(0.005)
     assert mon.fault == RobotFault.CLOCK_STALLED and "stood at 1.000000 s" in mon.detail
-    assert mon.age() < 0.05  # fresh messages: without this check the status looks alive
+    assert mon.age() < 0.05  # fresh messages: without the stall check the status looks alive
 
 
 def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_fault():
