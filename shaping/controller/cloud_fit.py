@@ -262,6 +262,7 @@ class CloudFit:
         best_x, best_state, best_cost = x, state, self._cost(r, p)
         cur_x, cur_state = x, state
         res_cur = (r, k, nrm, dist)  # the residuals at cur_x
+        searched = True  # ... and its correspondences were searched there (not kept from a pass before)
         nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
         accepted = False
         designs = {}  # stage -> (G, scale, nl, the model's nu it was solved with): the last of each
@@ -336,11 +337,11 @@ class CloudFit:
                     # normal, the samples moved with x): ICP's fixed correspondences within a fit,
                     # no new search (a search is 3-4 ms on a sponge's 6 000 samples, 6-7 ms on a
                     # convoluted foam's 15 700); the fit's last shape is searched anew below
-                    res_cur = (r_new, k, nrm, None)
+                    res_cur, searched = (r_new, k, nrm, None), False
                     break
             if not improved:
                 break
-        if res_cur[3] is None:  # x moved since the last search: the final shape's correspondences anew
+        if not searched:  # x moved since the last search: the final shape's correspondences anew
             res_cur = self.residuals(best_x, cloud)
         r_best, k_best, n_best, d_best = res_cur
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)

@@ -97,7 +97,7 @@ def sigma_decides(e: float, seen_at_target: bool, observe: bool, cfg: Controller
     sigma_e changes what the servo does, so it is not read there. (It was
     read under twice the threshold, which decided nothing more and cost a
     linearisation on the measurement before most claims: controller_rate's
-    task read it on two of its four measurements, one of them at e 0.055.)
+    task read it on its last two measurements, the first of them at e 0.055.)
     With `sigma_every_iteration` (the claims benchmark's calibration) it is
     read wherever e is under twice the threshold, camera's test or not."""
     if cfg.sigma_every_iteration:
