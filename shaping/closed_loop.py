@@ -14,7 +14,9 @@ name. `run_shaping` runs it and returns a `ShapingReport`
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -249,15 +251,54 @@ def _max_sim_time(scenario: Scenario) -> float:
     return (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
 
 
+class StopRequest:
+    """While the loop runs, a SIGINT (Ctrl-C), or a SIGTERM whose handler is
+    Python's (shaping-run makes it one), is a request that the loop's
+    monitor honours at the simulator's next step, not a KeyboardInterrupt
+    raised wherever the interpreter happens to be: Python prints and drops
+    an exception raised inside a finalizer or a weakref callback (the FEM's
+    factor WeakSet runs one each time a factor dies), and a rehearsal in CI
+    went on to max_iterations through a Ctrl-C. A second signal raises at
+    once (a loop stuck inside one step). A signal left to the system (an
+    ignored SIGINT, a default SIGTERM) stays so; off the main thread, where
+    Python sets no handler, nothing changes."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: str | None = None  # the name of the first signal received
+        self._previous: dict = {}
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                handler = signal.getsignal(s)
+                if callable(handler):
+                    self._previous[s] = handler
+                    signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous.clear()
+
+
 def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | None = None,
                 max_sim_time: float | None = None, realtime_rate: float = 0.0,
                 setup: ShapingSetup | None = None, camera_png=None, progress: bool = False) -> ShapingReport:
     """Simulates the closed loop until the servo stops (or max_sim_time);
     returns the report. `progress` prints one line per iteration
     (iteration, e, observed error, ICP fitness, corrections, the true
-    error in simulation). On Ctrl-C the run stops where it is, the arms
-    hold (on hardware the gates publish the last command again) and the
-    report of what ran is kept."""
+    error in simulation). On Ctrl-C (or SIGTERM, see StopRequest) the run
+    stops at the simulator's next step, the arms hold (on hardware the
+    gates publish the last command again) and the report of what ran is
+    kept."""
     t_build = time.perf_counter()
     s = setup or build_shaping_diagram(scenario, meshcat)
     build_s = time.perf_counter() - t_build
@@ -269,9 +310,13 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
     st_ctx, servo_ctx = station.GetMyContextFromRoot(root), servo.GetMyContextFromRoot(root)
     truth = _ground_truth_monitor(s, station)
     margin = _JointMargin(s.cell, station)
-    measured = [0]
+    measured, request, interrupted = [0], StopRequest(), False
 
     def monitor(context):
+        nonlocal interrupted
+        if request.signal is not None:  # Ctrl-C: the loop ends at this step, the arms hold below
+            interrupted = True
+            return EventStatus.ReachedTermination(servo, f"interrupted ({request.signal})")
         margin.record(st_ctx)
         state: ServoState = servo.GetOutputPort("servo_state").Eval(servo_ctx)
         while measured[0] < len(state.log.estimated_error_m):  # a new measurement
@@ -285,13 +330,14 @@ def run_shaping(scenario: Scenario, scenario_name: str = "", meshcat: Meshcat | 
         return EventStatus.DidNothing()
 
     simulator.set_monitor(monitor)
-    interrupted, failure, t_run = False, "", time.perf_counter()
+    failure, t_run = "", time.perf_counter()
     try:
-        simulator.Initialize()
-        advance = None
-        if s.hardware is not None:
-            advance = s.hardware.advance
-        wall = advance_recorded(simulator, meshcat, max_sim_time or _max_sim_time(scenario), advance)
+        with request:
+            simulator.Initialize()
+            advance = None
+            if s.hardware is not None:
+                advance = s.hardware.advance
+            wall = advance_recorded(simulator, meshcat, max_sim_time or _max_sim_time(scenario), advance)
     except KeyboardInterrupt:
         interrupted, wall = True, time.perf_counter() - t_run
     except Exception as e:  # on the robot: whatever failed mid-run, the arms hold and the report is kept

@@ -231,3 +231,56 @@ def test_a_target_into_the_table_is_refused_naming_it():
     assert "the target puts the object 0.5 cm into the obstacle table::top" in low.detail
     assert plan(-0.30).accepted  # 2 cm above it
     assert not plan(-0.30, ", controller: {obstacle_clearance: 0.03}").accepted  # a wider clearance refuses it
+
+
+def test_a_signal_mid_loop_is_a_request_the_loop_honours():
+    """StopRequest: inside the loop a SIGINT sets the request and returns (no
+    exception to be dropped), a second raises KeyboardInterrupt, the
+    previous handlers come back after; an ignored SIGINT stays ignored."""
+    import signal
+
+    from shaping.closed_loop import StopRequest
+
+    before = signal.getsignal(signal.SIGINT)
+    with StopRequest() as request:
+        assert request.signal is None
+        signal.raise_signal(signal.SIGINT)
+        assert request.signal == "SIGINT"
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is before
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with StopRequest() as request:
+            signal.raise_signal(signal.SIGINT)
+        assert request.signal is None and signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+def test_ctrl_c_inside_a_finalizer_still_stops_the_run(monkeypatch):
+    """A Ctrl-C whose handler runs inside a finalizer (where Python prints
+    and drops any exception it raises: a CI rehearsal once ran to
+    max_iterations through one) stops the run at its next step: stop reason
+    `interrupted`, the report of what ran kept, no success claimed."""
+    import signal
+
+    import shaping.closed_loop as closed_loop
+
+    class SignalsWhenCollected:
+        def __del__(self):
+            signal.raise_signal(signal.SIGINT)
+
+    line = closed_loop.progress_line
+
+    def progress_then_signal(log, i, *args):
+        if i == 1:
+            SignalsWhenCollected()  # collected at once: the handler runs inside __del__
+        return line(log, i, *args)
+
+    monkeypatch.setattr(closed_loop, "progress_line", progress_then_signal)
+    sc = load_scenario(scenario_text="{target: {left: {translation: [0, -0.03, 0]}}, "
+                                     "controller: {error_threshold: 0.001, stall_iterations: 0}}")
+    r = run_shaping(sc, "interrupted", progress=True)
+    assert r["stop_reason"] == "interrupted" and not r["success"]
+    assert r["iterations"] in (1, 2) and len(r["estimated_error_m"]) >= 2
