@@ -11,7 +11,8 @@ controller's dual-arm QP, and the "Record" button records), in
 simulation or on the robot (`--hardware`, over LCM: the same station the
 shaping run uses), hold at the last one, let the object settle,
 and the camera records it: `--frames` frames, each the object's cloud as
-the controller's perception finds it, fused (a 2 mm voxel grid; the one
+the controller's perception finds it (a frame without the object is
+named and replaced by the next, up to `--frames` more tries), fused (a 2 mm voxel grid; the one
 connected piece the grippers hold, so the table or anything else of the
 object's colour is left out; Open3D's statistical outlier removal drops
 the stray points). It writes
@@ -205,7 +206,9 @@ class SliderGoals(LeafSystem):
 
 def _record(scenario: Scenario, cell, st, sim, out: Path, frames: int, hardware: bool) -> dict:
     """`frames` camera frames of the held object, fused, and the goal
-    written (module doc)."""
+    written (module doc). A frame in which perception finds no object (a
+    frame lost or torn on the wire, a hand in the view) is named and
+    replaced by the next, up to `frames` more tries."""
     from shaping.cell.grasp import forward_kinematics
     from shaping.cell.images import depth_array, rgb_array
     from shaping.controller.perception import PerceptionError, PerceptionParams, object_cloud
@@ -213,14 +216,18 @@ def _record(scenario: Scenario, cell, st, sim, out: Path, frames: int, hardware:
     ctx = st.GetMyContextFromRoot(sim.get_context())
     cam, params = scenario.camera, PerceptionParams(depth_margin=scenario.vision.depth_margin)
     clouds, hue = [], None
-    for _ in range(frames):
+    for _ in range(2 * frames):
+        if len(clouds) == frames:
+            break
         rgb = rgb_array(st.GetOutputPort(f"{cam.name}.rgb_image").Eval(ctx))
         depth = depth_array(st.GetOutputPort(f"{cam.name}.depth_image").Eval(ctx))
         try:
             cloud, hue = object_cloud(rgb, depth, cell.camera_info, cell.X_WC, hue, params)
+            if not len(cloud):
+                raise PerceptionError("the grippers are not in view")
             clouds.append(cloud)
         except PerceptionError as e:
-            print(f"teach: a frame without the object ({e})", file=sys.stderr)
+            print(f"teach: a frame without the object ({e}); the next frame is tried", file=sys.stderr)
         sim.AdvanceTo(sim.get_context().get_time() + 1.0 / cam.fps)
     q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
     X_WG = forward_kinematics(cell.arms_plant, cell.arms_plant.CreateDefaultContext(), q)

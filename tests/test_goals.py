@@ -264,16 +264,28 @@ def test_m_star_is_refitted_when_the_camera_identifies_another_material(model):
     np.testing.assert_allclose(est.predict(st.X_WG, ShapeCorrection(poissons_ratio=0.45))[0].ravel(), m_new, atol=1e-5)
 
 
-def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses(tmp_path):
+def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses(tmp_path, monkeypatch, capsys):
     """The sliders (starting at the scenario's displacements) move the
     grippers; the arms follow through the QP; the recorded goal's gripper
     poses are where the sliders say (the recording at a set sim time, as
-    scripts do; the button: the next test)."""
+    scripts do; the button: the next test). A frame in which perception
+    finds no object (here the first) is named and replaced by the next."""
     import yaml
 
+    import shaping.controller.perception as perception
     from shaping.cell.goal import read_taught
     from shaping.teach import teach_with_sliders
     from shaping.viewer import make_meshcat
+
+    calls, object_cloud = [], perception.object_cloud
+
+    def first_frame_lost(*args):
+        calls.append(1)
+        if len(calls) == 1:
+            raise perception.PerceptionError("only 0 coloured pixels between the grippers: is the object in view?")
+        return object_cloud(*args)
+
+    monkeypatch.setattr(perception, "object_cloud", first_frame_lost)
 
     sc = load_scenario(scenario_text="{target: {left: {translation: [0, -0.01, 0], rpy_deg: [0, 0, 8]}, "
                                      "right: {translation: [0, 0.01, 0], rpy_deg: [0, 0, -8]}}}")
@@ -284,7 +296,8 @@ def test_teaching_by_sliders_drives_the_arms_through_the_qp_to_the_sliders_poses
     d = pose_step(want, goal.X_WG)
     assert np.abs(d[[0, 1, 2, 6, 7, 8]]).max() < 0.002 and np.degrees(np.abs(d[[3, 4, 5, 9, 10, 11]])).max() < 0.5
     assert "Record" not in meshcat.GetButtonNames() and not meshcat.GetSliderNames()  # the UI is taken down
-    assert yaml.safe_load((tmp_path / "s.yaml").read_text())["frames_fused"] == 2
+    assert yaml.safe_load((tmp_path / "s.yaml").read_text())["frames_fused"] == 2 and len(calls) == 3
+    assert "teach: a frame without the object (only 0 coloured pixels" in capsys.readouterr().err
 
 
 def test_the_record_button_records_where_the_user_moved_the_sliders(tmp_path):

@@ -738,7 +738,7 @@ def test_a_goal_is_taught_on_the_robot_over_lcm(tmp_path):
     r = _rehearse("teach", tmp_path)
     assert r["controller_rc"] == 0, r["controller_stderr"]
     meta = r["goal_yaml"]
-    assert "ground_truth_file" not in meta and meta["frames_fused"] == 3
+    assert "ground_truth_file" not in meta and meta["frames_fused"] == 3, r["controller_stderr"]
     goal = read_taught(Path(r["goal_dir"]) / "goal.yaml")
     assert goal.num_points > 1000 and goal.sim_ground_truth_W is None
     sc = load_scenario(ROOT / "diagrams" / "teach.yaml", "sponge_bend")
