@@ -469,16 +469,21 @@ def _assert_wire_row(name: str, r: dict) -> None:
     from shaping.faults import judge_wire
 
     row = judge_wire(name, r)
-    assert row["ok"], (row, _timeline(r))
+    assert row["ok"], _timeline(r, row)
 
 
-def _timeline(r: dict) -> dict:
-    """What a rehearsal that stopped for the wrong reason needs to be read."""
+def _timeline(r: dict, *more) -> str:
+    """What a rehearsal that stopped for the wrong reason needs to be read,
+    as text: pytest cuts the repr of a dict or tuple in an assertion's
+    message to 240 characters (CI showed `'commands': 0, ...` and hid the
+    stop reason), never a string."""
     rep = r["report"] or {}
     keys = ("event_after_first_command_s", "garbage_messages_sent", "controller_wall_s", "commands",
-            "controller_timed_out")
-    return {**{k: r.get(k) for k in keys}, "stop": rep.get("stop_reason"), "detail": rep.get("stop_detail"),
-            "iterations": rep.get("iterations"), "stderr": r["controller_stderr"][-1500:]}
+            "controller_timed_out", "controller_rc")
+    return json.dumps({**{k: r.get(k) for k in keys}, "stop": rep.get("stop_reason"), "detail": rep.get("stop_detail"),
+                       "iterations": rep.get("iterations"), "stderr": r["controller_stderr"][-1500:],
+                       "stdout": r.get("controller_stdout", "")[-1000:], "server": r.get("server_output", "")[-800:],
+                       "more": more}, indent=1, default=str)
 
 
 def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
@@ -500,7 +505,7 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["p99"] < 0.03, gap
     assert gap["max"] < STATUS_TIMEOUT_S, gap
     rep = r["report"]
-    assert r["controller_rc"] == 0, (r["controller_stderr"], _timeline(r))
+    assert r["controller_rc"] == 0, _timeline(r)
     assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
     assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
