@@ -72,8 +72,12 @@ def fuse(clouds: list, grippers_W: np.ndarray, voxel: float = 0.002, neighbours:
 
 
 def _connect(scenario: Scenario, hardware: bool, lcm):
-    """The cell model (from the measured joints on hardware) and the
-    station, with the grasp planned once in simulation."""
+    """The cell model (from the measured joints on hardware), the station,
+    with the grasp planned once in simulation, and how to advance its
+    simulator: on hardware on the robot's clock (`HardwareLink.advance`, as
+    a shaping run does: behind a simulated robot slower than real time, a
+    wall-clock pace ran the keyframes ahead of the arms and recorded before
+    they arrived), else `AdvanceTo`."""
     from shaping.cell.grasp import plan_grasp
     from shaping.cell.model import MakeCellModel
     from shaping.station import MakeStation
@@ -87,7 +91,8 @@ def _connect(scenario: Scenario, hardware: bool, lcm):
     else:
         grasp = plan_grasp(scenario)
         cell = MakeCellModel(scenario, grasp_plan=grasp)
-    return cell, MakeStation(scenario, hardware=hardware, lcm=link.lcm if link else None, grasp_plan=grasp)
+    station = MakeStation(scenario, hardware=hardware, lcm=link.lcm if link else None, grasp_plan=grasp)
+    return cell, station, (link.advance if link else lambda sim, t: sim.AdvanceTo(t))
 
 
 def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=None, frames: int = 5,
@@ -103,16 +108,15 @@ def teach(scenario: Scenario, out: Path, *, hardware: bool | None = None, lcm=No
     if not scenario.scripted_motion.keyframes:
         raise ScenarioError("teaching needs the shape to move to: give scripted_motion keyframes (or --sliders)")
     hardware = scenario.hardware.enabled if hardware is None else hardware
-    cell, station = _connect(scenario, hardware, lcm)
+    cell, station, advance = _connect(scenario, hardware, lcm)
     traj = make_joint_trajectory(cell.arms_plant, cell.grasp, cell.q_grasp, scenario.scripted_motion,
                                  joint_margin=np.radians(scenario.station.ik_joint_margin_deg))
     builder = DiagramBuilder()
     st = AddDrivenStation(builder, station, traj)
     sim = Simulator(builder.Build())
-    sim.set_target_realtime_rate(1.0 if hardware else 0.0)
     sim.Initialize()
-    sim.AdvanceTo(traj.end_time() + settle_s)  # at the last keyframe, the object at rest
-    return _record(scenario, cell, st, sim, Path(out), frames, hardware)
+    advance(sim, traj.end_time() + settle_s)  # at the last keyframe, the object at rest
+    return _record(scenario, cell, st, sim, advance, Path(out), frames, hardware)
 
 
 def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool | None = None, lcm=None,
@@ -131,7 +135,7 @@ def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool
     from shaping.target_picker import add_displacement_sliders, delete_displacement_sliders, set_displacement_sliders
 
     hardware = scenario.hardware.enabled if hardware is None else hardware
-    cell, station = _connect(scenario, hardware, lcm)
+    cell, station, advance = _connect(scenario, hardware, lcm)
     cfg, margin = scenario.controller, np.radians(scenario.station.ik_joint_margin_deg)
     limits = DiffIkLimits.from_plant(cell.arms_plant, cfg.joint_velocity_fraction, cfg.joint_acceleration_limit,
                                      margin)
@@ -156,16 +160,17 @@ def teach_with_sliders(scenario: Scenario, out: Path, meshcat, *, hardware: bool
     clicks = meshcat.GetButtonClicks(RECORD)
     try:
         sim = Simulator(builder.Build())
-        sim.set_target_realtime_rate(1.0 if record_after_s is None or hardware else 0.0)
+        # the user's hands on the sliders: in real time (on hardware the robot's clock paces it)
+        sim.set_target_realtime_rate(1.0 if record_after_s is None and not hardware else 0.0)
         sim.Initialize()
         print(f"teach: move the sliders in Meshcat ({meshcat.web_url()}), then press '{RECORD}'", flush=True)
         while (meshcat.GetButtonClicks(RECORD) == clicks if record_after_s is None
                else sim.get_context().get_time() < record_after_s):
             if sim.get_context().get_time() > timeout_s:
                 raise RuntimeError(f"nothing recorded within {timeout_s:.0f} s")
-            sim.AdvanceTo(sim.get_context().get_time() + 0.05)
-        sim.AdvanceTo(sim.get_context().get_time() + settle_s)
-        return _record(scenario, cell, st, sim, Path(out), frames, hardware)
+            advance(sim, sim.get_context().get_time() + 0.05)
+        advance(sim, sim.get_context().get_time() + settle_s)
+        return _record(scenario, cell, st, sim, advance, Path(out), frames, hardware)
     finally:
         delete_displacement_sliders(meshcat)
         meshcat.DeleteButton(RECORD)
@@ -204,7 +209,7 @@ class SliderGoals(LeafSystem):
         return target_poses(self._grasp, slider_displacements(self._meshcat))
 
 
-def _record(scenario: Scenario, cell, st, sim, out: Path, frames: int, hardware: bool) -> dict:
+def _record(scenario: Scenario, cell, st, sim, advance, out: Path, frames: int, hardware: bool) -> dict:
     """`frames` camera frames of the held object, fused, and the goal
     written (module doc). A frame in which perception finds no object (a
     frame lost or torn on the wire, a hand in the view) is named and
@@ -228,7 +233,7 @@ def _record(scenario: Scenario, cell, st, sim, out: Path, frames: int, hardware:
             clouds.append(cloud)
         except PerceptionError as e:
             print(f"teach: a frame without the object ({e}); the next frame is tried", file=sys.stderr)
-        sim.AdvanceTo(sim.get_context().get_time() + 1.0 / cam.fps)
+        advance(sim, sim.get_context().get_time() + 1.0 / cam.fps)
     q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
     X_WG = forward_kinematics(cell.arms_plant, cell.arms_plant.CreateDefaultContext(), q)
     points = fuse(clouds, np.array([X_WG[s].translation() for s in SIDES]))
