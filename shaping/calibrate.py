@@ -203,8 +203,9 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
                                                lcm=link.lcm if link else None), traj)
     diagram = builder.Build()
     sim = Simulator(diagram)
-    if hardware:
-        sim.set_target_realtime_rate(1.0)
+    # on hardware on the robot's clock (HardwareLink.advance, as a shaping run and the teach tool do): a
+    # wall-clock pace runs the motion ahead of a robot slower than real time and shoots before it settles
+    advance = link.advance if link else Simulator.AdvanceTo
     sim.Initialize()
     ctx = st.GetMyContextFromRoot(sim.get_context())
     info = cell.camera_info
@@ -220,7 +221,7 @@ def calibrate(scenario: Scenario, poses=DEFAULT_POSES, *, hardware: bool | None 
     observations = []
     for k in range(len(poses)):
         t_hold_end = motion.keyframes[2 * k + 1].time
-        sim.AdvanceTo(t_hold_end - 0.05)  # settled at the pose
+        advance(sim, t_hold_end - 0.05)  # settled at the pose
         q = np.concatenate([st.GetOutputPort(f"iiwa_{s}.position_measured").Eval(ctx) for s in SIDES])
         X_WG = forward_kinematics(plant, pctx, q)
         rgb = rgb_array(st.GetOutputPort(f"{scenario.camera.name}.rgb_image").Eval(ctx))
