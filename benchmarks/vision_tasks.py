@@ -14,6 +14,10 @@ Unknown Material Parameters, Tables 4 and 5, Fig. 20).
    11-12) and the default whole-cloud least-squares fit; with the observed
    error, the true success and the false successes (success claimed while
    ground truth says no).
+   CORREC is also pooled over the tasks by the kind of pass (not fired,
+   the fit's material pass, material and loads, a new material's model
+   built): count, median, p90 and the share under 20 ms
+   (`correction_by_kind` in the JSON).
 2. The ICP-threshold study (Fig. 20) with the paper's correction (the
    least-squares fit has no fitness gate): thresholds on --threshold_task.
 
@@ -56,8 +60,31 @@ def run(name, overlay="{}"):
             "final_true_rms_m": r["final_true_rms_m"], "initial_true_error_m": r["true_error_m"][0],
             "total_corrections": r["total_corrections"], "min_icp_fitness": float(min(fit)) if fit else None,
             "correct_ms_median": r["stages_s"]["CORREC"] * 1e3,
+            "correction_ms_by_kind": r.get("correction_ms_by_kind", {}),
             "stages_s": r["stages_s"], "iteration_ms_median": r["timing_ms"]["iteration"]["median"],
             "wall_time_s": time.perf_counter() - t0, "sim_time_s": r["sim_time_s"]}
+
+
+def correction_by_kind(rows: list[dict]) -> dict:
+    """Every correction pass of the runs pooled by its kind
+    (`CorrectionResult.pass_kind`): how many, median, p90, the share under
+    20 ms; and 'counted' (all but 'rebuilt'), what CORREC's median takes.
+    A task of 2-3 measurements has its CORREC decided by one pass; pooled,
+    the kinds show what a pass costs and why."""
+    kinds: dict[str, list[float]] = {}
+    for r in rows:
+        for kind, ms in (r.get("correction_ms_by_kind") or {}).items():
+            kinds.setdefault(kind, []).extend(ms)
+    kinds["counted"] = [v for k, ms in kinds.items() if k != "rebuilt" for v in ms]
+
+    def row(ms):
+        a = np.asarray(ms, float)
+        if not a.size:
+            return {"passes": 0, "median_ms": None, "p90_ms": None, "share_under_20ms": None}
+        return {"passes": int(a.size), "median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
+                "share_under_20ms": float(np.mean(a <= 20.0))}
+
+    return {k: row(v) for k, v in sorted(kinds.items(), key=lambda kv: (kv[0] == "counted", kv[0]))}
 
 
 def main() -> None:
@@ -122,6 +149,13 @@ def main() -> None:
     out["average_stages_s"] = avg
     print(f"{'average (ours)':42s} " + " ".join(f"{avg[k]:7.3f}" for k in PAPER_TABLE5))
     print(f"{'paper (Table 5)':42s} " + " ".join(f"{PAPER_TABLE5[k]:7.3f}" for k in PAPER_TABLE5))
+    out["correction_by_kind"] = pooled = correction_by_kind(rows_cam)
+    print("\nCORREC by the kind of pass, pooled over the tasks (least-squares mode) [ms]; 'counted' is what"
+          " CORREC's median counts (every pass but those that built a new material's model)")
+    print(f"{'kind':>16} {'passes':>6} {'median':>7} {'p90':>7} {'<= 20 ms':>8}")
+    for kind, row in pooled.items():
+        print(f"{kind:>16} {row['passes']:6d} {f(row['median_ms'], 7, 1)} {f(row['p90_ms'], 7, 1)} "
+              f"{f(100 * row['share_under_20ms'] if row['passes'] else None, 7, 0)}%")
     if args.thresholds:
         study = []
         for thr in args.thresholds:

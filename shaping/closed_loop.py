@@ -502,7 +502,7 @@ def _correction_passes(stage: dict, vision: bool) -> dict:
     if not vision:
         return {}
     return {"correction_passes": stage["correction_passes"], "correction_refactorisations": stage["rebuilt"],
-            "correction_refactorisation_ms_median": stage["rebuilt_ms"]}
+            "correction_refactorisation_ms_median": stage["rebuilt_ms"], "correction_ms_by_kind": stage["by_kind"]}
 
 
 def _save_camera_png(s: ShapingSetup, scenario: Scenario, root, path) -> None:

@@ -111,6 +111,7 @@ class ShapingReport:
     correction_passes: int = UNSET  # with the camera on: correction passes run
     correction_refactorisations: int = UNSET  # ... of which built a new material's model
     correction_refactorisation_ms_median: float | None = UNSET  # ... and their median cost
+    correction_ms_by_kind: dict = UNSET  # every pass's time [ms] by its kind (CorrectionResult.pass_kind)
     estimator_error: str = UNSET  # the FEM's last failure, if there was one
     camera_png: str = UNSET  # where the camera's last frame was saved
     true_error_vs_fit_m: list = UNSET  # a goal shape in simulation: the plant against the fitted m* (eq. 28)

@@ -136,6 +136,10 @@ def test_the_poissons_ratio_is_identified_in_the_loop():
     # the correction passes that built those models are counted apart from CORREC's median
     assert 1 <= r["correction_refactorisations"] <= r["model_refactorisations"]
     assert r["correction_passes"] > r["correction_refactorisations"]
+    # by kind: those passes are the 'rebuilt' ones, and the fit fired on others
+    kinds = r["correction_ms_by_kind"]
+    assert len(kinds.get("rebuilt", [])) == r["correction_refactorisations"]
+    assert sum(map(len, kinds.values())) == r["correction_passes"] and {"material", "material+loads"} & set(kinds)
     assert not r["success"] or r["true_success"]  # no false success
 
 

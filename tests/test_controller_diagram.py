@@ -140,9 +140,33 @@ def test_the_stages_diagnostics_come_from_what_computed_them():
     assert (out.fem_ms, out.fem_error, out.perception_ms) == (3.0, "the correction was dropped", 7.0)
     assert math.isnan(out.correction_ms)
     # the correction's median leaves out the passes that built a new material's model
-    m = medians([Diagnostics(correction_ms=10.0), Diagnostics(correction_ms=12.0),
-                 Diagnostics(correction_ms=500.0, model_rebuilt=True), Diagnostics()])
+    m = medians([Diagnostics(correction_ms=10.0, correction_kind="not fired"),
+                 Diagnostics(correction_ms=12.0, correction_kind="material"),
+                 Diagnostics(correction_ms=500.0, model_rebuilt=True, correction_kind="rebuilt"), Diagnostics()])
     assert (m["correction_ms"], m["rebuilt"], m["rebuilt_ms"], m["correction_passes"]) == (11.0, 1, 500.0, 3)
+    # ... and every pass's time by its kind, for a benchmark to pool
+    assert m["by_kind"] == {"not fired": [10.0], "material": [12.0], "rebuilt": [500.0]}
+
+
+def test_a_correction_pass_is_named_by_what_it_ran():
+    """CorrectionResult.pass_kind: the fit's linearised stages, a rebuilt
+    model before them, else what the status says."""
+    from pydrake.math import RigidTransform
+
+    from shaping.cell.signals import VisionStatus
+    from shaping.controller.correction import CorrectionResult
+    from shaping.controller.estimator import ShapeCorrection
+
+    def kind(status, **kw):
+        return CorrectionResult(np.zeros((4, 3)), RigidTransform(), 1.0, 1.0, 0, status, ShapeCorrection(),
+                                **kw).pass_kind
+
+    assert kind(VisionStatus.ALIGNED) == kind(VisionStatus.KEPT) == "not fired"
+    assert kind(VisionStatus.FITTED, fit_passes=("material",)) == "material"
+    assert kind(VisionStatus.FITTED, fit_passes=("material", "loads", "material")) == "material+loads"
+    assert kind(VisionStatus.FIT_REJECTED, fit_passes=("loads",)) == "loads"
+    assert kind(VisionStatus.FITTED, fit_passes=("material",), model_rebuilt=True) == "rebuilt"
+    assert kind(VisionStatus.CORRECTED) == "slices" and kind(VisionStatus.NO_CLOUD) == "no cloud"
 
 
 def test_a_run_logs_what_each_stage_took_in_the_servos_log():
@@ -153,3 +177,6 @@ def test_a_run_logs_what_each_stage_took_in_the_servos_log():
     assert r["stages_s"]["SIM"] > 0 and r["stages_s"]["IMPROC"] > 0 and r["stages_s"]["CORREC"] > 0
     assert r["timing_ms"]["diffik_tick"]["n"] > r["iterations"]  # one QP time a tick, many ticks a step
     assert r["correction_passes"] == len(r["estimated_error_m"])  # one pass a measurement
+    kinds = r["correction_ms_by_kind"]  # ... each counted once, by its kind
+    assert sum(map(len, kinds.values())) == r["correction_passes"]
+    assert set(kinds) <= {"not fired", "material", "loads", "material+loads", "rebuilt", "failed", "no cloud"}

@@ -125,6 +125,9 @@ class FitResult:
     # instead of linearising again (DESIGN "bounded claim"). None: the fit did not make both stages', or
     # made them with a material it then switched from.
     design: tuple | None = None
+    # the linearised passes it made, in order ("material", "loads"): what the fit cost (the
+    # correction's time per kind of pass, `CorrectionResult.pass_kind`)
+    passes: tuple = ()
 
 
 def surface_map(mesh: ObjectMesh, tri_of: np.ndarray, w: np.ndarray) -> sp.csr_matrix:
@@ -266,6 +269,7 @@ class CloudFit:
         nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
         accepted = False
         designs = {}  # stage -> (G, scale, nl, the model's nu it was solved with): the last of each
+        passes = []
         for it in range(p.iterations):
             # Staged: the material (a global, physical parameter) and the grasp
             # offsets first, with the loads frozen; then the loads, for what
@@ -280,6 +284,7 @@ class CloudFit:
             stage = "material" if material_stage else "loads"
             G, scale, nl, B = self._design(cur_x, fem, a, u, v, stage, nu_at_x)
             designs[stage] = (G, scale, nl, cur_state.nu_model)
+            passes.append(stage)
             material = p.identify_material
             Gs = G * scale
             r, k, nrm, _ = res_cur
@@ -348,7 +353,8 @@ class CloudFit:
         best_state = dataclasses.replace(best_state, x_last=best_x)
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
                          explained=systematic_after <= p.max_unexplained, nearest_distance=d_best,
-                         at_x=(r_best, k_best, n_best, nb), design=self._joint_design(designs, best_state.nu_model))
+                         at_x=(r_best, k_best, n_best, nb), design=self._joint_design(designs, best_state.nu_model),
+                         passes=tuple(passes))
 
     def _joint_design(self, designs: dict, nu_model: float) -> tuple | None:
         """The sensitivities of every parameter from the fit's last loads

@@ -149,6 +149,22 @@ class CorrectionResult:
     fit_at_x: tuple | None = None  # the fit's residuals at `corrected` (CloudFit.uncertainty takes them)
     fit_design: tuple | None = None  # the fit's last sensitivities near `corrected` (likewise)
     model_rebuilt: bool = False  # ... and whether it built the FEM model of a new material (a refactorisation)
+    fit_passes: tuple = ()  # the least-squares fit's linearised passes ("material", "loads"; none: not fired)
+
+    @property
+    def pass_kind(self) -> str:
+        """What kind of pass this was, for its cost (instrumentation): "not
+        fired" (the camera agreed: no fit), "material", "loads" or
+        "material+loads" (the fit's linearised stages), "rebuilt" (it
+        built a new material's model: a refactorisation), "slices" (the
+        paper's correction ran), "failed" or "no cloud"."""
+        if self.model_rebuilt:
+            return "rebuilt"
+        if self.fit_passes:
+            return "+".join(s for s in ("material", "loads") if s in self.fit_passes)
+        other = {VisionStatus.NO_CLOUD: "no cloud", VisionStatus.CORRECTION_FAILED: "failed",
+                 VisionStatus.CORRECTED: "slices", VisionStatus.MAX_CORRECTIONS: "slices"}
+        return other.get(self.status, "not fired")
 
 
 def farthest_pair(cloud: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, int, float]:
@@ -310,7 +326,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
         return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
-                         residual_rms=res.residual_rms_before, cloud=kept, explained=False)
+                         residual_rms=res.residual_rms_before, cloud=kept, explained=False, fit_passes=res.passes)
     x = res.x
     if x is x_pred or np.array_equal(x, x_pred):
         fit_after = first
@@ -320,7 +336,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
                      explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
-                     fit_at_x=res.at_x, fit_design=res.design)
+                     fit_at_x=res.at_x, fit_design=res.design, fit_passes=res.passes)
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:

@@ -37,6 +37,7 @@ class Diagnostics:
     perception_ms: float = float("nan")  # the frame's processing (rendering included in simulation)
     correction_ms: float = float("nan")  # the correction's pass
     model_rebuilt: bool = False  # the pass built the FEM model of a new material (a refactorisation)
+    correction_kind: str = ""  # the kind of pass (CorrectionResult.pass_kind): what its time bought
 
     def __eq__(self, other) -> bool:
         """Field by field, a stage that did not run (NaN) equal to one that
@@ -81,20 +82,26 @@ class StageDiagnostics(LeafSystem):
             d["perception_ms"] = float(self._frame.Eval(context).process_ms)
         if self._correction.HasValue(context):
             r = self._correction.Eval(context)
-            d.update(correction_ms=float(r.correct_ms), model_rebuilt=bool(r.model_rebuilt))
+            d.update(correction_ms=float(r.correct_ms), model_rebuilt=bool(r.model_rebuilt),
+                     correction_kind=r.pass_kind if np.isfinite(r.correct_ms) else "")
         output.set_value(Diagnostics(**d))
 
 
 def medians(diagnostics: list[Diagnostics]) -> dict:
     """The stages' median times [ms] over a run's measurements; the
     correction's without the passes that built a new material's model
-    (counted apart: `rebuilt_ms`)."""
+    (counted apart: `rebuilt_ms`), and every pass's time by its kind
+    (`by_kind`: kind -> [ms], for a benchmark to pool over runs)."""
     def med(values):
         a = np.asarray([v for v in values if np.isfinite(v)], float)
         return float(np.median(a)) if a.size else None
 
     plain = [d.correction_ms for d in diagnostics if not d.model_rebuilt]
+    by_kind: dict[str, list[float]] = {}
+    for d in diagnostics:
+        if d.correction_kind and np.isfinite(d.correction_ms):
+            by_kind.setdefault(d.correction_kind, []).append(float(d.correction_ms))
     rebuilt = [d.correction_ms for d in diagnostics if d.model_rebuilt and np.isfinite(d.correction_ms)]
     return {"fem_ms": med([d.fem_ms for d in diagnostics]), "perception_ms": med([d.perception_ms for d in diagnostics]),
             "correction_ms": med(plain), "correction_passes": sum(np.isfinite(d.correction_ms) for d in diagnostics),
-            "rebuilt": len(rebuilt), "rebuilt_ms": med(rebuilt)}
+            "rebuilt": len(rebuilt), "rebuilt_ms": med(rebuilt), "by_kind": by_kind}
