@@ -394,6 +394,38 @@ def test_a_stale_camera_frame_goes_on_without_depth():
     assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).max() == 0.0
 
 
+def test_a_frame_is_judged_stale_on_the_robots_clock_where_the_monitor_stamps_it():
+    """Behind a simulated robot slower than real time: a frame 0.15 s old on
+    the wall but 0.03 s on the robot's clock is fresh; 0.2 s on the
+    robot's clock, stale (timeout 0.1 s)."""
+    from shaping.hardware.frames import FrameMonitor
+
+    class RobotClock:
+        utime = 1_000_000
+
+    lcm = DrakeLcm("memq://")
+    robot = RobotClock()
+    clock = FrameMonitor(lcm, "CAM", 4, 3)
+    clock.robot_clock = robot
+    gate = FrameGate(clock, 0.1, 4, 3, robot)
+    ctx = gate.CreateDefaultContext()
+    depth = ImageDepth32F(4, 3)
+    np.array(depth.mutable_data, copy=False)[:] = 0.8
+    gate.GetInputPort("rgb_image").FixValue(ctx, ImageRgba8U(4, 3))
+    gate.GetInputPort("depth_image").FixValue(ctx, depth)
+    lcm.Publish("CAM", _frame_bytes())
+    ctx.SetTime(0.01)
+    assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() == pytest.approx(0.8)
+    assert clock.arrived_robot_utime == 1_000_000
+    time.sleep(0.15)  # over the timeout on the wall
+    robot.utime += 30_000
+    ctx.SetTime(0.02)
+    assert gate.age() == pytest.approx(0.03) and np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() > 0
+    robot.utime += 170_000
+    ctx.SetTime(0.03)
+    assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).max() == 0.0
+
+
 def test_the_servo_stops_on_a_robot_fault():
     from shaping.closed_loop import build_shaping_diagram
 

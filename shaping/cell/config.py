@@ -565,7 +565,7 @@ class HardwareConfig:
     `lcm_buses`).
     The controller waits `connect_timeout_s` for both arms' status and the
     first camera frame; no status for `status_timeout_s` stops it
-    (robot_status_timeout), no new frame for `camera_timeout_s` makes an
+    (robot_status_timeout), no new frame for `camera_timeout_s` (on the robot's clock: FrameGate) makes an
     iteration `no_cloud`. Statuses that keep coming with a clock that has
     not advanced for `clock_stall_s` (default: `status_timeout_s`) stop it
     (robot_clock_stalled): a real robot's FRI clock never stands, while a

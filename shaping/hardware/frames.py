@@ -116,6 +116,10 @@ class FrameMonitor:
         self.channel, self.width, self.height = channel, width, height
         self.count, self.last = 0, -np.inf
         self.fault, self.detail = RobotFault.NONE, ""
+        # the arms' status monitor (set by the station): each frame's arrival is stamped on the robot's
+        # clock too (`arrived_robot_utime`), so that the FrameGate judges a frame's age on it
+        self.robot_clock = None
+        self.arrived_robot_utime = None
         self._frames: dict[int, tuple] = {}
         self._lcm = lcm
         lcm.Subscribe(channel, self._on_message)
@@ -148,6 +152,7 @@ class FrameMonitor:
         self._frames[self.count] = (rgb_img, depth_img)
         self._frames.pop(self.count - self.KEEP, None)
         self.last = time.monotonic()
+        self.arrived_robot_utime = self.robot_clock.utime if self.robot_clock is not None else None
 
 
 class CameraInput(LeafSystem):

@@ -463,8 +463,18 @@ class WorstFault(LeafSystem):
 
 class FrameGate(LeafSystem):
     """Passes the camera's frames on while they are fresh; an older frame
-    than `timeout` [s] (wall clock since the last message) goes on with no
-    depth, so no cloud comes of it.
+    than `timeout` [s] goes on with no depth, so no cloud comes of it. The
+    age is on the robot's clock where the camera's monitor stamps its
+    frames on it (`robot_clock`, the arms' status monitor: the controller's
+    time follows that clock), else on the wall clock since the last
+    message. On a robot the two agree; behind a simulated robot slower
+    than real time a camera period is several of the wall's (Drake's own
+    driver with its renderer at a real-time factor of 0.1-0.2 on a loaded
+    2-core machine: 0.2-0.3 s a frame), and on the wall clock every frame
+    was stale: a CI rehearsal stopped `no_observation` after 12 blind
+    iterations. A camera that stops while the robot's clock runs goes
+    stale as before; a robot clock that stands is its own fault
+    (`clock_stall_s`).
 
     .. pydrake_system::
 
@@ -477,9 +487,9 @@ class FrameGate(LeafSystem):
         - depth_image
     """
 
-    def __init__(self, clock, timeout: float, width: int, height: int):
+    def __init__(self, clock, timeout: float, width: int, height: int, robot_clock=None):
         super().__init__()
-        self._clock, self._timeout = clock, timeout
+        self._clock, self._timeout, self._robot = clock, timeout, robot_clock
         self._rgb = self.DeclareAbstractInputPort("rgb_image", AbstractValue.Make(ImageRgba8U(width, height)))
         self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
         self.DeclareAbstractOutputPort("rgb_image", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
@@ -498,8 +508,16 @@ class FrameGate(LeafSystem):
         """When the last frame arrived (the connect check waits on it)."""
         return self._clock
 
+    def age(self) -> float:
+        """The newest frame's age [s] (class doc), after taking what has arrived."""
+        wall = self._clock.age()
+        stamp = getattr(self._clock, "arrived_robot_utime", None)
+        if self._robot is None or stamp is None or self._robot.utime is None:
+            return wall
+        return 1e-6 * (self._robot.utime - stamp)
+
     def fresh(self) -> bool:
-        return self._clock.age() <= self._timeout
+        return self.age() <= self._timeout
 
 
 @dataclasses.dataclass
@@ -523,7 +541,7 @@ def MakeLcmStation(scenario: Scenario, meshcat: Meshcat | None = None, *, lcm=No
     gates = [_AddArm(builder, scenario, buses, side, [lim[7 * i:7 * i + 7] for lim in limits])
              for i, side in enumerate(SIDES)]
     faults = [g.GetOutputPort("fault") for g in gates]
-    camera_fault = _AddCamera(builder, scenario, buses)
+    camera_fault = _AddCamera(builder, scenario, buses, gates[0].status_clock)
     if camera_fault is not None:
         faults.append(camera_fault)
     worst = builder.AddSystem(WorstFault(len(faults)))
@@ -559,17 +577,19 @@ def _AddArm(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, side:
     return gate
 
 
-def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet):
+def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, robot_clock: "StatusMonitor"):
     """The camera's frames (Drake's lcmt_image_array over LCM, each checked
     where it is decoded: `shaping.hardware.frames`, or a RealSense on this
-    PC) through a FrameGate, exported as the station's; returns the port of
-    the camera's fault (LCM), else None."""
+    PC) through a FrameGate that judges their age on the robot's clock
+    (`robot_clock`, over LCM), exported as the station's; returns the port
+    of the camera's fault (LCM), else None."""
     cam, h = scenario.camera, scenario.hardware
     fault = None
     if cam.source in ("auto", "lcm"):
         key = ("frames", cam.lcm_bus, cam.lcm_channel)
         if key not in buses.listeners:
             buses.listeners[key] = FrameMonitor(buses[cam.lcm_bus], cam.lcm_channel, cam.width, cam.height)
+        buses.listeners[key].robot_clock = robot_clock
         frames = builder.AddSystem(CameraInput(buses.listeners[key]))
         frames.set_name("camera_frames")
         rgb_port, depth_port, fault = (frames.GetOutputPort(p) for p in ("rgb_image", "depth_image", "fault"))
@@ -582,7 +602,7 @@ def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet):
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
     else:
         raise HardwareError(f"camera.source '{cam.source}' is the simulation's; on hardware use lcm or realsense")
-    gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height))
+    gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height, robot_clock))
     gate.set_name("camera_frame_gate")
     builder.Connect(rgb_port, gate.GetInputPort("rgb_image"))
     builder.Connect(depth_port, gate.GetInputPort("depth_image"))
