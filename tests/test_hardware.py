@@ -375,18 +375,27 @@ def test_the_first_frame_is_the_newest_that_arrived_however_long_the_connect_too
     np.testing.assert_allclose(first.q, np.r_[np.full(7, 0.1), np.full(7, -0.1)])
 
 
-def test_a_stale_camera_frame_goes_on_without_depth():
+def _frame_gate(robot=None):
+    """A FrameGate (timeout 0.1 s) on a FrameMonitor over memq, its inputs a
+    4x3 frame of depth 0.8 m, and one frame published: (lcm, clock, gate,
+    context)."""
     from shaping.hardware.frames import FrameMonitor
 
     lcm = DrakeLcm("memq://")
     clock = FrameMonitor(lcm, "CAM", 4, 3)
-    gate = FrameGate(clock, 0.1, 4, 3)
+    clock.robot_clock = robot
+    gate = FrameGate(clock, 0.1, 4, 3, robot)
     ctx = gate.CreateDefaultContext()
     depth = ImageDepth32F(4, 3)
     np.array(depth.mutable_data, copy=False)[:] = 0.8
     gate.GetInputPort("rgb_image").FixValue(ctx, ImageRgba8U(4, 3))
     gate.GetInputPort("depth_image").FixValue(ctx, depth)
     lcm.Publish("CAM", _frame_bytes())
+    return lcm, clock, gate, ctx
+
+
+def test_a_stale_camera_frame_goes_on_without_depth():
+    _, _, gate, ctx = _frame_gate()
     ctx.SetTime(0.01)
     assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() == pytest.approx(0.8)
     time.sleep(0.15)
@@ -398,22 +407,11 @@ def test_a_frame_is_judged_stale_on_the_robots_clock_where_the_monitor_stamps_it
     """Behind a simulated robot slower than real time: a frame 0.15 s old on
     the wall but 0.03 s on the robot's clock is fresh; 0.2 s on the
     robot's clock, stale (timeout 0.1 s)."""
-    from shaping.hardware.frames import FrameMonitor
-
     class RobotClock:
         utime = 1_000_000
 
-    lcm = DrakeLcm("memq://")
     robot = RobotClock()
-    clock = FrameMonitor(lcm, "CAM", 4, 3)
-    clock.robot_clock = robot
-    gate = FrameGate(clock, 0.1, 4, 3, robot)
-    ctx = gate.CreateDefaultContext()
-    depth = ImageDepth32F(4, 3)
-    np.array(depth.mutable_data, copy=False)[:] = 0.8
-    gate.GetInputPort("rgb_image").FixValue(ctx, ImageRgba8U(4, 3))
-    gate.GetInputPort("depth_image").FixValue(ctx, depth)
-    lcm.Publish("CAM", _frame_bytes())
+    _, clock, gate, ctx = _frame_gate(robot)
     ctx.SetTime(0.01)
     assert np.array(gate.GetOutputPort("depth_image").Eval(ctx).data).min() == pytest.approx(0.8)
     assert clock.arrived_robot_utime == 1_000_000
