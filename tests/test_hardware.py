@@ -384,7 +384,7 @@ def _frame_gate(robot=None):
     lcm = DrakeLcm("memq://")
     clock = FrameMonitor(lcm, "CAM", 4, 3)
     clock.robot_clock = robot
-    gate = FrameGate(clock, 0.1, 4, 3, robot)
+    gate = FrameGate(clock, 0.1, 4, 3)
     ctx = gate.CreateDefaultContext()
     depth = ImageDepth32F(4, 3)
     np.array(depth.mutable_data, copy=False)[:] = 0.8

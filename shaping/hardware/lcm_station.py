@@ -465,8 +465,8 @@ class FrameGate(LeafSystem):
     """Passes the camera's frames on while they are fresh; an older frame
     than `timeout` [s] goes on with no depth, so no cloud comes of it. The
     age is on the robot's clock where the camera's monitor stamps its
-    frames on it (`robot_clock`, the arms' status monitor: the controller's
-    time follows that clock), else on the wall clock since the last
+    frames on it (its `robot_clock`, the arms' status monitor: the
+    controller's time follows that clock), else on the wall clock since the last
     message. On a robot the two agree; behind a simulated robot slower
     than real time a camera period is several of the wall's (Drake's own
     driver with its renderer at a real-time factor of 0.1-0.2 on a loaded
@@ -487,9 +487,9 @@ class FrameGate(LeafSystem):
         - depth_image
     """
 
-    def __init__(self, clock, timeout: float, width: int, height: int, robot_clock=None):
+    def __init__(self, clock, timeout: float, width: int, height: int):
         super().__init__()
-        self._clock, self._timeout, self._robot = clock, timeout, robot_clock
+        self._clock, self._timeout = clock, timeout
         self._rgb = self.DeclareAbstractInputPort("rgb_image", AbstractValue.Make(ImageRgba8U(width, height)))
         self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F(width, height)))
         self.DeclareAbstractOutputPort("rgb_image", lambda: AbstractValue.Make(ImageRgba8U(width, height)),
@@ -511,10 +511,10 @@ class FrameGate(LeafSystem):
     def age(self) -> float:
         """The newest frame's age [s] (class doc), after taking what has arrived."""
         wall = self._clock.age()
-        stamp = getattr(self._clock, "arrived_robot_utime", None)
-        if self._robot is None or stamp is None or self._robot.utime is None:
+        robot, stamp = getattr(self._clock, "robot_clock", None), getattr(self._clock, "arrived_robot_utime", None)
+        if robot is None or stamp is None or robot.utime is None:
             return wall
-        return 1e-6 * (self._robot.utime - stamp)
+        return 1e-6 * (robot.utime - stamp)
 
     def fresh(self) -> bool:
         return self.age() <= self._timeout
@@ -602,7 +602,7 @@ def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, ro
         rgb_port, depth_port, clock = rs.GetOutputPort("rgb_image"), rs.GetOutputPort("depth_image"), rs.clock
     else:
         raise HardwareError(f"camera.source '{cam.source}' is the simulation's; on hardware use lcm or realsense")
-    gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height, robot_clock))
+    gate = builder.AddSystem(FrameGate(clock, h.camera_timeout_s, cam.width, cam.height))
     gate.set_name("camera_frame_gate")
     builder.Connect(rgb_port, gate.GetInputPort("rgb_image"))
     builder.Connect(depth_port, gate.GetInputPort("depth_image"))
