@@ -76,6 +76,41 @@ def test_the_batched_tangent_products_are_the_single_ones(sponge):
         assert np.abs(out[:, j] - single).max() < 1e-12 * np.abs(single).max()
 
 
+def test_the_two_tangent_kernels_give_the_same_bits(sponge):
+    """hessian_vectors picks the per-column kernel for a few columns and
+    the block kernel for many: each column's product is the same to the
+    bit in either, and the single-vector kernel's warped product (rotation
+    held) is the exact one without its rotation terms."""
+    from shaping.controller import _fem_kernels as k
+
+    m, _, _ = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rng = np.random.default_rng(4)
+    x = (m.nodes @ RollPitchYaw(-0.3, 0.6, 1.1).ToRotationMatrix().matrix().T
+         + 0.003 * rng.standard_normal(m.nodes.shape)).ravel()
+    state, _ = fem._element_state(x)
+    args = (fem.tets, fem.Dm_inv, fem.vol, fem.grads, fem.lam, fem.mu, *state)
+    for P in (1, 5, k.COLUMN_KERNEL_MAX, k.COLUMN_KERNEL_MAX + 1, 25):
+        V = rng.standard_normal((x.size, P))
+        block, cols, picked = np.empty_like(V), np.empty_like(V), np.empty_like(V)
+        k._hessian_block(V, *args, block)
+        k._hessian_columns(V, *args, cols)
+        k.hessian_vectors(V, *args, picked)
+        np.testing.assert_array_equal(cols, block)
+        np.testing.assert_array_equal(picked, block)
+    v = rng.standard_normal(x.size)
+    exact, warped = np.empty_like(v), np.empty_like(v)
+    k.hessian_vector(v, *args, True, exact)
+    k.hessian_vector(v, *args, False, warped)
+    # held rotation: zero Ainv (no rotation rate) gives the same product
+    R, S, sig, _ = state
+    held = np.empty_like(v)
+    k.hessian_vector(v, fem.tets, fem.Dm_inv, fem.vol, fem.grads, fem.lam, fem.mu, R, S, sig, np.zeros_like(R), True,
+                     held)
+    np.testing.assert_array_equal(warped, held)
+    assert np.abs(exact - warped).max() > 1e-3 * np.abs(exact).max()
+
+
 def test_the_forces_per_lame_parameter_are_the_element_loops_at_unit_parameters(sponge):
     """lame_forces (the sensitivities' d/d nu right-hand side, from one
     element_state's R and S) gives, to the bit, the forces element_state
