@@ -17,18 +17,18 @@ _OPTS = dict(cache=True)
 
 
 @nb.njit(**_OPTS)
-def _polar(F, R, tol, max_iterations):
+def _polar(F, R, C, tol, max_iterations):
     """Rotation of F into R (3x3) by the scaled Newton iteration
     X <- (g X + X^-T / g) / 2 (Higham). Newton converges quadratically, so
     an update that changed X by c leaves an error of about c^2: the loop
     stops there (not one confirming iteration later), and the scaling g,
     which only speeds up the first iterations, is dropped (its cube root is
-    the costliest step) once updates are below 1e-2. Returns False if
-    det F <= 0."""
+    the costliest step) once updates are below 1e-2. `C`: a 3x3 work
+    array (the cofactors), the caller's, so that no element allocates one.
+    Returns False if det F <= 0."""
     for i in range(3):
         for j in range(3):
             R[i, j] = F[i, j]
-    C = np.empty((3, 3))
     scale = True
     for _ in range(max_iterations):
         # cofactor matrix (= det * X^-T)
@@ -105,10 +105,11 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
     F = np.empty((3, 3))
     Rk = np.empty((3, 3))
     P = np.empty((3, 3))
+    C = np.empty((3, 3))
     bad = 0
     for e in range(m):
         _element_gradient(x, tets, Dm_inv, e, F)
-        if not _polar(F, Rk, 1e-12, 30):
+        if not _polar(F, Rk, C, 1e-12, 30):
             bad += 1
             for i in range(3):
                 for j in range(3):
