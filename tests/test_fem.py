@@ -157,15 +157,16 @@ def test_a_sequence_of_solves_repeats_exactly(sponge):
 
 def test_a_model_of_another_material_from_a_sibling_is_the_constructors_to_the_bit(sponge):
     """`with_material` (an identified nu's model, built from the estimator's
-    own) shares what does not depend on the material and gives the same
-    solves and sensitivities, bit for bit, as a model built from scratch;
-    the first model is left as it was."""
+    own) shares what does not depend on the material; without the
+    sibling's preconditioners it gives the same solves and sensitivities,
+    bit for bit, as a model built from scratch; the first model is left as
+    it was."""
     m, g, H = sponge
     base = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3, mass_density=30.0, gravity=[0, 0, -9.81])
     Xr = g.X_WG["right"]
     X = RigidTransform(RollPitchYaw(0.1, 0.05, 0).ToRotationMatrix() @ Xr.rotation(), Xr.translation() + [0.01, 0, 0])
     x_base, _ = base.solve(*_targets(m, g, H, g.X_WG["left"], X))  # the base has its patterns and factors now
-    sibling = base.with_material(1.2e5, 0.42)
+    sibling = base.with_material(1.2e5, 0.42, borrow_preconditioners=False)
     fresh = CorotatedFem(m.nodes, m.tets, 1.2e5, 0.42, mass_density=30.0, gravity=[0, 0, -9.81])
     assert sibling._patterns is base._patterns  # the mesh's, made once
     assert np.array_equal(sibling.Ke, fresh.Ke) and np.array_equal(sibling.f_ext, fresh.f_ext)
@@ -180,6 +181,54 @@ def test_a_model_of_another_material_from_a_sibling_is_the_constructors_to_the_b
     assert np.allclose(x_again, x_base, atol=1e-6)
     with pytest.raises(FemError, match="material"):
         base.with_material(1e5, 0.5)
+
+
+def test_a_new_materials_model_starts_from_its_siblings_factors(sponge):
+    """A model of a new nu made by `with_material` preconditions with the
+    sibling's tangent factors instead of factorising three times (its rest
+    stiffness, a tangent, a sensitivity factor): it solves to the
+    constructor's equilibrium within the solve's tolerance, its
+    sensitivities agree with the constructor's model's to a fraction of a
+    percent, it makes no factor of its own in those calls, and the sibling's
+    factor keeps its own drift accounting."""
+    from shaping.controller import fem as fem_module
+
+    m, g, H = sponge
+    kw = dict(mass_density=30.0, gravity=[0, 0, -9.81])
+    base = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3, **kw)
+    Xr = g.X_WG["right"]
+    X = RigidTransform(RollPitchYaw(0.1, 0.05, 0).ToRotationMatrix() @ Xr.rotation(), Xr.translation() + [0.02, 0, 0])
+    targets = _targets(m, g, H, g.X_WG["left"], X)
+    x_base, _ = base.solve(*targets)
+    nodes = np.concatenate([H["left"], H["right"]])
+    D = np.eye(3 * m.num_nodes)[:, :4]
+    base.sensitivities(x_base, nodes, None, D, material=True)  # the base's factors are at x_base now
+    assert not hasattr(base, "_pre")  # one cold solve: the rest factor did; the sensitivities made a tangent's
+    drift = base._sens_factor[1]._drift
+    made = []
+    real_init = fem_module.SpdFactor.__init__
+
+    def counting(self, *a, **k):
+        made.append(1)
+        real_init(self, *a, **k)
+
+    fem_module.SpdFactor.__init__ = counting
+    try:
+        sibling = base.with_material(2.5e6, 0.33)
+        x_sib, info = sibling.solve(*targets, x0=x_base)
+        G_sib = sibling.sensitivities(x_sib, nodes, None, D, material=True)
+    finally:
+        fem_module.SpdFactor.__init__ = real_init
+    assert made == []
+    assert sibling._pre[1] is not base._sens_factor[1] and base._sens_factor[1]._drift == drift
+    fresh = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.33, **kw)
+    x_fresh, _ = fresh.solve(*targets, x0=x_base)
+    gap = np.abs(x_sib - x_fresh).max()
+    assert gap < 2e-5  # both within xtol = 1e-5 of the equilibrium
+    assert np.abs(x_sib - x_base).max() > 5 * gap  # another material, another shape, told apart
+    G_fresh = fresh.sensitivities(x_fresh, nodes, None, D, material=True)
+    for j in range(G_fresh.shape[1]):
+        assert np.linalg.norm(G_sib[:, j] - G_fresh[:, j]) < 5e-3 * np.linalg.norm(G_fresh[:, j])
 
 
 def test_a_preconditioner_is_refreshed_once_its_drift_pays_for_it():

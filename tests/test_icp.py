@@ -177,3 +177,38 @@ def test_kept_corrections_are_tried_first_and_dropped_when_wrong(model):
     straight = correct_shape(x0, _seen_cloud(st, sampler, x0), X0, st.model_mesh, est.holding, sampler,
                              _predict(est), CorrectionParams(), memory=first.memory)
     assert not straight.memory_used and straight.corrected is x0
+
+
+def test_the_report_icp_runs_where_the_cloud_disagrees_and_is_carried_where_it_agrees(model, monkeypatch):
+    """The least-squares correction's ICP is only reported (X_MC): it runs
+    on a run's first pass and where the cloud disagrees with the model (the
+    fit fires: a camera moved by 8 mm shows as 8 mm), and where the cloud
+    agrees with the model to within its noise the last measured transform
+    is carried in the fit's state, no alignment made. With the error taken
+    in the cloud's frame (`use_transform`) it runs on every pass."""
+    from shaping.controller import correction as correction_module
+    from shaping.controller.cloud_fit import CloudFit
+
+    st, est, X0, sampler = model
+    bent = apply_pose_step(X0, np.r_[0, -0.01, 0, 0, 0, np.radians(15), 0, 0.01, 0, 0, 0, -np.radians(15)])
+    x0, _ = est.predict(bent)
+    calls = []
+    real = correction_module.robust_align
+    monkeypatch.setattr(correction_module, "robust_align", lambda *a, **k: calls.append(1) or real(*a, **k))
+    fitter = CloudFit(st.model_mesh, est.holding, sampler, 0.3)
+
+    def correct(cloud, state, p=CorrectionParams()):
+        return correction_module.fit_shape(x0, cloud, bent, st.model_mesh, sampler, fitter,
+                                           lambda X, c, x=None: est.predict(X, c, x0=x)[0], est.fem_for, p, state)
+
+    cloud = _seen_cloud(st, sampler, x0, noise=0.0005, seed=3)
+    first = correct(cloud, None)
+    assert len(calls) == 1 and first.fit_passes == () and first.memory.icp is not None
+    again = correct(cloud, first.memory)  # the cloud agrees: nothing to align
+    assert len(calls) == 1 and again.X_MC.IsExactlyEqualTo(first.X_MC)
+    np.testing.assert_array_equal(again.memory.icp, first.memory.icp)
+    moved = correct(cloud + [0.008, 0.0, 0.0], again.memory)  # the camera moved 8 mm along x
+    assert len(calls) == 2 and moved.fit_passes
+    assert abs(np.linalg.norm(moved.X_MC.translation()) - 0.008) < 0.002
+    correct(cloud, first.memory, CorrectionParams(use_transform=True))  # the servo's error needs it: measured
+    assert len(calls) == 3

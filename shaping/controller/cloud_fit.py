@@ -85,7 +85,8 @@ class FitState(ShapeMemory):
     """What the fit keeps between iterations: the load coefficients (in the
     basis of ``load_basis``) and their nodal loads, the holding offsets, the
     Poisson ratio (the running estimate and the one the model is solved
-    with) and the last corrected shape (a re-solve's warm start)."""
+    with), the last corrected shape (a re-solve's warm start) and the
+    report's last measured ICP transform."""
 
     theta: np.ndarray  # (4 * stations,) load coefficients
     loads: np.ndarray | None  # (n, 3) [N]
@@ -93,6 +94,9 @@ class FitState(ShapeMemory):
     nu_estimate: float
     nu_model: float
     x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
+    # the report's ICP transform cloud -> model (4x4) where it was last measured (the correction measures it
+    # where the cloud disagrees with the model, and carries it where the cloud agrees)
+    icp: np.ndarray | None = None
 
     @property
     def empty(self) -> bool:
@@ -319,18 +323,10 @@ class CloudFit:
             improved = False
             for t in (1.0, 0.5, 0.25):  # halving line search
                 cand = self._candidate(cur_state, t * dtheta, scale, B, nl, u, v, material, nu_at_x, n)
-                if material and cand.nu_model != cur_state.nu_model:
-                    # the model's nu is switched (a refactorisation): re-solve it
-                    try:
-                        x_new = predict(X_WG, cand.correction(), cur_x)
-                    except (FemError, ValueError):
-                        continue
-                    if cand.nu_estimate != cand.nu_model:  # the rest of the estimate, to first order
-                        x_new = x_new + (G[:, nl + 4] * (_p(cand.nu_estimate) - _p(cand.nu_model))).reshape(n, 3)
-                else:
-                    # to first order through the sensitivities (the next iteration's solve
-                    # with the kept correction is the nonlinear one)
-                    x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
+                # to first order through the sensitivities, also where the step switches the model's nu
+                # (the next iteration's solve with the kept correction is the nonlinear one, with the new
+                # material's model): a nonlinear re-solve here cost a switching pass 10-50 ms a try
+                x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
                 # this pass's correspondences, the surface moved through its map (no new search)
                 p_new = self.S[k] @ x_new
                 r_new = np.einsum("ij,ij->i", nrm, cloud - p_new)

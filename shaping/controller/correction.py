@@ -275,7 +275,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     """The default correction: the whole-cloud least-squares fit through the
     FEM (``shaping.controller.cloud_fit``), started from the last iteration's fit
     (`state`); ICP runs for its report only (X_MC: a moved camera shows
-    there). With `prediction_corrected`, x_pred was solved with `state`'s
+    there), where the cloud disagrees with the model (the transform is
+    carried in the fit's state where it agrees). With `prediction_corrected`, x_pred was solved with `state`'s
     correction already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
@@ -288,14 +289,18 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
         return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
-    few = cloud if len(cloud) <= p.report_icp_points else \
-        cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
-    # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every
-    # fourth of them a quarter of that, for a transform that is only reported
-    every = max(1, -(-len(pts) // p.report_icp_targets))
-    T, _, _ = robust_align(few, pts[::every], nrm[::every],
-                           dataclasses.replace(p.align, icp_iterations=p.report_icp_iterations), evaluate=False)
-    X_MC = RigidTransform(_rotation(T), T[:3, 3])
+
+    def report_icp() -> RigidTransform:
+        """The report's ICP transform cloud -> model, against the predicted surface."""
+        few = cloud if len(cloud) <= p.report_icp_points else \
+            cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
+        # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every
+        # fourth of them a quarter of that, for a transform that is only reported
+        every = max(1, -(-len(pts) // p.report_icp_targets))
+        T, _, _ = robust_align(few, pts[::every], nrm[::every],
+                               dataclasses.replace(p.align, icp_iterations=p.report_icp_iterations), evaluate=False)
+        return T
+
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
     # nearest-sample distances within fitness_distance
     first = float(np.mean(d[keep] <= p.fitness_distance))
@@ -318,12 +323,24 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         res = fitter.fit(x, cloud, X_WG, state, fem_for, predict,
                          surface=(pts, nrm, nearest, d_kept) if x is x_pred else None)
     except FemError:
-        return CorrectionResult(x, X_MC, first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(), memory=state,
-                         memory_used=used, nu_estimate=state.nu_estimate, cloud=kept)
+        T = report_icp()
+        return CorrectionResult(x, _transform(T), first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(),
+                         memory=dataclasses.replace(state, icp=T), memory_used=used, nu_estimate=state.nu_estimate,
+                         cloud=kept)
+    # The report's ICP is measured where the cloud disagrees with the model (the fit fired, or the model
+    # cannot explain it), on a run's first pass, and on every pass where the servo's error is taken in the
+    # cloud's frame (`use_transform`); where the cloud agrees with the model to within its noise (the fit
+    # did not fire) a camera cannot have moved by more than that, and the last measured transform is
+    # carried (1.6-2.2 ms a pass at 1000 points, off the hot path of the passes that need nothing else)
+    if res.fired or not res.explained or state.icp is None or p.use_transform:
+        T = report_icp()
+    else:
+        T = state.icp
+    X_MC = _transform(T)
     if not res.explained:
         # the model cannot explain what the camera sees: its corrections are not
         # trusted; the loop goes on with the plain model (and the observed error)
-        fresh = FitState.initial(p.fit.stations, fitter.nu_reference)
+        fresh = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=T)
         return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=kept, explained=False, fit_passes=res.passes)
@@ -333,10 +350,15 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     else:  # the fit's own last search at x (its subset of the points): no new search for a number to report
         fit_after = float(np.mean(res.nearest_distance <= p.fitness_distance))
     status = VisionStatus.FITTED if res.accepted else (VisionStatus.KEPT if used else VisionStatus.ALIGNED)
-    return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(), memory=res.state,
+    return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(),
+                     memory=dataclasses.replace(res.state, icp=T),
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
                      explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
                      fit_at_x=res.at_x, fit_design=res.design, fit_passes=res.passes)
+
+
+def _transform(T: np.ndarray) -> RigidTransform:
+    return RigidTransform(_rotation(T), T[:3, 3])
 
 
 def _rotation(T: np.ndarray) -> RotationMatrix:

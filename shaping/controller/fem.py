@@ -202,6 +202,18 @@ class SpdFactor:
         self._drift += iterations - self._best
         return self._drift > 20 + self.n / 180
 
+    def borrowed(self) -> "SpdFactor":
+        """The same factorisation as another model's preconditioner (a
+        sibling of another material): made at the same positions, with its
+        own drift accounting from scratch (its best iteration count is
+        learnt on the new matrix), so that one model's refresh leaves the
+        other's factor as it was."""
+        other = object.__new__(SpdFactor)
+        other.__dict__.update(self.__dict__)
+        other._best, other._drift = None, 0
+        _FACTORS.add(other)
+        return other
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(b, float)
         if not self._chol:
@@ -265,12 +277,27 @@ class CorotatedFem:
         # (m, a, b, i, j) -> (m, 3a+i, 3b+j)
         return K.transpose(0, 1, 3, 2, 4).reshape(len(self.tets), 12, 12)
 
-    def with_material(self, youngs_modulus: float, poissons_ratio: float) -> "CorotatedFem":
+    def with_material(self, youngs_modulus: float, poissons_ratio: float,
+                      borrow_preconditioners: bool = True) -> "CorotatedFem":
         """The same mesh, density and gravity with another E and nu: what
         does not depend on the material (the shape functions, volumes, loads,
         the stiffness's sparsity patterns, which take 11 ms a fixed set at
-        565 nodes) is shared, not made again; the model is the one the
-        constructor makes (the same numbers, to the bit)."""
+        565 nodes) is shared, not made again. Its solves converge to the
+        constructor's model's equilibrium (the same xtol).
+
+        With `borrow_preconditioners` the new model starts from this one's
+        warped-tangent factors (the solves' and the sensitivities'; the
+        latter for the solves too where this model's solves have none of
+        their own yet) as its preconditioners, instead of factorising its rest stiffness, a tangent
+        and a sensitivity factor at once (three CHOLMOD factorisations, 7-8
+        ms each at 565 nodes, in the one control step where the fit switches
+        the material). The stiffness is linear in the Lame parameters, so a
+        factor of a nearby nu is a close preconditioner (K_new = K_old
+        scaled by lam'/lam and mu'/mu on its two parts: CG's condition
+        number is at most the larger ratio over the smaller); the ski-rental
+        rule refreshes it once its drift has paid for a factor of its own.
+        Without, no factor is shared: the solves and sensitivities are the
+        constructor's model's to the bit."""
         if not youngs_modulus > 0 or not -1 < poissons_ratio < 0.5:
             raise FemError("material needs E > 0 and -1 < nu < 0.5")
         other = object.__new__(CorotatedFem)
@@ -280,6 +307,12 @@ class CorotatedFem:
         other.youngs_modulus, other.poissons_ratio = youngs_modulus, poissons_ratio
         other.Ke = other._element_stiffness()
         other._rest_factors = {}  # the factors are the material's; the patterns (a shared dict) are the mesh's
+        if borrow_preconditioners:
+            pre, sens = getattr(self, "_pre", None), getattr(self, "_sens_factor", None)
+            if sens is not None:
+                other._sens_factor = (sens[0], sens[1].borrowed())
+            if pre is not None or sens is not None:  # any tangent factor beats the rest stiffness's
+                other._pre = (pre[0], pre[1].borrowed()) if pre is not None else other._sens_factor
         return other
 
     def internal_forces(self, x: np.ndarray) -> np.ndarray:
@@ -394,7 +427,7 @@ class CorotatedFem:
         order = np.argsort(fixed_nodes)
         fixed_nodes, fixed_positions = fixed_nodes[order], fixed_positions[order]
         fixed_dofs = (3 * fixed_nodes[:, None] + np.arange(3)).ravel()
-        free, lu0 = self._rest_factor(fixed_dofs)
+        free = self._pattern(fixed_dofs)[0]
         key = fixed_dofs.tobytes()
         cold = x0 is None
         x = (self.X if cold else np.asarray(x0, float)).copy()
@@ -410,7 +443,9 @@ class CorotatedFem:
             jump[:] = 0.0
         xf = x.ravel()
         pre = getattr(self, "_pre", None)
-        lu = pre[1] if pre is not None and pre[0] == key else lu0
+        # the rest stiffness's factor only where no tangent factor of this fixed set is at hand (a model of a
+        # new material starts from its sibling's: `with_material`)
+        lu = pre[1] if pre is not None and pre[0] == key else self._rest_factor(fixed_dofs)[1]
         cg_total = 0
         step = np.inf
         nf = len(free)
