@@ -76,11 +76,12 @@ def test_the_batched_tangent_products_are_the_single_ones(sponge):
         assert np.abs(out[:, j] - single).max() < 1e-12 * np.abs(single).max()
 
 
-def test_the_two_tangent_kernels_give_the_same_bits(sponge):
+def test_the_tangent_kernels_give_the_same_bits(sponge):
     """hessian_vectors picks the per-column kernel for a few columns and
-    the block kernel for many: each column's product is the same to the
-    bit in either, and the single-vector kernel's warped product (rotation
-    held) is the exact one without its rotation terms."""
+    the block kernel for many; the Newton solve's single-vector kernel
+    shares the per-column one's formula: each column's product is the same
+    to the bit in all three, and the single-vector kernel's warped product
+    (rotation held) is the exact one without its rotation terms."""
     from shaping.controller import _fem_kernels as k
 
     m, _, _ = sponge
@@ -98,6 +99,9 @@ def test_the_two_tangent_kernels_give_the_same_bits(sponge):
         k.hessian_vectors(V, *args, picked)
         np.testing.assert_array_equal(cols, block)
         np.testing.assert_array_equal(picked, block)
+        single = np.empty(x.size)
+        k.hessian_vector(np.ascontiguousarray(V[:, -1]), *args, True, single)
+        np.testing.assert_array_equal(single, block[:, -1])
     v = rng.standard_normal(x.size)
     exact, warped = np.empty_like(v), np.empty_like(v)
     k.hessian_vector(v, *args, True, exact)

@@ -185,117 +185,6 @@ def lame_forces(R, S, tets, vol, grads, f_lam, f_mu):
 
 
 @nb.njit(**_OPTS)
-def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exact, out):
-    """out = H v, H the exact tangent of the assembled forces: per element
-    dF = dDs Dm^-1, Y = R^T dF, omega = Ainv axial(Y - Y^T),
-    dS = sym(Y - Omega S), dP = R (Omega sigma + C : dS). With exact False
-    the rotation is held fixed (Omega = 0): the warped stiffness R K R^T,
-    always positive definite, for far-from-equilibrium steps.
-
-    Written out in scalars (each element's 3x3 quantities in registers, no
-    temporaries in memory): 0.16 ms a product at 565 nodes where the same
-    formula through 3x3 helper arrays took 0.24 (one thread), the same
-    numbers to the bit (the same operations in the same order:
-    tests/test_fem.py)."""
-    m = tets.shape[0]
-    out[:] = 0.0
-    v3 = v.reshape((v.size // 3, 3))
-    for e in range(m):
-        n0, n1, n2, n3 = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
-        F = _gradient_scalars(v3, n0, n1, n2, n3, Dm_inv, e)
-        R00, R01, R02 = R[e, 0, 0], R[e, 0, 1], R[e, 0, 2]
-        R10, R11, R12 = R[e, 1, 0], R[e, 1, 1], R[e, 1, 2]
-        R20, R21, R22 = R[e, 2, 0], R[e, 2, 1], R[e, 2, 2]
-        F00, F01, F02, F10, F11, F12, F20, F21, F22 = F
-        # Y = R^T dF, summed from zero as the 3x3 product it was
-        Y00 = 0.0 + R00 * F00 + R10 * F10 + R20 * F20
-        Y01 = 0.0 + R00 * F01 + R10 * F11 + R20 * F21
-        Y02 = 0.0 + R00 * F02 + R10 * F12 + R20 * F22
-        Y10 = 0.0 + R01 * F00 + R11 * F10 + R21 * F20
-        Y11 = 0.0 + R01 * F01 + R11 * F11 + R21 * F21
-        Y12 = 0.0 + R01 * F02 + R11 * F12 + R21 * F22
-        Y20 = 0.0 + R02 * F00 + R12 * F10 + R22 * F20
-        Y21 = 0.0 + R02 * F01 + R12 * F11 + R22 * F21
-        Y22 = 0.0 + R02 * F02 + R12 * F12 + R22 * F22
-        w0 = Y21 - Y12
-        w1 = Y02 - Y20
-        w2 = Y10 - Y01
-        if not exact:
-            w0 = w1 = w2 = 0.0
-        o0 = Ainv[e, 0, 0] * w0 + Ainv[e, 0, 1] * w1 + Ainv[e, 0, 2] * w2
-        o1 = Ainv[e, 1, 0] * w0 + Ainv[e, 1, 1] * w1 + Ainv[e, 1, 2] * w2
-        o2 = Ainv[e, 2, 0] * w0 + Ainv[e, 2, 1] * w1 + Ainv[e, 2, 2] * w2
-        M00, M01, M02 = 0.0, -o2, o1
-        M10, M11, M12 = o2, 0.0, -o0
-        M20, M21, M22 = -o1, o0, 0.0
-        S00, S01, S02 = S[e, 0, 0], S[e, 0, 1], S[e, 0, 2]
-        S10, S11, S12 = S[e, 1, 0], S[e, 1, 1], S[e, 1, 2]
-        S20, S21, S22 = S[e, 2, 0], S[e, 2, 1], S[e, 2, 2]
-        G00, G01, G02 = sigma[e, 0, 0], sigma[e, 0, 1], sigma[e, 0, 2]
-        G10, G11, G12 = sigma[e, 1, 0], sigma[e, 1, 1], sigma[e, 1, 2]
-        G20, G21, G22 = sigma[e, 2, 0], sigma[e, 2, 1], sigma[e, 2, 2]
-        # dS = Y - Omega S; Omega sigma
-        dS00 = Y00 - (0.0 + M00 * S00 + M01 * S10 + M02 * S20)
-        dS01 = Y01 - (0.0 + M00 * S01 + M01 * S11 + M02 * S21)
-        dS02 = Y02 - (0.0 + M00 * S02 + M01 * S12 + M02 * S22)
-        dS10 = Y10 - (0.0 + M10 * S00 + M11 * S10 + M12 * S20)
-        dS11 = Y11 - (0.0 + M10 * S01 + M11 * S11 + M12 * S21)
-        dS12 = Y12 - (0.0 + M10 * S02 + M11 * S12 + M12 * S22)
-        dS20 = Y20 - (0.0 + M20 * S00 + M21 * S10 + M22 * S20)
-        dS21 = Y21 - (0.0 + M20 * S01 + M21 * S11 + M22 * S21)
-        dS22 = Y22 - (0.0 + M20 * S02 + M21 * S12 + M22 * S22)
-        tr = dS00 + dS11 + dS22
-        # T = Omega sigma + 2 mu sym(dS) + lam tr(dS) I
-        T00 = (0.0 + M00 * G00 + M01 * G10 + M02 * G20) + 2.0 * mu * (0.5 * (dS00 + dS00)) + lam * tr
-        T01 = (0.0 + M00 * G01 + M01 * G11 + M02 * G21) + 2.0 * mu * (0.5 * (dS01 + dS10)) + 0.0
-        T02 = (0.0 + M00 * G02 + M01 * G12 + M02 * G22) + 2.0 * mu * (0.5 * (dS02 + dS20)) + 0.0
-        T10 = (0.0 + M10 * G00 + M11 * G10 + M12 * G20) + 2.0 * mu * (0.5 * (dS10 + dS01)) + 0.0
-        T11 = (0.0 + M10 * G01 + M11 * G11 + M12 * G21) + 2.0 * mu * (0.5 * (dS11 + dS11)) + lam * tr
-        T12 = (0.0 + M10 * G02 + M11 * G12 + M12 * G22) + 2.0 * mu * (0.5 * (dS12 + dS21)) + 0.0
-        T20 = (0.0 + M20 * G00 + M21 * G10 + M22 * G20) + 2.0 * mu * (0.5 * (dS20 + dS02)) + 0.0
-        T21 = (0.0 + M20 * G01 + M21 * G11 + M22 * G21) + 2.0 * mu * (0.5 * (dS21 + dS12)) + 0.0
-        T22 = (0.0 + M20 * G02 + M21 * G12 + M22 * G22) + 2.0 * mu * (0.5 * (dS22 + dS22)) + lam * tr
-        # dP = R T
-        P00 = 0.0 + R00 * T00 + R01 * T10 + R02 * T20
-        P01 = 0.0 + R00 * T01 + R01 * T11 + R02 * T21
-        P02 = 0.0 + R00 * T02 + R01 * T12 + R02 * T22
-        P10 = 0.0 + R10 * T00 + R11 * T10 + R12 * T20
-        P11 = 0.0 + R10 * T01 + R11 * T11 + R12 * T21
-        P12 = 0.0 + R10 * T02 + R11 * T12 + R12 * T22
-        P20 = 0.0 + R20 * T00 + R21 * T10 + R22 * T20
-        P21 = 0.0 + R20 * T01 + R21 * T11 + R22 * T21
-        P22 = 0.0 + R20 * T02 + R21 * T12 + R22 * T22
-        Ve = vol[e]
-        for a, node in enumerate((n0, n1, n2, n3)):
-            ga0, ga1, ga2 = grads[e, a, 0], grads[e, a, 1], grads[e, a, 2]
-            out[3 * node] += Ve * (0.0 + P00 * ga0 + P01 * ga1 + P02 * ga2)
-            out[3 * node + 1] += Ve * (0.0 + P10 * ga0 + P11 * ga1 + P12 * ga2)
-            out[3 * node + 2] += Ve * (0.0 + P20 * ga0 + P21 * ga1 + P22 * ga2)
-
-
-@nb.njit(**_OPTS)
-def _gradient_scalars(x, n0, n1, n2, n3, Dm_inv, e):
-    """Ds Dm^-1 of element e (nodes n0..n3) for positions or a variation x
-    (n, 3), as nine scalars (row-major), in _element_gradient's arithmetic."""
-    D00, D01, D02 = Dm_inv[e, 0, 0], Dm_inv[e, 0, 1], Dm_inv[e, 0, 2]
-    D10, D11, D12 = Dm_inv[e, 1, 0], Dm_inv[e, 1, 1], Dm_inv[e, 1, 2]
-    D20, D21, D22 = Dm_inv[e, 2, 0], Dm_inv[e, 2, 1], Dm_inv[e, 2, 2]
-    d1 = x[n1, 0] - x[n0, 0]
-    d2 = x[n2, 0] - x[n0, 0]
-    d3 = x[n3, 0] - x[n0, 0]
-    F00, F01, F02 = d1 * D00 + d2 * D10 + d3 * D20, d1 * D01 + d2 * D11 + d3 * D21, d1 * D02 + d2 * D12 + d3 * D22
-    d1 = x[n1, 1] - x[n0, 1]
-    d2 = x[n2, 1] - x[n0, 1]
-    d3 = x[n3, 1] - x[n0, 1]
-    F10, F11, F12 = d1 * D00 + d2 * D10 + d3 * D20, d1 * D01 + d2 * D11 + d3 * D21, d1 * D02 + d2 * D12 + d3 * D22
-    d1 = x[n1, 2] - x[n0, 2]
-    d2 = x[n2, 2] - x[n0, 2]
-    d3 = x[n3, 2] - x[n0, 2]
-    F20, F21, F22 = d1 * D00 + d2 * D10 + d3 * D20, d1 * D01 + d2 * D11 + d3 * D21, d1 * D02 + d2 * D12 + d3 * D22
-    return F00, F01, F02, F10, F11, F12, F20, F21, F22
-
-
-@nb.njit(**_OPTS)
 def warped_stiffness(R, Ke, where, data):
     """data[where[e, i, j]] += (Rb Ke_e Rb^T)[i, j] for every element e,
     Rb = blockdiag(R_e x4): the warped stiffness sum R K R^T scattered
@@ -403,126 +292,158 @@ def _hessian_block(V, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, out)
                     out[row, p] += dF[i, 0, p] * ga0 + dF[i, 1, p] * ga1 + dF[i, 2, p] * ga2
 
 
+@nb.njit(inline="always", **_OPTS)
+def _mat3(A, e):
+    """The 3x3 matrix A[e] as nine scalars, row-major."""
+    return (A[e, 0, 0], A[e, 0, 1], A[e, 0, 2], A[e, 1, 0], A[e, 1, 1], A[e, 1, 2],
+            A[e, 2, 0], A[e, 2, 1], A[e, 2, 2])
+
+
+@nb.njit(inline="always", **_OPTS)
+def _tangent_stress(d1, d2, d3, Dm, Rm, Sm, Gm, Am, lam, mu, exact):
+    """One element's first Piola stress variation dP (nine scalars,
+    row-major) for a variation whose edge differences from node 0 are
+    d1, d2, d3 (each a 3-tuple over the world axes), with the element's
+    Dm^-1, R, S, sigma and (tr S I - S)^-1 as nine-scalar tuples. The
+    arithmetic is `_hessian_block`'s, operation for operation, so that
+    every kernel gives the same bits."""
+    D00, D01, D02, D10, D11, D12, D20, D21, D22 = Dm
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = Rm
+    S00, S01, S02, S10, S11, S12, S20, S21, S22 = Sm
+    G00, G01, G02, G10, G11, G12, G20, G21, G22 = Gm
+    A00, A01, A02, A10, A11, A12, A20, A21, A22 = Am
+    # dF = dDs Dm^-1 (row i: axis i of the three edges)
+    F00 = d1[0] * D00 + d2[0] * D10 + d3[0] * D20
+    F01 = d1[0] * D01 + d2[0] * D11 + d3[0] * D21
+    F02 = d1[0] * D02 + d2[0] * D12 + d3[0] * D22
+    F10 = d1[1] * D00 + d2[1] * D10 + d3[1] * D20
+    F11 = d1[1] * D01 + d2[1] * D11 + d3[1] * D21
+    F12 = d1[1] * D02 + d2[1] * D12 + d3[1] * D22
+    F20 = d1[2] * D00 + d2[2] * D10 + d3[2] * D20
+    F21 = d1[2] * D01 + d2[2] * D11 + d3[2] * D21
+    F22 = d1[2] * D02 + d2[2] * D12 + d3[2] * D22
+    # Y = R^T dF
+    Y00 = R00 * F00 + R10 * F10 + R20 * F20
+    Y01 = R00 * F01 + R10 * F11 + R20 * F21
+    Y02 = R00 * F02 + R10 * F12 + R20 * F22
+    Y10 = R01 * F00 + R11 * F10 + R21 * F20
+    Y11 = R01 * F01 + R11 * F11 + R21 * F21
+    Y12 = R01 * F02 + R11 * F12 + R21 * F22
+    Y20 = R02 * F00 + R12 * F10 + R22 * F20
+    Y21 = R02 * F01 + R12 * F11 + R22 * F21
+    Y22 = R02 * F02 + R12 * F12 + R22 * F22
+    w0 = Y21 - Y12
+    w1 = Y02 - Y20
+    w2 = Y10 - Y01
+    if not exact:  # the rotation held: the warped stiffness
+        w0 = w1 = w2 = 0.0
+    o0 = A00 * w0 + A01 * w1 + A02 * w2
+    o1 = A10 * w0 + A11 * w1 + A12 * w2
+    o2 = A20 * w0 + A21 * w1 + A22 * w2
+    # Omega = [[0, -o2, o1], [o2, 0, -o0], [-o1, o0, 0]]
+    M00, M01, M02 = 0.0, -o2, o1
+    M10, M11, M12 = o2, 0.0, -o0
+    M20, M21, M22 = -o1, o0, 0.0
+    # dS = Y - Omega S (unsymmetrised); T = Omega sigma
+    dS00 = Y00 - (M00 * S00 + M01 * S10 + M02 * S20)
+    dS01 = Y01 - (M00 * S01 + M01 * S11 + M02 * S21)
+    dS02 = Y02 - (M00 * S02 + M01 * S12 + M02 * S22)
+    dS10 = Y10 - (M10 * S00 + M11 * S10 + M12 * S20)
+    dS11 = Y11 - (M10 * S01 + M11 * S11 + M12 * S21)
+    dS12 = Y12 - (M10 * S02 + M11 * S12 + M12 * S22)
+    dS20 = Y20 - (M20 * S00 + M21 * S10 + M22 * S20)
+    dS21 = Y21 - (M20 * S01 + M21 * S11 + M22 * S21)
+    dS22 = Y22 - (M20 * S02 + M21 * S12 + M22 * S22)
+    T00 = M00 * G00 + M01 * G10 + M02 * G20
+    T01 = M00 * G01 + M01 * G11 + M02 * G21
+    T02 = M00 * G02 + M01 * G12 + M02 * G22
+    T10 = M10 * G00 + M11 * G10 + M12 * G20
+    T11 = M10 * G01 + M11 * G11 + M12 * G21
+    T12 = M10 * G02 + M11 * G12 + M12 * G22
+    T20 = M20 * G00 + M21 * G10 + M22 * G20
+    T21 = M20 * G01 + M21 * G11 + M22 * G21
+    T22 = M20 * G02 + M21 * G12 + M22 * G22
+    # T += 2 mu sym(dS) + lam tr(dS) I
+    tr = dS00 + dS11 + dS22
+    T00 += mu * (dS00 + dS00) + lam * tr
+    T01 += mu * (dS01 + dS10) + 0.0 * tr
+    T02 += mu * (dS02 + dS20) + 0.0 * tr
+    T10 += mu * (dS10 + dS01) + 0.0 * tr
+    T11 += mu * (dS11 + dS11) + lam * tr
+    T12 += mu * (dS12 + dS21) + 0.0 * tr
+    T20 += mu * (dS20 + dS02) + 0.0 * tr
+    T21 += mu * (dS21 + dS12) + 0.0 * tr
+    T22 += mu * (dS22 + dS22) + lam * tr
+    # dP = R T
+    return (R00 * T00 + R01 * T10 + R02 * T20, R00 * T01 + R01 * T11 + R02 * T21, R00 * T02 + R01 * T12 + R02 * T22,
+            R10 * T00 + R11 * T10 + R12 * T20, R10 * T01 + R11 * T11 + R12 * T21, R10 * T02 + R11 * T12 + R12 * T22,
+            R20 * T00 + R21 * T10 + R22 * T20, R20 * T01 + R21 * T11 + R22 * T21, R20 * T02 + R21 * T12 + R22 * T22)
+
+
+@nb.njit(inline="always", **_OPTS)
+def _volume_gradients(vol, grads, e):
+    """V_e grad N_a of element e's four nodes, as four 3-tuples."""
+    V = vol[e]
+    return ((V * grads[e, 0, 0], V * grads[e, 0, 1], V * grads[e, 0, 2]),
+            (V * grads[e, 1, 0], V * grads[e, 1, 1], V * grads[e, 1, 2]),
+            (V * grads[e, 2, 0], V * grads[e, 2, 1], V * grads[e, 2, 2]),
+            (V * grads[e, 3, 0], V * grads[e, 3, 1], V * grads[e, 3, 2]))
+
+
+@nb.njit(**_OPTS)
+def hessian_vector(v, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, exact, out):
+    """out = H v, H the exact tangent of the assembled forces: per element
+    dF = dDs Dm^-1, Y = R^T dF, omega = Ainv axial(Y - Y^T),
+    dS = sym(Y - Omega S), dP = R (Omega sigma + C : dS). With exact False
+    the rotation is held fixed (Omega = 0): the warped stiffness R K R^T,
+    always positive definite, for far-from-equilibrium steps.
+
+    Each element's 3x3 algebra in scalars (`_tangent_stress`, which the
+    per-column kernel shares): 0.12 ms a product at 565 nodes, where the
+    formula through 3x3 helper arrays took 0.25 (one thread)."""
+    m = tets.shape[0]
+    out[:] = 0.0
+    for e in range(m):
+        n0, n1, n2, n3 = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
+        b0, b1, b2, b3 = 3 * n0, 3 * n1, 3 * n2, 3 * n3
+        d1 = (v[b1] - v[b0], v[b1 + 1] - v[b0 + 1], v[b1 + 2] - v[b0 + 2])
+        d2 = (v[b2] - v[b0], v[b2 + 1] - v[b0 + 1], v[b2 + 2] - v[b0 + 2])
+        d3 = (v[b3] - v[b0], v[b3 + 1] - v[b0 + 1], v[b3 + 2] - v[b0 + 2])
+        P = _tangent_stress(d1, d2, d3, _mat3(Dm_inv, e), _mat3(R, e), _mat3(S, e), _mat3(sigma, e),
+                            _mat3(Ainv, e), lam, mu, exact)
+        for a, g in enumerate(_volume_gradients(vol, grads, e)):
+            row = 3 * tets[e, a]
+            out[row] += P[0] * g[0] + P[1] * g[1] + P[2] * g[2]
+            out[row + 1] += P[3] * g[0] + P[4] * g[1] + P[5] * g[2]
+            out[row + 2] += P[6] * g[0] + P[7] * g[1] + P[8] * g[2]
+
+
 @nb.njit(**_OPTS)
 def _hessian_columns(V, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, out):
     """`_hessian_block`'s products, its arithmetic to the bit, with the
     loop over the columns outermost within an element and each column's
-    3x3 algebra in scalars: no vectorising over the columns, but none of
-    the block kernel's 60-odd short loops an element either, which cost it
-    about 0.5 us an element whatever the column count."""
+    3x3 algebra in scalars (`_tangent_stress`): no vectorising over the
+    columns, but none of the block kernel's 60-odd short loops an element
+    either, which cost it about 0.5 us an element whatever the column
+    count."""
     m = tets.shape[0]
     P = V.shape[1]
     out[:, :] = 0.0
     for e in range(m):
         n0, n1, n2, n3 = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
-        D00, D01, D02 = Dm_inv[e, 0, 0], Dm_inv[e, 0, 1], Dm_inv[e, 0, 2]
-        D10, D11, D12 = Dm_inv[e, 1, 0], Dm_inv[e, 1, 1], Dm_inv[e, 1, 2]
-        D20, D21, D22 = Dm_inv[e, 2, 0], Dm_inv[e, 2, 1], Dm_inv[e, 2, 2]
-        R00, R01, R02 = R[e, 0, 0], R[e, 0, 1], R[e, 0, 2]
-        R10, R11, R12 = R[e, 1, 0], R[e, 1, 1], R[e, 1, 2]
-        R20, R21, R22 = R[e, 2, 0], R[e, 2, 1], R[e, 2, 2]
-        S00, S01, S02 = S[e, 0, 0], S[e, 0, 1], S[e, 0, 2]
-        S10, S11, S12 = S[e, 1, 0], S[e, 1, 1], S[e, 1, 2]
-        S20, S21, S22 = S[e, 2, 0], S[e, 2, 1], S[e, 2, 2]
-        G00, G01, G02 = sigma[e, 0, 0], sigma[e, 0, 1], sigma[e, 0, 2]
-        G10, G11, G12 = sigma[e, 1, 0], sigma[e, 1, 1], sigma[e, 1, 2]
-        G20, G21, G22 = sigma[e, 2, 0], sigma[e, 2, 1], sigma[e, 2, 2]
-        A00, A01, A02 = Ainv[e, 0, 0], Ainv[e, 0, 1], Ainv[e, 0, 2]
-        A10, A11, A12 = Ainv[e, 1, 0], Ainv[e, 1, 1], Ainv[e, 1, 2]
-        A20, A21, A22 = Ainv[e, 2, 0], Ainv[e, 2, 1], Ainv[e, 2, 2]
-        Ve = vol[e]
-        g00, g01, g02 = Ve * grads[e, 0, 0], Ve * grads[e, 0, 1], Ve * grads[e, 0, 2]
-        g10, g11, g12 = Ve * grads[e, 1, 0], Ve * grads[e, 1, 1], Ve * grads[e, 1, 2]
-        g20, g21, g22 = Ve * grads[e, 2, 0], Ve * grads[e, 2, 1], Ve * grads[e, 2, 2]
-        g30, g31, g32 = Ve * grads[e, 3, 0], Ve * grads[e, 3, 1], Ve * grads[e, 3, 2]
-        r0x, r0y, r0z = 3 * n0, 3 * n0 + 1, 3 * n0 + 2
-        r1x, r1y, r1z = 3 * n1, 3 * n1 + 1, 3 * n1 + 2
-        r2x, r2y, r2z = 3 * n2, 3 * n2 + 1, 3 * n2 + 2
-        r3x, r3y, r3z = 3 * n3, 3 * n3 + 1, 3 * n3 + 2
+        b0, b1, b2, b3 = 3 * n0, 3 * n1, 3 * n2, 3 * n3
+        Dm, Rm, Sm, Gm, Am = _mat3(Dm_inv, e), _mat3(R, e), _mat3(S, e), _mat3(sigma, e), _mat3(Ainv, e)
+        gs = _volume_gradients(vol, grads, e)
         for p in range(P):
-            # dF = dDs Dm^-1
-            v0 = V[r0x, p]; a1 = V[r1x, p] - v0; a2 = V[r2x, p] - v0; a3 = V[r3x, p] - v0
-            F00 = a1 * D00 + a2 * D10 + a3 * D20
-            F01 = a1 * D01 + a2 * D11 + a3 * D21
-            F02 = a1 * D02 + a2 * D12 + a3 * D22
-            v0 = V[r0y, p]; a1 = V[r1y, p] - v0; a2 = V[r2y, p] - v0; a3 = V[r3y, p] - v0
-            F10 = a1 * D00 + a2 * D10 + a3 * D20
-            F11 = a1 * D01 + a2 * D11 + a3 * D21
-            F12 = a1 * D02 + a2 * D12 + a3 * D22
-            v0 = V[r0z, p]; a1 = V[r1z, p] - v0; a2 = V[r2z, p] - v0; a3 = V[r3z, p] - v0
-            F20 = a1 * D00 + a2 * D10 + a3 * D20
-            F21 = a1 * D01 + a2 * D11 + a3 * D21
-            F22 = a1 * D02 + a2 * D12 + a3 * D22
-            # Y = R^T dF: Y[i,j] = R[0,i] F[0,j] + R[1,i] F[1,j] + R[2,i] F[2,j]
-            Y00 = R00 * F00 + R10 * F10 + R20 * F20
-            Y01 = R00 * F01 + R10 * F11 + R20 * F21
-            Y02 = R00 * F02 + R10 * F12 + R20 * F22
-            Y10 = R01 * F00 + R11 * F10 + R21 * F20
-            Y11 = R01 * F01 + R11 * F11 + R21 * F21
-            Y12 = R01 * F02 + R11 * F12 + R21 * F22
-            Y20 = R02 * F00 + R12 * F10 + R22 * F20
-            Y21 = R02 * F01 + R12 * F11 + R22 * F21
-            Y22 = R02 * F02 + R12 * F12 + R22 * F22
-            w0 = Y21 - Y12
-            w1 = Y02 - Y20
-            w2 = Y10 - Y01
-            o0 = A00 * w0 + A01 * w1 + A02 * w2
-            o1 = A10 * w0 + A11 * w1 + A12 * w2
-            o2 = A20 * w0 + A21 * w1 + A22 * w2
-            # Om = [[0, -o2, o1], [o2, 0, -o0], [-o1, o0, 0]]
-            M00, M01, M02 = 0.0, -o2, o1
-            M10, M11, M12 = o2, 0.0, -o0
-            M20, M21, M22 = -o1, o0, 0.0
-            dS00 = Y00 - (M00 * S00 + M01 * S10 + M02 * S20)
-            dS01 = Y01 - (M00 * S01 + M01 * S11 + M02 * S21)
-            dS02 = Y02 - (M00 * S02 + M01 * S12 + M02 * S22)
-            dS10 = Y10 - (M10 * S00 + M11 * S10 + M12 * S20)
-            dS11 = Y11 - (M10 * S01 + M11 * S11 + M12 * S21)
-            dS12 = Y12 - (M10 * S02 + M11 * S12 + M12 * S22)
-            dS20 = Y20 - (M20 * S00 + M21 * S10 + M22 * S20)
-            dS21 = Y21 - (M20 * S01 + M21 * S11 + M22 * S21)
-            dS22 = Y22 - (M20 * S02 + M21 * S12 + M22 * S22)
-            T00 = M00 * G00 + M01 * G10 + M02 * G20
-            T01 = M00 * G01 + M01 * G11 + M02 * G21
-            T02 = M00 * G02 + M01 * G12 + M02 * G22
-            T10 = M10 * G00 + M11 * G10 + M12 * G20
-            T11 = M10 * G01 + M11 * G11 + M12 * G21
-            T12 = M10 * G02 + M11 * G12 + M12 * G22
-            T20 = M20 * G00 + M21 * G10 + M22 * G20
-            T21 = M20 * G01 + M21 * G11 + M22 * G21
-            T22 = M20 * G02 + M21 * G12 + M22 * G22
-            tr = dS00 + dS11 + dS22
-            T00 += mu * (dS00 + dS00) + lam * tr
-            T01 += mu * (dS01 + dS10) + 0.0 * tr
-            T02 += mu * (dS02 + dS20) + 0.0 * tr
-            T10 += mu * (dS10 + dS01) + 0.0 * tr
-            T11 += mu * (dS11 + dS11) + lam * tr
-            T12 += mu * (dS12 + dS21) + 0.0 * tr
-            T20 += mu * (dS20 + dS02) + 0.0 * tr
-            T21 += mu * (dS21 + dS12) + 0.0 * tr
-            T22 += mu * (dS22 + dS22) + lam * tr
-            # dP = R T
-            P00 = R00 * T00 + R01 * T10 + R02 * T20
-            P01 = R00 * T01 + R01 * T11 + R02 * T21
-            P02 = R00 * T02 + R01 * T12 + R02 * T22
-            P10 = R10 * T00 + R11 * T10 + R12 * T20
-            P11 = R10 * T01 + R11 * T11 + R12 * T21
-            P12 = R10 * T02 + R11 * T12 + R12 * T22
-            P20 = R20 * T00 + R21 * T10 + R22 * T20
-            P21 = R20 * T01 + R21 * T11 + R22 * T21
-            P22 = R20 * T02 + R21 * T12 + R22 * T22
-            out[r0x, p] += P00 * g00 + P01 * g01 + P02 * g02
-            out[r0y, p] += P10 * g00 + P11 * g01 + P12 * g02
-            out[r0z, p] += P20 * g00 + P21 * g01 + P22 * g02
-            out[r1x, p] += P00 * g10 + P01 * g11 + P02 * g12
-            out[r1y, p] += P10 * g10 + P11 * g11 + P12 * g12
-            out[r1z, p] += P20 * g10 + P21 * g11 + P22 * g12
-            out[r2x, p] += P00 * g20 + P01 * g21 + P02 * g22
-            out[r2y, p] += P10 * g20 + P11 * g21 + P12 * g22
-            out[r2z, p] += P20 * g20 + P21 * g21 + P22 * g22
-            out[r3x, p] += P00 * g30 + P01 * g31 + P02 * g32
-            out[r3y, p] += P10 * g30 + P11 * g31 + P12 * g32
-            out[r3z, p] += P20 * g30 + P21 * g31 + P22 * g32
+            d1 = (V[b1, p] - V[b0, p], V[b1 + 1, p] - V[b0 + 1, p], V[b1 + 2, p] - V[b0 + 2, p])
+            d2 = (V[b2, p] - V[b0, p], V[b2 + 1, p] - V[b0 + 1, p], V[b2 + 2, p] - V[b0 + 2, p])
+            d3 = (V[b3, p] - V[b0, p], V[b3 + 1, p] - V[b0 + 1, p], V[b3 + 2, p] - V[b0 + 2, p])
+            dP = _tangent_stress(d1, d2, d3, Dm, Rm, Sm, Gm, Am, lam, mu, True)
+            for a, g in enumerate(gs):
+                row = 3 * tets[e, a]
+                out[row, p] += dP[0] * g[0] + dP[1] * g[1] + dP[2] * g[2]
+                out[row + 1, p] += dP[3] * g[0] + dP[4] * g[1] + dP[5] * g[2]
+                out[row + 2, p] += dP[6] * g[0] + dP[7] * g[1] + dP[8] * g[2]
 
 
 COLUMN_KERNEL_MAX = 12  # up to this many columns the per-column kernel is the faster
