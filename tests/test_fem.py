@@ -23,6 +23,17 @@ def _targets(m, g, H, X_left, X_right):
             holding_targets(g, m.nodes, H, {"left": X_left, "right": X_right}))
 
 
+def _deformed(m, seed: int, rpy, jiggle: float):
+    """The sponge's model, a rotated and jiggled configuration of its nodes
+    (flattened), its random generator and its element state there."""
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    rng = np.random.default_rng(seed)
+    x = (m.nodes @ RollPitchYaw(*rpy).ToRotationMatrix().matrix().T
+         + jiggle * rng.standard_normal(m.nodes.shape)).ravel()
+    state, forces = fem._element_state(x)
+    return fem, rng, x, state, forces
+
+
 def test_element_rotations_are_the_polar_factor(sponge):
     """The compiled element loop's R is the rotation of each F = R S (S
     symmetric positive definite), against a batched SVD."""
@@ -41,11 +52,7 @@ def test_tangent_is_the_symmetric_derivative_of_the_forces(sponge):
     """The exact corotated tangent against central finite differences of the
     assembled forces, and its symmetry (it is an energy's Hessian)."""
     m, _, _ = sponge
-    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
-    rng = np.random.default_rng(0)
-    x = (m.nodes @ RollPitchYaw(0.2, 0.4, -0.3).ToRotationMatrix().matrix().T
-         + 0.001 * rng.standard_normal(m.nodes.shape)).ravel()
-    state, _ = fem._element_state(x)
+    fem, rng, x, state, _ = _deformed(m, 0, (0.2, 0.4, -0.3), 0.001)
     v, u = rng.standard_normal((2, x.size))
     h = 1e-7
     fd = (fem._element_state(x + h * v)[1] - fem._element_state(x - h * v)[1]) / (2 * h)
@@ -63,11 +70,7 @@ def test_the_batched_tangent_products_are_the_single_ones(sponge):
     from shaping.controller import _fem_kernels as k
 
     m, _, _ = sponge
-    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
-    rng = np.random.default_rng(2)
-    x = (m.nodes @ RollPitchYaw(0.5, -0.2, 0.1).ToRotationMatrix().matrix().T
-         + 0.002 * rng.standard_normal(m.nodes.shape)).ravel()
-    state, _ = fem._element_state(x)
+    fem, rng, x, state, _ = _deformed(m, 2, (0.5, -0.2, 0.1), 0.002)
     V = rng.standard_normal((x.size, 7))
     out = np.empty_like(V)
     k.hessian_vectors(V, fem.tets, fem.Dm_inv, fem.vol, fem.grads, fem.lam, fem.mu, *state, out)
@@ -85,11 +88,7 @@ def test_the_tangent_kernels_give_the_same_bits(sponge):
     from shaping.controller import _fem_kernels as k
 
     m, _, _ = sponge
-    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
-    rng = np.random.default_rng(4)
-    x = (m.nodes @ RollPitchYaw(-0.3, 0.6, 1.1).ToRotationMatrix().matrix().T
-         + 0.003 * rng.standard_normal(m.nodes.shape)).ravel()
-    state, _ = fem._element_state(x)
+    fem, rng, x, state, _ = _deformed(m, 4, (-0.3, 0.6, 1.1), 0.003)
     args = (fem.tets, fem.Dm_inv, fem.vol, fem.grads, fem.lam, fem.mu, *state)
     for P in (1, 5, k.COLUMN_KERNEL_MAX, k.COLUMN_KERNEL_MAX + 1, 25):
         V = rng.standard_normal((x.size, P))
@@ -123,11 +122,7 @@ def test_the_forces_per_lame_parameter_are_the_element_loops_at_unit_parameters(
     from shaping.controller import _fem_kernels as k
 
     m, _, _ = sponge
-    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
-    rng = np.random.default_rng(3)
-    x = (m.nodes @ RollPitchYaw(-0.4, 0.7, 0.2).ToRotationMatrix().matrix().T
-         + 0.003 * rng.standard_normal(m.nodes.shape)).ravel()
-    state, forces = fem._element_state(x)
+    fem, rng, x, state, forces = _deformed(m, 3, (-0.4, 0.7, 0.2), 0.003)
     f_lam, f_mu = np.empty(x.size), np.empty(x.size)
     k.lame_forces(state[0], state[1], fem.tets, fem.vol, fem.grads, f_lam, f_mu)
     for lam, mu, f in ((1.0, 0.0, f_lam), (0.0, 1.0, f_mu)):
