@@ -1,6 +1,8 @@
 """CloudCorrection: alignment, correction of a wrong model, and the cases a
 real camera produces (no cloud, a jump)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -212,3 +214,30 @@ def test_the_report_icp_runs_where_the_cloud_disagrees_and_is_carried_where_it_a
     assert abs(np.linalg.norm(moved.X_MC.translation()) - 0.008) < 0.002
     correct(cloud, first.memory, CorrectionParams(use_transform=True))  # the servo's error needs it: measured
     assert len(calls) == 3
+
+
+def test_a_fresh_fit_does_not_solve_the_model_again(model):
+    """A run's first least-squares pass starts from a fresh fit state (no
+    loads, no offsets, the configured nu): with the estimator's own model
+    that is the prediction as it is, and nothing is re-solved; a kept state
+    (an offset learnt) is solved with once the estimator has not applied it."""
+    from shaping.controller import correction as correction_module
+    from shaping.controller.cloud_fit import CloudFit
+
+    st, est, X0, sampler = model
+    x0, _ = est.predict(X0)
+    solves = []
+
+    def predict(X, c, x=None):
+        solves.append(c)
+        return est.predict(X, c, x0=x)[0]
+
+    fitter = CloudFit(st.model_mesh, est.holding, sampler, est.material.poissons_ratio)
+    cloud = _seen_cloud(st, sampler, x0, noise=0.0005, seed=5)
+    first = correction_module.fit_shape(x0, cloud, X0, st.model_mesh, sampler, fitter, predict, est.fem_for,
+                                        CorrectionParams(), None)
+    assert solves == [] and first.corrected is x0 and not first.memory_used
+    kept = dataclasses.replace(first.memory, holding_offsets=np.array([[0.0, 0.0, 0.002], [0.0, 0.0, 0.0]]))
+    again = correction_module.fit_shape(x0, cloud, X0, st.model_mesh, sampler, fitter, predict, est.fem_for,
+                                        CorrectionParams(), kept)
+    assert len(solves) == 1 and again.memory_used

@@ -305,13 +305,17 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     # nearest-sample distances within fitness_distance
     first = float(np.mean(d[keep] <= p.fitness_distance))
     kept = cloud
+    fresh = state is None
     state = state or FitState.initial(p.fit.stations, fitter.nu_reference)
     used = False
     x = x_pred
     corr = state.correction()
+    # a fresh state's correction (no loads, no offsets, the configured nu) solved with the model x_pred
+    # was solved with is that model as it is: nothing to re-solve (a run's first pass re-solved it, 10-16 ms)
+    neutral = fresh and fem_for(corr) is fem_for(ShapeCorrection())
     if prediction_corrected:
         used = not corr.empty
-    elif not corr.empty:
+    elif not corr.empty and not neutral:
         try:
             # from the last corrected shape: only the grippers' step is new
             x = predict(X_WG, corr, state.x_last if state.x_last is not None else x_pred)
