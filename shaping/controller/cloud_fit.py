@@ -323,10 +323,21 @@ class CloudFit:
             improved = False
             for t in (1.0, 0.5, 0.25):  # halving line search
                 cand = self._candidate(cur_state, t * dtheta, scale, B, nl, u, v, material, nu_at_x, n)
-                # to first order through the sensitivities, also where the step switches the model's nu
-                # (the next iteration's solve with the kept correction is the nonlinear one, with the new
-                # material's model): a nonlinear re-solve here cost a switching pass 10-50 ms a try
-                x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
+                if material and cand.nu_model != cur_state.nu_model:
+                    # the model's nu is switched: re-solve it. Taken to first order (as every other step),
+                    # the switching steps left stalled runs far off (held-out dev tasks 11 and 14 ended at
+                    # true e 0.12 and 0.069 against 0.048 and 0.048, Python 3.12): nu moves far in one step
+                    # toward P1's locking, where the shape is not linear in it
+                    try:
+                        x_new = predict(X_WG, cand.correction(), cur_x)
+                    except (FemError, ValueError):
+                        continue
+                    if cand.nu_estimate != cand.nu_model:  # the rest of the estimate, to first order
+                        x_new = x_new + (G[:, nl + 4] * (_p(cand.nu_estimate) - _p(cand.nu_model))).reshape(n, 3)
+                else:
+                    # to first order through the sensitivities (the next iteration's solve
+                    # with the kept correction is the nonlinear one)
+                    x_new = cur_x + ((G * scale) @ (t * dtheta)).reshape(n, 3)
                 # this pass's correspondences, the surface moved through its map (no new search)
                 p_new = self.S[k] @ x_new
                 r_new = np.einsum("ij,ij->i", nrm, cloud - p_new)
