@@ -159,18 +159,24 @@ def test_a_stalled_run_never_claims_success():
 def test_a_nearly_incompressible_object_is_claimed_only_where_the_models_uncertainty_allows():
     """Issue 26's false success at the edge of the material range: a sponge
     of nu 0.499 and a model told so. Bounded by the fit's sigma_e (the
-    default, claim_sigmas 1) the run does not claim: it stops unconfirmed,
-    and the object is indeed off the target. The same run with the claim
-    on e alone (claim_sigmas 0) says success where the truth is over the
-    threshold (measured: e 0.037, sigma_e 0.016, true e 0.053): the bound
-    is what stops the false claim."""
+    default, claim_sigmas 1) the run does not claim: where e comes under the
+    threshold, e + sigma_e does not, and the run ends unconfirmed or
+    stalled with the object indeed off the target. The same run with the
+    claim on e alone (claim_sigmas 0) says success where the truth is over
+    the threshold (measured: e 0.050, sigma_e 0.015, true e 0.057): the
+    bound is what stops the false claim. (How the bounded run ends is
+    chaotic in the solver's last digits, since its e jumps between
+    iterations at this nu: unconfirmed after 21 measurements at ab7653f,
+    stalled after 24 at 63a608d, on Python 3.12; on 3.11 unconfirmed.)"""
     text = "{plant_material: {poissons_ratio: 0.499}, estimator_material: {poissons_ratio: 0.499}%s}"
     task = (Path(__file__).resolve().parent.parent / "diagrams" / "shaping.yaml", "sponge_bend_z")  # the demo's
     bounded = run_shaping(load_scenario(*task, text % ""), "nu0499")
-    assert not bounded["success"] and bounded["stop_reason"] == "unconfirmed", bounded["stop_reason"]
-    assert bounded["final_true_error_m"] > bounded["error_threshold_m"]  # the refusal was right
-    e, sigma = bounded["final_estimated_error_m"], bounded["final_sigma_e_m"]
-    assert e < bounded["error_threshold_m"] < e + sigma  # e alone would have claimed
+    thr = bounded["error_threshold_m"]
+    assert not bounded["success"] and bounded["stop_reason"] in ("unconfirmed", "stalled"), bounded["stop_reason"]
+    assert bounded["final_true_error_m"] > thr  # the refusal was right
+    refused = [(e, s) for e, s in zip(bounded["estimated_error_m"], bounded["sigma_e_m"])
+               if e < thr and s is not None and np.isfinite(s)]
+    assert refused and all(e + s >= thr for e, s in refused), refused  # e alone would have claimed there
     unbounded = run_shaping(load_scenario(*task, text % ", controller: {claim_sigmas: 0}"), "nu0499_e")
     assert unbounded["success"] and not unbounded["true_success"], (unbounded["stop_reason"],
                                                                    unbounded["final_true_error_m"])

@@ -276,8 +276,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     FEM (``shaping.controller.cloud_fit``), started from the last iteration's fit
     (`state`); ICP runs for its report only (X_MC: a moved camera shows
     there), where the cloud disagrees with the model (the transform is
-    carried in the fit's state where it agrees). With `prediction_corrected`, x_pred was solved with `state`'s
-    correction already (the estimator reads it too): no re-solve here."""
+    carried in the fit's state where it agrees). With
+    `prediction_corrected`, x_pred was solved with `state`'s correction
+    already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
         return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
@@ -290,8 +291,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     if len(cloud) < p.min_points:
         return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
 
-    def report_icp() -> RigidTransform:
-        """The report's ICP transform cloud -> model, against the predicted surface."""
+    def report_icp() -> np.ndarray:
+        """The report's ICP transform cloud -> model (4x4), against the predicted surface."""
         few = cloud if len(cloud) <= p.report_icp_points else \
             cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
         # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every

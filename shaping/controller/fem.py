@@ -288,16 +288,17 @@ class CorotatedFem:
         With `borrow_preconditioners` the new model starts from this one's
         warped-tangent factors (the solves' and the sensitivities'; the
         latter for the solves too where this model's solves have none of
-        their own yet) as its preconditioners, instead of factorising its rest stiffness, a tangent
-        and a sensitivity factor at once (three CHOLMOD factorisations, 7-8
-        ms each at 565 nodes, in the one control step where the fit switches
-        the material). The stiffness is linear in the Lame parameters, so a
-        factor of a nearby nu is a close preconditioner (K_new = K_old
-        scaled by lam'/lam and mu'/mu on its two parts: CG's condition
-        number is at most the larger ratio over the smaller); the ski-rental
-        rule refreshes it once its drift has paid for a factor of its own.
-        Without, no factor is shared: the solves and sensitivities are the
-        constructor's model's to the bit."""
+        their own yet) as its preconditioners, instead of factorising its
+        rest stiffness, a tangent and a sensitivity factor at once (three
+        CHOLMOD factorisations, 7-8 ms each at 565 nodes, in the one control
+        step where the fit switches the material). The warped stiffness is
+        linear in the Lame parameters (lam K_lam + mu K_mu, both parts
+        positive semi-definite), so at the same rotations CG's condition
+        number with the old factor is at most the larger of lam'/lam and
+        mu'/mu over the smaller; the ski-rental rule refreshes it once its
+        drift has paid for a factor of its own. Without, no factor is
+        shared: the solves and sensitivities are the constructor's model's
+        to the bit."""
         if not youngs_modulus > 0 or not -1 < poissons_ratio < 0.5:
             raise FemError("material needs E > 0 and -1 < nu < 0.5")
         other = object.__new__(CorotatedFem)
