@@ -345,9 +345,9 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     if not res.explained:
         # the model cannot explain what the camera sees: its corrections are not
         # trusted; the loop goes on with the plain model (and the observed error)
-        fresh = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=T)
+        restart = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=T)
         return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
-                         ShapeCorrection(), memory=fresh, memory_used=False, nu_estimate=float("nan"),
+                         ShapeCorrection(), memory=restart, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=kept, explained=False, fit_passes=res.passes)
     x = res.x
     if x is x_pred or np.array_equal(x, x_pred):
