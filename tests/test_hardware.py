@@ -539,30 +539,31 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
     assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
-    inproc = run_shaping(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z"))
     assert e_lcm <= 0.05
+    # The reference: the in-process run under three realisations of the camera's depth noise. Over LCM the
+    # server renders every frame, so the frames the controller measures carry other draws of the noise than
+    # the in-process camera's, which renders only when asked: another realisation, not the same run. Its
+    # spread is the promise's width: seeds 0-8 in process ended at true e 0.0137-0.0184 after 3 iterations
+    # (seed 3 at 0.0268 after 2), where this test once asked the LCM run for 0.0140 +- 3 mm and CI's
+    # rehearsals ended at 0.0182 and 0.0194 (both claims true); beside 2 and 4 busy processes here,
+    # 0.0138-0.0144 (3.11 + Drake 1.51, at 5c09826).
+    runs = [run_shaping(load_scenario(ROOT / "diagrams" / "shaping.yaml", "sponge_bend_z",
+                                      scenario_text="{random_seed: %d}" % seed)) for seed in (0, 1, 2)]
+    assert all(x["stop_reason"] == "converged" and x["success"] and x["true_success"] for x in runs)
     # (the server scores after the controller stops, the arms holding; in process the run scores after
     # its own 0.5 s hold: the same instant)
     history = r["truth"]["history"]  # the server's truth every 0.2 s of sim time
-    why = (e_lcm, inproc["final_true_error_m"], rep["iterations"], inproc["iterations"], history[-8:],
-           rep["measured_at_s"], rep["estimated_error_m"], rep["step_scale"], inproc["step_scale"])
-    # The runs may part by one iteration: the cloud over LCM is taken a camera frame later, so a measured
-    # e crosses a threshold (the claim's bound, the trust region's agreement, a material switch) a step
-    # apart. Measured: 4, 4 and 5 iterations over LCM against 5 in process, true e 0.0141-0.0149 against
-    # 0.0140; once, on a loaded CI machine, a claim one step early at true e 0.033 (the claim's bound met
-    # with four iterations, under the 0.05 threshold: a true claim). So when both took as many steps the
-    # object ends in the same place; else it is where the in-process run had it at the measurements
-    # about that step (true_error_m[i] is the true e after i steps): between its e after one step fewer
-    # and after that step, the last step cut short or not.
-    assert abs(rep["iterations"] - inproc["iterations"]) <= 1, why
-    if rep["iterations"] == inproc["iterations"]:
-        ref = inproc["final_true_error_m"]
-        assert abs(e_lcm - ref) <= max(0.10 * ref, 0.003), why
-    else:
-        path = inproc["true_error_m"]
-        i = min(rep["iterations"], len(path) - 1)
-        lo, hi = sorted((path[i - 1], path[i]))
-        assert lo - max(0.10 * lo, 0.003) <= e_lcm <= hi + max(0.10 * hi, 0.003), ((lo, hi), why)
+    why = json.dumps({"e_lcm": e_lcm, "in_process": [[x["iterations"], x["final_true_error_m"]] for x in runs],
+                      "history": history[-8:], **{k: rep[k] for k in (
+                          "iterations", "measured_at_s", "estimated_error_m", "sigma_e_m", "step_scale",
+                          "material_changed", "nu_estimate", "model_vs_truth_m")}}, default=str)
+    # The runs may part by one iteration: a measured e crosses a threshold (the claim's bound, the trust
+    # region's agreement, a material switch) a step apart. The object ends inside the in-process runs'
+    # spread, widened by 10 % (3 mm at least), after as many steps as they took, one more or one fewer.
+    its = [x["iterations"] for x in runs]
+    assert min(its) - 1 <= rep["iterations"] <= max(its) + 1, why
+    lo, hi = min(x["final_true_error_m"] for x in runs), max(x["final_true_error_m"] for x in runs)
+    assert lo - max(0.10 * lo, 0.003) <= e_lcm <= hi + max(0.10 * hi, 0.003), why
     # the hold at the end does not move the object
     assert abs(history[-1][1] - history[-3][1]) < 0.003
 
