@@ -522,22 +522,22 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     processes burning a core each beside it on this machine: the simulated
     robot's status keeps its 200 Hz (its own process publishes it, not a
     thread that waits for the physics' interpreter)."""
-    from lcm_cell import STATUS_TIMEOUT_S
     from shaping.closed_loop import run_shaping
 
     r = _rehearse("converge", tmp_path, busy=2)
-    # As the bus heard it, by a listener thread in the rehearsal's own process: beside 4 busy processes
+    rep = r["report"]
+    # The controller judges every status gap that matters: its monitor stops the run (robot_status_timeout,
+    # rc 3) on a gap of lcm_cell.STATUS_TIMEOUT_S (0.25 s) as it hears them, so a run that converged heard none.
+    assert r["controller_rc"] == 0, _timeline(r)
+    assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"], _timeline(r)
+    assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
+    # The rate, as a listener thread in the rehearsal's own process heard it: beside 4 busy processes
     # median 5.0 ms, max 23 ms; in a full test session (the other pytest worker's tests beside the two
-    # busy ones) p99 18 ms, and twice in a day a single gap of 121 and 154 ms: the listener's own
-    # time off the cores as much as the publisher's. The promise: 200 Hz for all but 1 % of the periods, and
-    # no gap the controller's status timeout would stop on.
+    # busy ones) p99 17-18 ms. Its longest gap is not judged: it is the listener's own time off the cores as
+    # much as the publisher's (121 and 154 ms twice in a day here; once 363 ms in CI, where the listener's
+    # socket, which the camera's frames share, can also overflow while it waits).
     gap = r["status_gap_s"]
     assert gap["count"] > 100 and abs(gap["median"] - 0.005) < 0.001 and gap["p99"] < 0.03, gap
-    assert gap["max"] < STATUS_TIMEOUT_S, gap
-    rep = r["report"]
-    assert r["controller_rc"] == 0, _timeline(r)
-    assert rep["hardware"] and rep["stop_reason"] == "converged" and rep["success"]
-    assert rep["true_error_m"] == [] and rep["final_true_error_m"] is None  # no ground truth on hardware
     e_lcm = r["truth"]["true_error_m"]  # the server's ground truth
     assert e_lcm <= 0.05
     # The reference: the in-process run under three realisations of the camera's depth noise. Over LCM the
