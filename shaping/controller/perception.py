@@ -95,10 +95,12 @@ def _between_grippers_box(grip: np.ndarray, depth: np.ndarray, p: PerceptionPara
     """`between_grippers` inside the hull's bounding box (a third of the image
     or less): the box's slices and its mask, or None when it is empty. A
     frame's later steps work on the box only."""
-    ys, xs = np.nonzero(grip)
-    if len(xs) < 10:
+    # the gripper pixels as OpenCV's (x, y) points: np.nonzero on the whole image took 0.76 ms of a
+    # frame's 5 (640 x 480), findNonZero 0.1; the hull of the same set is the same hull
+    px = cv2.findNonZero(grip.view(np.uint8))
+    if px is None or len(px) < 10:
         return None
-    hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32))
+    hull = cv2.convexHull(px)
     u0, v0, bw, bh = cv2.boundingRect(hull)
     sl = (slice(v0, v0 + bh), slice(u0, u0 + bw))
     region = np.zeros((bh, bw), np.uint8)
