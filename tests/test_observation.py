@@ -196,9 +196,13 @@ def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_c
         assert r.fired and r.state.nu_model == 0.3 and r.design is not None, (r.fired, r.state.nu_model)
         G, scale, nl = r.design
         assert G.shape[1] == nl + 4 + identify and np.abs(G[:, nl:]).sum(axis=0).min() > 0  # offsets, nu
-        anew = f.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x)
+        # (a new linearisation: a fitter that has made none, which keeps nothing)
+        fresh = CloudFit(st.model_mesh, est.holding, sampler, 0.3, f.params)
+        anew = fresh.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x)
         reused = f.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x, r.design)
         assert np.isfinite(anew) and reused != anew and abs(reused - anew) < 0.02 * anew, (identify, reused, anew)
+        # a read handed no design takes the one the fit made (kept: `kept_design`), as if it were handed it
+        assert f.uncertainty(r.x, cloud, X, r.state, est.fem_for, r.at_x) == reused
 
     def views(station, estimator, smp):
         X_ = apply_pose_step(forward_kinematics(station.arms_plant, station.arms_plant.CreateDefaultContext(),
@@ -219,3 +223,42 @@ def test_sigma_e_bounds_the_fitted_models_error_and_grows_with_what_the_camera_c
     rod_est = FemShapeEstimator(rod.model_mesh, rod.grasp, Scenario().estimator_material)
     rod_around = views(rod, rod_est, SurfaceSampler(rod.model_mesh, 0.004))[0]
     assert rod_around > 1.3 * around
+
+
+def test_a_sigma_read_takes_the_last_design_made_near_its_shape(cell):
+    """A sigma_e read handed no design of a fit takes the last one made
+    with the same FEM model where no node has moved by more than
+    sensitivity_reuse_distance (5 mm) since, and makes and keeps a new one
+    elsewhere: at the shape it was made at, the same sigma_e to the bit as
+    a new linearisation; 2.5 mm of a pose step away, within 1 % of it; past
+    the distance, or with another material's model, a new one."""
+    st, est, X0, sampler = cell
+    fp = FitParams(point_noise=0.0017)
+    X1 = apply_pose_step(X0, COMPRESS)
+    x1 = est.predict(X1)[0]
+    cloud = _seen(st, sampler, x1, noise=0.0017)
+    state = FitState.initial(5, 0.3)
+    f = CloudFit(st.model_mesh, est.holding, sampler, 0.3, fp)
+
+    def anew(x, X, fem_for=est.fem_for, s=state):  # a fitter that has made no design
+        return CloudFit(st.model_mesh, est.holding, sampler, 0.3, fp).uncertainty(x, cloud, X, s, fem_for)
+
+    s1 = f.uncertainty(x1, cloud, X1, state, est.fem_for)
+    assert s1 == anew(x1, X1) and np.isfinite(s1)
+    fem = est.fem_for(state.correction())
+    assert f.kept_design(x1 + [0.0, 0.0, 0.0049], fem) is not None
+    assert f.kept_design(x1 + [0.0, 0.0, 0.0051], fem) is None
+    assert f.kept_design(x1, fem.with_material(fem.youngs_modulus, 0.35)) is None
+    # the pose 5 % of that step on: the nodes 2.5 mm from x1 (sigma_e 0.12 % off a new linearisation)
+    X2 = apply_pose_step(X0, 1.05 * np.asarray(COMPRESS))
+    x2 = est.predict(X2)[0]
+    moved = np.linalg.norm(x2 - x1, axis=1).max()
+    assert 0.001 < moved < 0.005, moved
+    s2, s2_new = f.uncertainty(x2, cloud, X2, state, est.fem_for), anew(x2, X2)
+    assert s2 != s2_new and abs(s2 - s2_new) < 0.01 * s2_new, (s2, s2_new)
+    # a whole step on (nodes over 5 mm away): a new design, kept from then on
+    X3 = apply_pose_step(X0, 3.0 * np.asarray(COMPRESS))
+    x3 = est.predict(X3)[0]
+    assert np.linalg.norm(x3 - x1, axis=1).max() > 0.005
+    assert f.uncertainty(x3, cloud, X3, state, est.fem_for) == anew(x3, X3)
+    assert f.kept_design(x3, fem) is not None and f.kept_design(x1, fem) is None

@@ -78,6 +78,11 @@ class FitParams:
     # least squares): 3 gave 10 of 11 tasks at true e <= 0.05 and no false success; 2 gave 9 and one
     # false success (0.055 claimed), as did the iterative refinement they replaced
     sensitivity_iterations: int = 3
+    # A sigma_e read with no design of the fit's own at hand takes the last design made (by a fit or a read)
+    # with the same FEM model, where no node has moved by more than this since [m]. Measured on Table 4 and
+    # shaping.yaml (3.11 + Drake 1.51, 118 such reads, 62 with a design of the same material at hand): kept
+    # designs within 7.3 mm gave sigma_e within 1 % of a new one's (median 0.1 %); from 7.7 mm, -4 % to +1.6 %
+    sensitivity_reuse_distance: float = 0.005
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,6 +221,11 @@ class CloudFit:
         self.S = surface_map(mesh, sampler.tri_of, sampler.w)
         self.s = axial_coordinate(mesh.nodes, holding)
         self.fixed = np.sort(np.concatenate([holding[side] for side in SIDES]))
+        # the last design made with every parameter free, for a sigma_e read near it (FitParams'
+        # sensitivity_reuse_distance): (its FEM model, the shape it was made at, (G, scale, nl)). A cache
+        # of what would be computed again, as the FEM models keep their factors: it makes a read's
+        # numbers depend on the reads and fits before it, as those do
+        self._kept_design = None
 
     def explains(self, x: np.ndarray, cloud: np.ndarray) -> tuple[bool, float]:
         """Whether the shape x explains the cloud: its systematic residual
@@ -358,10 +368,12 @@ class CloudFit:
         r_best, k_best, n_best, d_best = res_cur
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
+        design = self._joint_design(designs, best_state.nu_model)
+        if design is not None:
+            self._kept_design = (fem_for(best_state.correction()), np.array(best_x, float), design)
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
                          explained=systematic_after <= p.max_unexplained, nearest_distance=d_best,
-                         at_x=(r_best, k_best, n_best, nb), design=self._joint_design(designs, best_state.nu_model),
-                         passes=tuple(passes))
+                         at_x=(r_best, k_best, n_best, nb), design=design, passes=tuple(passes))
 
     def _joint_design(self, designs: dict, nu_model: float) -> tuple | None:
         """The sensitivities of every parameter from the fit's last loads
@@ -477,16 +489,22 @@ class CloudFit:
         last sensitivities (`FitResult.design`), made within a Gauss-Newton
         step of x: a linearisation of the FEM (10-20 ms at 565 nodes) is
         then saved, for a sigma_e within 2 % of a new one's (0.5 % median
-        over the 104 reads of Table 4 and shaping.yaml runs that had one)."""
+        over the 104 reads of Table 4 and shaping.yaml runs that had one).
+        Without one, the last design made near x with the same model
+        (`kept_design`: a fit's or an earlier read's) is taken, and a new
+        one is kept for the reads after."""
         p = self.params
         if len(cloud) > p.max_points:
             cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        if design is None:
+            design = self.kept_design(x, fem_for(state.correction()))
         if design is not None:
             G, scale, nl = design
         else:
             a, u, v = self._frame(X_WG)
             fem = fem_for(state.correction())
             G, scale, nl, _ = self._design(x, fem, a, u, v, "all", state.nu_estimate)
+            self._kept_design = (fem, np.array(x, float).reshape(-1, 3), (G, scale, nl))
         Gs = G * scale
         if at_x is not None:
             r, k, nrm, nb = at_x
@@ -503,6 +521,17 @@ class CloudFit:
         except np.linalg.LinAlgError:
             return float("inf")
         return float(np.sqrt(max(np.trace(cov @ (Gs.T @ Gs)), 0.0)))
+
+    def kept_design(self, x: np.ndarray, fem: CorotatedFem) -> tuple | None:
+        """The last design made with every parameter free (by a fit or a
+        sigma_e read), where it was made with `fem` and no node of x has
+        moved by more than `sensitivity_reuse_distance` from where it was
+        made; else None."""
+        kept = self._kept_design
+        if kept is None or kept[0] is not fem:
+            return None
+        moved = np.linalg.norm(np.asarray(x, float).reshape(-1, 3) - kept[1], axis=1).max()
+        return kept[2] if moved <= self.params.sensitivity_reuse_distance else None
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,
                    u: np.ndarray, v: np.ndarray, material: bool, nu_at_x: float, n: int) -> FitState:
