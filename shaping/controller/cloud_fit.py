@@ -496,13 +496,13 @@ class CloudFit:
         p = self.params
         if len(cloud) > p.max_points:
             cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        fem = fem_for(state.correction()) if design is None else None
         if design is None:
-            design = self.kept_design(x, fem_for(state.correction()))
+            design = self.kept_design(x, fem)
         if design is not None:
             G, scale, nl = design
         else:
             a, u, v = self._frame(X_WG)
-            fem = fem_for(state.correction())
             G, scale, nl, _ = self._design(x, fem, a, u, v, "all", state.nu_estimate)
             self._kept_design = (fem, np.array(x, float).reshape(-1, 3), (G, scale, nl))
         Gs = G * scale
