@@ -18,7 +18,10 @@ estimator and correction):
 | qp | one `DualArmDiffIk` tick toward the new goal |
 
 at models of about 135, 367, 579 and 1000 nodes. Rendering and the plant are
-not the controller's and are not timed. Each configuration runs with one
+not the controller's and are not timed, nor is the perception's
+initialisation (the object's hue, found once on the first frame when the
+loop's Simulator initialises, before its first control step; 17 ms, which
+was timed as part of the first frame until 2026-12). Each configuration runs with one
 busy process beside it (a robot PC is never idle) and with the thread
 counts of `shaping.controller.threads` (`--threads 1`, the controller's setting) or
 the libraries' defaults (`--threads 0`).
@@ -128,10 +131,11 @@ def replay(scenario, frames, repeats: int = 1):
             # where the loop's connected port hands over the camera's output by reference
             per.get_input_port(0).FixValue(c_per, rgb)
             per.get_input_port(1).FixValue(c_per, depth)
-            t0 = time.perf_counter()
-            if first:  # the object's hue, found on the first frame as in the loop
+            if first:  # the object's hue, found on the first frame as in the loop: at the diagram's
+                # initialisation (Simulator.Initialize, before the first control step), not in a frame
                 per.ExecuteInitializationEvents(c_per)
                 first = False
+            t0 = time.perf_counter()
             cloud = per.GetOutputPort("point_cloud_W").Eval(c_per)
             t1 = time.perf_counter()
             for side, qs in zip(SIDES, q):

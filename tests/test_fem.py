@@ -289,6 +289,32 @@ def test_stretch_matches_the_analytic_bar():
     np.testing.assert_allclose(vm_node, E * strain, rtol=1e-3)
 
 
+def test_the_stress_of_the_last_shape_is_kept_and_only_for_that_shape_and_material(sponge):
+    """A frame asks for the stress twice at one shape (the estimator, the
+    correction): the second answer is the first, read-only; another shape,
+    or the same shape in another material's model, is computed anew."""
+    m, g, H = sponge
+    fem = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)
+    Xr = g.X_WG["right"]
+    X = RigidTransform(RollPitchYaw(0.3, 0.0, 0.0).ToRotationMatrix() @ Xr.rotation(), Xr.translation())
+    x, _ = fem.solve(*_targets(m, g, H, g.X_WG["left"], X))
+    fresh = CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3).stress(x)
+    vm, node = fem.stress(x)
+    again = fem.stress(x.copy())
+    assert again[0] is vm and again[1] is node
+    np.testing.assert_array_equal(vm, fresh[0])
+    np.testing.assert_array_equal(node, fresh[1])
+    with pytest.raises(ValueError):
+        vm[0] = 0.0  # a caller cannot spoil the kept answer
+    x2 = x.copy()
+    x2[0] += 1e-4
+    assert not np.array_equal(fem.stress(x2)[0], vm)
+    np.testing.assert_array_equal(fem.stress(x)[0], fresh[0])
+    softer = fem.with_material(2.5e6, 0.45)
+    np.testing.assert_array_equal(softer.stress(x)[0], CorotatedFem(m.nodes, m.tets, 2.5e6, 0.45).stress(x)[0])
+    assert not np.allclose(softer.stress(x)[0], vm)
+
+
 @pytest.mark.parametrize("axis", [0, 1, 2])
 def test_rotating_one_gripper_keeps_the_volume(sponge, axis):
     m, g, H = sponge

@@ -14,9 +14,12 @@ from shaping.controller.perception import (
     CameraPerception,
     PerceptionError,
     PerceptionParams,
+    ObjectHue,
     dominant_hue,
     hsv_of,
+    hue_distance,
     object_cloud,
+    object_mask,
 )
 from shaping.sim.camera import DepthNoise, DepthNoiseParams, noisy_depth
 from shaping.cell.images import depth_array, rgb_array
@@ -178,3 +181,21 @@ def test_a_face_turned_to_the_light_stays_the_object(frames):
 
     near = cKDTree(again).query(first)[0] < 0.004  # the first frame's points the edited frame still has
     assert near.mean() > 0.4
+
+
+@pytest.mark.parametrize("center", [0.0, 3.5, 20.0, 90.25, 175.0, 179.0])
+def test_the_object_mask_is_the_colour_test_of_every_region_pixel(center):
+    """The mask's hue table answers, pixel for pixel, what the circular hue
+    distance, the saturation floor and the brightness floor answer (hue
+    wrapping at 180 included), and nothing outside the region."""
+    rng = np.random.default_rng(int(center * 4))
+    hsv = np.dstack([rng.integers(0, 180, (60, 80)), rng.integers(0, 256, (60, 80)),
+                     rng.integers(0, 256, (60, 80))]).astype(np.uint8)
+    region = rng.random((60, 80)) < 0.7
+    hue, p = ObjectHue(center, 9.5, 60.5), PerceptionParams()
+    expected = (region & (hue_distance(hsv[:, :, 0], hue.center) <= hue.halfwidth)
+                & (hsv[:, :, 1] >= p.min_saturation) & (hsv[:, :, 2] >= hue.value_lo))
+    got = object_mask(hsv, region, hue, p)
+    assert got.dtype == bool and got.shape == region.shape
+    np.testing.assert_array_equal(got, expected)
+    assert 0 < got.sum() < region.sum()

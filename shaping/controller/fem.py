@@ -302,7 +302,7 @@ class CorotatedFem:
         if not youngs_modulus > 0 or not -1 < poissons_ratio < 0.5:
             raise FemError("material needs E > 0 and -1 < nu < 0.5")
         other = object.__new__(CorotatedFem)
-        other.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_pre", "_sens_factor")})
+        other.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_pre", "_sens_factor", "_last_stress")})
         other.lam, other.mu = lame(youngs_modulus, poissons_ratio)
         other._nu = float(poissons_ratio)
         other.youngs_modulus, other.poissons_ratio = youngs_modulus, poissons_ratio
@@ -637,9 +637,20 @@ class CorotatedFem:
 
     # -- stress ---------------------------------------------------------------
     def stress(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """von Mises stress [Pa] per element (m,) and per node (n,)."""
-        (_, _, sigma, _), _ = self._element_state(np.asarray(x, float).ravel())
+        """von Mises stress [Pa] per element (m,) and per node (n,), read-only.
+        The last shape's answer is kept: a control frame asks twice at the
+        same shape (the estimator for its solution, the correction for the
+        corrected model, which is that solution wherever the fit did not
+        move it), and an element state is 0.5-0.6 ms at 565 nodes."""
+        x = np.asarray(x, float).reshape(self.X.shape)
+        last = getattr(self, "_last_stress", None)
+        if last is not None and np.array_equal(last[0], x):
+            return last[1], last[2]
+        (_, _, sigma, _), _ = self._element_state(x.ravel())
         vm = von_mises(sigma)
         w = np.abs(self.vol) * vm
         node = np.bincount(self.tets.ravel(), weights=np.repeat(w, 4), minlength=self.n) / self._node_vol
+        vm.setflags(write=False)
+        node.setflags(write=False)
+        self._last_stress = (x.copy(), vm, node)
         return vm, node

@@ -185,14 +185,13 @@ def near_gripper_line(grip: np.ndarray, depth: np.ndarray, region: np.ndarray, i
 
 
 def object_mask(hsv: np.ndarray, region: np.ndarray, hue: ObjectHue, p: PerceptionParams) -> np.ndarray:
-    """The region's pixels of the object's colour (tested on the region only)."""
-    v_idx, u_idx = np.nonzero(region)
-    px = hsv[v_idx, u_idx]
-    keep = ((hue_distance(px[:, 0], hue.center) <= hue.halfwidth) & (px[:, 1] >= p.min_saturation)
-            & (px[:, 2] >= hue.value_lo))
-    out = np.zeros(region.shape, bool)
-    out[v_idx[keep], u_idx[keep]] = True
-    return out
+    """The region's pixels of the object's colour. The hue test is a table
+    of the 256 byte values (`hue_distance` on each, the same float32
+    arithmetic), looked up per pixel: the region's pixels gathered one by
+    one and tested took 0.9 ms of a frame's 4.5."""
+    in_band = hue_distance(np.arange(256), hue.center) <= hue.halfwidth
+    return (region & in_band[hsv[:, :, 0]] & (hsv[:, :, 1] >= p.min_saturation)
+            & (hsv[:, :, 2] >= hue.value_lo))
 
 
 def back_project(depth: np.ndarray, mask: np.ndarray, info: CameraInfo, offset: tuple = (0, 0)) -> np.ndarray:
