@@ -161,6 +161,8 @@ def replay(scenario, frames, repeats: int = 1):
             icp.GetOutputPort("von_mises_element").Eval(c_icp)
             memory = icp.GetOutputPort("memory").Eval(c_icp)
             obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
+            obs.GetInputPort("cloud_neighbourhood").FixValue(
+                c_obs, icp.GetOutputPort("object_cloud_neighbourhood").Eval(c_icp))
             rms, coverage, _ = obs.GetOutputPort("observed_error").Eval(c_obs)
             t3a = time.perf_counter()
             # the servo reads sigma_e where it can decide (its own rule): e under the threshold and the

@@ -12,7 +12,9 @@ from shaping.controller.estimator import FemShapeEstimator, ShapeCorrection
 from shaping.cell.grasp import forward_kinematics
 from shaping.cell.poses import SIDES
 from shaping.cell.registration import SurfaceSampler, icp_align
+from shaping.controller.cloud_fit import FitParams
 from shaping.controller.correction import CloudCorrection, CorrectionParams, correct_shape
+from shaping.controller.knn import knn
 from shaping.cell.poses import apply_pose_step
 from shaping.cell.signals import VisionStatus
 
@@ -162,6 +164,14 @@ def test_the_system_outputs(model):
     vm = sys.GetOutputPort("von_mises_element").Eval(ctx)
     assert vm.shape == (st.model_mesh.num_tets,) and np.isfinite(vm).all()
     assert np.linalg.norm(sys.GetOutputPort("X_MC").Eval(ctx).translation()) < 0.003
+    # the object's cloud is the points the fit judged, with their neighbourhood for the observed error:
+    # the same neighbours a search of them finds
+    judged = sys.GetOutputPort("object_cloud_W").Eval(ctx)
+    hood = sys.GetOutputPort("object_cloud_neighbourhood").Eval(ctx)
+    assert 50 <= len(judged) <= FitParams().max_points and hood.describes(judged)
+    np.testing.assert_array_equal(hood.knn, knn(judged, judged, FitParams().neighbours)[0])
+    sys.GetInputPort("point_cloud_W").FixValue(ctx, np.zeros((0, 3)))  # no cloud: no neighbourhood
+    assert len(sys.GetOutputPort("object_cloud_neighbourhood").Eval(ctx).points) == 0
 
 
 def test_kept_corrections_are_tried_first_and_dropped_when_wrong(model):

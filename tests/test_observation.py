@@ -53,6 +53,44 @@ def test_the_observed_error_measures_a_known_offset_through_noise(cell):
     assert view.error(_seen(st, sampler, x) + [0, 0, 0.03]).coverage < 0.3
 
 
+def test_the_observed_error_takes_the_correction_s_neighbourhood_of_the_same_points(cell):
+    """Given the cloud's own neighbourhood (what the correction made for the
+    points its fit judges), the error smooths every point over those
+    neighbours: the same number as a search of its own over all the
+    points; given another cloud's, it searches its own; and the system's
+    optional port does the same."""
+    import copy
+    import pickle
+
+    from pydrake.common.value import AbstractValue
+
+    from shaping.controller.knn import CloudNeighbourhood
+    from shaping.controller.observation import ObservedErrorParams, ObservedShapeError
+
+    st, est, X0, sampler = cell
+    x, _ = est.predict(X0)
+    ray = st.X_WC.rotation().matrix()[:, 2]
+    cloud = _seen(st, sampler, x, noise=0.0017)[:1400] + 0.003 * ray
+    hood = CloudNeighbourhood(cloud, 16)
+    np.testing.assert_array_equal(hood.knn, CloudNeighbourhood(cloud.copy(), 16).knn)
+    assert copy.deepcopy(hood) is hood and pickle.loads(pickle.dumps(hood)).describes(cloud)
+    view = _view(st, est, sampler, x)
+    every = TargetView(st.model_mesh, x, st.X_WC, np.concatenate([est.holding[s] for s in SIDES]),
+                       *sampler.points_normals(st.model_mesh.visual_positions(x)), image_size=(640, 480),
+                       intrinsics=st.camera_info, params=ObservedErrorParams(max_evaluated=len(cloud)))
+    with_hood = view.error(cloud, hood)
+    assert with_hood == every.error(cloud)  # every point smoothed over its own 16 nearest
+    assert 0.002 < with_hood.rms_m < 0.004 and with_hood.coverage > 0.5
+    other = CloudNeighbourhood(cloud[::-1].copy(), 16)
+    assert view.error(cloud, other) == view.error(cloud)  # not this cloud's: ignored
+    system = ObservedShapeError(view)
+    ctx = system.CreateDefaultContext()
+    system.GetInputPort("point_cloud_W").FixValue(ctx, AbstractValue.Make(cloud))
+    np.testing.assert_array_equal(system.GetOutputPort("observed_error").Eval(ctx), view.error(cloud).as_vector())
+    system.GetInputPort("cloud_neighbourhood").FixValue(ctx, AbstractValue.Make(hood))
+    np.testing.assert_array_equal(system.GetOutputPort("observed_error").Eval(ctx), with_hood.as_vector())
+
+
 def test_no_cloud_is_no_observation(cell):
     st, est, X0, sampler = cell
     x, _ = est.predict(X0)
@@ -134,6 +172,39 @@ def test_the_fit_finds_a_grasp_offset_and_leaves_a_matching_model_alone(cell):
         x, state = r.x, r.state
     assert r.accepted or not r.fired
     assert np.linalg.norm(x - truth) < 0.4 * np.linalg.norm(x0 - truth)
+
+
+def test_the_fit_keeps_its_correspondences_for_a_small_move_and_searches_after_a_large_one(cell):
+    """The fit's final residuals (its mismatch test, the sigma_e read's
+    at_x) keep the correspondences searched at its start, the samples moved
+    with the shape, where no node moved more than `research_distance`: the
+    same point-to-plane residuals as a new search to within 0.1 mm RMS.
+    A larger move is searched anew at the final shape."""
+    st, est, X0, sampler = cell
+    x0, _ = est.predict(X0)
+    pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    seen = []
+    for drop, research in ((0.6, 0.002), (6.0, 0.002), (0.6, 0.0)):
+        off = np.zeros((2, 3))
+        off[1, 2] = -1e-3 * drop  # the right grasp this much low in the real cell
+        truth = est.predict(X0, ShapeCorrection(holding_offsets=off))[0]
+        cloud = _seen(st, sampler, truth, noise=0.0005, seed=2)
+        fit = CloudFit(st.model_mesh, est.holding, sampler, 0.3,
+                       FitParams(point_noise=0.0005, identify_material=False, research_distance=research))
+        sel = fit.fit_subset(len(cloud))
+        judged = cloud if sel is None else cloud[sel]
+        r = fit.fit(x0, cloud, X0, FitState.initial(5, 0.3), est.fem_for, pred)
+        assert r.fired and r.accepted
+        moved = np.linalg.norm(r.x - x0, axis=1).max()
+        rr, k, nrm, _ = r.at_x
+        fresh = fit.residuals(r.x, judged)[0]
+        if moved <= research:  # kept: the moved samples' planes
+            np.testing.assert_allclose(rr, np.einsum("ij,ij->i", nrm, judged - fit.S[k] @ r.x), atol=1e-12)
+            assert np.sqrt(np.mean((rr - fresh) ** 2)) < 1e-4
+        else:
+            np.testing.assert_array_equal(rr, fresh)
+        seen.append(moved <= research)
+    assert seen == [True, False, False]
 
 
 def test_the_fit_recovers_a_known_slice_displacement(cell):

@@ -51,7 +51,7 @@ from scipy.spatial import cKDTree
 from shaping.controller.estimator import ShapeCorrection, ShapeMemory
 from shaping.controller.fem import CorotatedFem, FemError
 from shaping.cell.poses import SIDES
-from shaping.controller.knn import knn
+from shaping.controller.knn import CloudNeighbourhood, knn
 from shaping.cell.mesh import ObjectMesh
 
 
@@ -83,6 +83,10 @@ class FitParams:
     # shaping.yaml (3.11 + Drake 1.51, 118 such reads, 62 with a design of the same material at hand): kept
     # designs within 7.3 mm gave sigma_e within 1 % of a new one's (median 0.1 %); from 7.7 mm, -4 % to +1.6 %
     sensitivity_reuse_distance: float = 0.005
+    # The fit's final residuals (its mismatch test, its sigma_e read, the fitness reported) keep the
+    # correspondences searched at its start, the samples moved with the shape, where no node moved more
+    # than this [m] in the fit; farther, they are searched anew at the final shape
+    research_distance: float = 0.002
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,13 +231,30 @@ class CloudFit:
         # numbers depend on the reads and fits before it, as those do
         self._kept_design = None
 
+    def fit_subset(self, m: int) -> np.ndarray | None:
+        """Which of a cloud's m points a fit judges: None for all of them,
+        else a fixed random subset of `max_points` (the same points every
+        pass of a fit, and for a sigma_e read of the same cloud)."""
+        if m <= self.params.max_points:
+            return None
+        return np.random.default_rng(0).choice(m, self.params.max_points, replace=False)
+
+    def _neighbours(self, cloud: np.ndarray, hood: CloudNeighbourhood | None) -> np.ndarray:
+        """Each point's `neighbours` nearest points of the cloud: the given
+        neighbourhood's where it is this cloud's, else searched."""
+        k = min(self.params.neighbours, len(cloud))
+        if hood is not None and hood.knn.shape[1] == k and hood.describes(cloud):
+            return hood.knn
+        return neighbours(cloud, self.params.neighbours)
+
     def explains(self, x: np.ndarray, cloud: np.ndarray) -> tuple[bool, float]:
         """Whether the shape x explains the cloud: its systematic residual
         (noise taken out, ``systematic_residual``) under max_unexplained;
         and that residual [m]."""
         p = self.params
-        if len(cloud) > p.max_points:
-            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        sel = self.fit_subset(len(cloud))
+        if sel is not None:
+            cloud = cloud[sel]
         r = self.residuals(x, cloud)[0]
         sys_r = systematic_residual(cloud, r, p.neighbours, idx=neighbours(cloud, p.neighbours))[1]
         return bool(sys_r <= p.max_unexplained), sys_r
@@ -256,20 +277,22 @@ class CloudFit:
     def fit(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
             fem_for: Callable[[ShapeCorrection], CorotatedFem],
             predict: Callable[[dict, ShapeCorrection, np.ndarray], np.ndarray], force: bool = False,
-            surface=None) -> FitResult:
+            surface=None, neighbourhood: CloudNeighbourhood | None = None) -> FitResult:
         """One fit at the measured poses X_WG, starting from x (the model's
         prediction with `state`'s correction applied); `fem_for` gives the
         FEM model a correction is solved with, `predict(X_WG, correction,
         x0)` re-solves with a new correction starting from x0. `surface`:
         (samples, normals, each cloud point's nearest sample and its
-        distance) at x, when the caller has searched them already."""
+        distance) at x, when the caller has searched them already;
+        `neighbourhood`: the fitted points' neighbourhood, when the caller
+        has made it (`fit_points`, then ``CloudNeighbourhood``)."""
         p = self.params
-        if len(cloud) > p.max_points:  # a fixed subset: the same points every pass of this fit
-            sel = np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)
+        sel = self.fit_subset(len(cloud))  # a fixed subset: the same points every pass of this fit
+        if sel is not None:
             cloud = cloud[sel]
             if surface is not None:
                 surface = (surface[0], surface[1], surface[2][sel], surface[3][sel])
-        nb = neighbours(cloud, p.neighbours)
+        nb = self._neighbours(cloud, neighbourhood)
         r, k, nrm, dist = self.residuals(x, cloud, surface)
         before, systematic, _ = systematic_residual(cloud, r, p.neighbours, idx=nb)
         if not force and systematic <= p.fire_level:
@@ -279,7 +302,6 @@ class CloudFit:
         best_x, best_state, best_cost = x, state, self._cost(r, p)
         cur_x, cur_state = x, state
         res_cur = (r, k, nrm, dist)  # the residuals at cur_x
-        searched = True  # ... and its correspondences were searched there (not kept from a pass before)
         nu_at_x = state.nu_model  # the nu that cur_x was solved with (to first order)
         accepted = False
         designs = {}  # stage -> (G, scale, nl, the model's nu it was solved with): the last of each
@@ -358,12 +380,14 @@ class CloudFit:
                     # the next pass keeps this pass's correspondences (each point's sample and its
                     # normal, the samples moved with x): ICP's fixed correspondences within a fit,
                     # no new search (a search is 3-4 ms on a sponge's 6 000 samples, 6-7 ms on a
-                    # convoluted foam's 15 700); the fit's last shape is searched anew below
-                    res_cur, searched = (r_new, k, nrm, None), False
+                    # convoluted foam's 15 700); the fit's last shape keeps them too where it moved
+                    # little from where they were searched (below)
+                    res_cur = (r_new, k, nrm, np.linalg.norm(cloud - p_new, axis=1))
                     break
             if not improved:
                 break
-        if not searched:  # x moved since the last search: the final shape's correspondences anew
+        moved = float(np.linalg.norm(best_x - x, axis=1).max()) if best_x is not x else 0.0
+        if moved > p.research_distance:  # moved far from its correspondences' shape: searched anew there
             res_cur = self.residuals(best_x, cloud)
         r_best, k_best, n_best, d_best = res_cur
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
@@ -466,7 +490,7 @@ class CloudFit:
 
     def uncertainty(self, x: np.ndarray, cloud: np.ndarray, X_WG: dict, state: FitState,
                     fem_for: Callable[[ShapeCorrection], CorotatedFem], at_x: tuple | None = None,
-                    design: tuple | None = None) -> float:
+                    design: tuple | None = None, neighbourhood: CloudNeighbourhood | None = None) -> float:
         """sigma_e [m]: the expected size, in eq. 28's norm (all 3n
         coordinates), of the corrected model's error x_true - x that the
         fit's parameters leave, hidden side included (DESIGN "bounded
@@ -494,8 +518,9 @@ class CloudFit:
         (`kept_design`: a fit's or an earlier read's) is taken, and a new
         one is kept for the reads after."""
         p = self.params
-        if len(cloud) > p.max_points:
-            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        sel = self.fit_subset(len(cloud))
+        if sel is not None:
+            cloud = cloud[sel]
         fem = fem_for(state.correction()) if design is None else None
         if design is None:
             design = self.kept_design(x, fem)
@@ -510,7 +535,7 @@ class CloudFit:
             r, k, nrm, nb = at_x
         else:
             r, k, nrm, _ = self.residuals(x, cloud)
-            nb = neighbours(cloud, p.neighbours)
+            nb = self._neighbours(cloud, neighbourhood)
         J = self._jacobian(Gs, k, nrm)
         _, systematic, noise = systematic_residual(cloud, r, p.neighbours, idx=nb)
         var = max(noise, p.point_noise * 0.25) ** 2 + p.neighbours * systematic ** 2

@@ -61,7 +61,7 @@ from shaping.controller.cloud_fit import CloudFit, FitParams, FitState
 from shaping.controller.estimator import NO_MEMORY, ShapeCorrection, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
-from shaping.controller.knn import knn
+from shaping.controller.knn import CloudNeighbourhood, knn
 from shaping.cell.mesh import ObjectMesh
 from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
 from shaping.cell.signals import VisionStatus, ShapeQuality
@@ -139,6 +139,8 @@ class CorrectionResult:
     memory: ShapeMemory = dataclasses.field(default_factory=CorrectionMemory)  # CorrectionMemory or FitState
     memory_used: bool = False  # the last iteration's corrections were kept
     cloud: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # the object's points used
+    # the least-squares fit's points (`cloud`) with their neighbourhood, for the observed error (None: not made)
+    neighbourhood: CloudNeighbourhood | None = None
     nu_estimate: float = float("nan")  # the whole-cloud fit's Poisson ratio
     residual_rms: float = float("nan")  # the fit's smoothed cloud residual after correcting [m]
     # the corrected model explains the cloud (systematic residual under the fit's
@@ -290,6 +292,12 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
         return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
+    # the points the fit judges (a fixed subset of the kept ones) and their neighbourhood, made once: the fit's
+    # noise and mismatch test, its sigma_e read and the observed error all judge these points (the result's
+    # `cloud`), the observed error with the same neighbours (it had searched its own subset's, 3-4 ms a frame)
+    sel = fitter.fit_subset(len(cloud))
+    judged, nearest_j, d_j = (cloud, nearest, d_kept) if sel is None else (cloud[sel], nearest[sel], d_kept[sel])
+    hood = CloudNeighbourhood(judged, min(fitter.params.neighbours, len(judged)))
 
     def report_icp() -> np.ndarray:
         """The report's ICP transform cloud -> model (4x4), against the predicted surface."""
@@ -305,7 +313,6 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
     # nearest-sample distances within fitness_distance
     first = float(np.mean(d[keep] <= p.fitness_distance))
-    kept = cloud
     fresh = state is None
     state = state or FitState.initial(p.fit.stations, fitter.nu_reference)
     used = False
@@ -325,13 +332,13 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
             state = FitState.initial(p.fit.stations, fitter.nu_reference)
     try:
         # the surface and the correspondences just found hold for x when it is x_pred (no second search)
-        res = fitter.fit(x, cloud, X_WG, state, fem_for, predict,
-                         surface=(pts, nrm, nearest, d_kept) if x is x_pred else None)
+        res = fitter.fit(x, judged, X_WG, state, fem_for, predict,
+                         surface=(pts, nrm, nearest_j, d_j) if x is x_pred else None, neighbourhood=hood)
     except FemError:
         T = report_icp()
         return CorrectionResult(x, _transform(T), first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(),
                          memory=dataclasses.replace(state, icp=T), memory_used=used, nu_estimate=state.nu_estimate,
-                         cloud=kept)
+                         cloud=judged, neighbourhood=hood)
     # The report's ICP is measured where the cloud disagrees with the model (the fit fired, or the model
     # cannot explain it), on a run's first pass, and on every pass where the servo's error is taken in the
     # cloud's frame (`use_transform`); where the cloud agrees with the model to within its noise (the fit
@@ -348,7 +355,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         restart = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=T)
         return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=restart, memory_used=False, nu_estimate=float("nan"),
-                         residual_rms=res.residual_rms_before, cloud=kept, explained=False, fit_passes=res.passes)
+                         residual_rms=res.residual_rms_before, cloud=judged, neighbourhood=hood, explained=False,
+                         fit_passes=res.passes)
     x = res.x
     if x is x_pred or np.array_equal(x, x_pred):
         fit_after = first
@@ -357,8 +365,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     status = VisionStatus.FITTED if res.accepted else (VisionStatus.KEPT if used else VisionStatus.ALIGNED)
     return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(),
                      memory=dataclasses.replace(res.state, icp=T),
-                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=kept,
-                     explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
+                     memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=judged,
+                     neighbourhood=hood, explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
                      fit_at_x=res.at_x, fit_design=res.design, fit_passes=res.passes)
 
 
@@ -392,6 +400,7 @@ class CloudCorrection(LeafSystem):
         - memory
         - quality
         - object_cloud_W
+        - object_cloud_neighbourhood
         - von_mises_element
         - result
         - model_sigma
@@ -408,7 +417,12 @@ class CloudCorrection(LeafSystem):
     for the controller's diagnostics. `object_cloud_W` is the cloud without the points farther than
     `outlier_distance` from the model (something else of the object's
     colour: a table under a noodle), what the correction and the observed
-    error both judge; `von_mises_element` the corrected model's stress.
+    error both judge (in the least-squares mode, the fixed subset of it that
+    the fit judges); `object_cloud_neighbourhood` those points' k-NN
+    (a ``CloudNeighbourhood``, made once for the fit and the observed
+    error; that of no points where the correction made none: the
+    paper's, no cloud);
+    `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
     quality is a `shaping.cell.signals.ShapeQuality` (fitness, corrections, the
     VisionStatus, the nu estimate, the fit residual, and whether the corrected
@@ -462,6 +476,9 @@ class CloudCorrection(LeafSystem):
         self.DeclareAbstractOutputPort("object_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3))),
                                        lambda c, o: o.set_value(self._get(c).cloud),
                                        prerequisites_of_calc={self._result.ticket()})
+        self.DeclareAbstractOutputPort("object_cloud_neighbourhood", lambda: AbstractValue.Make(CloudNeighbourhood.none()),
+                                       lambda c, o: o.set_value(self._get(c).neighbourhood or CloudNeighbourhood.none()),
+                                       prerequisites_of_calc={self._result.ticket()})
         self.DeclareVectorOutputPort(
             "von_mises_element", mesh.num_tets, lambda c, o: o.SetFromVector(self._von_mises(c)),
             prerequisites_of_calc={self._result.ticket()})
@@ -508,7 +525,7 @@ class CloudCorrection(LeafSystem):
         X = {s: RigidTransform(p.Eval(context)) for s, p in zip(SIDES, self._X)}
         try:
             value.set_value(self.fitter.uncertainty(r.corrected, r.cloud, X, state, self._fem_for, r.fit_at_x,
-                                                    r.fit_design))
+                                                    r.fit_design, r.neighbourhood))
         except FemError:
             value.set_value(float("inf"))  # no tangent at the corrected shape: nothing bounds it
 

@@ -211,6 +211,7 @@ def _AddVision(builder: DiagramBuilder, scenario: Scenario, cell: CellModel, est
     builder.ExportInput(perception.GetInputPort("depth_image"), f"{cam}.depth_image")
     builder.Connect(perception.GetOutputPort("point_cloud_W"), correction.GetInputPort("point_cloud_W"))
     builder.Connect(correction.GetOutputPort("object_cloud_W"), observed.GetInputPort("point_cloud_W"))
+    builder.Connect(correction.GetOutputPort("object_cloud_neighbourhood"), observed.GetInputPort("cloud_neighbourhood"))
     builder.Connect(observed.GetOutputPort("observed_error"), servo.GetInputPort("observed_error"))
     builder.Connect(estimator.GetOutputPort("tet_positions"), correction.GetInputPort("tet_positions"))
     for s in SIDES:

@@ -36,3 +36,38 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np
     """Indices (q, k) into `points` of each query's k nearest points, and
     their distances (q, k), nearest first."""
     return Neighbours(points).query(queries, k)
+
+
+class CloudNeighbourhood:
+    """A cloud's points, their k-NN index and each point's k nearest points
+    (itself included): made once a frame by the correction for the points
+    its fit judges, and taken by the observed error for the same points
+    (each had built its own index and asked the same kind of question,
+    3-4 ms of a frame at one thread)."""
+
+    def __init__(self, points: np.ndarray, k: int, knn: np.ndarray | None = None):
+        """`knn`: the neighbours, where they are known (a copy's)."""
+        self.points = np.asarray(points, float).reshape(-1, 3).view()
+        self.points.flags.writeable = False  # a value: read, never changed (a copy is the same object)
+        if len(self.points) == 0:  # no points: nothing to search (`none`)
+            self.index, self.knn = None, np.zeros((0, 0), np.int64)
+            return
+        self.index = Neighbours(self.points)
+        self.knn = self.index.query(self.points, k)[0] if knn is None else np.asarray(knn, np.int64)
+        self.knn.flags.writeable = False
+
+    def __deepcopy__(self, memo) -> "CloudNeighbourhood":
+        return self  # immutable: Drake copies abstract values it holds (a fixed input, a cloned context)
+
+    def __reduce__(self):  # pickled without the index (a library object): remade on load
+        return CloudNeighbourhood, (np.array(self.points), self.knn.shape[1], np.array(self.knn))
+
+    @staticmethod
+    def none() -> "CloudNeighbourhood":
+        """The neighbourhood of no points (it describes no cloud that has any)."""
+        return CloudNeighbourhood(np.zeros((0, 3)), 0)
+
+    def describes(self, points: np.ndarray) -> bool:
+        """Whether this is the neighbourhood of exactly these points."""
+        points = np.asarray(points)
+        return points is self.points or (points.shape == self.points.shape and np.array_equal(points, self.points))

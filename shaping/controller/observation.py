@@ -35,7 +35,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from scipy.spatial import cKDTree
 
-from shaping.controller.knn import Neighbours
+from shaping.controller.knn import CloudNeighbourhood, Neighbours
 from shaping.cell.mesh import ObjectMesh
 
 
@@ -80,6 +80,29 @@ def default_threshold(error_threshold: float, num_nodes: int, noise_at_1m: float
     return float(np.hypot(tol, noise))
 
 
+def _smoothing(cloud: np.ndarray, hood: CloudNeighbourhood | None, p: ObservedErrorParams):
+    """The points an observed error judges, their k-NN index (the smoothing
+    and the coverage use one) and the neighbours (rows: the points the
+    smoothed residual is taken at, `neighbours` indices each). With the
+    cloud's own neighbourhood (no more points than `max_points`, its k the
+    error's): every point, and its neighbours, as made. Else a fixed random
+    subset of `max_points` (a 1 cm coverage and a 16-point mean need no
+    more) and the neighbours of `max_evaluated` of them (their neighbours
+    from the whole subset: the RMS of a few hundred smoothed values is as
+    good, the k-NN pass a third of the cost)."""
+    k = min(p.neighbours, len(cloud))
+    if (hood is not None and len(cloud) <= p.max_points and hood.knn.shape[1] == k
+            and hood.describes(cloud)):
+        return hood.points, hood.index, hood.knn
+    if len(cloud) > p.max_points:
+        cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+    index = Neighbours(cloud)
+    at = np.arange(len(cloud))
+    if len(cloud) > p.max_evaluated:
+        at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
+    return cloud, index, index.query(cloud[at], k)[0]
+
+
 class TargetView:
     """The target's surface as the camera sees it (built once: the target
     does not change): a ray-casting scene of its triangles, and its visible
@@ -115,26 +138,21 @@ class TargetView:
         self.visible = sample_points[facing & unoccluded & free & inside]
         self.depth = float(np.median(dist)) if len(dist) else 1.0
 
-    def error(self, cloud_W: np.ndarray) -> ObservedError:
+    def error(self, cloud_W: np.ndarray, neighbourhood: CloudNeighbourhood | None = None) -> ObservedError:
+        """The observed error of this cloud. `neighbourhood`: the cloud's
+        k-NN where the caller has made it (the correction's, for the points
+        its fit judges): the smoothing then takes every point's neighbours
+        from it, and the coverage its index."""
         p = self.params
         cloud = np.asarray(cloud_W, float).reshape(-1, 3)
         if len(cloud) < p.min_points:
             return ObservedError.none(len(cloud))
         n_seen = len(cloud)
-        if len(cloud) > p.max_points:  # a fixed random subset: a 1 cm coverage and a 16-point mean need no more
-            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        cloud, index, idx = _smoothing(cloud, neighbourhood, p)
         ans = self.scene.compute_closest_points(o3d.core.Tensor(cloud.astype(np.float32)))
         closest = ans["points"].numpy().astype(float)
         normals = ans["primitive_normals"].numpy().astype(float)
         r = np.einsum("ij,ij->i", normals, cloud - closest)
-        index = Neighbours(cloud)  # one index for the smoothing and the coverage
-        k = min(p.neighbours, len(cloud))
-        # the smoothed residual at a fixed random subset of the points (their neighbours from the whole
-        # cloud): the RMS of a few hundred smoothed values is as good, the k-NN pass a third of the cost
-        at = np.arange(len(cloud))
-        if len(cloud) > p.max_evaluated:
-            at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
-        idx = index.query(cloud[at], k)[0]
         rms = float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
         if len(self.visible):
             coverage = float(np.mean(index.query(self.visible, 1)[1][:, 0] <= p.coverage_distance))
@@ -178,29 +196,25 @@ class GoalView:
         self._tree = cKDTree(g)
         self.depth = float(np.median(dist)) if len(dist) else 1.0
 
-    def error(self, cloud_W: np.ndarray) -> ObservedError:
+    def error(self, cloud_W: np.ndarray, neighbourhood: CloudNeighbourhood | None = None) -> ObservedError:
+        """As `TargetView.error` (`neighbourhood` likewise)."""
         p = self.params
         cloud = np.asarray(cloud_W, float).reshape(-1, 3)
         if len(cloud) < p.min_points or len(self.visible) == 0:
             return ObservedError.none(len(cloud))
         n_seen = len(cloud)
-        if len(cloud) > p.max_points:
-            cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+        k = min(p.neighbours, len(cloud))
+        cloud, index, idx = _smoothing(cloud, neighbourhood, p)
         _, i = self._tree.query(cloud)
         r_cloud = np.einsum("ij,ij->i", cloud - self.points[i], self.normals[i])
-        index = Neighbours(cloud)
-        k = min(p.neighbours, len(cloud))
-        at = np.arange(len(cloud))
-        if len(cloud) > p.max_evaluated:
-            at = np.random.default_rng(0).choice(len(cloud), p.max_evaluated, replace=False)
-        rms_cloud = float(np.sqrt(np.mean(r_cloud[index.query(cloud[at], k)[0]].mean(axis=1) ** 2)))
-        gap = index.query(self.visible, 1)[1][:, 0]
-        coverage = float(np.mean(gap <= p.coverage_distance))
-        covered = self.visible[gap <= p.coverage_distance]
+        rms_cloud = float(np.sqrt(np.mean(r_cloud[idx].mean(axis=1) ** 2)))
+        nearest, gap = (a[:, 0] for a in index.query(self.visible, 1))
+        near = gap <= p.coverage_distance
+        coverage = float(np.mean(near))
+        covered = self.visible[near]
         if len(covered) >= k:
-            j = index.query(covered, 1)[0]
             vis_normals = self.normals[self._tree.query(covered)[1]]
-            r_goal = np.einsum("ij,ij->i", covered - cloud[j[:, 0]], vis_normals)
+            r_goal = np.einsum("ij,ij->i", covered - cloud[nearest[near]], vis_normals)
             nb = cKDTree(covered).query(covered, k)[1]
             rms_goal = float(np.sqrt(np.mean(r_goal[nb].mean(axis=1) ** 2)))
         else:
@@ -217,13 +231,23 @@ class ObservedShapeError(LeafSystem):
         name: ObservedShapeError
         input_ports:
         - point_cloud_W
+        - cloud_neighbourhood (optional)
         output_ports:
         - observed_error
+
+    `cloud_neighbourhood`: the cloud's k-NN (a ``CloudNeighbourhood``)
+    where upstream has made it for the same points (the correction's
+    `object_cloud_neighbourhood`); unconnected, or of other points, the
+    error searches its own.
     """
 
     def __init__(self, view: "TargetView | GoalView"):
         super().__init__()
         self.view = view
         self._pc = self.DeclareAbstractInputPort("point_cloud_W", AbstractValue.Make(np.zeros((0, 3))))
-        self.DeclareVectorOutputPort("observed_error", 3,
-                                     lambda c, o: o.SetFromVector(self.view.error(self._pc.Eval(c)).as_vector()))
+        self._hood = self.DeclareAbstractInputPort("cloud_neighbourhood", AbstractValue.Make(CloudNeighbourhood.none()))
+        self.DeclareVectorOutputPort("observed_error", 3, self._calc)
+
+    def _calc(self, context, output):
+        hood = self._hood.Eval(context) if self._hood.HasValue(context) else None
+        output.SetFromVector(self.view.error(self._pc.Eval(context), hood).as_vector())
