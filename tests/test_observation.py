@@ -207,6 +207,40 @@ def test_the_fit_keeps_its_correspondences_for_a_small_move_and_searches_after_a
     assert seen == [True, False, False]
 
 
+def test_a_fit_near_the_last_design_takes_it_and_lands_where_a_new_linearisation_does(cell, monkeypatch):
+    """A fit whose passes start within fit_reuse_distance of the last
+    design made with every parameter free (a sigma_e read's here), with
+    the same FEM model, linearises nothing and lands within 0.1 mm (RMS
+    over the nodes) of where a fit that linearises anew lands; with the
+    reuse off it linearises every pass."""
+    from shaping.controller.fem import CorotatedFem
+
+    st, est, X0, sampler = cell
+    X = apply_pose_step(X0, COMPRESS)
+    truth = FemShapeEstimator(st.model_mesh, st.grasp, MaterialConfig(poissons_ratio=0.4)).predict(X)[0]
+    cloud = _seen(st, sampler, truth, noise=0.0017)
+    x = est.predict(X)[0]
+    state = FitState.initial(5, 0.3)
+    pred = lambda X_, c, x0=None: est.predict(X_, c, x0=x0)[0]  # noqa: E731
+    made = []
+    real = CorotatedFem.sensitivities
+    monkeypatch.setattr(CorotatedFem, "sensitivities", lambda *a, **k: made.append(1) or real(*a, **k))
+
+    def fitter(reuse):
+        f = CloudFit(st.model_mesh, est.holding, sampler, 0.3, FitParams(point_noise=0.0017, fit_reuse_distance=reuse))
+        f.uncertainty(x + [0.0, 0.0, 0.001], cloud, X, state, est.fem_for)  # a design made 1 mm from x, kept
+        made.clear()
+        return f
+
+    reused = fitter(0.005).fit(x, cloud, X, state, est.fem_for, pred)
+    assert made == [] and reused.fired and reused.accepted
+    anew = fitter(0.0).fit(x, cloud, X, state, est.fem_for, pred)
+    assert len(made) == len(anew.passes) >= 1
+    n = len(x)
+    assert np.linalg.norm(reused.x - anew.x) / np.sqrt(n) < 1e-4
+    assert np.linalg.norm(reused.x - truth) < np.linalg.norm(x - truth)
+
+
 def test_the_fit_recovers_a_known_slice_displacement(cell):
     """The object's middle slice sits 8 mm lower than the model says (as a
     sag would put it): fitted through the FEM, the model's whole mesh, the

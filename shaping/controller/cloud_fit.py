@@ -87,6 +87,11 @@ class FitParams:
     # correspondences searched at its start, the samples moved with the shape, where no node moved more
     # than this [m] in the fit; farther, they are searched anew at the final shape
     research_distance: float = 0.002
+    # A fit's linearised pass takes the last design made with every parameter free (kept_design) where it
+    # was made with the pass's FEM model and no node has moved more than this since [m], instead of
+    # linearising the FEM again (25 columns of block CG, 11-18 ms at 565 nodes): a Gauss-Newton step on a
+    # Jacobian of a shape a few mm away, checked on the cost as every step is. 0: every pass linearises
+    fit_reuse_distance: float = 0.005
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +139,8 @@ class FitResult:
     # residuals, each point's sample and its normal, and the points' neighbours in the cloud
     at_x: tuple | None = None
     # the parameters' sensitivities the fit last linearised (G, scale, number of load columns), every
-    # parameter free, made within one Gauss-Newton step of x with x's material: `uncertainty` takes them
+    # parameter free, made within one Gauss-Newton step of x with x's material (or the kept design it
+    # took, made within fit_reuse_distance of where it started): `uncertainty` takes them
     # instead of linearising again (DESIGN "bounded claim"). None: the fit did not make both stages', or
     # made them with a material it then switched from.
     design: tuple | None = None
@@ -318,8 +324,12 @@ class CloudFit:
                     break  # the material explains what the camera sees: no loads needed
             fem = fem_for(cur_state.correction())
             stage = "material" if material_stage else "loads"
-            G, scale, nl, B = self._design(cur_x, fem, a, u, v, stage, nu_at_x)
-            designs[stage] = (G, scale, nl, cur_state.nu_model)
+            kept = self._kept(cur_x, fem, p.fit_reuse_distance)
+            if kept is not None:  # every parameter's columns, made near cur_x with this model (the frozen unused)
+                (G, scale, nl), B = kept[2], kept[3]
+            else:
+                G, scale, nl, B = self._design(cur_x, fem, a, u, v, stage, nu_at_x)
+            designs[stage] = (G, scale, nl, cur_state.nu_model, B, kept is not None)
             passes.append(stage)
             material = p.identify_material
             Gs = G * scale
@@ -393,8 +403,9 @@ class CloudFit:
         smoothed_after, systematic_after, _ = systematic_residual(cloud, r_best, p.neighbours, idx=nb)
         best_state = dataclasses.replace(best_state, x_last=best_x)
         design = self._joint_design(designs, best_state.nu_model)
-        if design is not None:
-            self._kept_design = (fem_for(best_state.correction()), np.array(best_x, float), design)
+        if design is not None and not designs["loads"][5]:  # a new loads design: kept from here (not a reused one)
+            self._kept_design = (fem_for(best_state.correction()), np.array(best_x, float), design,
+                                 designs["loads"][4])
         return FitResult(best_x, best_state, True, smoothed_after, before, accepted,
                          explained=systematic_after <= p.max_unexplained, nearest_distance=d_best,
                          at_x=(r_best, k_best, n_best, nb), design=design, passes=tuple(passes))
@@ -408,11 +419,13 @@ class CloudFit:
         material was solved since."""
         if "loads" not in designs or designs["loads"][3] != nu_model:
             return None
-        G, scale, nl, _ = designs["loads"]
+        G, scale, nl = designs["loads"][:3]
         if not self.params.identify_material:
             return G, scale, nl
         if "material" not in designs or designs["material"][3] != nu_model:
             return None
+        if designs["loads"][5] and designs["material"][5]:
+            return G, scale, nl  # both passes took the kept design: it is the joint one
         G, scale = G.copy(), scale.copy()
         G[:, nl + 4] = designs["material"][0][:, nl + 4]
         return G, scale, nl
@@ -528,8 +541,8 @@ class CloudFit:
             G, scale, nl = design
         else:
             a, u, v = self._frame(X_WG)
-            G, scale, nl, _ = self._design(x, fem, a, u, v, "all", state.nu_estimate)
-            self._kept_design = (fem, np.array(x, float).reshape(-1, 3), (G, scale, nl))
+            G, scale, nl, B = self._design(x, fem, a, u, v, "all", state.nu_estimate)
+            self._kept_design = (fem, np.array(x, float).reshape(-1, 3), (G, scale, nl), B)
         Gs = G * scale
         if at_x is not None:
             r, k, nrm, nb = at_x
@@ -552,11 +565,18 @@ class CloudFit:
         sigma_e read), where it was made with `fem` and no node of x has
         moved by more than `sensitivity_reuse_distance` from where it was
         made; else None."""
+        kept = self._kept(x, fem, self.params.sensitivity_reuse_distance)
+        return None if kept is None else kept[2]
+
+    def _kept(self, x: np.ndarray, fem: CorotatedFem, distance: float) -> tuple | None:
+        """The kept design (its model, shape, (G, scale, nl) and load basis)
+        where it was made with `fem` and no node of x is farther than
+        `distance` from where it was made; else None."""
         kept = self._kept_design
-        if kept is None or kept[0] is not fem:
+        if kept is None or kept[0] is not fem or distance <= 0:
             return None
         moved = np.linalg.norm(np.asarray(x, float).reshape(-1, 3) - kept[1], axis=1).max()
-        return kept[2] if moved <= self.params.sensitivity_reuse_distance else None
+        return kept if moved <= distance else None
 
     def _candidate(self, state: FitState, dtheta: np.ndarray, scale: np.ndarray, B: np.ndarray, nl: int,
                    u: np.ndarray, v: np.ndarray, material: bool, nu_at_x: float, n: int) -> FitState:
