@@ -180,3 +180,19 @@ def test_a_run_logs_what_each_stage_took_in_the_servos_log():
     kinds = r["correction_ms_by_kind"]  # ... each counted once, by its kind
     assert sum(map(len, kinds.values())) == r["correction_passes"]
     assert set(kinds) <= {"not fired", "material", "loads", "material+loads", "rebuilt", "failed", "no cloud"}
+
+
+def test_the_controller_threads_limit_every_pool_it_names():
+    """threads.configure(1) leaves numpy's and scipy's BLAS and Open3D's
+    TBB (which threadpoolctl does not see) at one thread each, and says so;
+    run in a fresh interpreter, as the controller's process sets it."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json; from shaping.controller import threads; import open3d; found = threads.configure(1); "
+            "print(json.dumps([found, open3d.utility.get_max_threads()]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    found, o3d_threads = json.loads(out.stdout.strip().splitlines()[-1])
+    assert o3d_threads == 1 and found["tbb:open3d"] == 1
+    assert any(k.startswith("openblas") for k in found) and all(v == 1 for v in found.values())
