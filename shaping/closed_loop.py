@@ -451,7 +451,7 @@ def _report(scenario: Scenario, name: str, s: ShapingSetup, state: ServoState, s
         observed_coverage=log.observed_coverage,
         final_observed_error_m=log.observed_error_m[-1] if log.observed_error_m else None,
         iterations_blind=int(sum(log.blind)), model_explained=log.model_explained,
-        material_changed=log.material_changed, remeasured=log.remeasured, nu_estimate=log.nu_estimate, fit_residual_m=log.fit_residual_m,
+        material_changed=log.material_changed, remeasured=log.remeasured, returned=log.returned, nu_estimate=log.nu_estimate, fit_residual_m=log.fit_residual_m,
         sigma_e_m=log.sigma_e_m, final_sigma_e_m=log.sigma_e_m[-1] if log.sigma_e_m else None,
         step_scale=log.step_scale, step_agreement=log.step_agreement,
         correction=scenario.vision.correction if s.correction is not None else None, reconstruction=s.reconstruction,

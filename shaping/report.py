@@ -57,6 +57,9 @@ class ShapingReport:
     model_explained: list
     material_changed: list  # the fit switched the model's nu at this iteration (no convergence there)
     remeasured: list  # ... and the claim was otherwise met: the arms held, the shape measured again
+    # the run was ending without a claim and the arms returned to its best measurement's goal before this
+    # measurement (controller.return_to_best; its stop_detail says which)
+    returned: list
     nu_estimate: list
     fit_residual_m: list
     # the corrected model's uncertainty in e's norm, per iteration (NaN: not read, no claim in reach, or no
@@ -153,6 +156,8 @@ def progress_line(log, i: int, true_error: float | None, sim_time: float) -> str
     parts.append(f"t {sim_time:.1f} s")
     if i < len(getattr(log, "remeasured", [])) and log.remeasured[i]:
         parts.append("(material re-identified: measured again in place)")
+    if i < len(getattr(log, "returned", [])) and log.returned[i]:
+        parts.append("(ending unclaimed: measured again at the best measurement's goal)")
     return "  ".join(parts)
 
 

@@ -35,7 +35,7 @@ def test_the_loop_converges_on_the_true_shape(bend_report):
     # the camera corrects) and is a few millimetres per node.
     assert r["final_true_error_m"] < 0.3 * r["true_error_m"][0]
     assert r["final_true_rms_m"] < 0.004
-    measurements = r["iterations"] + 1 + sum(r["remeasured"])  # a material confirmed in place adds one
+    measurements = r["iterations"] + 1 + sum(r["remeasured"]) + sum(r["returned"])  # a material confirmed in place adds one, a return to the best one
     assert len(r["true_error_m"]) == len(r["estimated_error_m"]) == measurements
     # the errors fell steadily and every step was made by the arms
     assert all(b < a + 1e-3 for a, b in zip(r["estimated_error_m"], r["estimated_error_m"][1:]))

@@ -28,8 +28,8 @@ def test_default_cli_shapes_the_sponge(tmp_path):
         assert key in data
     # one measurement before each step, one at the end, and one more where a just re-identified material
     # was confirmed in place (`remeasured`)
-    measurements = data["iterations"] + 1 + sum(data["remeasured"])
-    assert len(data["true_error_m"]) == len(data["remeasured"]) == measurements
+    measurements = data["iterations"] + 1 + sum(data["remeasured"]) + sum(data["returned"])
+    assert len(data["true_error_m"]) == len(data["remeasured"]) == len(data["returned"]) == measurements
     import cv2
 
     img = cv2.imread(str(png))

@@ -291,8 +291,9 @@ def test_servo_stops_on_stress_fault_and_budget():
     _fix(servo, ctx, np.full_like(m, np.nan), vm, X0, REACHED)
     _tick(servo, ctx)
     assert servo.GetOutputPort("servo_state").Eval(ctx).stop_reason == "fault"
-    # budget
-    servo, _ = _servo(ControllerConfig(num_samples=13, max_iterations=1, settle_time=0.0), predict, target_dr)
+    # budget (where it ends: the return to the best measurement is tested on its own)
+    servo, _ = _servo(ControllerConfig(num_samples=13, max_iterations=1, settle_time=0.0, return_to_best=False),
+                      predict, target_dr)
     ctx = servo.CreateDefaultContext()
     _fix(servo, ctx, m, vm, X0, REACHED)
     _tick(servo, ctx)
@@ -595,3 +596,47 @@ def test_sigma_e_is_read_only_where_it_can_decide(every):
     assert (first == pytest.approx(1e-4)) if every else np.isnan(first)
     assert last == pytest.approx(1e-4)
     assert st.stop_reason == "converged" and not st.log.observed_error_m[0] <= 0.002
+
+
+@pytest.mark.parametrize("back", [True, False])
+def test_a_run_ending_unclaimed_returns_to_its_best_measurement_first(back):
+    """A run that stalls (no claim) after its best measurement returns the
+    arms to that measurement's goal and measures once more there (no step,
+    no iteration; the log's `returned`), then stops as it was stopping,
+    holding that goal; with `return_to_best` off it stops where it is."""
+    from shaping.controller.diffik import MOVING, REACHED
+
+    cfg = ControllerConfig(num_samples=15, error_threshold=1e-3, settle_time=0.0, stall_iterations=3,
+                           return_to_best=back)
+    predict = _fake_predictor()
+    servo, m_star = _servo(cfg, predict, np.r_[0.01, 0, 0, 0, 0, 0.02, 0, -0.01, 0, 0, 0, 0])
+    ctx = servo.CreateDefaultContext()
+    d = np.random.default_rng(3).standard_normal(m_star.size)
+    d /= np.linalg.norm(d)
+    vm = np.zeros(len(m_star))
+    X, at = X0, []
+    for e in (0.02, 0.004, 0.01, 0.011, 0.012):  # the second is the best; three without gain stall it
+        _fix(servo, ctx, m_star.ravel() + e * d, vm, X, REACHED)
+        _tick(servo, ctx)
+        st = servo.GetOutputPort("servo_state").Eval(ctx)
+        at.append(X)
+        X = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+        if st.phase == "stopped":
+            break
+        _fix(servo, ctx, m_star.ravel() + e * d, vm, X, MOVING)
+        _tick(servo, ctx)
+    if not back:
+        assert st.phase == "stopped" and st.stop_reason == "stalled" and not any(st.log.returned)
+        assert all(X[s].IsExactlyEqualTo(at[-1][s]) for s in SIDES)  # it holds where it measured last
+        return
+    assert st.phase == "moving" and st.returning == "stalled" and st.commanded_step is None
+    assert all(X[s].IsExactlyEqualTo(at[1][s]) for s in SIDES)  # back to the best measurement's goal
+    iterations = st.iteration
+    _fix(servo, ctx, m_star.ravel() + 0.004 * d, vm, X, REACHED)
+    _tick(servo, ctx)
+    st = servo.GetOutputPort("servo_state").Eval(ctx)
+    assert st.phase == "stopped" and st.stop_reason == "stalled" and st.iteration == iterations
+    assert st.log.returned == [False] * 5 + [True] and "measurement 1" in st.detail
+    assert st.log.estimated_error_m[-1] == pytest.approx(0.004)
+    held = {s: RigidTransform(servo.GetOutputPort(f"X_WG_goal_{s}").Eval(ctx)) for s in SIDES}
+    assert all(held[s].IsExactlyEqualTo(at[1][s]) for s in SIDES)

@@ -376,6 +376,12 @@ class ControllerConfig:
     # many such measurements without the bound improving by 2 %, the run stops `unconfirmed` (no success)
     # rather than servoing on: more steps do not teach the fit what the camera cannot see
     confirm_iterations: int = 5
+    # A run that ends without a claim (`unconfirmed`, `stalled`, `max_iterations`) where an earlier
+    # measurement was better than the last by 2 % (the worse of the model's and the observed error, each
+    # over its threshold: the stall rule's measure) returns the arms to that measurement's goal and
+    # measures once more there (the log's `returned`), so that it leaves the object at the best shape it
+    # saw, not wherever its last step landed; a claim is made there only if that measurement passes
+    return_to_best: bool = True
     # sigma_e (a linearisation of the fit: 15-25 ms at 565 nodes) is read only where it can decide:
     # e under the threshold and the camera's test passed (the claim and `unconfirmed` both need it;
     # stop_rules.sigma_decides). True: read wherever e is under twice the threshold, camera's test or

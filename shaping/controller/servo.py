@@ -203,6 +203,9 @@ class ServoLog:
     # the measurement met the target but for a material just re-identified: the arms held and the
     # shape was measured again at the same poses (no step followed it)
     remeasured: list = dataclasses.field(default_factory=list)
+    # the run was ending without a claim and the arms had returned to the goal of its best measurement
+    # before this one (`controller.return_to_best`; no step follows it)
+    returned: list = dataclasses.field(default_factory=list)
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
@@ -250,6 +253,10 @@ class ServoState:
     # the last measurement was held for a re-measurement at the same poses (a material re-identified
     # where the claim was otherwise met): one in a row at most, then a step as usual
     holding_to_remeasure: bool = False
+    # the goal the arms were settled at for each measurement (the log's order), and the stop waiting for
+    # the measurement after a return to the best of them (`controller.return_to_best`)
+    goals: tuple = ()
+    returning: StopReason | None = None
     # what the method keeps from step to step (the Broyden servo's interaction matrix); replaced, never
     # changed in place (a state is copied shallowly at each tick)
     method_state: object = None
@@ -473,6 +480,31 @@ class ShapeServo(LeafSystem):
         the arms could not make: the last goal is no place to hold)."""
         st.phase, st.stop_reason, st.goal = "stopped", reason, dict(X)
 
+    def _progress(self, st: ServoState) -> list:
+        """Each measurement's progress: the worse of the model's and the
+        observed error, each over its threshold (the stall rule's measure)."""
+        cfg = self.cfg
+        return [max(ei / cfg.error_threshold, (oi / self._obs_thr) if (self._observe and np.isfinite(oi)) else 0.0)
+                for ei, oi in zip(st.log.estimated_error_m, st.log.observed_error_m)]
+
+    def _end(self, st: ServoState, reason: StopReason, t: float) -> None:
+        """A run ending without a claim (`reason`): where an earlier
+        measurement (the camera seeing the object, where it is on) was
+        better than the last by 2 % by `_progress`, the arms first return to
+        its goal and the shape is measured there once more
+        (`controller.return_to_best`); else the run stops here."""
+        errs = self._progress(st)
+        seen = [not (self._observe and b) for b in st.log.blind]
+        best = min((i for i in range(len(errs)) if seen[i] and np.isfinite(errs[i])), key=errs.__getitem__, default=None)
+        if (self.cfg.return_to_best and best is not None and best < len(errs) - 1
+                and errs[best] < 0.98 * errs[-1] and best < len(st.goals)):
+            st.returning, st.goal = reason, dict(st.goals[best])
+            st.commanded_step, st.step_start = None, None
+            st.phase, st.t_phase = "moving", t
+            st.detail = f"returned to measurement {best} (of {len(errs)}) before the stop"
+            return
+        return self._stop_settled(st, reason)
+
     def _stop_settled(self, st: ServoState, reason: str) -> None:
         """Stop at a measurement, the arms settled at their last goal: hold
         that goal. (Under the object's load the arms sit a little off their
@@ -558,14 +590,21 @@ class ShapeServo(LeafSystem):
         # sponge_3 ended 2 mm worse with the camera than without it when the claim waited a step)
         remeasure = (self._observe and in_reach and seen_at_target and q.material_changed
                      and not st.holding_to_remeasure)
+        returned = st.returning is not None
+        remeasure = remeasure and not returned
         st.log.remeasured.append(bool(remeasure))
+        st.log.returned.append(returned)
+        st.goals = st.goals + (dict(st.goal),)
         st.holding_to_remeasure = bool(remeasure)
         if in_reach:
             if not self._observe:
                 return self._stop_settled(st, StopReason.MODEL_CONVERGED)
             if observed_ok:
                 return self._stop_settled(st, StopReason.CONVERGED)
-        elif self._observe and observed_ok and e < cfg.error_threshold and np.isfinite(sigma):
+        if returned:  # measured where the best measurement was: the run ends here, as it was ending
+            reason, st.returning = st.returning, None
+            return self._stop_settled(st, reason)
+        if not in_reach and self._observe and observed_ok and e < cfg.error_threshold and np.isfinite(sigma):
             # the object looks there, but its hidden side is not known well enough to claim it
             bound = e + cfg.claim_sigmas * sigma
             if bound < 0.98 * st.best_bound:
@@ -573,7 +612,7 @@ class ShapeServo(LeafSystem):
             else:
                 st.unconfirmed_run += 1
             if st.unconfirmed_run >= cfg.confirm_iterations:
-                return self._stop_settled(st, StopReason.UNCONFIRMED)
+                return self._end(st, StopReason.UNCONFIRMED, t)
         if self._observe and st.blind_run >= self._max_blind:
             return self._stop_settled(st, StopReason.NO_OBSERVATION)
         if vm.max() > limit:
@@ -591,13 +630,11 @@ class ShapeServo(LeafSystem):
             # under load by up to a millimetre (a stretched sponge pulls them back)
             return self._stop(st, StopReason.INFEASIBLE_STEP, X)
         w = cfg.stall_iterations
-        # progress: the worse of the model's and the observed error, each over its threshold
-        errs = [max(ei / cfg.error_threshold, (oi / self._obs_thr) if (self._observe and np.isfinite(oi)) else 0.0)
-                for ei, oi in zip(st.log.estimated_error_m, st.log.observed_error_m)]
+        errs = self._progress(st)
         if w and len(errs) > w and min(errs[-w:]) > 0.98 * min(errs[:-w]):
-            return self._stop_settled(st, StopReason.STALLED)
+            return self._end(st, StopReason.STALLED, t)
         if st.iteration >= cfg.max_iterations:
-            return self._stop_settled(st, StopReason.MAX_ITERATIONS)
+            return self._end(st, StopReason.MAX_ITERATIONS, t)
         proposal = self._propose(st, m, X, p, L_inv)
         if isinstance(proposal, StopReason):  # the method has nothing more to do
             return self._stop_settled(st, proposal)
