@@ -246,9 +246,10 @@ def _AddMeshcat(builder: DiagramBuilder, meshcat: Meshcat, cell: CellModel, plan
 
 
 def _max_sim_time(scenario: Scenario) -> float:
-    """Generous: every iteration may use its whole motion timeout."""
+    """Generous: every iteration may use its whole motion timeout (and the
+    first measurement, a return to the best one and a re-measurement too)."""
     cfg = scenario.controller
-    return (cfg.max_iterations + 1) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
+    return (cfg.max_iterations + 3) * (cfg.motion_timeout + cfg.max_settle_time + 2 * cfg.diffik_period)
 
 
 class StopRequest:
