@@ -1,10 +1,15 @@
 """Exact k-nearest neighbours through Open3D's NearestNeighborSearch.
 
-The correction and the observed error ask, every frame, for each cloud
-point's 16 nearest cloud points and for each point's nearest model-surface
-sample. Open3D's tensor k-NN answers a 16-NN query of 1000 points in 3000
-in 1.0 ms where scipy's cKDTree takes 2.0 ms (measured, 2 cores, one
-thread); the answers are the same neighbours (ties aside).
+The correction asks, every frame, for each cloud point's nearest
+model-surface sample and for the fitted points' 16 nearest points (which
+the observed error takes too: `CloudNeighbourhood`). Open3D's tensor k-NN
+answered a 16-NN query of 1000 points in 3000 in 1.0 ms where scipy's
+cKDTree took 2.0 ms, but that was Open3D on both cores (its TBB pool,
+which the controller's thread limits did not reach until 2026-12): at one
+thread, the controller's setting, the two build and query alike (6 000
+points: 1.7 against 1.8 ms to build, 2.1 against 2.2 to query 3 000 for
+their nearest; 1 500 points' 16-NN 2.6 against 3.0). The answers are the
+same neighbours (ties aside).
 """
 
 from __future__ import annotations
