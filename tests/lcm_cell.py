@@ -288,6 +288,23 @@ def main(mode: str, out_path: str) -> int:
         stdout, stderr = ctl.communicate()
         result["controller_timed_out"] = True
     result["controller_wall_s"] = time.monotonic() - t0
+    # The server holds the arms where the controller left them. Its sim runs at a real-time factor of
+    # 0.1-0.2 here, so a fixed 0.3 s of wall time was 0.03-0.06 s of sim: a test that judges the hold on the
+    # truth's last samples (every 0.2 s of sim) judged the last step's settling instead whenever the
+    # controller's claim and exit came quickly after it (CI once: 5.1 mm between the last sample and the
+    # one 0.4 s before). So the server runs until 0.6 s of sim (three samples) have passed since the
+    # controller exited, 30 s of wall time at most.
+    exit_truth = _read(truth)
+    t_exit = exit_truth["time_s"] if exit_truth else None
+    held = 0.0
+    deadline = time.monotonic() + 30.0
+    while t_exit is not None and srv is not None and srv.poll() is None and time.monotonic() < deadline:
+        now = _read(truth)
+        held = (now["time_s"] - t_exit) if now else held
+        if held >= 0.6:
+            break
+        time.sleep(0.1)
+    result["server_hold_after_exit_s"] = held
     time.sleep(0.3)
     if srv is not None and srv.poll() is None:
         srv.send_signal(signal.SIGINT)

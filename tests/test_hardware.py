@@ -564,8 +564,10 @@ def test_over_lcm_the_default_task_converges_as_in_process(tmp_path):
     assert min(its) - 1 <= rep["iterations"] <= max(its) + 1, why
     lo, hi = min(x["final_true_error_m"] for x in runs), max(x["final_true_error_m"] for x in runs)
     assert lo - max(0.10 * lo, 0.003) <= e_lcm <= hi + max(0.10 * hi, 0.003), why
-    # the hold at the end does not move the object
-    assert abs(history[-1][1] - history[-3][1]) < 0.003
+    # the hold at the end does not move the object: the server's last samples are all of the hold (it runs
+    # 0.6 s of sim after the controller exits: lcm_cell), its first sample of the hold being at the exit
+    assert r["server_hold_after_exit_s"] >= 0.6, why
+    assert abs(history[-1][1] - history[-3][1]) < 0.003, why
 
 
 def test_over_lcm_a_dead_robot_stops_the_controller_and_its_commands(tmp_path):
