@@ -291,7 +291,7 @@ class CloudFit:
         (samples, normals, each cloud point's nearest sample and its
         distance) at x, when the caller has searched them already;
         `neighbourhood`: the fitted points' neighbourhood, when the caller
-        has made it (`fit_points`, then ``CloudNeighbourhood``)."""
+        has made it (`fit_subset`, then ``CloudNeighbourhood``)."""
         p = self.params
         sel = self.fit_subset(len(cloud))  # a fixed subset: the same points every pass of this fit
         if sel is not None:
