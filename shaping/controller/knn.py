@@ -1,48 +1,214 @@
-"""Exact k-nearest neighbours through Open3D's NearestNeighborSearch.
+"""Exact k-nearest neighbours on a uniform grid of cells (compiled).
 
 The correction asks, every frame, for each cloud point's nearest
-model-surface sample and for the fitted points' 16 nearest points (which
-the observed error takes too: `CloudNeighbourhood`). Open3D's tensor k-NN
-answered a 16-NN query of 1000 points in 3000 in 1.0 ms where scipy's
-cKDTree took 2.0 ms, but that was Open3D on both cores (its TBB pool,
-which the controller's thread limits did not reach until 2026-12): at one
-thread, the controller's setting, the two build and query alike (6 000
-points: 1.7 against 1.8 ms to build, 2.1 against 2.2 to query 3 000 for
-their nearest; 1 500 points' 16-NN 2.6 against 3.0). The answers are the
-same neighbours (ties aside).
+model-surface sample (3 000 points in 6 600 samples on a sponge) and for
+the fitted points' 16 nearest points (1 500 in 1 500), which the observed
+error takes too (`CloudNeighbourhood`). Both are small sets that change
+every frame, so the index is built every time. At the controller's one
+thread Open3D's tensor k-NN (KD-tree) and scipy's cKDTree take alike,
+about 4.6 ms for either question on a replayed frame. These points lie on
+a surface about evenly spaced, so a grid of cells of about their spacing
+holds a few points a cell, is built by one counting sort and answers a
+query from the 27-125 cells around it: 0.75 + 1.2 ms (build + ask) for
+the samples' question and 0.25 + 2.1 ms for the 16-NN, on the same frame,
+in the same hour (`benchmarks/knn_rate.py`). Open3D's fixed-radius and
+hybrid indices, the nearest library answer, were slower (2.4-35 ms for
+the same questions: a hybrid search pays for every point within its
+radius); this is written here for that reason only.
+
+The search is exact, not approximate: a query's search grows by shells
+of cells until its k-th nearest so far is closer than any cell it has not
+visited (`tests/test_knn.py` checks it against cKDTree on surfaces, lines,
+volumes, far queries and duplicates; on the controller's frames the fit,
+the corrected shapes and the observed error came out the same to the
+bit). The cell is the median distance of a few points to their k-th
+nearest (k the question the index is built for), so that about one shell
+answers most queries whatever the shape (a sheet, a rod, a block); the
+grid has at most 8 cells a point (a far outlier widens the cells, not the
+grid). Queries are asked in the order of their cells, so that neighbouring
+queries read the same memory.
 """
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
-import open3d as o3d
+
+_MAX_CELLS_PER_POINT = 8
+_PROBES = 16  # points whose k-th neighbour distance sets the cell
+
+
+@nb.njit(cache=True)
+def _bin(points, lo, h, dims):
+    """Each point's cell (linear index), the cells' start offsets into the
+    points sorted by cell (ncells + 1), and that order."""
+    n = points.shape[0]
+    ncell = dims[0] * dims[1] * dims[2]
+    cell = _cells(points, lo, h, dims)
+    start = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        start[cell[i] + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    return start, order
+
+
+@nb.njit(cache=True)
+def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist):
+    """Each query's k nearest points (indices into the unsorted points and
+    distances, nearest first), asked in `order_q` (the queries sorted by
+    cell, so that neighbouring queries read the same cells). A query's
+    search visits the shells of cells at Chebyshev distance r = 0, 1, ...
+    around its cell, within the grid, and stops once it holds k points and
+    the k-th is closer than the box of cells visited: every point not yet
+    offered lies outside that box."""
+    best_d = np.empty(k)
+    best_i = np.empty(k, np.int64)
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    for t in range(order_q.shape[0]):
+        qi = order_q[t]
+        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+        c0 = int(np.floor((qx - lo[0]) / h))
+        c1 = int(np.floor((qy - lo[1]) / h))
+        c2 = int(np.floor((qz - lo[2]) / h))
+        # no cell nearer than r0 shells exists; beyond rmax shells the grid is covered
+        r0 = max(0, -c0, c0 - (n0 - 1), -c1, c1 - (n1 - 1), -c2, c2 - (n2 - 1))
+        rmax = max(c0, n0 - 1 - c0, c1, n1 - 1 - c1, c2, n2 - 1 - c2)
+        count = 0
+        for r in range(r0, rmax + 1):
+            for i0 in range(max(c0 - r, 0), min(c0 + r, n0 - 1) + 1):
+                e0 = i0 == c0 - r or i0 == c0 + r
+                for i1 in range(max(c1 - r, 0), min(c1 + r, n1 - 1) + 1):
+                    if e0 or i1 == c1 - r or i1 == c1 + r:  # a face of the shell: the whole column
+                        i2, hi2, step = max(c2 - r, 0), min(c2 + r, n2 - 1), 1
+                    else:  # inside the shell's box: its two ends only
+                        i2, hi2, step = c2 - r, c2 + r, max(2 * r, 1)
+                    while i2 <= hi2:
+                        if 0 <= i2 < n2:
+                            cell = (i0 * n1 + i1) * n2 + i2
+                            for j in range(start[cell], start[cell + 1]):
+                                dx = sorted_pts[j, 0] - qx
+                                dy = sorted_pts[j, 1] - qy
+                                dz = sorted_pts[j, 2] - qz
+                                d = dx * dx + dy * dy + dz * dz
+                                if count < k or d < best_d[k - 1]:
+                                    m = count if count < k else k - 1
+                                    while m > 0 and best_d[m - 1] > d:
+                                        best_d[m] = best_d[m - 1]
+                                        best_i[m] = best_i[m - 1]
+                                        m -= 1
+                                    best_d[m] = d
+                                    best_i[m] = order[j]
+                                    if count < k:
+                                        count += 1
+                        i2 += step
+            if count == k:
+                bound = min(qx - (lo[0] + (c0 - r) * h), lo[0] + (c0 + r + 1) * h - qx,
+                            qy - (lo[1] + (c1 - r) * h), lo[1] + (c1 + r + 1) * h - qy,
+                            qz - (lo[2] + (c2 - r) * h), lo[2] + (c2 + r + 1) * h - qz)
+                if bound > 0 and best_d[k - 1] <= bound * bound:
+                    break
+        for m in range(k):
+            idx[qi, m] = best_i[m]
+            dist[qi, m] = np.sqrt(best_d[m])
+
+
+@nb.njit(cache=True)
+def _cells(points, lo, h, dims):
+    """Each point's cell (linear index), clamped into the grid."""
+    out = np.empty(points.shape[0], np.int64)
+    for i in range(points.shape[0]):
+        c0 = min(max(int(np.floor((points[i, 0] - lo[0]) / h)), 0), dims[0] - 1)
+        c1 = min(max(int(np.floor((points[i, 1] - lo[1]) / h)), 0), dims[1] - 1)
+        c2 = min(max(int(np.floor((points[i, 2] - lo[2]) / h)), 0), dims[2] - 1)
+        out[i] = (c0 * dims[1] + c1) * dims[2] + c2
+    return out
+
+
+@nb.njit(cache=True)
+def _bounds(points):
+    lo = points[0].copy()
+    hi = points[0].copy()
+    for i in range(1, points.shape[0]):
+        for a in range(3):
+            lo[a] = min(lo[a], points[i, a])
+            hi[a] = max(hi[a], points[i, a])
+    return lo, hi
+
+
+@nb.njit(cache=True)
+def _probe_spacing(points, probes, k):
+    """The median over the probe points of the distance to their k-th
+    nearest other point (brute force: a probe against every point)."""
+    n = points.shape[0]
+    out = np.empty(len(probes))
+    best = np.empty(k + 1)
+    for t in range(len(probes)):
+        p = points[probes[t]]
+        best[:] = np.inf
+        for i in range(n):
+            d = (points[i, 0] - p[0]) ** 2 + (points[i, 1] - p[1]) ** 2 + (points[i, 2] - p[2]) ** 2
+            if d < best[k]:
+                m = k
+                while m > 0 and best[m - 1] > d:
+                    best[m] = best[m - 1]
+                    m -= 1
+                best[m] = d
+        out[t] = np.sqrt(best[k])  # best[0] is the probe itself
+    return np.median(out)
 
 
 class Neighbours:
-    """An Open3D k-NN index of a point set, built once and asked many
-    times (building it is most of a small query's cost)."""
+    """An exact k-NN index of a point set (a grid of cells, see the module
+    doc), built once and asked many times."""
 
-    def __init__(self, points: np.ndarray):
-        self.n = len(points)
-        self._nns = o3d.core.nns.NearestNeighborSearch(
-            o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
-        self._nns.knn_index()
+    def __init__(self, points: np.ndarray, k: int = 1):
+        """`k`: the neighbours the index will mostly be asked for (it sizes
+        the cells; any k is answered exactly)."""
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(pts).all():
+            raise ValueError("k-NN index: the points must be finite")
+        self.n = len(pts)
+        if self.n == 0:
+            raise ValueError("k-NN index: no points")
+        lo, hi = _bounds(pts)  # numpy's min(axis=0) of an (n, 3) array: 0.3 ms at 6 000 points
+        extent = hi - lo
+        probes = np.linspace(0, self.n - 1, min(_PROBES, self.n)).astype(np.int64)
+        h = float(_probe_spacing(pts, probes, min(max(int(k), 1), self.n - 1))) if self.n > 1 else 1.0
+        h = max(h, 1e-9 * (1.0 + float(extent.max())))
+        # at most _MAX_CELLS_PER_POINT cells a point: an outlier far off widens the cells
+        while np.prod(np.floor(extent / h) + 1) > _MAX_CELLS_PER_POINT * self.n + 27:
+            h *= 1.5
+        self._dims = (np.floor(extent / h) + 1).astype(np.int64)
+        self._lo, self._h = lo, h
+        self._start, self._order = _bin(pts, lo, h, self._dims)
+        self._sorted = np.ascontiguousarray(pts[self._order])
 
     def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices (q, k) of each query's k nearest points, and their
-        distances (q, k), nearest first."""
-        queries = np.ascontiguousarray(queries, dtype=np.float64)
+        distances (q, k), nearest first (k is clamped to the points)."""
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(q).all():
+            raise ValueError("k-NN query: the query points must be finite")
         k = int(min(k, self.n))
-        idx, d2 = self._nns.knn_search(o3d.core.Tensor(queries), k)
-        return idx.numpy().astype(np.int64).reshape(len(queries), k), np.sqrt(d2.numpy().reshape(len(queries), k))
+        if k < 1:
+            raise ValueError("k-NN query: k must be at least 1")
+        idx = np.empty((len(q), k), np.int64)
+        dist = np.empty((len(q), k))
+        order_q = np.argsort(_cells(q, self._lo, self._h, self._dims), kind="stable")
+        _query(q, order_q, self._sorted, self._order, self._start, self._lo, self._h, self._dims, k, idx, dist)
+        return idx, dist
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices (q, k) into `points` of each query's k nearest points, and
     their distances (q, k), nearest first."""
-    return Neighbours(points).query(queries, k)
-
-
+    return Neighbours(points, k).query(queries, k)
 class CloudNeighbourhood:
     """A cloud's points, their k-NN index and each point's k nearest points
     (itself included): made once a frame by the correction for the points
@@ -57,7 +223,7 @@ class CloudNeighbourhood:
         if len(self.points) == 0:  # no points: nothing to search (`none`)
             self.index, self.knn = None, np.zeros((0, 0), np.int64)
             return
-        self.index = Neighbours(self.points)
+        self.index = Neighbours(self.points, k)
         self.knn = self.index.query(self.points, k)[0] if knn is None else np.asarray(knn, np.int64)
         self.knn.flags.writeable = False
 

@@ -1,0 +1,94 @@
+"""The grid k-NN (shaping.controller.knn) against scipy's cKDTree: the same
+neighbours at the same distances, on the shapes the controller asks about
+(a bent sheet of surface samples, a noisy cloud, a rod's line, a block's
+volume) and on the awkward ones (queries far outside the grid, duplicates,
+one point, k above the points, an outlier that stretches the grid)."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from shaping.controller.knn import CloudNeighbourhood, Neighbours, knn
+
+
+def _sheet(rng, n, noise=0.0):
+    u = rng.random((n, 2))
+    z = 0.01 * np.sin(6 * u[:, 0]) + rng.normal(0, noise, n)
+    return np.column_stack([0.2 * u[:, 0], 0.06 * u[:, 1], z])
+
+
+def _check(points, queries, k):
+    idx, dist = knn(points, queries, k)
+    k = min(k, len(points))  # cKDTree pads a k above the points with inf
+    d_ref, i_ref = cKDTree(points).query(queries, k)
+    d_ref, i_ref = d_ref.reshape(len(queries), -1), i_ref.reshape(len(queries), -1)
+    assert idx.shape == dist.shape == (len(queries), k)
+    np.testing.assert_allclose(dist, d_ref, rtol=0, atol=1e-15)
+    # the indices name points at those distances (ties may name another of equals)
+    np.testing.assert_allclose(np.linalg.norm(points[idx] - queries[:, None, :], axis=2), dist, rtol=0, atol=1e-15)
+    untied = np.ones(len(queries), bool)
+    if k < len(points):
+        d_next = cKDTree(points).query(queries, k + 1)[0].reshape(len(queries), -1)
+        untied = (np.diff(d_next, axis=1) > 1e-12).all(axis=1)
+    else:
+        untied = (np.diff(d_ref, axis=1) > 1e-12).all(axis=1)
+    np.testing.assert_array_equal(idx[untied], i_ref[untied])
+
+
+@pytest.mark.parametrize("k", [1, 4, 16])
+def test_surface_samples_and_a_noisy_cloud(k):
+    rng = np.random.default_rng(0)
+    samples, cloud = _sheet(rng, 6000), _sheet(rng, 3000, noise=0.003)
+    _check(samples, cloud, k)
+    _check(cloud, cloud, k)  # a cloud's own neighbourhood, itself first
+    assert (knn(cloud, cloud, k)[0][:, 0] == np.arange(len(cloud))).all()
+
+
+@pytest.mark.parametrize("k", [1, 16])
+def test_line_volume_and_far_queries(k):
+    rng = np.random.default_rng(1)
+    line = np.column_stack([rng.random(800), 1e-4 * rng.normal(size=800), np.zeros(800)])
+    block = rng.random((2000, 3)) * [0.2, 0.1, 0.05]
+    far = rng.normal(0, 1.0, (200, 3))  # metres outside both grids, on every side
+    for pts in (line, block):
+        _check(pts, np.vstack([pts[:300] + rng.normal(0, 0.01, (300, 3)), far]), k)
+
+
+def test_duplicates_one_point_and_k_above_the_points():
+    rng = np.random.default_rng(2)
+    dup = np.repeat(rng.random((50, 3)), 4, axis=0)
+    _check(dup, rng.random((100, 3)), 8)
+    one = np.array([[0.1, 0.2, 0.3]])
+    queries = rng.random((5, 3))
+    idx, dist = knn(one, queries, 3)
+    assert idx.shape == (5, 1) and (idx == 0).all()
+    np.testing.assert_allclose(dist[:, 0], np.linalg.norm(queries - one, axis=1), rtol=0, atol=1e-15)
+    _check(rng.random((7, 3)), rng.random((20, 3)), 12)
+
+
+def test_an_outlier_widens_the_cells_not_the_grid():
+    rng = np.random.default_rng(3)
+    pts = np.vstack([_sheet(rng, 3000), [[50.0, -40.0, 30.0]]])
+    index = Neighbours(pts)
+    assert np.prod(index._dims) <= 8 * len(pts) + 27
+    _check(pts, _sheet(rng, 500, noise=0.002), 1)
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="no points"):
+        Neighbours(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        Neighbours(np.array([[0.0, np.nan, 0.0]]))
+    index = Neighbours(np.random.default_rng(4).random((10, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        index.query(np.array([[np.inf, 0.0, 0.0]]), 1)
+    with pytest.raises(ValueError, match="at least 1"):
+        index.query(np.zeros((1, 3)), 0)
+
+
+def test_cloud_neighbourhood_is_the_cloud_knn():
+    cloud = _sheet(np.random.default_rng(5), 1500, noise=0.002)
+    hood = CloudNeighbourhood(cloud, 16)
+    np.testing.assert_array_equal(hood.knn, cKDTree(cloud).query(cloud, 16)[1])
+    i, d = hood.index.query(cloud[:10] + 0.001, 1)
+    np.testing.assert_allclose(d[:, 0], cKDTree(cloud).query(cloud[:10] + 0.001)[0], atol=1e-15)
