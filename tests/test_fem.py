@@ -237,7 +237,7 @@ def test_a_preconditioner_is_refreshed_once_its_drift_pays_for_it():
 
     f = SpdFactor(sp.identity(1800, format="csc") * 2.0)
     assert np.allclose(f.solve(np.ones(1800)), 0.5)
-    budget = 20 + 1800 / 180  # a new factor's cost, in CG iterations
+    budget = 15 + 1800 / 2000  # a new factor's cost, in CG iterations
     assert not f.drifted(4)  # its best so far: no drift
     assert not any(f.drifted(4 + 3) for _ in range(int(budget // 3)))
     assert f.drifted(4 + 3)  # 3 extra iterations a solve, past the budget
@@ -388,3 +388,28 @@ def test_pcg_is_scipys_cg_to_the_bit(warm):
         assert its == count[0]
     x, its = pcg(lambda v: A @ v, lambda v: Minv @ v, np.zeros(n), None, 1e-3, 10)
     assert its == 0 and not x.any()
+
+
+def test_the_factor_solves_vectors_and_blocks_and_falls_back_on_an_indefinite_matrix():
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from shaping.controller.fem import SpdFactor
+
+    rng = np.random.default_rng(0)
+    n = 400  # a 3-D grid Laplacian, shifted: sparse, SPD, with fill
+    lap = sp.diags([6.0 * np.ones(n), -np.ones(n - 1), -np.ones(n - 1), -np.ones(n - 20), -np.ones(n - 20)],
+                   [0, 1, -1, 20, -20])
+    K = (lap + 0.1 * sp.identity(n)).tocsc()
+    f = SpdFactor(K)
+    assert f._chol
+    b, B = rng.normal(size=n), rng.normal(size=(n, 7))
+    np.testing.assert_allclose(f.solve(b), spla.spsolve(K, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(f.solve(B), spla.spsolve(K, B), rtol=1e-10, atol=1e-12)
+    assert f.solve(B).shape == (n, 7) and f.solve(b).shape == (n,)
+    with pytest.raises(ValueError, match="rows"):
+        f.solve(np.ones(n + 1))
+    ind = (K - 3.0 * sp.identity(n)).tocsc()  # indefinite: CHOLMOD refuses it, SuperLU solves it
+    g = SpdFactor(ind)
+    assert not g._chol
+    np.testing.assert_allclose(ind @ g.solve(b), b, atol=1e-8)

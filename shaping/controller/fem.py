@@ -7,7 +7,7 @@ correction), the other nodes settle to static equilibrium.
 
 Why written here: Drake's FEM is dynamic only (no quasi-static solve is
 exposed in pydrake; ``shaping.sim.validation`` runs it to equilibrium to check
-this one) and scikit-fem has no corotated model; CHOLMOD (cholespy) gives
+this one) and scikit-fem has no corotated model; CHOLMOD (through CVXOPT) gives
 the sparse Cholesky, scipy the CG, numba compiles the element loops
 (``shaping.controller._fem_kernels``). What is ours is the element math and the solve:
 
@@ -41,13 +41,12 @@ the volume-weighted mean of its elements.
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
-import weakref
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from cvxopt import cholmod, matrix, spmatrix
 
 from shaping.controller import _fem_kernels as _k
 from shaping.cell.mesh import tet_signed_volumes, validate_tet_mesh
@@ -99,9 +98,6 @@ def von_mises(sigma: np.ndarray) -> np.ndarray:
     )
 
 
-_FACTORS: "weakref.WeakSet[SpdFactor]" = weakref.WeakSet()
-
-
 def pcg(matvec, psolve, b: np.ndarray, x0: np.ndarray | None, rtol: float, maxiter: int) -> tuple[np.ndarray, int]:
     """Preconditioned conjugate gradients for an SPD operator: SciPy's
     `scipy.sparse.linalg.cg` iteration, operation for operation (the same
@@ -138,41 +134,63 @@ def pcg(matvec, psolve, b: np.ndarray, x0: np.ndarray | None, rtol: float, maxit
     return x, maxiter
 
 
-@atexit.register
-def _release_factors() -> None:
-    """Frees the CHOLMOD factors still held at exit (in caches, in systems of
-    a diagram still referenced): nanobind, under cholespy, prints a "leaked
-    instances" warning for every one alive when the interpreter ends."""
-    for f in list(_FACTORS):
-        f._f = None
+class CholmodPattern:
+    """A sparsity pattern of symmetric CSC matrices as CHOLMOD takes it
+    (through CVXOPT): the lower triangle's places in the CSC values, and a
+    CVXOPT matrix of that pattern whose values are replaced for each
+    factorisation (no triplet assembly and sort per factor)."""
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int, data: np.ndarray):
+        cols = np.repeat(np.arange(n), np.diff(indptr))
+        lower = np.flatnonzero(indices >= cols)  # CSC order: by column, rows ascending within each
+        self.n, self.lower = n, lower
+        rows, cols = indices[lower].astype(np.int64), cols[lower].astype(np.int64)
+        self.A = spmatrix(matrix(np.ascontiguousarray(data[lower], float)), matrix(rows), matrix(cols), (n, n))
+        colptr, rowind, _ = self.A.CCS
+        if not (np.array_equal(np.asarray(rowind).ravel(), rows)
+                and np.array_equal(np.asarray(colptr).ravel(), np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))]))):
+            raise AssertionError("CVXOPT reordered the lower triangle: the value map does not hold")
+
+    def with_values(self, data: np.ndarray):
+        """The pattern's matrix with the lower triangle of these CSC values."""
+        self.A.V = matrix(np.ascontiguousarray(data[self.lower], float))
+        return self.A
 
 
 class SpdFactor:
     """A factorisation of a symmetric positive definite matrix (CSC) with
     `solve(b)` for a vector or the columns of a matrix: CHOLMOD's supernodal
-    Cholesky (SuiteSparse, through cholespy, with METIS/AMD orderings and a
-    single-threaded reference BLAS). Against QDLDL's AMD-ordered LDL^T, which
-    it replaced, one solve takes 0.06 vs 0.11 ms at 565 nodes and 2.3 vs
-    6.8 ms at 4969 (the fill), a factorisation 433 vs 606 ms there, and 16
-    right-hand sides at once 0.6 ms instead of 16 solves (measured at one
-    thread). SuperLU when the matrix is not positive definite."""
+    Cholesky (SuiteSparse, through CVXOPT, whose OpenBLAS runs the dense
+    supernodes). A tangent factor at 565, 2 026 and 4 969 nodes takes 5.0,
+    30 and 125 ms where cholespy's CHOLMOD, which it replaced in 2026-12,
+    took 13.9, 140 and 843 with its reference BLAS; a solve 0.16, 0.76 and
+    4.9 ms against 0.14, 0.94 and 5.7 (AMD EPYC, one thread, one process,
+    assembly included). CVXOPT solves several right-hand sides one column
+    at a time (a sensitivity block of 25 columns: 4 ms where cholespy took
+    2), which the fit's few block solves a measurement pay for the factor's
+    saving many times over. SuperLU when the matrix is not positive
+    definite."""
 
-    def __init__(self, K, at: np.ndarray | None = None, best: int | None = None):
+    def __init__(self, K, at: np.ndarray | None = None, best: int | None = None,
+                 pattern: CholmodPattern | None = None):
         """`at`: the node positions whose tangent K is (None: not a
         solution's); `best`: the fewest CG iterations it is known to need as
         a preconditioner (None: learnt from its first solve; 0 for a matrix
-        not made at any solution, whose every iteration is drift)."""
-        import cholespy
-
+        not made at any solution, whose every iteration is drift);
+        `pattern`: K's pattern, where the caller keeps one (else made)."""
         K = sp.csc_matrix(K)
         self.n = K.shape[0]
+        if pattern is None:
+            K.sort_indices()
+            pattern = CholmodPattern(K.indptr, K.indices, self.n, K.data)
+        A = pattern.with_values(K.data)
+        cholmod.options["supernodal"] = 2  # supernodal always: the dense blocks go to BLAS
         try:
-            self._f = cholespy.CholeskySolverD(self.n, K.indptr.astype(np.int32), K.indices.astype(np.int32),
-                                               np.ascontiguousarray(K.data, float), cholespy.MatrixType.CSC)
+            self._f = cholmod.symbolic(A, uplo="L")
+            cholmod.numeric(A, self._f)
             self._chol = True
-        except ValueError:  # not positive definite: the general LU
+        except ArithmeticError:  # not positive definite: the general LU
             self._f, self._chol = spla.splu(K), False
-        _FACTORS.add(self)
         self.at = None if at is None else np.array(at, float).reshape(-1, 3)
         # as a preconditioner: the fewest CG iterations it has needed, and the
         # iterations its drift from later tangents has cost since
@@ -189,18 +207,19 @@ class SpdFactor:
         ski-rental rule: a refresh is worth it once the drift has paid for
         it). A factor not made at a solution (the rest stiffness: `best` 0)
         counts all its iterations. The cost of a factor, in CG iterations,
-        is a model, not a timing, so that a run repeats exactly: 20 + n/180
+        is a model, not a timing, so that a run repeats exactly: 15 + n/2000
         iterations for n dofs (measured on 2 cores, one thread, factor time
-        over one Hessian product and solve: 23, 20, 24, 28, 45, 93 at 270,
-        774, 1251, 2139, 4470, 11 283 dofs; a timed rule had made the
-        results of whole runs differ from one run to the next). A fixed
-        count (refresh above 8 iterations) refreshed too late at 565 nodes
-        and would refresh every step at 5000 nodes, where a fresh factor
-        needs 7."""
+        over one Hessian product and solve, CHOLMOD through CVXOPT: 10, 16,
+        16, 17, 21, 18 at 162, 786, 1251, 2139, 4470, 11 283 dofs; cholespy's
+        reference-BLAS CHOLMOD, before 2026-12, cost 23, 20, 24, 28, 45, 93
+        and the model was 20 + n/180; a timed rule had made the results of
+        whole runs differ from one run to the next). A fixed count (refresh
+        above 8 iterations) refreshed too late at 565 nodes and would refresh
+        every step at 5000 nodes, where a fresh factor needs 7."""
         if self._best is None or iterations < self._best:
             self._best = iterations
         self._drift += iterations - self._best
-        return self._drift > 20 + self.n / 180
+        return self._drift > 15 + self.n / 2000
 
     def borrowed(self) -> "SpdFactor":
         """The same factorisation as another model's preconditioner (a
@@ -211,7 +230,6 @@ class SpdFactor:
         other = object.__new__(SpdFactor)
         other.__dict__.update(self.__dict__)
         other._best, other._drift = None, 0
-        _FACTORS.add(other)
         return other
 
     def solve(self, b: np.ndarray) -> np.ndarray:
@@ -220,9 +238,9 @@ class SpdFactor:
             return self._f.solve(b)
         if b.shape[0] != self.n:
             raise ValueError(f"right-hand side has {b.shape[0]} rows, the matrix {self.n}")
-        x = np.empty_like(b)
-        self._f.solve(b, x)
-        return x
+        X = matrix(b)  # a copy (column-major): CHOLMOD solves in place
+        cholmod.solve(self._f, X)
+        return np.asarray(X).reshape(b.shape)
 
 
 class CorotatedFem:
@@ -343,7 +361,9 @@ class CorotatedFem:
             where[inside] = inv
             cols = uniq // len(free)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=len(free)))]).astype(np.int32)
-            pat = (free, indptr, (uniq % len(free)).astype(np.int32), where.reshape(-1, 12, 12))
+            indices = (uniq % len(free)).astype(np.int32)
+            pat = (free, indptr, indices, where.reshape(-1, 12, 12),
+                   CholmodPattern(indptr, indices, len(free), np.ones(len(indices))))
             if len(self._patterns) > 32:
                 self._patterns.pop(next(iter(self._patterns)))
             self._patterns[key] = pat
@@ -367,12 +387,12 @@ class CorotatedFem:
     def _tangent_factor(self, R: np.ndarray, fixed_dofs: np.ndarray, at: np.ndarray | None = None):
         """Factor of the warped tangent sum R K R^T on the free dofs, with
         the rotations R of the positions `at` (None: the rest stiffness)."""
-        free, indptr, indices, where = self._pattern(fixed_dofs)
+        free, indptr, indices, where, chol = self._pattern(fixed_dofs)
         data = np.empty(len(indices))
         _k.warped_stiffness(np.ascontiguousarray(R), self.Ke, where, data)
         # the rest stiffness is no solution's tangent: every CG iteration it needs is drift
         return SpdFactor(sp.csc_matrix((data, indices, indptr), shape=(len(free), len(free))), at=at,
-                         best=0 if at is None else None)
+                         best=0 if at is None else None, pattern=chol)
 
     def _element_state(self, xf: np.ndarray):
         """Per element R, S = sym(R^T F), sigma and (tr(S) I - S)^-1, and the
