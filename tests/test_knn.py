@@ -92,3 +92,16 @@ def test_cloud_neighbourhood_is_the_cloud_knn():
     np.testing.assert_array_equal(hood.knn, cKDTree(cloud).query(cloud, 16)[1])
     i, d = hood.index.query(cloud[:10] + 0.001, 1)
     np.testing.assert_allclose(d[:, 0], cKDTree(cloud).query(cloud[:10] + 0.001)[0], atol=1e-15)
+
+
+def test_any_within_is_the_nearest_distance_against_the_radius():
+    rng = np.random.default_rng(6)
+    cloud = _sheet(rng, 1500, noise=0.002)
+    index = Neighbours(cloud, 16)
+    queries = np.vstack([_sheet(rng, 2000, noise=0.01), rng.normal(0, 1.0, (50, 3))])
+    nearest = cKDTree(cloud).query(queries)[0]
+    for radius in (0.0005, 0.003, 0.01, 0.05):
+        np.testing.assert_array_equal(index.any_within(queries, radius), nearest <= radius)
+    assert index.any_within(cloud[:5], 0.0).all()  # a point is within 0 of itself
+    with pytest.raises(ValueError, match="radius"):
+        index.any_within(queries, -1.0)

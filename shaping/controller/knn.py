@@ -119,6 +119,54 @@ def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist
 
 
 @nb.njit(cache=True)
+def _any_within(queries, sorted_pts, start, lo, h, dims, radius, out):
+    """Whether each query has a point within `radius` (inclusive): the
+    cells the radius's box reaches, stopping at the first such point."""
+    r2 = radius * radius
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    for qi in range(queries.shape[0]):
+        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+        a0 = max(int(np.floor((qx - radius - lo[0]) / h)), 0)
+        b0 = min(int(np.floor((qx + radius - lo[0]) / h)), n0 - 1)
+        a1 = max(int(np.floor((qy - radius - lo[1]) / h)), 0)
+        b1 = min(int(np.floor((qy + radius - lo[1]) / h)), n1 - 1)
+        a2 = max(int(np.floor((qz - radius - lo[2]) / h)), 0)
+        b2 = min(int(np.floor((qz + radius - lo[2]) / h)), n2 - 1)
+        found = False
+        # the query's own cell first (where a hit is likeliest), then the rest of the box
+        c0 = min(max(int(np.floor((qx - lo[0]) / h)), a0), b0)
+        c1 = min(max(int(np.floor((qy - lo[1]) / h)), a1), b1)
+        c2 = min(max(int(np.floor((qz - lo[2]) / h)), a2), b2)
+        if a0 <= b0 and a1 <= b1 and a2 <= b2:
+            cell = (c0 * n1 + c1) * n2 + c2
+            for j in range(start[cell], start[cell + 1]):
+                dx = sorted_pts[j, 0] - qx
+                dy = sorted_pts[j, 1] - qy
+                dz = sorted_pts[j, 2] - qz
+                if dx * dx + dy * dy + dz * dz <= r2:
+                    found = True
+                    break
+            i0 = a0
+            while not found and i0 <= b0:
+                for i1 in range(a1, b1 + 1):
+                    for i2 in range(a2, b2 + 1):
+                        cell = (i0 * n1 + i1) * n2 + i2
+                        for j in range(start[cell], start[cell + 1]):
+                            dx = sorted_pts[j, 0] - qx
+                            dy = sorted_pts[j, 1] - qy
+                            dz = sorted_pts[j, 2] - qz
+                            if dx * dx + dy * dy + dz * dz <= r2:
+                                found = True
+                                break
+                        if found:
+                            break
+                    if found:
+                        break
+                i0 += 1
+        out[qi] = found
+
+
+@nb.njit(cache=True)
 def _cells(points, lo, h, dims):
     """Each point's cell (linear index), clamped into the grid."""
     out = np.empty(points.shape[0], np.int64)
@@ -203,6 +251,17 @@ class Neighbours:
         order_q = np.argsort(_cells(q, self._lo, self._h, self._dims), kind="stable")
         _query(q, order_q, self._sorted, self._order, self._start, self._lo, self._h, self._dims, k, idx, dist)
         return idx, dist
+
+    def any_within(self, queries: np.ndarray, radius: float) -> np.ndarray:
+        """Whether each query has a point within `radius` (inclusive): the
+        same answer as its nearest point's distance <= radius, without
+        finding the nearest (a coverage's question)."""
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(q).all() or not np.isfinite(radius) or radius < 0:
+            raise ValueError("k-NN query: the query points and the radius must be finite (radius >= 0)")
+        out = np.empty(len(q), np.bool_)
+        _any_within(q, self._sorted, self._start, self._lo, self._h, self._dims, float(radius), out)
+        return out
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -155,7 +155,7 @@ class TargetView:
         r = np.einsum("ij,ij->i", normals, cloud - closest)
         rms = float(np.sqrt(np.mean(r[idx].mean(axis=1) ** 2)))
         if len(self.visible):
-            coverage = float(np.mean(index.query(self.visible, 1)[1][:, 0] <= p.coverage_distance))
+            coverage = float(np.mean(index.any_within(self.visible, p.coverage_distance)))
         else:
             coverage = 0.0
         return ObservedError(rms, coverage, n_seen)
