@@ -199,3 +199,34 @@ def test_the_object_mask_is_the_colour_test_of_every_region_pixel(center):
     assert got.dtype == bool and got.shape == region.shape
     np.testing.assert_array_equal(got, expected)
     assert 0 < got.sum() < region.sum()
+
+
+def test_the_voxel_means_are_open3d_s_to_the_bit():
+    """Our voxel grid against Open3D's voxel_down_sample on a noisy
+    surface cloud: the same means (as sets: the order is ours, by voxel),
+    and an empty, a zero-voxel and a non-finite cloud handled."""
+    import open3d as o3d
+
+    from shaping.controller.perception import PerceptionError, voxel_downsample
+
+    rng = np.random.default_rng(0)
+    u = rng.random((14000, 2))
+    pts = np.column_stack([0.3 * u[:, 0] - 0.1, 0.1 * u[:, 1] + 0.4, 0.02 * np.sin(9 * u[:, 0]) + 0.7
+                           + rng.normal(0, 0.002, len(u))])
+    for voxel in (0.003, 0.01):
+        ours = voxel_downsample(pts, voxel)
+        theirs = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel).points)
+        assert ours.shape == theirs.shape
+        key = lambda a: a[np.lexsort(a.T[::-1])]
+        np.testing.assert_array_equal(key(ours), key(theirs))
+        cells = np.floor((ours - (pts.min(axis=0) - voxel / 2)) / voxel).astype(np.int64)
+        flat = (cells[:, 0] * 10 ** 6 + cells[:, 1]) * 10 ** 6 + cells[:, 2]
+        assert (np.diff(flat) > 0).all()  # one point a voxel, in voxel order
+    sparse = np.vstack([pts[:200], rng.uniform(-5, 5, (50, 3))])  # over a 10 m box: the sorted path
+    theirs = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sparse)).voxel_down_sample(0.003).points)
+    ours = voxel_downsample(sparse, 0.003)
+    np.testing.assert_array_equal(ours[np.lexsort(ours.T[::-1])], theirs[np.lexsort(theirs.T[::-1])])
+    assert voxel_downsample(np.zeros((0, 3)), 0.003).shape == (0, 3)
+    np.testing.assert_array_equal(voxel_downsample(pts[:10], 0.0), pts[:10])
+    with pytest.raises(PerceptionError, match="non-finite"):
+        voxel_downsample(np.array([[0.0, np.nan, 1.0]]), 0.003)
