@@ -135,3 +135,26 @@ def test_a_cached_mesh_that_is_not_the_one_asked_for_is_rebuilt(tmp_path, monkey
     shutil.copy(files[0], files[1])  # the 579-node entry now holds the 135-node mesh
     again = objects.make_object_mesh("sponge", target_nodes=579)
     assert abs(again.num_nodes - 579) <= 0.05 * 579 and again.num_nodes == big.num_nodes != small.num_nodes
+
+
+def test_the_compiled_mesh_maps_are_the_numpy_formulas_to_the_bit():
+    """The visual vertices from deformed tet nodes and the surface samples
+    with their normals (compiled loops, shaping.cell._kernels) against the
+    numpy formulas they replaced, on a deformed sponge and noodle."""
+    from shaping.cell.registration import SurfaceSampler
+
+    rng = np.random.default_rng(0)
+    for kind in ("sponge", "foam_noodle"):
+        m = objects.make_object_mesh(kind, target_nodes=300)
+        q = m.nodes + 0.002 * rng.normal(size=m.nodes.shape)
+        v = m.visual_positions(q)
+        np.testing.assert_array_equal(v, np.einsum("sk,skj->sj", m.bary_weights, q[m.tets[m.bary_tet]]))
+        smp = SurfaceSampler(m, 0.004)
+        pts, nrm = smp.points_normals(v)
+        tri = v[m.visual_tris]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
+        np.testing.assert_array_equal(pts, np.einsum("kj,kji->ki", smp.w, tri[smp.tri_of]))
+        np.testing.assert_array_equal(nrm, n[smp.tri_of])
+        with pytest.raises(ValueError, match="visual positions"):
+            smp.points_normals(v[:-1])

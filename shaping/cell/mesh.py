@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from shaping.cell import _kernels
+
 
 class MeshError(ValueError):
     """A mesh is malformed: bad shapes, indices, degenerate or inverted tets."""
@@ -130,7 +132,11 @@ class ObjectMesh:
         q = np.asarray(node_positions, float)
         if q.shape != self.nodes.shape:
             raise MeshError(f"expected node positions of shape {self.nodes.shape}, got {q.shape}")
-        return np.einsum("sk,skj->sj", self.bary_weights, q[self.tets[self.bary_tet]])
+        out = np.empty((len(self.bary_tet), 3))
+        _kernels.embedded_positions(np.ascontiguousarray(self.bary_weights, float),
+                                    np.ascontiguousarray(self.tets[self.bary_tet], np.int64),
+                                    np.ascontiguousarray(q), out)
+        return out
 
     def visual_values(self, node_values: np.ndarray) -> np.ndarray:
         """A scalar field on the tet nodes (n,) carried to the visual vertices."""

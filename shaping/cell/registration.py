@@ -14,6 +14,7 @@ import dataclasses
 import numpy as np
 import open3d as o3d
 
+from shaping.cell import _kernels
 from shaping.cell.mesh import ObjectMesh
 
 SURFACE_SPACING = 0.004  # a model surface is sampled about this densely [m]
@@ -55,13 +56,20 @@ class SurfaceSampler:
     def __init__(self, mesh: ObjectMesh, spacing: float, seed: int = 0):
         self.mesh = mesh
         self.tri_of, self.w = surface_samples(mesh.visual_nodes, mesh.visual_tris, spacing, seed)
+        self.tri_of = np.ascontiguousarray(self.tri_of, np.int64)
+        self.w = np.ascontiguousarray(self.w, float)
+        self._tris = np.ascontiguousarray(mesh.visual_tris, np.int64)
 
     def points_normals(self, visual_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        v = visual_positions[self.mesh.visual_tris]  # (t, 3, 3)
-        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-15)
-        vt = v[self.tri_of]
-        return np.einsum("kj,kji->ki", self.w, vt), n[self.tri_of]
+        """The samples (k, 3) on the mesh at these visual vertex positions,
+        and their triangles' unit normals (k, 3) (a compiled loop,
+        ``shaping.cell._kernels``)."""
+        v = np.ascontiguousarray(visual_positions, float)
+        if v.shape != (len(self.mesh.visual_nodes), 3):
+            raise ValueError(f"expected visual positions of shape {(len(self.mesh.visual_nodes), 3)}, got {v.shape}")
+        pts, nrm = np.empty((len(self.tri_of), 3)), np.empty((len(self.tri_of), 3))
+        _kernels.samples_and_normals(v, self._tris, self.tri_of, self.w, pts, nrm)
+        return pts, nrm
 
 
 def open3d_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
