@@ -105,3 +105,50 @@ def test_any_within_is_the_nearest_distance_against_the_radius():
     assert index.any_within(cloud[:5], 0.0).all()  # a point is within 0 of itself
     with pytest.raises(ValueError, match="radius"):
         index.any_within(queries, -1.0)
+
+
+def test_queries_far_from_every_point_are_answered_by_the_tree():
+    """A rod's surface samples and cloud points far from it inside its bent
+    bounding box (a model 10 cm off): the grid hands a query to a KD-tree
+    once it has searched a few shells of cells in vain, instead of visiting
+    shell after shell of empty cells (0.2 s a frame on a noodle before);
+    the answers are exact either way."""
+    from shaping.controller import knn as knn_module
+
+    rng = np.random.default_rng(7)
+    t = rng.random(15000)
+    ang = rng.random(15000) * 2 * np.pi
+    axis = np.column_stack([0.6 * t, 0.25 * np.sin(3 * t), 0.1 * t ** 2])
+    rod = axis + 0.02 * np.column_stack([np.zeros_like(t), np.cos(ang), np.sin(ang)])
+    far = np.column_stack([0.6 * rng.random(600), 0.5 * rng.random(600) - 0.25, 0.1 * rng.random(600)])
+    queries = np.vstack([rod[:2400] + rng.normal(0, 0.002, (2400, 3)), far])
+    _check(rod, queries, 1)
+    index = Neighbours(rod, 1)
+    idx, dist = np.empty((len(queries), 1), np.int64), np.empty((len(queries), 1))
+    knn_module._query(queries, np.arange(len(queries)), index._sorted, index._order, index._start, index._lo,
+                      index._h, index._dims, 1, knn_module._MAX_CELLS, idx, dist)
+    handed = idx[:, 0] < 0
+    nearest = cKDTree(rod).query(queries)[0]
+    assert not handed[nearest < index._h].any()  # a near query is the grid's
+    inside = ((queries >= rod.min(axis=0)) & (queries <= rod.max(axis=0))).all(axis=1)
+    # inside the grid a query searches the 7^3 cells of its first 3 shells, all nearer than 4 sqrt(3) cells
+    assert knn_module._MAX_CELLS == 7 ** 3
+    assert handed[inside & (nearest > 4 * np.sqrt(3) * index._h)].all()
+    assert handed.sum() > 100
+    covered = index.any_within(queries, 0.05)  # a radius of many cells: the tree's question too
+    np.testing.assert_array_equal(covered, nearest <= 0.05)
+
+
+def test_a_bounded_query_reports_nothing_beyond_its_distance():
+    rng = np.random.default_rng(8)
+    samples = _sheet(rng, 6000)
+    queries = np.vstack([_sheet(rng, 1000, noise=0.003), rng.normal(0, 0.5, (500, 3))])
+    d_ref, i_ref = cKDTree(samples).query(queries)
+    for bound in (0.0, 0.005, 0.05):
+        idx, dist = knn(samples, queries, 1, max_distance=bound)
+        within = d_ref <= bound
+        np.testing.assert_array_equal(idx[within, 0], i_ref[within])
+        np.testing.assert_allclose(dist[within, 0], d_ref[within], rtol=0, atol=1e-15)
+        assert (idx[~within, 0] == -1).all() and np.isinf(dist[~within, 0]).all()
+    with pytest.raises(ValueError, match="max_distance"):
+        knn(samples, queries, 1, max_distance=-1.0)

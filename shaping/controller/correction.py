@@ -62,6 +62,7 @@ from shaping.controller.estimator import NO_MEMORY, ShapeCorrection, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.controller.knn import CloudNeighbourhood, knn
+from shaping.controller.knn import warm_up as knn_warm_up
 from shaping.cell.mesh import ObjectMesh
 from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
 from shaping.cell.signals import VisionStatus, ShapeQuality
@@ -287,7 +288,8 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
-    nearest, d = (a[:, 0] for a in knn(pts, cloud, 1))
+    # a point farther than outlier_distance is dropped: its nearest sample is not looked for
+    nearest, d = (a[:, 0] for a in knn(pts, cloud, 1, max_distance=p.outlier_distance))
     keep = d <= p.outlier_distance
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
@@ -449,6 +451,7 @@ class CloudCorrection(LeafSystem):
         self._prediction_corrected = prediction_corrected
         self.sampler = sampler or SurfaceSampler(mesh, params.surface_spacing)
         self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
+        knn_warm_up()  # the k-NN's compiled loops loaded now, not in the first measurement
         n = mesh.num_nodes
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]

@@ -33,8 +33,10 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from scipy.spatial import cKDTree
 
 _MAX_CELLS_PER_POINT = 8
+_MAX_CELLS = 7 ** 3  # a query not answered once it has visited this many cells (3 shells) goes to a KD-tree
 _PROBES = 16  # points whose k-th neighbour distance sets the cell
 
 
@@ -59,14 +61,18 @@ def _bin(points, lo, h, dims):
 
 
 @nb.njit(cache=True)
-def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist):
+def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, max_cells, idx, dist):
     """Each query's k nearest points (indices into the unsorted points and
     distances, nearest first), asked in `order_q` (the queries sorted by
     cell, so that neighbouring queries read the same cells). A query's
     search visits the shells of cells at Chebyshev distance r = 0, 1, ...
     around its cell, within the grid, and stops once it holds k points and
     the k-th is closer than the box of cells visited: every point not yet
-    offered lies outside that box."""
+    offered lies outside that box. A query not answered once it has
+    visited `max_cells` cells is left for a tree (idx -1): a point far
+    from every point, in the grid's empty space or off its side, would
+    visit shells of ever more cells (cloud points 10 cm off a noodle's
+    surface samples cost 0.2 s a frame in all)."""
     best_d = np.empty(k)
     best_i = np.empty(k, np.int64)
     n0, n1, n2 = dims[0], dims[1], dims[2]
@@ -80,9 +86,14 @@ def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist
         r0 = max(0, -c0, c0 - (n0 - 1), -c1, c1 - (n1 - 1), -c2, c2 - (n2 - 1))
         rmax = max(c0, n0 - 1 - c0, c1, n1 - 1 - c1, c2, n2 - 1 - c2)
         count = 0
+        visited = 0
         for r in range(r0, rmax + 1):
+            cut = False
             for i0 in range(max(c0 - r, 0), min(c0 + r, n0 - 1) + 1):
                 e0 = i0 == c0 - r or i0 == c0 + r
+                if visited > max_cells:  # a shell too large to finish (a face of the grid, from off its side)
+                    cut = True
+                    break
                 for i1 in range(max(c1 - r, 0), min(c1 + r, n1 - 1) + 1):
                     if e0 or i1 == c1 - r or i1 == c1 + r:  # a face of the shell: the whole column
                         i2, hi2, step = max(c2 - r, 0), min(c2 + r, n2 - 1), 1
@@ -90,6 +101,7 @@ def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist
                         i2, hi2, step = c2 - r, c2 + r, max(2 * r, 1)
                     while i2 <= hi2:
                         if 0 <= i2 < n2:
+                            visited += 1
                             cell = (i0 * n1 + i1) * n2 + i2
                             for j in range(start[cell], start[cell + 1]):
                                 dx = sorted_pts[j, 0] - qx
@@ -107,12 +119,21 @@ def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, idx, dist
                                     if count < k:
                                         count += 1
                         i2 += step
+            if cut:  # the shell is not whole: no bound holds
+                count = -1
+                break
             if count == k:
                 bound = min(qx - (lo[0] + (c0 - r) * h), lo[0] + (c0 + r + 1) * h - qx,
                             qy - (lo[1] + (c1 - r) * h), lo[1] + (c1 + r + 1) * h - qy,
                             qz - (lo[2] + (c2 - r) * h), lo[2] + (c2 + r + 1) * h - qz)
                 if bound > 0 and best_d[k - 1] <= bound * bound:
                     break
+            if visited > max_cells and r < rmax:  # far from every point: the tree's question
+                count = -1
+                break
+        if count < 0:
+            idx[qi, 0] = -1
+            continue
         for m in range(k):
             idx[qi, m] = best_i[m]
             dist[qi, m] = np.sqrt(best_d[m])
@@ -236,21 +257,42 @@ class Neighbours:
         self._lo, self._h = lo, h
         self._start, self._order = _bin(pts, lo, h, self._dims)
         self._sorted = np.ascontiguousarray(pts[self._order])
+        self._sorted_input, self._kd = pts, None
 
-    def query(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def query(self, queries: np.ndarray, k: int, max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         """Indices (q, k) of each query's k nearest points, and their
-        distances (q, k), nearest first (k is clamped to the points)."""
+        distances (q, k), nearest first (k is clamped to the points).
+        `max_distance`: neighbours farther than this are not looked for
+        (index -1, distance inf): a question about points near the set, as
+        the correction's outlier test is, need not search for the nearest
+        of a point half a metre off."""
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         if not np.isfinite(q).all():
             raise ValueError("k-NN query: the query points must be finite")
+        if not max_distance >= 0:
+            raise ValueError(f"k-NN query: max_distance must be >= 0, got {max_distance}")
         k = int(min(k, self.n))
         if k < 1:
             raise ValueError("k-NN query: k must be at least 1")
         idx = np.empty((len(q), k), np.int64)
         dist = np.empty((len(q), k))
         order_q = np.argsort(_cells(q, self._lo, self._h, self._dims), kind="stable")
-        _query(q, order_q, self._sorted, self._order, self._start, self._lo, self._h, self._dims, k, idx, dist)
+        _query(q, order_q, self._sorted, self._order, self._start, self._lo, self._h, self._dims, k, _MAX_CELLS,
+               idx, dist)
+        far = np.flatnonzero(idx[:, 0] < 0)
+        if len(far):  # the tree prunes its search at max_distance (inclusive here, strict in scipy)
+            d, i = self._tree().query(q[far], k, distance_upper_bound=np.nextafter(max_distance, np.inf))
+            idx[far], dist[far] = np.asarray(i).reshape(len(far), k), np.asarray(d).reshape(len(far), k)
+        if np.isfinite(max_distance):
+            beyond = dist > max_distance
+            idx[beyond], dist[beyond] = -1, np.inf
         return idx, dist
+
+    def _tree(self):
+        """scipy's KD-tree of the points, made on the first far query."""
+        if self._kd is None:
+            self._kd = cKDTree(self._sorted_input)
+        return self._kd
 
     def any_within(self, queries: np.ndarray, radius: float) -> np.ndarray:
         """Whether each query has a point within `radius` (inclusive): the
@@ -259,15 +301,29 @@ class Neighbours:
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         if not np.isfinite(q).all() or not np.isfinite(radius) or radius < 0:
             raise ValueError("k-NN query: the query points and the radius must be finite (radius >= 0)")
+        if (2.0 * radius / self._h + 2.0) ** 3 > _MAX_CELLS:  # a radius of many cells: the tree's
+            return self._tree().query(q, 1)[0] <= radius
         out = np.empty(len(q), np.bool_)
         _any_within(q, self._sorted, self._start, self._lo, self._h, self._dims, float(radius), out)
         return out
 
 
-def knn(points: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def warm_up() -> None:
+    """Loads the compiled loops (numba's cache) on a few points: a system
+    that asks its first question in a control step calls this when it is
+    built, so that the step does not pay the load (20-40 ms, more on the
+    process's first compiled call)."""
+    pts = np.random.default_rng(0).random((64, 3))
+    index = Neighbours(pts, 4)
+    index.query(pts, 4)
+    index.any_within(pts, 0.1)
+
+
+def knn(points: np.ndarray, queries: np.ndarray, k: int,
+        max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Indices (q, k) into `points` of each query's k nearest points, and
-    their distances (q, k), nearest first."""
-    return Neighbours(points, k).query(queries, k)
+    their distances (q, k), nearest first (`Neighbours.query`)."""
+    return Neighbours(points, k).query(queries, k, max_distance)
 class CloudNeighbourhood:
     """A cloud's points, their k-NN index and each point's k nearest points
     (itself included): made once a frame by the correction for the points

@@ -336,6 +336,7 @@ class CameraPerception(LeafSystem):
     def __init__(self, info: CameraInfo, X_WC: RigidTransform, params: PerceptionParams = PerceptionParams()):
         super().__init__()
         self.info, self.X_WC, self.params = info, X_WC, params
+        voxel_downsample(np.random.default_rng(0).random((64, 3)), 0.1)  # its compiled loop loaded now, not on a frame
         self._rgb = self.DeclareAbstractInputPort("rgb_image", AbstractValue.Make(ImageRgba8U()))
         self._depth = self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self._hue = self.DeclareAbstractState(AbstractValue.Make(ObjectHue(-1.0, 0.0)))
