@@ -144,7 +144,7 @@ def test_a_bounded_query_reports_nothing_beyond_its_distance():
     samples = _sheet(rng, 6000)
     queries = np.vstack([_sheet(rng, 1000, noise=0.003), rng.normal(0, 0.5, (500, 3))])
     d_ref, i_ref = cKDTree(samples).query(queries)
-    for bound in (0.0, 0.005, 0.05):
+    for bound in (0.0, 1e-7, 0.005, 0.05):  # 1e-7: a coarse grid too fine to make, skipped
         idx, dist = knn(samples, queries, 1, max_distance=bound)
         within = d_ref <= bound
         np.testing.assert_array_equal(idx[within, 0], i_ref[within])

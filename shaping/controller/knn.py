@@ -188,6 +188,35 @@ def _any_within(queries, sorted_pts, start, lo, h, dims, radius, out):
 
 
 @nb.njit(cache=True)
+def _occupancy(points, lo, H, dims):
+    """Which cells of a coarse grid (cell H) hold a point."""
+    occ = np.zeros(dims[0] * dims[1] * dims[2], np.bool_)
+    for i in range(points.shape[0]):
+        c0 = min(int(np.floor((points[i, 0] - lo[0]) / H)), dims[0] - 1)
+        c1 = min(int(np.floor((points[i, 1] - lo[1]) / H)), dims[1] - 1)
+        c2 = min(int(np.floor((points[i, 2] - lo[2]) / H)), dims[2] - 1)
+        occ[(c0 * dims[1] + c1) * dims[2] + c2] = True
+    return occ
+
+
+@nb.njit(cache=True)
+def _maybe_within(queries, occ, lo, H, dims):
+    """Whether a query's 3x3x3 block of coarse cells (cell H, the distance
+    asked about) holds a point: where it does not, no point is within H."""
+    out = np.zeros(queries.shape[0], np.bool_)
+    for qi in range(queries.shape[0]):
+        c0 = int(np.floor((queries[qi, 0] - lo[0]) / H))
+        c1 = int(np.floor((queries[qi, 1] - lo[1]) / H))
+        c2 = int(np.floor((queries[qi, 2] - lo[2]) / H))
+        for i0 in range(max(c0 - 1, 0), min(c0 + 1, dims[0] - 1) + 1):
+            for i1 in range(max(c1 - 1, 0), min(c1 + 1, dims[1] - 1) + 1):
+                for i2 in range(max(c2 - 1, 0), min(c2 + 1, dims[2] - 1) + 1):
+                    if occ[(i0 * dims[1] + i1) * dims[2] + i2]:
+                        out[qi] = True
+    return out
+
+
+@nb.njit(cache=True)
 def _cells(points, lo, h, dims):
     """Each point's cell (linear index), clamped into the grid."""
     out = np.empty(points.shape[0], np.int64)
@@ -257,7 +286,7 @@ class Neighbours:
         self._lo, self._h = lo, h
         self._start, self._order = _bin(pts, lo, h, self._dims)
         self._sorted = np.ascontiguousarray(pts[self._order])
-        self._sorted_input, self._kd = pts, None
+        self._sorted_input, self._kd, self._hi, self._coarse_grid = pts, None, hi, None
 
     def query(self, queries: np.ndarray, k: int, max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         """Indices (q, k) of each query's k nearest points, and their
@@ -274,12 +303,20 @@ class Neighbours:
         k = int(min(k, self.n))
         if k < 1:
             raise ValueError("k-NN query: k must be at least 1")
-        idx = np.empty((len(q), k), np.int64)
-        dist = np.empty((len(q), k))
-        order_q = np.argsort(_cells(q, self._lo, self._h, self._dims), kind="stable")
+        idx = np.full((len(q), k), -1, np.int64)
+        dist = np.full((len(q), k), np.inf)
+        asked = np.arange(len(q))
+        if np.isfinite(max_distance) and max_distance > 0:
+            # a query whose coarse block (cells of max_distance) is empty has no point within it: none looked for
+            coarse = self._coarse(max_distance)
+            if coarse is not None:
+                asked = asked[_maybe_within(q, *coarse)]
+        order_q = asked[np.argsort(_cells(q[asked], self._lo, self._h, self._dims), kind="stable")]
         _query(q, order_q, self._sorted, self._order, self._start, self._lo, self._h, self._dims, k, _MAX_CELLS,
                idx, dist)
-        far = np.flatnonzero(idx[:, 0] < 0)
+        handed = np.zeros(len(q), bool)
+        handed[order_q] = idx[order_q, 0] < 0
+        far = np.flatnonzero(handed)
         if len(far):  # the tree prunes its search at max_distance (inclusive here, strict in scipy)
             d, i = self._tree().query(q[far], k, distance_upper_bound=np.nextafter(max_distance, np.inf))
             idx[far], dist[far] = np.asarray(i).reshape(len(far), k), np.asarray(d).reshape(len(far), k)
@@ -287,6 +324,18 @@ class Neighbours:
             beyond = dist > max_distance
             idx[beyond], dist[beyond] = -1, np.inf
         return idx, dist
+
+    def _coarse(self, H: float):
+        """The occupancy of a grid of cells H over the points (kept for the
+        last H); None where that grid would have more cells than the fine
+        one may (a distance far under the points' spacing)."""
+        if self._coarse_grid is None or self._coarse_grid[0] != H:
+            dims = (np.floor((self._hi - self._lo) / H) + 1).astype(np.int64)
+            grid = None
+            if np.prod(dims.astype(float)) <= _MAX_CELLS_PER_POINT * self.n + 27:
+                grid = (_occupancy(self._sorted, self._lo, H, dims), self._lo, H, dims)
+            self._coarse_grid = (H, grid)
+        return self._coarse_grid[1]
 
     def _tree(self):
         """scipy's KD-tree of the points, made on the first far query."""
