@@ -139,10 +139,23 @@ def _query(queries, order_q, sorted_pts, order, start, lo, h, dims, k, max_cells
             dist[qi, m] = np.sqrt(best_d[m])
 
 
+@nb.njit(cache=True, inline="always")
+def _cell_within(sorted_pts, start, cell, qx, qy, qz, r2):
+    """Whether cell `cell` holds a point within sqrt(r2) of (qx, qy, qz)."""
+    for j in range(start[cell], start[cell + 1]):
+        dx = sorted_pts[j, 0] - qx
+        dy = sorted_pts[j, 1] - qy
+        dz = sorted_pts[j, 2] - qz
+        if dx * dx + dy * dy + dz * dz <= r2:
+            return True
+    return False
+
+
 @nb.njit(cache=True)
 def _any_within(queries, sorted_pts, start, lo, h, dims, radius, out):
     """Whether each query has a point within `radius` (inclusive): the
-    cells the radius's box reaches, stopping at the first such point."""
+    cells the radius's box reaches, the query's own first (where a hit is
+    likeliest), stopping at the first such point."""
     r2 = radius * radius
     n0, n1, n2 = dims[0], dims[1], dims[2]
     for qi in range(queries.shape[0]):
@@ -154,35 +167,20 @@ def _any_within(queries, sorted_pts, start, lo, h, dims, radius, out):
         a2 = max(int(np.floor((qz - radius - lo[2]) / h)), 0)
         b2 = min(int(np.floor((qz + radius - lo[2]) / h)), n2 - 1)
         found = False
-        # the query's own cell first (where a hit is likeliest), then the rest of the box
-        c0 = min(max(int(np.floor((qx - lo[0]) / h)), a0), b0)
-        c1 = min(max(int(np.floor((qy - lo[1]) / h)), a1), b1)
-        c2 = min(max(int(np.floor((qz - lo[2]) / h)), a2), b2)
         if a0 <= b0 and a1 <= b1 and a2 <= b2:
-            cell = (c0 * n1 + c1) * n2 + c2
-            for j in range(start[cell], start[cell + 1]):
-                dx = sorted_pts[j, 0] - qx
-                dy = sorted_pts[j, 1] - qy
-                dz = sorted_pts[j, 2] - qz
-                if dx * dx + dy * dy + dz * dz <= r2:
-                    found = True
-                    break
+            c0 = min(max(int(np.floor((qx - lo[0]) / h)), a0), b0)
+            c1 = min(max(int(np.floor((qy - lo[1]) / h)), a1), b1)
+            c2 = min(max(int(np.floor((qz - lo[2]) / h)), a2), b2)
+            found = _cell_within(sorted_pts, start, (c0 * n1 + c1) * n2 + c2, qx, qy, qz, r2)
             i0 = a0
             while not found and i0 <= b0:
-                for i1 in range(a1, b1 + 1):
-                    for i2 in range(a2, b2 + 1):
-                        cell = (i0 * n1 + i1) * n2 + i2
-                        for j in range(start[cell], start[cell + 1]):
-                            dx = sorted_pts[j, 0] - qx
-                            dy = sorted_pts[j, 1] - qy
-                            dz = sorted_pts[j, 2] - qz
-                            if dx * dx + dy * dy + dz * dz <= r2:
-                                found = True
-                                break
-                        if found:
-                            break
-                    if found:
-                        break
+                i1 = a1
+                while not found and i1 <= b1:
+                    i2 = a2
+                    while not found and i2 <= b2:
+                        found = _cell_within(sorted_pts, start, (i0 * n1 + i1) * n2 + i2, qx, qy, qz, r2)
+                        i2 += 1
+                    i1 += 1
                 i0 += 1
         out[qi] = found
 
