@@ -186,18 +186,6 @@ def _any_within(queries, sorted_pts, start, lo, h, dims, radius, out):
 
 
 @nb.njit(cache=True)
-def _occupancy(points, lo, H, dims):
-    """Which cells of a coarse grid (cell H) hold a point."""
-    occ = np.zeros(dims[0] * dims[1] * dims[2], np.bool_)
-    for i in range(points.shape[0]):
-        c0 = min(int(np.floor((points[i, 0] - lo[0]) / H)), dims[0] - 1)
-        c1 = min(int(np.floor((points[i, 1] - lo[1]) / H)), dims[1] - 1)
-        c2 = min(int(np.floor((points[i, 2] - lo[2]) / H)), dims[2] - 1)
-        occ[(c0 * dims[1] + c1) * dims[2] + c2] = True
-    return occ
-
-
-@nb.njit(cache=True)
 def _maybe_within(queries, occ, lo, H, dims):
     """Whether a query's 3x3x3 block of coarse cells (cell H, the distance
     asked about) holds a point: where it does not, no point is within H."""
@@ -331,7 +319,9 @@ class Neighbours:
             dims = (np.floor((self._hi - self._lo) / H) + 1).astype(np.int64)
             grid = None
             if np.prod(dims.astype(float)) <= _MAX_CELLS_PER_POINT * self.n + 27:
-                grid = (_occupancy(self._sorted, self._lo, H, dims), self._lo, H, dims)
+                occupied = np.zeros(int(np.prod(dims)), np.bool_)
+                occupied[_cells(self._sorted, self._lo, H, dims)] = True
+                grid = (occupied, self._lo, H, dims)
             self._coarse_grid = (H, grid)
         return self._coarse_grid[1]
 
