@@ -66,17 +66,17 @@ class _Robot:
 LIM = np.full(7, 2.0)
 
 
-def _monitor(lcm, channel="STATUS", timeout=0.05):
-    return StatusMonitor(lcm, channel, -LIM, LIM, np.full(7, 1.0), timeout, arm="iiwa_test")
+def _monitor(lcm, channel="STATUS", timeout=0.05, **kw):
+    return StatusMonitor(lcm, channel, -LIM, LIM, np.full(7, 1.0), timeout, arm="iiwa_test", **kw)
 
 
-def _gate_sim(timeout=0.05):
+def _gate_sim(timeout=0.05, **kw):
     from shaping.hardware.lcm_station import LcmPump
 
     lcm = DrakeLcm("memq://")
     b = DiagramBuilder()
     b.AddSystem(LcmPump(lcm))
-    monitor = _monitor(lcm, timeout=timeout)
+    monitor = _monitor(lcm, timeout=timeout, **kw)
     rec = b.AddSystem(IiwaStatusInput(monitor))
     gate = b.AddSystem(IiwaCommandGate(lcm, "CMD", monitor, -LIM, LIM, np.full(7, 1.0), timeout, 0.01))
     b.Connect(rec.GetOutputPort("position_measured"), gate.GetInputPort("position_measured"))
@@ -88,15 +88,19 @@ def _gate_sim(timeout=0.05):
     return lcm, d, gate
 
 
-def _gate_running(timeout: float, q0: float, realtime: bool = False):
-    """The gate diagram with a fake arm at q0 on every joint, commanded q0, initialized."""
-    lcm, d, gate = _gate_sim(timeout=timeout)
+def _gate_running(timeout: float, q0: float, sim_clock: bool = False):
+    """The gate diagram with a fake arm at q0 on every joint, commanded q0,
+    initialized. With `sim_clock` the status monitor's wall clock is the
+    simulator's time: the timeouts are judged on a clock the test drives,
+    not on a loaded machine's wall, where a 50 ms pause between two of the
+    test's statuses had timed the arm out (CI, under xdist)."""
+    holder = {}
+    kw = {"wall_clock": lambda: holder["sim"].get_context().get_time()} if sim_clock else {}
+    lcm, d, gate = _gate_sim(timeout=timeout, **kw)
     robot = _Robot(lcm, np.full(7, q0))
-    sim = Simulator(d)
+    sim = holder["sim"] = Simulator(d)
     ctx = sim.get_mutable_context()
     d.GetInputPort("position").FixValue(ctx, np.full(7, q0))
-    if realtime:
-        sim.set_target_realtime_rate(1.0)
     sim.Initialize()
     return d, gate, robot, sim, ctx
 
@@ -145,7 +149,7 @@ def test_no_published_step_outruns_the_robots_clock():
 
 
 def test_the_gate_echoes_the_status_and_stops_publishing_when_the_status_stops():
-    d, gate, robot, sim, ctx = _gate_running(0.05, 0.3, realtime=True)
+    d, gate, robot, sim, ctx = _gate_running(0.05, 0.3, sim_clock=True)
     t = 0.0
     while t < 0.2:  # the robot answers for 0.2 s
         robot.status(t)
@@ -253,21 +257,22 @@ def test_a_second_publisher_is_caught_before_a_command_follows_it():
 def test_a_clock_that_stands_still_while_statuses_keep_coming_is_a_fault():
     """Statuses every 5 ms whose clock stands: the stall is a fault once it
     has lasted the stall timeout, while the last status is still fresh (by
-    its age alone the arm looks alive). Fed until the fault latches: the
-    statuses after it are refused, and a fixed count of them after the
-    fault had aged the last accepted one past the timeout on a loaded
-    machine (50.7 ms in CI)."""
+    its age alone the arm looks alive). The monitor's wall clock is one the
+    test drives, 5 ms a message: on the machine's own, a loaded CI worker's
+    sleep had aged the last accepted status past the timeout (50.7 ms)."""
     lcm = DrakeLcm("memq://")
-    mon = _monitor(lcm, timeout=0.05)
+    wall = [0.0]
+    mon = _monitor(lcm, timeout=0.05, wall_clock=lambda: wall[0])
     frozen = _status_bytes(1.0, np.full(7, 0.1))
-    for _ in range(100):
+    for k in range(100):
         lcm.Publish("STATUS", frozen)
         lcm.HandleSubscriptions(0)
         if mon.fault != RobotFault.NONE:
             break
-        time.sleep(0.005)
+        wall[0] += 0.005
     assert mon.fault == RobotFault.CLOCK_STALLED and "stood at 1.000000 s" in mon.detail
-    assert mon.age() < 0.05  # fresh messages: without the stall check the status looks alive
+    assert k == 11  # the first status more than 50 ms after the clock last advanced
+    assert mon.age() == pytest.approx(0.005)  # fresh messages: without the stall check the status looks alive
 
 
 def test_after_a_status_fault_the_gate_holds_its_last_command_and_names_the_fault():

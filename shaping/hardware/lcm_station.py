@@ -96,7 +96,8 @@ class StatusMonitor:
 
     What it keeps of the valid statuses: the latest (`latest`, read by the
     station's IiwaStatusInput), how many (`count`), when the last arrived
-    (`last`, wall clock, monotonic; `age()`), and the robot's clock
+    (`last`, on `wall_clock`, `time.monotonic` unless a test drives its
+    own; `age()`), and the robot's clock
     (`utime` of the latest: the controller's time on hardware follows it,
     as a ROS node follows `/clock`, so behind a simulated cell slower than
     real time the controller keeps the robot's pace). One monitor per bus
@@ -108,8 +109,9 @@ class StatusMonitor:
     JUMP_FLOOR = 0.05  # rad: ... plus this (a simulated arm in a rehearsal moved 0.045 rad between 5 ms stamps)
 
     def __init__(self, lcm, channel: str, q_lo, q_hi, v_max, stall_timeout: float, arm: str = "arm",
-                 period: float = kIiwaLcmStatusPeriod):
+                 period: float = kIiwaLcmStatusPeriod, wall_clock=time.monotonic):
         self.channel, self.arm = channel, arm
+        self._now = wall_clock  # seconds, monotonic; a test may pass a clock it drives
         self._lo, self._hi, self._v = (np.asarray(a, float) for a in (q_lo, q_hi, v_max))
         self._timeout, self._period = float(stall_timeout), float(period)
         self.count, self.last, self.utime, self.latest = 0, -np.inf, None, None
@@ -127,7 +129,7 @@ class StatusMonitor:
         arrived meanwhile: a controller event that computed for 0.4 s has not
         pumped the LCM, and the gates judge in the same step."""
         self._lcm.HandleSubscriptions(0)
-        return time.monotonic() - self.last
+        return self._now() - self.last
 
     def pump(self, timeout_ms: int = 0) -> None:
         self._lcm.HandleSubscriptions(timeout_ms)
@@ -139,7 +141,7 @@ class StatusMonitor:
     def _on_message(self, data: bytes) -> None:
         if self.fault != RobotFault.NONE:
             return
-        now = time.monotonic()
+        now = self._now()
         try:
             msg = drake.lcmt_iiwa_status.decode(data)
         except Exception as e:  # the generated decoder raises ValueError, struct.error, ...
@@ -712,7 +714,7 @@ class HardwareLink:
         while ctx.get_time() < t_final:
             clock.pump(1)
             now = time.monotonic()
-            if clock.utime is None or now - clock.arrived > timeout or clock.fault != RobotFault.NONE:
+            if clock.utime is None or clock.age() > timeout or clock.fault != RobotFault.NONE:
                 target = ctx.get_time() + (now - wall)  # silent or faulted: wall-clock time, so the gates judge it
             else:
                 jumped = prev_utime is not None and (
