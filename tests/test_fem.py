@@ -1,5 +1,7 @@
 """The controller's quasi-static corotated FEM (pure functions)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -413,3 +415,26 @@ def test_the_factor_solves_vectors_and_blocks_and_falls_back_on_an_indefinite_ma
     g = SpdFactor(ind)
     assert not g._chol
     np.testing.assert_allclose(ind @ g.solve(b), b, atol=1e-8)
+
+
+def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
+    """In a fresh process nothing is loaded; after `warm_up` (called by the
+    estimator and the correction when they are built) every element loop
+    the solve and the fit's sensitivities call has its compiled code, so no
+    control step pays numba's load (30 ms for the block product, in a fit's
+    first loads pass)."""
+    import subprocess
+    import sys
+
+    code = (
+        "from shaping.controller import fem, _fem_kernels as k\n"
+        "loops = [k.element_state, k.warped_stiffness, k.hessian_vector, k._hessian_columns, k._hessian_block,"
+        " k.lame_forces]\n"
+        "assert not any(f.signatures for f in loops), [f.__name__ for f in loops if f.signatures]\n"
+        "fem.warm_up()\n"
+        "missing = [f.__name__ for f in loops if not f.signatures]\n"
+        "assert not missing, missing\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=str(Path(__file__).resolve().parent.parent))
+    assert out.returncode == 0, out.stderr[-2000:]

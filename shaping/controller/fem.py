@@ -134,6 +134,32 @@ def pcg(matvec, psolve, b: np.ndarray, x0: np.ndarray | None, rtol: float, maxit
     return x, maxiter
 
 
+_WARMED = False
+
+
+def warm_up() -> None:
+    """Loads every compiled element loop (numba's cache) once a process, on
+    a model of two tets: the solve's, the sensitivities' per-column and
+    block Hessian products, the Lame forces, the warped stiffness. A system
+    that solves or fits inside a control step calls this when it is built:
+    measured on the Table 4 noodle 2 (Python 3.12, one thread), a fit's
+    first loads pass paid 30 ms to load the block product and 4.5 ms the
+    per-column one, inside the measurement (its first loads pass 87 ms, the
+    next two 55 and 38)."""
+    global _WARMED
+    if _WARMED:
+        return
+    _WARMED = True
+    nodes = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float) * 0.01
+    fem = CorotatedFem(nodes, np.array([[0, 1, 2, 3], [1, 2, 3, 4]]), 1e5, 0.3)
+    fixed = np.array([0, 1, 2])
+    x, _ = fem.solve(fixed, nodes[fixed] + [0.0, 0.0, 1e-4])
+    n3 = 3 * fem.n
+    # more columns than COLUMN_KERNEL_MAX (the block product) and fewer (the per-column one)
+    fem.sensitivities(x, fixed, np.ones((n3, _k.COLUMN_KERNEL_MAX + 1)), np.ones((n3, 1)), material=True)
+    fem.stress(x)
+
+
 class CholmodPattern:
     """A sparsity pattern of symmetric CSC matrices as CHOLMOD takes it
     (through CVXOPT): the lower triangle's places in the CSC values, and a
