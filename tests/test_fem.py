@@ -420,20 +420,36 @@ def test_the_factor_solves_vectors_and_blocks_and_falls_back_on_an_indefinite_ma
 def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
     """In a fresh process nothing is loaded; after `warm_up` (called by the
     estimator and the correction when they are built) every element loop
-    the solve and the fit's sensitivities call has its compiled code, so no
-    control step pays numba's load (30 ms for the block product, in a fit's
-    first loads pass)."""
+    has its compiled code, and a sponge's solve and a fit's sensitivities
+    (24 load and offset columns, then nu's) load nothing more: no control
+    step pays numba's load (30 ms for the block product, in a fit's first
+    loads pass) or, with a cold cache, its compile."""
     import subprocess
     import sys
 
     code = (
+        "import numpy as np, numba\n"
+        "from shaping.cell import objects\n"
         "from shaping.controller import fem, _fem_kernels as k\n"
-        "loops = [k.element_state, k.warped_stiffness, k.hessian_vector, k._hessian_columns, k._hessian_block,"
-        " k.lame_forces]\n"
-        "assert not any(f.signatures for f in loops), [f.__name__ for f in loops if f.signatures]\n"
+        "loops = {n: f for n, f in vars(k).items() if isinstance(f, numba.core.registry.CPUDispatcher)}\n"
+        "assert not any(f.signatures for f in loops.values())\n"
         "fem.warm_up()\n"
-        "missing = [f.__name__ for f in loops if not f.signatures]\n"
+        "called = ('element_state', 'warped_stiffness', 'hessian_vector', '_hessian_columns', '_hessian_block',"
+        " 'lame_forces')\n"
+        "missing = [n for n in called if not loops[n].signatures]\n"
         "assert not missing, missing\n"
+        "loaded = {n: len(f.signatures) for n, f in loops.items()}\n"
+        "m = objects.make_object_mesh('sponge', target_nodes=135)\n"
+        "model = fem.CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)\n"
+        "fixed = np.arange(6)\n"
+        "x, _ = model.solve(fixed, m.nodes[fixed] + [0.0, 0.0, 1e-3])\n"
+        "x, _ = model.solve(fixed, m.nodes[fixed] + [0.0, 0.0, 2e-3], x0=x)\n"
+        "n3 = 3 * model.n\n"
+        "model.sensitivities(x, fixed, np.random.default_rng(0).random((n3, 20)), np.ones((n3, 4)))\n"
+        "model.sensitivities(x, fixed, None, np.ones((n3, 4)), material=True)\n"
+        "model.stress(x)\n"
+        "more = {n: len(f.signatures) - loaded[n] for n, f in loops.items() if len(f.signatures) != loaded[n]}\n"
+        "assert not more, more\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          cwd=str(Path(__file__).resolve().parent.parent))

@@ -152,3 +152,33 @@ def test_a_bounded_query_reports_nothing_beyond_its_distance():
         assert (idx[~within, 0] == -1).all() and np.isinf(dist[~within, 0]).all()
     with pytest.raises(ValueError, match="max_distance"):
         knn(samples, queries, 1, max_distance=-1.0)
+
+
+def test_warm_up_loads_what_a_frame_asks_writable_or_frozen():
+    """After `warm_up` (the correction calls it when built) a frame's
+    questions load nothing more: the correction's bounded nearest-sample
+    query, the neighbourhood of its judged points (frozen arrays, which
+    numba specialises apart) and the observed error's coverage. Before the
+    frozen points were warmed, a noodle's first fitted pass compiled the
+    read-only variants (1.8 s with a cold cache, Python 3.11)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import numpy as np, numba\n"
+        "from shaping.controller import knn\n"
+        "loops = {n: f for n, f in vars(knn).items() if isinstance(f, numba.core.registry.CPUDispatcher)}\n"
+        "knn.warm_up()\n"
+        "loaded = {n: len(f.signatures) for n, f in loops.items()}\n"
+        "rng = np.random.default_rng(3)\n"
+        "samples, cloud = rng.random((2000, 3)), rng.random((700, 3))\n"
+        "nearest, d = knn.knn(samples, cloud, 1, max_distance=0.05)\n"
+        "hood = knn.CloudNeighbourhood(cloud, 16)\n"
+        "hood.index.any_within(samples[:300], 0.01)\n"
+        "more = {n: len(f.signatures) - loaded[n] for n, f in loops.items() if len(f.signatures) != loaded[n]}\n"
+        "assert not more, more\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=str(Path(__file__).resolve().parent.parent))
+    assert out.returncode == 0, out.stderr[-2000:]

@@ -349,11 +349,18 @@ def warm_up() -> None:
     """Loads the compiled loops (numba's cache) on a few points: a system
     that asks its first question in a control step calls this when it is
     built, so that the step does not pay the load (20-40 ms, more on the
-    process's first compiled call)."""
+    process's first compiled call; seconds where the cache is cold). Each
+    loop is specialised on whether its arrays are writable:
+    `CloudNeighbourhood` freezes its points, so both kinds are loaded, with
+    every question a frame asks (k-NN, bounded, coverage)."""
     pts = np.random.default_rng(0).random((64, 3))
-    index = Neighbours(pts, 4)
-    index.query(pts, 4)
-    index.any_within(pts, 0.1)
+    frozen = pts.copy()
+    frozen.flags.writeable = False
+    for p in (pts, frozen):
+        index = Neighbours(p, 4)
+        index.query(p, 4)
+        index.query(p, 1, max_distance=0.2)
+        index.any_within(p, 0.1)
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int,
