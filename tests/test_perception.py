@@ -230,3 +230,44 @@ def test_the_voxel_means_are_open3d_s_to_the_bit():
     np.testing.assert_array_equal(voxel_downsample(pts[:10], 0.0), pts[:10])
     with pytest.raises(PerceptionError, match="non-finite"):
         voxel_downsample(np.array([[0.0, np.nan, 1.0]]), 0.003)
+
+
+def test_the_gripper_hull_from_each_rows_ends_is_the_hull_of_every_pixel():
+    """`_gripper_hull` takes each row's two end pixels: the same hull as
+    OpenCV's of all the gripper pixels (the same vertices, so the same
+    filled region), on blobs with straight, slanted and one-pixel edges,
+    two blobs apart, a thin line and a single row; None under 10 pixels."""
+    import cv2
+
+    from shaping.controller.perception import _gripper_hull
+
+    rng = np.random.default_rng(7)
+    masks = []
+    for _ in range(30):
+        m = np.zeros((120, 160), np.uint8)
+        for _ in range(rng.integers(1, 4)):
+            kind = rng.integers(3)
+            c = (int(rng.integers(10, 150)), int(rng.integers(10, 110)))
+            if kind == 0:
+                cv2.rectangle(m, c, (c[0] + int(rng.integers(1, 30)), c[1] + int(rng.integers(1, 30))), 1, -1)
+            elif kind == 1:
+                cv2.ellipse(m, c, (int(rng.integers(1, 25)), int(rng.integers(1, 25))), float(rng.uniform(0, 180)),
+                            0, 360, 1, -1)
+            else:
+                cv2.line(m, c, (int(rng.integers(0, 160)), int(rng.integers(0, 120))), 1, 1)
+        masks.append(m)
+    row = np.zeros((120, 160), np.uint8)
+    row[40, 20:90] = 1
+    masks.append(row)
+    for m in masks:
+        grip = m.astype(bool)
+        ours = _gripper_hull(grip)
+        ref = cv2.convexHull(cv2.findNonZero(m))
+        assert {tuple(p) for p in ours.reshape(-1, 2)} == {tuple(p) for p in ref.reshape(-1, 2)}
+        a, b = np.zeros_like(m), np.zeros_like(m)
+        cv2.fillConvexPoly(a, ours, 1)
+        cv2.fillConvexPoly(b, ref, 1)
+        assert np.array_equal(a, b)
+    few = np.zeros((120, 160), bool)
+    few[5, 5:14] = True
+    assert _gripper_hull(few) is None and _gripper_hull(np.zeros((120, 160), bool)) is None

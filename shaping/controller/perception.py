@@ -92,16 +92,34 @@ def between_grippers(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams) -
     return out
 
 
+def _gripper_hull(grip: np.ndarray) -> np.ndarray | None:
+    """The convex hull (OpenCV's) of the gripper pixels, None for fewer than
+    10. It is the hull of each row's leftmost and rightmost pixel: every
+    other pixel of a row lies between those two, so inside their hull, and
+    OpenCV drops collinear points, so the hull is the same vertices. Of
+    the whole set (10 000 pixels) the hull took 0.65 ms of a frame, of the
+    ends (170) 0.06 with the rows' scan."""
+    rows = np.flatnonzero(grip.any(axis=1))
+    if len(rows) == 0:
+        return None
+    sub = grip[rows]
+    left = sub.argmax(axis=1)
+    right = sub.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)
+    if int(np.count_nonzero(sub)) < 10:
+        return None
+    ends = np.empty((2 * len(rows), 1, 2), np.int32)  # OpenCV's (x, y) points
+    ends[0::2, 0, 0], ends[1::2, 0, 0] = left, right
+    ends[0::2, 0, 1] = ends[1::2, 0, 1] = rows
+    return cv2.convexHull(ends)
+
+
 def _between_grippers_box(grip: np.ndarray, depth: np.ndarray, p: PerceptionParams):
     """`between_grippers` inside the hull's bounding box (a third of the image
     or less): the box's slices and its mask, or None when it is empty. A
     frame's later steps work on the box only."""
-    # the gripper pixels as OpenCV's (x, y) points: np.nonzero on the whole image took 0.76 ms of a
-    # frame's 5 (640 x 480), findNonZero 0.1; the hull of the same set is the same hull
-    px = cv2.findNonZero(grip.view(np.uint8))
-    if px is None or len(px) < 10:
+    hull = _gripper_hull(grip)
+    if hull is None:
         return None
-    hull = cv2.convexHull(px)
     u0, v0, bw, bh = cv2.boundingRect(hull)
     sl = (slice(v0, v0 + bh), slice(u0, u0 + bw))
     region = np.zeros((bh, bw), np.uint8)
