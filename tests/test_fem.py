@@ -435,7 +435,7 @@ def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
         "assert not any(f.signatures for f in loops.values())\n"
         "fem.warm_up()\n"
         "called = ('element_state', 'warped_stiffness', 'hessian_vector', '_hessian_columns', '_hessian_block',"
-        " 'lame_forces')\n"
+        " 'lame_forces', 'any_inverted')\n"
         "missing = [n for n in called if not loops[n].signatures]\n"
         "assert not missing, missing\n"
         "loaded = {n: len(f.signatures) for n, f in loops.items()}\n"
@@ -454,3 +454,24 @@ def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          cwd=str(Path(__file__).resolve().parent.parent))
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_the_inversion_check_is_the_signed_volumes_test(sponge):
+    """`any_inverted` (the solve's last check, compiled) says what
+    ``(tet_signed_volumes(x) <= 0).any()`` says, on shapes from a small
+    jiggle (none inverted) to one that inverts many elements, and on a
+    single element flipped."""
+    from shaping.controller import _fem_kernels as k
+
+    m = sponge[0]
+    seen = set()
+    for scale in (0.0, 1e-3, 4e-3, 8e-3, 2e-2):
+        for seed in range(40):
+            y = m.nodes + np.random.default_rng(seed).normal(0.0, scale, m.nodes.shape)
+            want = bool((tet_signed_volumes(y, m.tets) <= 0).any())
+            assert k.any_inverted(y, m.tets) == want
+            seen.add(want)
+    assert seen == {False, True}
+    flipped = m.tets.copy()
+    flipped[17, [1, 2]] = flipped[17, [2, 1]]
+    assert k.any_inverted(m.nodes, flipped) and not k.any_inverted(m.nodes, m.tets)

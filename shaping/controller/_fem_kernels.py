@@ -158,6 +158,23 @@ def element_state(x, tets, Dm_inv, vol, grads, lam, mu, R, S, sigma, Ainv, force
 
 
 @nb.njit(**_OPTS)
+def any_inverted(x, tets):
+    """Whether any tet has a signed volume <= 0 at positions x (n, 3):
+    ``(tet_signed_volumes(x, tets) <= 0).any()`` (the same cross and dot, in
+    the same order), stopping at the first; numpy's gathers and einsum took
+    0.33 ms of a control step's solve at 565 nodes."""
+    for e in range(tets.shape[0]):
+        a, b, c, d = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
+        d1x, d1y, d1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+        d2x, d2y, d2z = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+        d3x, d3y, d3z = x[d, 0] - x[a, 0], x[d, 1] - x[a, 1], x[d, 2] - x[a, 2]
+        v = (d1y * d2z - d1z * d2y) * d3x + (d1z * d2x - d1x * d2z) * d3y + (d1x * d2y - d1y * d2x) * d3z
+        if v / 6.0 <= 0.0:
+            return True
+    return False
+
+
+@nb.njit(**_OPTS)
 def lame_forces(R, S, tets, vol, grads, f_lam, f_mu):
     """The elastic forces per unit of each Lame parameter at the elements'
     R and S (from `element_state`, which do not depend on the material):

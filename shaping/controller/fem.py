@@ -158,6 +158,7 @@ def warm_up() -> None:
     # more columns than COLUMN_KERNEL_MAX (the block product) and fewer (the per-column one)
     fem.sensitivities(x, fixed, np.ones((n3, _k.COLUMN_KERNEL_MAX + 1)), np.ones((n3, 1)), material=True)
     fem.stress(x)
+    _k.any_inverted(x, fem.tets)
 
 
 class CholmodPattern:
@@ -574,7 +575,7 @@ class CorotatedFem:
                 "or invert elements"
             )
         x = xf.reshape(-1, 3)
-        if (tet_signed_volumes(x, self.tets) <= 0).any():
+        if _k.any_inverted(x, self.tets):
             raise FemError("the solution inverts elements: the prescribed displacement is too large for the mesh")
         res = float(np.abs(rF).max()) if nf else 0.0
         return x, SolveInfo(it, cg_total, step, res)
