@@ -33,7 +33,17 @@ the libraries' defaults (`--threads 0`).
 Prints the table and writes benchmarks/results/controller_rate.json
 (`rows[].nodes`, `rows[].threads`, `rows[].total_ms_median`, `rows[].total_ms_p95`,
 `rows[].stages_ms_median`; with `--runs N`, `rows[].total_ms_run_medians`: each
-run's median, sorted).
+run's median, sorted; every sample's total and its correction pass,
+`rows[].total_ms` and `rows[].pass_kinds`, and the total's median by the kind
+of pass, `rows[].total_ms_by_kind`: a frame where the fit fires pays its
+passes, and the task's few measurements make the median turn on how many
+fire).
+
+Each replay runs the measurements in their order from the run's start, the
+first with no memory, as the loop's first is (until 2026-12 the second
+replay's first frame met the memory of the first replay's last, a pose
+jump no run makes, and fired the fit: three fired samples of 8 where a run
+has two).
 """
 
 from __future__ import annotations
@@ -123,9 +133,13 @@ def replay(scenario, frames, repeats: int = 1):
     window = s.servo.GetOutputPort("servo_state").Eval(s.servo.CreateDefaultContext()).window
     gains = np.broadcast_to(np.asarray(cfg.gains, float), (cfg.num_features,))
     times = {k: [] for k in STAGES}
-    memory = None
+    kinds = []  # each sample's correction pass ("not fired", "material", ...: CorrectionResult.pass_kind)
     first = True
     for _ in range(repeats):
+        # each replay runs the measurements in their order from the run's start, with no memory: the first
+        # frame as the loop's first (until 2026-12 the second replay's first frame met the memory of the
+        # first replay's last, a pose jump no run makes, and fired the fit)
+        memory = None
         for rgb, depth, q in frames:
             # the frame into the perception's inputs, untimed: FixValue copies the 1.2 MB image (0.5 ms),
             # where the loop's connected port hands over the camera's output by reference
@@ -160,6 +174,7 @@ def replay(scenario, frames, repeats: int = 1):
             quality = icp.GetOutputPort("quality").Eval(c_icp)
             icp.GetOutputPort("von_mises_element").Eval(c_icp)
             memory = icp.GetOutputPort("memory").Eval(c_icp)
+            kind = icp.GetOutputPort("result").Eval(c_icp).pass_kind
             obs.GetInputPort("point_cloud_W").FixValue(c_obs, icp.GetOutputPort("object_cloud_W").Eval(c_icp))
             obs.GetInputPort("cloud_neighbourhood").FixValue(
                 c_obs, icp.GetOutputPort("object_cloud_neighbourhood").Eval(c_icp))
@@ -181,7 +196,8 @@ def replay(scenario, frames, repeats: int = 1):
             t5 = time.perf_counter()
             for k, a, b in zip(STAGES, (t0, t1, t2, t3a, t3, t4), (t1, t2, t3a, t3, t4, t5)):
                 times[k].append(1e3 * (b - a))
-    return times, s.cell.model_mesh.num_nodes
+            kinds.append(kind)
+    return times, s.cell.model_mesh.num_nodes, kinds
 
 
 def main():
@@ -230,6 +246,9 @@ def main():
                 print(f"threads {threads}  nodes {row['nodes']:5d}  total {row['total_ms_median']:7.1f} ms "
                       f"(runs {lo:.1f}-{hi:.1f}, p95 {row['total_ms_p95']:7.1f}, {row['samples']} samples)  "
                       + "  ".join(f"{k} {st[k]:6.1f}" for k in STAGES), flush=True)
+                print("    by the correction's pass: " + ", ".join(
+                    f"{k} {v['median']:.1f} ms ({v['samples']})" for k, v in row["total_ms_by_kind"].items()),
+                    flush=True)
     finally:
         if busy:
             busy.terminate()
@@ -254,6 +273,14 @@ def _combine(runs: list) -> dict:
     row["samples"] = sum(r["samples"] for r in runs)
     row["stages_ms_median"] = {k: float(np.median([r["stages_ms_median"][k] for r in runs])) for k in STAGES}
     row["stages_ms_p95"] = {k: max(r["stages_ms_p95"][k] for r in runs) for k in STAGES}
+    # every sample of every run with its correction pass: the total's median by kind (a frame where the fit
+    # fires pays its passes; where the camera agrees, "not fired", only the fixed part)
+    row["total_ms"] = [v for r in runs for v in r["total_ms"]]
+    row["pass_kinds"] = [k for r in runs for k in r["pass_kinds"]]
+    by = {}
+    for v, k in zip(row["total_ms"], row["pass_kinds"]):
+        by.setdefault(k, []).append(v)
+    row["total_ms_by_kind"] = {k: {"samples": len(v), "median": float(np.median(v))} for k, v in sorted(by.items())}
     return row
 
 
@@ -268,9 +295,10 @@ def worker(args):
     text = ("{camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}, model_mesh: {target_nodes: %d}}" % n)
     sc = load_scenario(HERE.parent / "diagrams" / "shaping.yaml", "sponge_bend_z", text)
     frames = record(sc, args.frames)
-    times, nodes = replay(sc, frames, args.repeats)
+    times, nodes, kinds = replay(sc, frames, args.repeats)
     total = np.sum([times[k] for k in STAGES], axis=0)
     row = {"nodes": nodes, "frames": len(frames), "samples": int(len(total)), "total_ms_median": float(np.median(total)),
+           "total_ms": [float(v) for v in total], "pass_kinds": kinds,
            "total_ms_p95": float(np.percentile(total, 95)),
            "stages_ms_median": {k: float(np.median(v)) for k, v in times.items()},
            "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in times.items()}}
