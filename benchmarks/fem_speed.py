@@ -12,6 +12,12 @@ deformable simulation (shaping.sim.validation) is run from rest to the same
 Fig. 4 equilibrium: its wall time against our cold solve is the ratio, and
 the largest node deviation between the two is printed too.
 
+At the last control step's solution, the preconditioner's parts are timed
+as the solve and the fit use them (medians): a tangent factor (the warped
+stiffness assembled and factorised by CHOLMOD), one solve with it, and a
+block of 24 right-hand sides (a fit's loads design; CVXOPT solves a block
+one column at a time).
+
     python benchmarks/fem_speed.py [--nodes 100 374 579 1000 2000 5000]
 
 Prints a table and writes benchmarks/results/fem_speed.json.
@@ -85,7 +91,26 @@ def main() -> None:
             x, info = fem.solve(fixed, targets(X), x0=x)
             times.append(time.perf_counter() - t0)
             its.append(info.iterations)
+        state, _ = fem._element_state(x.ravel())
+        fixed_dofs = (3 * np.sort(fixed)[:, None] + np.arange(3)).ravel()
+        factor_ms, lu = [], None
+        for _ in range(5):
+            t0 = time.perf_counter()
+            lu = fem._tangent_factor(state[0], fixed_dofs, at=x)
+            factor_ms.append(1e3 * (time.perf_counter() - t0))
+        b = np.random.default_rng(0).standard_normal((lu.n, 24))
+        one_ms, block_ms = [], []
+        for _ in range(20):
+            t0 = time.perf_counter()
+            lu.solve(b[:, 0])
+            one_ms.append(1e3 * (time.perf_counter() - t0))
+        for _ in range(5):
+            t0 = time.perf_counter()
+            lu.solve(b)
+            block_ms.append(1e3 * (time.perf_counter() - t0))
         rows.append({"target_nodes": n, "nodes": m.num_nodes, "tets": m.num_tets, "setup_s": setup,
+                     "factor_ms_median": float(np.median(factor_ms)), "factor_solve_ms_median": float(np.median(one_ms)),
+                     "factor_solve_24_ms_median": float(np.median(block_ms)),
                      "cold_fig4_s": cold, "step_ms_median": 1e3 * float(np.median(times)),
                      "step_ms_p95": 1e3 * float(np.percentile(times, 95)),
                      "step_iterations_median": float(np.median(its)), "drake": drake,
@@ -94,13 +119,14 @@ def main() -> None:
     t = np.array([r["step_ms_median"] for r in rows])
     slope = float(np.polyfit(np.log(n), np.log(t), 1)[0]) if len(n) > 1 else None
     print(f"{'nodes':>6} {'tets':>6} {'setup s':>8} {'cold s':>7} {'step ms':>8} {'p95 ms':>7} {'iters':>5} "
-          f"{'drake s':>8} {'ratio':>7} {'dev mm':>7}")
+          f"{'factor':>7} {'solve':>6} {'24 rhs':>7} {'drake s':>8} {'ratio':>7} {'dev mm':>7}")
     for r in rows:
         d = r["drake"]
         tail = (f"{d['wall_s']:8.2f} {r['drake_over_ours']:7.0f} {1e3 * d['max_deviation_m']:7.3f}" if d
                 else f"{'-':>8} {'-':>7} {'-':>7}")
         print(f"{r['nodes']:6d} {r['tets']:6d} {r['setup_s']:8.3f} {r['cold_fig4_s']:7.3f} {r['step_ms_median']:8.1f} "
-              f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f} {tail}")
+              f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f} {r['factor_ms_median']:7.1f} "
+              f"{r['factor_solve_ms_median']:6.2f} {r['factor_solve_24_ms_median']:7.2f} {tail}")
     if slope is not None:
         print(f"control-step time grows as n^{slope:.2f}")
     out = Path(args.out)
