@@ -1,7 +1,5 @@
 """The controller's quasi-static corotated FEM (pure functions)."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -424,21 +422,12 @@ def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
     (24 load and offset columns, then nu's) load nothing more: no control
     step pays numba's load (30 ms for the block product, in a fit's first
     loads pass) or, with a cold cache, its compile."""
-    import subprocess
-    import sys
+    from compiled_loads import assert_warm_up_loads_all
 
-    code = (
-        "import numpy as np, numba\n"
+    assert_warm_up_loads_all(
+        "shaping.controller._fem_kernels",
+        "from shaping.controller import fem\nfem.warm_up()",
         "from shaping.cell import objects\n"
-        "from shaping.controller import fem, _fem_kernels as k\n"
-        "loops = {n: f for n, f in vars(k).items() if isinstance(f, numba.core.registry.CPUDispatcher)}\n"
-        "assert not any(f.signatures for f in loops.values())\n"
-        "fem.warm_up()\n"
-        "called = ('element_state', 'warped_stiffness', 'hessian_vector', '_hessian_columns', '_hessian_block',"
-        " 'lame_forces', 'any_inverted')\n"
-        "missing = [n for n in called if not loops[n].signatures]\n"
-        "assert not missing, missing\n"
-        "loaded = {n: len(f.signatures) for n, f in loops.items()}\n"
         "m = objects.make_object_mesh('sponge', target_nodes=135)\n"
         "model = fem.CorotatedFem(m.nodes, m.tets, 2.5e6, 0.3)\n"
         "fixed = np.arange(6)\n"
@@ -447,13 +436,9 @@ def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
         "n3 = 3 * model.n\n"
         "model.sensitivities(x, fixed, np.random.default_rng(0).random((n3, 20)), np.ones((n3, 4)))\n"
         "model.sensitivities(x, fixed, None, np.ones((n3, 4)), material=True)\n"
-        "model.stress(x)\n"
-        "more = {n: len(f.signatures) - loaded[n] for n, f in loops.items() if len(f.signatures) != loaded[n]}\n"
-        "assert not more, more\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         cwd=str(Path(__file__).resolve().parent.parent))
-    assert out.returncode == 0, out.stderr[-2000:]
+        "model.stress(x)",
+        must_load=("element_state", "warped_stiffness", "hessian_vector", "_hessian_columns", "_hessian_block",
+                   "lame_forces", "any_inverted"))
 
 
 def test_the_inversion_check_is_the_signed_volumes_test(sponge):

@@ -161,24 +161,13 @@ def test_warm_up_loads_what_a_frame_asks_writable_or_frozen():
     numba specialises apart) and the observed error's coverage. Before the
     frozen points were warmed, a noodle's first fitted pass compiled the
     read-only variants (1.8 s with a cold cache, Python 3.11)."""
-    import subprocess
-    import sys
-    from pathlib import Path
+    from compiled_loads import assert_warm_up_loads_all
 
-    code = (
-        "import numpy as np, numba\n"
-        "from shaping.controller import knn\n"
-        "loops = {n: f for n, f in vars(knn).items() if isinstance(f, numba.core.registry.CPUDispatcher)}\n"
-        "knn.warm_up()\n"
-        "loaded = {n: len(f.signatures) for n, f in loops.items()}\n"
+    assert_warm_up_loads_all(
+        "shaping.controller.knn", "mod.warm_up()",
         "rng = np.random.default_rng(3)\n"
         "samples, cloud = rng.random((2000, 3)), rng.random((700, 3))\n"
-        "nearest, d = knn.knn(samples, cloud, 1, max_distance=0.05)\n"
-        "hood = knn.CloudNeighbourhood(cloud, 16)\n"
-        "hood.index.any_within(samples[:300], 0.01)\n"
-        "more = {n: len(f.signatures) - loaded[n] for n, f in loops.items() if len(f.signatures) != loaded[n]}\n"
-        "assert not more, more\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         cwd=str(Path(__file__).resolve().parent.parent))
-    assert out.returncode == 0, out.stderr[-2000:]
+        "nearest, d = mod.knn(samples, cloud, 1, max_distance=0.05)\n"
+        "hood = mod.CloudNeighbourhood(cloud, 16)\n"
+        "hood.index.any_within(samples[:300], 0.01)",
+        must_load=("_query", "_any_within", "_maybe_within"))
