@@ -93,23 +93,40 @@ def test_exit_status_and_report_path_are_checked_first(tmp_path):
 def test_ctrl_c_holds_and_keeps_the_report(tmp_path, signum):
     """Ctrl-C, or a process manager's SIGTERM, mid-run: the report of what
     ran is kept, even when the process was started with SIGINT ignored (a
-    background job of a non-interactive shell)."""
+    background job of a non-interactive shell). The signal comes once the
+    run has printed its second iteration (mid-run, however long the build
+    took: a fixed 12 s wait had assumed the build of a loaded machine)."""
     import signal
-    import time
+    import threading
 
     report = tmp_path / "r.json"
-    p = subprocess.Popen([sys.executable, str(ROOT / "run_diagram.py"), "--no-meshcat", "--report", str(report),
-                          "--camera_png", "", "--realtime_rate", "0.2",
-                          # a target it cannot meet and no stall stop: the signal comes mid-run however fast
-                          # the controller is
-                          "--scenario_text", "{controller: {error_threshold: 0.001, stall_iterations: 0}}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    time.sleep(12.0)  # built (a few seconds), then running at a fifth of real time: mid-run
-    assert p.poll() is None
-    p.send_signal(getattr(signal, signum))
-    out, err = p.communicate(timeout=120)
-    assert p.returncode == 0, err
+    with open(tmp_path / "stderr.txt", "w") as err_file:
+        p = subprocess.Popen([sys.executable, str(ROOT / "run_diagram.py"), "--no-meshcat", "--report", str(report),
+                              "--camera_png", "", "--realtime_rate", "0.2",
+                              # a target it cannot meet and no stall stop: the signal comes mid-run however fast
+                              # the controller is
+                              "--scenario_text", "{controller: {error_threshold: 0.001, stall_iterations: 0}}"],
+                             stdout=subprocess.PIPE, stderr=err_file, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        mid_run = threading.Event()
+
+        def read():
+            for line in p.stdout:
+                if line.split()[:2] == ["iteration", "1"]:
+                    mid_run.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            assert mid_run.wait(300), "the run printed no second iteration within 300 s"
+            assert p.poll() is None
+            p.send_signal(getattr(signal, signum))
+            assert p.wait(timeout=120) == 0, (tmp_path / "stderr.txt").read_text()[-3000:]
+        finally:
+            if p.poll() is None:
+                p.kill()
+        reader.join(timeout=30)
+    err = (tmp_path / "stderr.txt").read_text()
     assert "Traceback" not in err
     data = json.loads(report.read_text())
     assert data["stop_reason"] == "interrupted" and not data["success"]
