@@ -42,8 +42,8 @@ fire).
 Each replay runs the measurements in their order from the run's start, the
 first with no memory, as the loop's first is (until 2026-12 the second
 replay's first frame met the memory of the first replay's last, a pose
-jump no run makes, and fired the fit: three fired samples of 8 where a run
-has two).
+jump no run makes, and fired the fit: three fired samples of 8, where the
+run's 4 measurements fire it once).
 """
 
 from __future__ import annotations
