@@ -157,10 +157,11 @@ def test_a_bounded_query_reports_nothing_beyond_its_distance():
 def test_warm_up_loads_what_a_frame_asks_writable_or_frozen():
     """After `warm_up` (the correction calls it when built) a frame's
     questions load nothing more: the correction's bounded nearest-sample
-    query, the neighbourhood of its judged points (frozen arrays, which
-    numba specialises apart) and the observed error's coverage. Before the
-    frozen points were warmed, a noodle's first fitted pass compiled the
-    read-only variants (1.8 s with a cold cache, Python 3.11)."""
+    query, the neighbourhood of its judged points (frozen arrays: numba
+    would specialise on them apart, so the entry points copy them) and the
+    observed error's coverage. Before that, a noodle's first fitted pass
+    compiled the read-only variants (1.8 s with a cold cache, Python
+    3.11)."""
     from compiled_loads import assert_warm_up_loads_all
 
     assert_warm_up_loads_all(

@@ -247,6 +247,17 @@ def _probe_spacing(points, probes, k):
     return np.median(out)
 
 
+def _points(a) -> np.ndarray:
+    """(n, 3) float64, C-contiguous and writable, as the compiled loops take
+    it. Numba specialises a loop on whether its arrays are writable, and
+    loads (or, with a cold cache, compiles) each variant at its first call:
+    a frozen array (`CloudNeighbourhood` freezes its points) is copied here
+    (36 kB for 1 500 points), so one variant serves every caller and
+    `warm_up` loads it."""
+    out = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 3)
+    return out if out.flags.writeable else out.copy()
+
+
 class Neighbours:
     """An exact k-NN index of a point set (a grid of cells, see the module
     doc), built once and asked many times."""
@@ -254,7 +265,7 @@ class Neighbours:
     def __init__(self, points: np.ndarray, k: int = 1):
         """`k`: the neighbours the index will mostly be asked for (it sizes
         the cells; any k is answered exactly)."""
-        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        pts = _points(points)
         if not np.isfinite(pts).all():
             raise ValueError("k-NN index: the points must be finite")
         self.n = len(pts)
@@ -281,7 +292,7 @@ class Neighbours:
         (index -1, distance inf): a question about points near the set, as
         the correction's outlier test is, need not search for the nearest
         of a point half a metre off."""
-        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        q = _points(queries)
         if not np.isfinite(q).all():
             raise ValueError("k-NN query: the query points must be finite")
         if not max_distance >= 0:
@@ -335,7 +346,7 @@ class Neighbours:
         """Whether each query has a point within `radius` (inclusive): the
         same answer as its nearest point's distance <= radius, without
         finding the nearest (a coverage's question)."""
-        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        q = _points(queries)
         if not np.isfinite(q).all() or not np.isfinite(radius) or radius < 0:
             raise ValueError("k-NN query: the query points and the radius must be finite (radius >= 0)")
         if (2.0 * radius / self._h + 2.0) ** 3 > _MAX_CELLS:  # a radius of many cells: the tree's
@@ -346,21 +357,16 @@ class Neighbours:
 
 
 def warm_up() -> None:
-    """Loads the compiled loops (numba's cache) on a few points: a system
-    that asks its first question in a control step calls this when it is
-    built, so that the step does not pay the load (20-40 ms, more on the
-    process's first compiled call; seconds where the cache is cold). Each
-    loop is specialised on whether its arrays are writable:
-    `CloudNeighbourhood` freezes its points, so both kinds are loaded, with
-    every question a frame asks (k-NN, bounded, coverage)."""
+    """Loads the compiled loops (numba's cache) on a few points, with every
+    question a frame asks (k-NN, bounded, coverage): a system that asks its
+    first question in a control step calls this when it is built, so that
+    the step does not pay the load (20-40 ms, more on the process's first
+    compiled call; seconds where the cache is cold)."""
     pts = np.random.default_rng(0).random((64, 3))
-    frozen = pts.copy()
-    frozen.flags.writeable = False
-    for p in (pts, frozen):
-        index = Neighbours(p, 4)
-        index.query(p, 4)
-        index.query(p, 1, max_distance=0.2)
-        index.any_within(p, 0.1)
+    index = Neighbours(pts, 4)
+    index.query(pts, 4)
+    index.query(pts, 1, max_distance=0.2)
+    index.any_within(pts, 0.1)
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int,
@@ -368,6 +374,8 @@ def knn(points: np.ndarray, queries: np.ndarray, k: int,
     """Indices (q, k) into `points` of each query's k nearest points, and
     their distances (q, k), nearest first (`Neighbours.query`)."""
     return Neighbours(points, k).query(queries, k, max_distance)
+
+
 class CloudNeighbourhood:
     """A cloud's points, their k-NN index and each point's k nearest points
     (itself included): made once a frame by the correction for the points
