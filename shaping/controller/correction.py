@@ -62,7 +62,6 @@ from shaping.controller.estimator import NO_MEMORY, ShapeCorrection, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.controller.knn import CloudNeighbourhood, knn
-from shaping.controller.fem import warm_up as fem_warm_up
 from shaping.controller.knn import warm_up as knn_warm_up
 from shaping.cell.mesh import ObjectMesh
 from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
@@ -452,8 +451,9 @@ class CloudCorrection(LeafSystem):
         self._prediction_corrected = prediction_corrected
         self.sampler = sampler or SurfaceSampler(mesh, params.surface_spacing)
         self.fitter = CloudFit(mesh, holding, self.sampler, nu_reference, params.fit)
-        knn_warm_up()  # the k-NN's and the FEM's compiled loops loaded now, not in the first measurement
-        fem_warm_up()
+        # the k-NN's compiled loops loaded now, not in the first measurement (the FEM's: by the estimator,
+        # whose models `fem_for` gives)
+        knn_warm_up()
         n = mesh.num_nodes
         self._x = self.DeclareVectorInputPort("tet_positions", 3 * n)
         self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]

@@ -17,8 +17,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from shaping.cell.config import MaterialConfig
-from shaping.controller.fem import CorotatedFem, FemError
-from shaping.controller.fem import warm_up as fem_warm_up
+from shaping.controller.fem import CorotatedFem, FemError, warm_up as fem_warm_up
 from shaping.cell.grasp import Grasp, forward_kinematics, holding_nodes, holding_targets
 from shaping.cell.poses import SIDES
 from shaping.cell.mesh import ObjectMesh
@@ -259,7 +258,7 @@ class FemShapeEstimator(LeafSystem):
         self.gravity = gravity
         self.fem = CorotatedFem(mesh.nodes, mesh.tets, material.youngs_modulus, material.poissons_ratio,
                                 material.mass_density, gravity=[0, 0, -9.81] if gravity else None)
-        fem_warm_up()  # the solve's compiled loops loaded now, not in the first control step
+        fem_warm_up()  # the solve's and the fit's compiled loops loaded now, not in the first control step
         # FEM models of other materials (a correction's identified one), by
         # material: a cache of what does not change, each with its own LUs
         self._fems = {(material.youngs_modulus, material.poissons_ratio): self.fem}

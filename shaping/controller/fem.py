@@ -139,8 +139,9 @@ _WARMED = False
 
 def warm_up() -> None:
     """Loads every compiled element loop (numba's cache) once a process, on
-    a model of two tets: the solve's, the sensitivities' per-column and
-    block Hessian products, the Lame forces, the warped stiffness. A system
+    a model of two tets: the solve's (element state, warped stiffness,
+    Hessian product, inversion check), the sensitivities' per-column and
+    block Hessian products and the Lame forces. A system
     that solves or fits inside a control step calls this when it is built:
     measured on the Table 4 noodle 2 (Python 3.12, one thread), a fit's
     first loads pass paid 30 ms to load the block product and 4.5 ms the
@@ -157,8 +158,6 @@ def warm_up() -> None:
     n3 = 3 * fem.n
     # more columns than COLUMN_KERNEL_MAX (the block product) and fewer (the per-column one)
     fem.sensitivities(x, fixed, np.ones((n3, _k.COLUMN_KERNEL_MAX + 1)), np.ones((n3, 1)), material=True)
-    fem.stress(x)
-    _k.any_inverted(x, fem.tets)
 
 
 class CholmodPattern:
