@@ -100,13 +100,11 @@ def _gripper_hull(grip: np.ndarray) -> np.ndarray | None:
     the whole set (10 000 pixels) the hull took 0.65 ms of a frame, of the
     ends (170) 0.06 with the rows' scan."""
     rows = np.flatnonzero(grip.any(axis=1))
-    if len(rows) == 0:
-        return None
     sub = grip[rows]
-    left = sub.argmax(axis=1)
-    right = sub.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)
     if int(np.count_nonzero(sub)) < 10:
         return None
+    left = sub.argmax(axis=1)
+    right = sub.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)
     ends = np.empty((2 * len(rows), 1, 2), np.int32)  # OpenCV's (x, y) points
     ends[0::2, 0, 0], ends[1::2, 0, 0] = left, right
     ends[0::2, 0, 1] = ends[1::2, 0, 1] = rows
