@@ -191,13 +191,17 @@ def test_kept_corrections_are_tried_first_and_dropped_when_wrong(model):
     assert not straight.memory_used and straight.corrected is x0
 
 
-def test_the_report_icp_runs_where_the_cloud_disagrees_and_is_carried_where_it_agrees(model, monkeypatch):
-    """The least-squares correction's ICP is only reported (X_MC): it runs
-    on a run's first pass and where the cloud disagrees with the model (the
-    fit fires: a camera moved by 8 mm shows as 8 mm), and where the cloud
-    agrees with the model to within its noise the last measured transform
-    is carried in the fit's state, no alignment made. With the error taken
-    in the cloud's frame (`use_transform`) it runs on every pass."""
+def test_the_report_icp_is_taken_where_the_cloud_disagrees_and_measured_when_read(model, monkeypatch):
+    """The least-squares correction's ICP is only reported (X_MC): it is
+    taken on a run's first pass and where the cloud disagrees with the
+    model (the fit fires: a camera moved by 8 mm shows as 8 mm), and where
+    the cloud agrees with the model to within its noise the last one is
+    carried in the fit's state. Taken, it is not measured in the pass: its
+    alignment runs when X_MC is read (the report, after the run), once,
+    and gives what measuring it in the pass gave. With the error taken in
+    the cloud's frame (`use_transform`) the servo needs it in the frame: it
+    is measured in every pass."""
+    from shaping.cell import registration
     from shaping.controller import correction as correction_module
     from shaping.controller.cloud_fit import CloudFit
 
@@ -205,8 +209,8 @@ def test_the_report_icp_runs_where_the_cloud_disagrees_and_is_carried_where_it_a
     bent = apply_pose_step(X0, np.r_[0, -0.01, 0, 0, 0, np.radians(15), 0, 0.01, 0, 0, 0, -np.radians(15)])
     x0, _ = est.predict(bent)
     calls = []
-    real = correction_module.robust_align
-    monkeypatch.setattr(correction_module, "robust_align", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = registration.robust_align
+    monkeypatch.setattr(registration, "robust_align", lambda *a, **k: calls.append(a) or real(*a, **k))
     fitter = CloudFit(st.model_mesh, est.holding, sampler, 0.3)
 
     def correct(cloud, state, p=CorrectionParams()):
@@ -215,15 +219,52 @@ def test_the_report_icp_runs_where_the_cloud_disagrees_and_is_carried_where_it_a
 
     cloud = _seen_cloud(st, sampler, x0, noise=0.0005, seed=3)
     first = correct(cloud, None)
-    assert len(calls) == 1 and first.fit_passes == () and first.memory.icp is not None
+    assert first.fit_passes == () and first.memory.icp is first.icp and not first.icp.measured and not calls
+    X_first = first.X_MC  # read: measured now, once
+    assert len(calls) == 1 and first.icp.measured and first.X_MC.IsExactlyEqualTo(X_first) and len(calls) == 1
+    # what the pass would have measured: the same alignment of the same inputs
+    few, targets, normals, align = calls[0]
+    T_now, _, _ = real(few, targets, normals, align, evaluate=False)
+    np.testing.assert_array_equal(first.icp.matrix(), T_now)
+    assert len(few) == CorrectionParams().report_icp_points and align.icp_iterations == CorrectionParams().report_icp_iterations
     again = correct(cloud, first.memory)  # the cloud agrees: nothing to align
-    assert len(calls) == 1 and again.X_MC.IsExactlyEqualTo(first.X_MC)
-    np.testing.assert_array_equal(again.memory.icp, first.memory.icp)
+    assert again.icp is first.icp and again.X_MC.IsExactlyEqualTo(X_first) and len(calls) == 1
     moved = correct(cloud + [0.008, 0.0, 0.0], again.memory)  # the camera moved 8 mm along x
-    assert len(calls) == 2 and moved.fit_passes
-    assert abs(np.linalg.norm(moved.X_MC.translation()) - 0.008) < 0.002
-    correct(cloud, first.memory, CorrectionParams(use_transform=True))  # the servo's error needs it: measured
-    assert len(calls) == 3
+    assert moved.fit_passes and not moved.icp.measured and len(calls) == 1
+    assert abs(np.linalg.norm(moved.X_MC.translation()) - 0.008) < 0.002 and len(calls) == 2
+    framed = correct(cloud, first.memory, CorrectionParams(use_transform=True))  # the servo's error needs it
+    assert framed.icp.measured and len(calls) == 3
+
+
+def test_an_icp_measurement_is_a_value():
+    """An IcpMeasurement copies as itself (Drake copies the abstract values
+    it holds), pickles measured, says which of its two forms it was given
+    wrongly, and hands each reader a transform of its own."""
+    import copy
+    import pickle
+
+    from shaping.cell.registration import AlignParams, IcpMeasurement
+
+    rng = np.random.default_rng(0)
+    targets = rng.random((400, 3)) * [0.2, 0.1, 0.0]
+    normals = np.tile([0.0, 0.0, 1.0], (400, 1))
+    cloud = targets[:200] + [0.0, 0.0, 0.002]
+    m = IcpMeasurement(inputs=(cloud, targets, normals, AlignParams(0.005, 0.02, 30, 0.03, 10.0, "point_to_plane")))
+    assert copy.deepcopy(m) is m and not m.measured
+    back = pickle.loads(pickle.dumps(m))
+    assert m.measured and back.measured
+    np.testing.assert_array_equal(back.matrix(), m.matrix())
+    assert abs(m.matrix()[2, 3] + 0.002) < 2e-4  # the cloud 2 mm above the plane comes down to it
+    with pytest.raises(ValueError):
+        m.matrix()[0, 0] = 2.0  # read-only
+    X = m.transform()
+    X.set_translation([1.0, 2.0, 3.0])
+    assert not m.transform().IsExactlyEqualTo(X)
+    assert IcpMeasurement.identity().transform().IsExactlyEqualTo(RigidTransform())
+    with pytest.raises(ValueError, match="one of them"):
+        IcpMeasurement()
+    with pytest.raises(ValueError, match="one of them"):
+        IcpMeasurement(np.eye(4), inputs=(cloud, targets, normals, None))
 
 
 def test_a_fresh_fit_does_not_solve_the_model_again(model):

@@ -13,6 +13,7 @@ import dataclasses
 
 import numpy as np
 import open3d as o3d
+from pydrake.math import RigidTransform, RotationMatrix
 
 from shaping.cell import _kernels
 from shaping.cell.mesh import ObjectMesh
@@ -141,3 +142,74 @@ def smoothed_rms(values: np.ndarray, neighbours: np.ndarray) -> float:
     (indices (k_points, k)): zero-mean noise falls by about sqrt(k), a
     smooth shape error stays."""
     return float(np.sqrt(np.mean(np.asarray(values)[neighbours].mean(axis=1) ** 2)))
+
+
+def rigid_transform(T: np.ndarray) -> RigidTransform:
+    """A 4x4 transform (ICP's) as a RigidTransform, its rotation
+    re-orthonormalised (ICP's is orthonormal to rounding only)."""
+    U, _, Vt = np.linalg.svd(np.asarray(T, float)[:3, :3])
+    return RigidTransform(RotationMatrix(U @ Vt), np.asarray(T, float)[:3, 3])
+
+
+class IcpMeasurement:
+    """An ICP transform cloud -> model (4x4, eq. 10's T_i) measured when it
+    is first read, not when it is asked for (`robust_align` then).
+
+    The least-squares correction's ICP is only reported (`use_transform`
+    off: a moved camera shows in it; nothing in the loop acts on it), so
+    its pass keeps the inputs (at most `report_icp_points` cloud points and
+    about `report_icp_targets` surface samples, copies) and the transform
+    is computed on the first `matrix()`: by the servo in the frame only
+    where it takes its error in the cloud's frame, and otherwise by the
+    report after the run. That took it off the measurement's path: 2-8 ms
+    of every pass where the fit fired (the point-to-plane ICP falls back to
+    point-to-point on a rod, whose slide and twist it cannot see). The same
+    inputs give the same transform whenever it is computed. Once computed
+    the inputs are dropped. Immutable to its readers: copies are the same
+    object (Drake copies the abstract values it holds)."""
+
+    __slots__ = ("_inputs", "_T", "_X")
+
+    def __init__(self, T: np.ndarray | None = None, inputs: tuple | None = None):
+        """`T` (4x4) where it is known; else `inputs` = (cloud points,
+        surface samples, their normals, AlignParams) for `robust_align`."""
+        if (T is None) == (inputs is None):
+            raise ValueError("IcpMeasurement: a transform or the inputs to measure it, one of them")
+        self._T = None if T is None else np.array(T, float)
+        self._inputs, self._X = inputs, None
+
+    @staticmethod
+    def of(X: RigidTransform) -> "IcpMeasurement":
+        """A transform already measured (the paper's correction, which uses it)."""
+        out = IcpMeasurement(X.GetAsMatrix4())
+        out._X = X
+        return out
+
+    @staticmethod
+    def identity() -> "IcpMeasurement":
+        return IcpMeasurement.of(RigidTransform())
+
+    @property
+    def measured(self) -> bool:
+        """Whether the transform has been computed (instrumentation, tests)."""
+        return self._T is not None
+
+    def matrix(self) -> np.ndarray:
+        """The transform (4x4, read-only), measured now if it was not yet."""
+        if self._T is None:
+            cloud, targets, normals, align = self._inputs
+            self._T, _, _ = robust_align(cloud, targets, normals, align, evaluate=False)
+            self._inputs = None
+        self._T.flags.writeable = False
+        return self._T
+
+    def transform(self) -> RigidTransform:
+        if self._X is None:
+            self._X = rigid_transform(self.matrix())
+        return RigidTransform(self._X)  # the caller's own
+
+    def __deepcopy__(self, memo) -> "IcpMeasurement":
+        return self
+
+    def __reduce__(self):  # pickled measured
+        return IcpMeasurement, (np.array(self.matrix()),)

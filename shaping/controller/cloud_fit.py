@@ -108,9 +108,9 @@ class FitState(ShapeMemory):
     nu_estimate: float
     nu_model: float
     x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
-    # the report's ICP transform cloud -> model (4x4) where it was last measured (the correction measures it
-    # where the cloud disagrees with the model, and carries it where the cloud agrees)
-    icp: np.ndarray | None = None
+    # the report's ICP transform cloud -> model where it was last taken (a correction.IcpMeasurement: the
+    # correction takes it where the cloud disagrees with the model, and carries it where the cloud agrees)
+    icp: object | None = None
 
     @property
     def empty(self) -> bool:

@@ -16,9 +16,11 @@ the grippers' axis (eq. 12), by the gap, through the FEM; when the slice
 meets a gripper's holding nodes, that gripper's holding nodes move instead
 (Fig. 19). This repeats until the fitness passes or `max_corrections`.
 
-By default (`use_transform` false) the ICP transform is computed and
-reported (the report's `icp_translation_m` / `icp_rotation_deg`: a camera
-that has moved shows there) but not applied: the camera is calibrated and the grippers are
+By default (`use_transform` false) the ICP transform is reported (the
+report's `icp_translation_m` / `icp_rotation_deg`: a camera that has moved
+shows there) but not applied, and in the least-squares mode it is measured
+when the report reads it, after the run, not in the frame
+(`IcpMeasurement`): the camera is calibrated and the grippers are
 measured, so the fitness and the corrections compare the model with the
 cloud where the camera put it. An ICP alignment can hide a deformation as
 a rigid motion (a 1.5 cm error at one end became a 2.3 cm slide along the
@@ -64,7 +66,8 @@ from shaping.cell.poses import SIDES
 from shaping.controller.knn import CloudNeighbourhood, knn
 from shaping.controller.knn import warm_up as knn_warm_up
 from shaping.cell.mesh import ObjectMesh
-from shaping.cell.registration import SURFACE_SPACING, AlignParams, SurfaceSampler, open3d_cloud, fitness, robust_align
+from shaping.cell.registration import (SURFACE_SPACING, AlignParams, IcpMeasurement, SurfaceSampler, open3d_cloud,
+                                      fitness, rigid_transform, robust_align)
 from shaping.cell.signals import VisionStatus, ShapeQuality
 
 STATUS = tuple(VisionStatus)  # the statuses, in a fixed order (benchmark tables)
@@ -130,7 +133,7 @@ class CorrectionMemory(ShapeMemory):
 @dataclasses.dataclass
 class CorrectionResult:
     corrected: np.ndarray  # (n, 3) tet node positions
-    X_MC: RigidTransform  # ICP transform T: cloud -> model (eq. 10's T_i)
+    icp: IcpMeasurement  # the ICP transform T: cloud -> model (eq. 10's T_i), measured when read
     fitness: float  # after the last correction
     initial_fitness: float
     corrections: int
@@ -153,6 +156,11 @@ class CorrectionResult:
     fit_design: tuple | None = None  # the fit's last sensitivities near `corrected` (likewise)
     model_rebuilt: bool = False  # ... and whether it built the FEM model of a new material (a refactorisation)
     fit_passes: tuple = ()  # the least-squares fit's linearised passes ("material", "loads"; none: not fired)
+
+    @property
+    def X_MC(self) -> RigidTransform:
+        """The ICP transform cloud -> model (reading it measures it, once)."""
+        return self.icp.transform()
 
     @property
     def pass_kind(self) -> str:
@@ -197,14 +205,14 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
     if the cloud agrees better without them."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
+        return CorrectionResult(x_pred, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
     # The grippers are measured, so the object is near the model: a point far
     # from it is something else (a surface of the object's colour behind it).
     d = np.asarray(open3d_cloud(cloud).compute_point_cloud_distance(open3d_cloud(pts)))
     cloud = cloud[d <= p.outlier_distance]
     if len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
+        return CorrectionResult(x_pred, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
     T, fit, rejected = robust_align(cloud, pts, nrm, p.align)
     X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
     if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
@@ -268,7 +276,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
     else:
         status = VisionStatus.CORRECTED if fit >= p.fitness_threshold else VisionStatus.MAX_CORRECTIONS
     changed = n_corr > 0 or used
-    return CorrectionResult(x if changed else x_pred, X_MC, fit, first, n_corr, status, corr, rejected and p.use_transform,
+    return CorrectionResult(x if changed else x_pred, IcpMeasurement.of(X_MC), fit, first, n_corr, status, corr, rejected and p.use_transform,
                      CorrectionMemory.of(corr, x_pred) if changed else CorrectionMemory(), used, cloud=cloud)
 
 
@@ -284,7 +292,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     already (the estimator reads it too): no re-solve here."""
     none = ShapeCorrection()
     if cloud is None or len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
+        return CorrectionResult(x_pred, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
     if len(cloud) > p.max_cloud_points:  # every later step costs with the points: a fixed random subset
         cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_cloud_points, replace=False)]
     pts, nrm = sampler.points_normals(mesh.visual_positions(x_pred))
@@ -293,7 +301,7 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     keep = d <= p.outlier_distance
     cloud, nearest, d_kept = cloud[keep], nearest[keep], d[keep]
     if len(cloud) < p.min_points:
-        return CorrectionResult(x_pred, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
+        return CorrectionResult(x_pred, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none, memory=state or NO_MEMORY)
     # the points the fit judges (a fixed subset of the kept ones) and their neighbourhood, made once: the fit's
     # noise and mismatch test, its sigma_e read and the observed error all judge these points (the result's
     # `cloud`), the observed error with the same neighbours (it had searched its own subset's, 3-4 ms a frame)
@@ -301,16 +309,19 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     judged, nearest_j, d_j = (cloud, nearest, d_kept) if sel is None else (cloud[sel], nearest[sel], d_kept[sel])
     hood = CloudNeighbourhood(judged, min(fitter.params.neighbours, len(judged)))
 
-    def report_icp() -> np.ndarray:
-        """The report's ICP transform cloud -> model (4x4), against the predicted surface."""
+    def report_icp() -> IcpMeasurement:
+        """The report's ICP transform cloud -> model, against the predicted surface: measured when read
+        (`IcpMeasurement`; in the frame where the servo takes its error in the cloud's frame)."""
         few = cloud if len(cloud) <= p.report_icp_points else \
             cloud[np.random.default_rng(1).choice(len(cloud), p.report_icp_points, replace=False)]
-        # the target's KD-tree is built on every call: a foam's 15 700 samples cost 4 ms a pass, every
+        # the target's KD-tree is built on every measurement: a foam's 15 700 samples cost 4 ms, every
         # fourth of them a quarter of that, for a transform that is only reported
         every = max(1, -(-len(pts) // p.report_icp_targets))
-        T, _, _ = robust_align(few, pts[::every], nrm[::every],
-                               dataclasses.replace(p.align, icp_iterations=p.report_icp_iterations), evaluate=False)
-        return T
+        icp = IcpMeasurement(inputs=(np.array(few), np.array(pts[::every]), np.array(nrm[::every]),
+                                     dataclasses.replace(p.align, icp_iterations=p.report_icp_iterations)))
+        if p.use_transform:  # the servo's error is taken in the cloud's frame: it reads it in this frame
+            icp.matrix()
+        return icp
 
     # the fitness (eq. 10) from the distances just found: Open3D's evaluate_registration counts the same
     # nearest-sample distances within fitness_distance
@@ -337,25 +348,24 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
         res = fitter.fit(x, judged, X_WG, state, fem_for, predict,
                          surface=(pts, nrm, nearest_j, d_j) if x is x_pred else None, neighbourhood=hood)
     except FemError:
-        T = report_icp()
-        return CorrectionResult(x, _transform(T), first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(),
-                         memory=dataclasses.replace(state, icp=T), memory_used=used, nu_estimate=state.nu_estimate,
+        icp = report_icp()
+        return CorrectionResult(x, icp, first, first, 0, VisionStatus.CORRECTION_FAILED, state.correction(),
+                         memory=dataclasses.replace(state, icp=icp), memory_used=used, nu_estimate=state.nu_estimate,
                          cloud=judged, neighbourhood=hood)
-    # The report's ICP is measured where the cloud disagrees with the model (the fit fired, or the model
-    # cannot explain it), on a run's first pass, and on every pass where the servo's error is taken in the
-    # cloud's frame (`use_transform`); where the cloud agrees with the model to within its noise (the fit
-    # did not fire) a camera cannot have moved by more than that, and the last measured transform is
-    # carried (1.6-2.2 ms a pass at 1000 points, off the hot path of the passes that need nothing else)
+    # The report's ICP is taken (its inputs: it is measured when read) where the cloud disagrees with the
+    # model (the fit fired, or the model cannot explain it), on a run's first pass, and on every pass where
+    # the servo's error is taken in the cloud's frame (`use_transform`); where the cloud agrees with the
+    # model to within its noise (the fit did not fire) a camera cannot have moved by more than that, and
+    # the last one is carried
     if res.fired or not res.explained or state.icp is None or p.use_transform:
-        T = report_icp()
+        icp = report_icp()
     else:
-        T = state.icp
-    X_MC = _transform(T)
+        icp = state.icp
     if not res.explained:
         # the model cannot explain what the camera sees: its corrections are not
         # trusted; the loop goes on with the plain model (and the observed error)
-        restart = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=T)
-        return CorrectionResult(x_pred if not prediction_corrected else x, X_MC, first, first, 0, VisionStatus.FIT_REJECTED,
+        restart = dataclasses.replace(FitState.initial(p.fit.stations, fitter.nu_reference), icp=icp)
+        return CorrectionResult(x_pred if not prediction_corrected else x, icp, first, first, 0, VisionStatus.FIT_REJECTED,
                          ShapeCorrection(), memory=restart, memory_used=False, nu_estimate=float("nan"),
                          residual_rms=res.residual_rms_before, cloud=judged, neighbourhood=hood, explained=False,
                          fit_passes=res.passes)
@@ -365,20 +375,15 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
     else:  # the fit's own last search at x (its subset of the points): no new search for a number to report
         fit_after = float(np.mean(res.nearest_distance <= p.fitness_distance))
     status = VisionStatus.FITTED if res.accepted else (VisionStatus.KEPT if used else VisionStatus.ALIGNED)
-    return CorrectionResult(x, X_MC, fit_after, first, int(res.accepted), status, res.state.correction(),
-                     memory=dataclasses.replace(res.state, icp=T),
+    return CorrectionResult(x, icp, fit_after, first, int(res.accepted), status, res.state.correction(),
+                     memory=dataclasses.replace(res.state, icp=icp),
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=judged,
                      neighbourhood=hood, explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
                      fit_at_x=res.at_x, fit_design=res.design, fit_passes=res.passes)
 
 
-def _transform(T: np.ndarray) -> RigidTransform:
-    return RigidTransform(_rotation(T), T[:3, 3])
-
-
 def _rotation(T: np.ndarray) -> RotationMatrix:
-    U, _, Vt = np.linalg.svd(T[:3, :3])  # re-orthonormalise what ICP returned
-    return RotationMatrix(U @ Vt)
+    return rigid_transform(T).rotation()
 
 
 class CloudCorrection(LeafSystem):
@@ -399,6 +404,7 @@ class CloudCorrection(LeafSystem):
         output_ports:
         - corrected_positions
         - X_MC
+        - icp
         - memory
         - quality
         - object_cloud_W
@@ -426,6 +432,9 @@ class CloudCorrection(LeafSystem):
     paper's, no cloud);
     `von_mises_element` the corrected model's stress.
     X_MC is the ICP transform from the cloud to the model (eq. 28's T_i);
+    `icp` the same as an ``IcpMeasurement``, measured when it is read
+    (reading X_MC measures it; the servo reads `icp`, and measures it in
+    the frame only where it takes its error in the cloud's frame);
     quality is a `shaping.cell.signals.ShapeQuality` (fitness, corrections, the
     VisionStatus, the nu estimate, the fit residual, and whether the corrected
     model explains the cloud to within the fit's max_unexplained, whichever
@@ -462,7 +471,7 @@ class CloudCorrection(LeafSystem):
         # the estimator's correction_applied: with prediction_corrected, 0 means the kept
         # correction could not be solved with and tet_positions is the plain prediction
         self._applied = self.DeclareVectorInputPort("correction_applied", 1)
-        blank = CorrectionResult(mesh.nodes, RigidTransform(), 0.0, 0.0, 0, VisionStatus.ALIGNED, ShapeCorrection())
+        blank = CorrectionResult(mesh.nodes, IcpMeasurement.identity(), 0.0, 0.0, 0, VisionStatus.ALIGNED, ShapeCorrection())
         self._result = self.DeclareCacheEntry(
             "correction_result", ValueProducer(allocate=lambda: AbstractValue.Make(blank), calc=self._calc),
             prerequisites_of_calc={self.all_input_ports_ticket()})
@@ -471,6 +480,9 @@ class CloudCorrection(LeafSystem):
                                      prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort("X_MC", lambda: AbstractValue.Make(RigidTransform()),
                                        lambda c, o: o.set_value(self._get(c).X_MC),
+                                       prerequisites_of_calc={self._result.ticket()})
+        self.DeclareAbstractOutputPort("icp", lambda: AbstractValue.Make(IcpMeasurement.identity()),
+                                       lambda c, o: o.set_value(self._get(c).icp),
                                        prerequisites_of_calc={self._result.ticket()})
         self.DeclareAbstractOutputPort("memory", lambda: AbstractValue.Make(NO_MEMORY),
                                        lambda c, o: o.set_value(self._get(c).memory),
@@ -542,7 +554,7 @@ class CloudCorrection(LeafSystem):
         t0 = time.perf_counter()
         built0 = self._models_built() if self._models_built else 0
         if not np.isfinite(x).all():  # no model shape: nothing to correct
-            value.set_value(CorrectionResult(x, RigidTransform(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD,
+            value.set_value(CorrectionResult(x, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD,
                                              ShapeCorrection()))
             return
         if self.params.correction == "least_squares":

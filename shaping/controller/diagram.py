@@ -216,7 +216,7 @@ def _AddVision(builder: DiagramBuilder, scenario: Scenario, cell: CellModel, est
     builder.Connect(estimator.GetOutputPort("tet_positions"), correction.GetInputPort("tet_positions"))
     for s in SIDES:
         builder.Connect(poses.GetOutputPort(f"X_WG_{s}"), correction.GetInputPort(f"X_WG_{s}"))
-    builder.Connect(correction.GetOutputPort("X_MC"), servo.GetInputPort("X_MC"))
+    builder.Connect(correction.GetOutputPort("icp"), servo.GetInputPort("icp"))
     builder.Connect(correction.GetOutputPort("quality"), servo.GetInputPort("shape_quality"))
     builder.Connect(correction.GetOutputPort("model_sigma"), servo.GetInputPort("model_sigma"))
     builder.Connect(correction.GetOutputPort("memory"), servo.GetInputPort("shape_memory"))

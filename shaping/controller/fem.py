@@ -346,7 +346,7 @@ class CorotatedFem:
         if not youngs_modulus > 0 or not -1 < poissons_ratio < 0.5:
             raise FemError("material needs E > 0 and -1 < nu < 0.5")
         other = object.__new__(CorotatedFem)
-        other.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_pre", "_sens_factor", "_last_stress")})
+        other.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_pre", "_sens_factor", "_last_stress", "_last_state")})
         other.lam, other.mu = lame(youngs_modulus, poissons_ratio)
         other._nu = float(poissons_ratio)
         other.youngs_modulus, other.poissons_ratio = youngs_modulus, poissons_ratio
@@ -422,12 +422,21 @@ class CorotatedFem:
 
     def _element_state(self, xf: np.ndarray):
         """Per element R, S = sym(R^T F), sigma and (tr(S) I - S)^-1, and the
-        assembled elastic forces (3n) at the positions xf (compiled loop)."""
+        assembled elastic forces (3n) at the positions xf (compiled loop).
+
+        The last positions' answer is kept (the callers only read it): a
+        control frame's solve starts where the last frame's ended, and the
+        stress read there made that state (0.5-0.6 ms at 565 nodes a frame;
+        the same numbers, one computation)."""
+        last = getattr(self, "_last_state", None)
+        if last is not None and np.array_equal(last[0], xf):
+            return last[1], last[2]
         m = len(self.tets)
         R, S, sig, Ainv = (np.empty((m, 3, 3)) for _ in range(4))
         forces = np.empty(3 * self.n)
         _k.element_state(np.ascontiguousarray(xf).reshape(-1, 3), self.tets, self.Dm_inv, self.vol, self.grads,
                          self.lam, self.mu, R, S, sig, Ainv, forces)
+        self._last_state = (np.array(xf, float).ravel(), (R, S, sig, Ainv), forces)
         return (R, S, sig, Ainv), forces
 
     def _hessian_vector(self, state, v_full: np.ndarray, out: np.ndarray, exact: bool = True) -> np.ndarray:

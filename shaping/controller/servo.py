@@ -32,6 +32,7 @@ from shaping.controller.estimator import NO_MEMORY, ShapeMemory
 from shaping.controller.fem import FemError
 from shaping.cell.poses import SIDES
 from shaping.cell.poses import apply_pose_step, bound_step, gripper_distance, pose_step
+from shaping.cell.registration import IcpMeasurement
 from shaping.controller.stop_rules import (claim_in_reach, initial_step_scale, predicted_error, shape_error, sigma_decides,
                                           step_bounds, trust_region)
 
@@ -209,10 +210,10 @@ class ServoLog:
     icp_fitness: list = dataclasses.field(default_factory=list)  # NaN when the cloud was empty or unused
     corrections: list = dataclasses.field(default_factory=list)
     vision_status: list = dataclasses.field(default_factory=list)
-    # the ICP transform's size: with a calibrated camera it stays at a few mm
-    # and a fraction of a degree; a growing one says the camera has moved
-    icp_translation_m: list = dataclasses.field(default_factory=list)
-    icp_rotation_deg: list = dataclasses.field(default_factory=list)
+    # the ICP transform cloud -> model at each measurement (an IcpMeasurement; None: no correction's), read
+    # as its size (icp_translation_m, icp_rotation_deg): with a calibrated camera it stays at a few mm and
+    # a fraction of a degree; a growing one says the camera has moved
+    icp: list = dataclasses.field(default_factory=list)
     shape_ms: list = dataclasses.field(default_factory=list)  # reading the shape input (all upstream work)
     servo_ms: list = dataclasses.field(default_factory=list)
     wall_s: list = dataclasses.field(default_factory=list)
@@ -223,6 +224,19 @@ class ServoLog:
     sigma_e_m: list = dataclasses.field(default_factory=list)
     step_scale: list = dataclasses.field(default_factory=list)  # the trust region's scale of the step bounds
     step_agreement: list = dataclasses.field(default_factory=list)  # the last step's actual / predicted e drop
+
+
+    @property
+    def icp_translation_m(self) -> list:
+        """The ICP transform's translation [m] at each measurement (NaN: none);
+        reading it measures those not measured yet (the report's, after the run)."""
+        return [float(np.linalg.norm(m.transform().translation())) if m is not None else np.nan for m in self.icp]
+
+    @property
+    def icp_rotation_deg(self) -> list:
+        """The ICP transform's rotation angle [deg] at each measurement (NaN: none)."""
+        return [float(np.degrees(m.transform().rotation().ToAngleAxis().angle())) if m is not None else np.nan
+                for m in self.icp]
 
 
 @dataclasses.dataclass
@@ -284,7 +298,7 @@ class ShapeServo(LeafSystem):
         - X_WG_left
         - X_WG_right
         - motion_status
-        - X_MC (optional)
+        - icp (optional)
         - shape_quality (optional)
         - shape_memory (optional)
         - observed_error (optional)
@@ -326,9 +340,10 @@ class ShapeServo(LeafSystem):
     and `max_blind` of them in a row stop it (`no_observation`). Without
     `observe` (camera off) e under the threshold stops it as
     `model_converged`, never `converged`. With the
-    camera, X_MC is the ICP transform from the cloud to the model; with
-    error_in_cloud_frame the error is eq. 28's e = ||m* - X_MC^-1 m~|| (else
-    ||m* - m~||, see VisionConfig); shape_quality (a ShapeQuality, from
+    camera, `icp` is the ICP transform X_MC from the cloud to the model (an
+    ``IcpMeasurement``: the log keeps it, and it is measured when the report
+    reads it, or in the frame with error_in_cloud_frame, where the error is
+    eq. 28's e = ||m* - X_MC^-1 m~||; else ||m* - m~||, see VisionConfig); shape_quality (a ShapeQuality, from
     CloudCorrection) is logged, and
     shape_memory (what the shape source wants back at the next
     measurement) is kept in the state and sent out again. The goals
@@ -373,7 +388,7 @@ class ShapeServo(LeafSystem):
         self._vm = self.DeclareVectorInputPort("von_mises", num_stress_values or n3 // 3)
         self._X = [self.DeclareAbstractInputPort(f"X_WG_{s}", AbstractValue.Make(RigidTransform())) for s in SIDES]
         self._status = self.DeclareAbstractInputPort("motion_status", AbstractValue.Make(MotionStatus.MOVING))
-        self._X_MC = self.DeclareAbstractInputPort("X_MC", AbstractValue.Make(RigidTransform()))
+        self._icp = self.DeclareAbstractInputPort("icp", AbstractValue.Make(IcpMeasurement.identity()))
         self._quality = self.DeclareAbstractInputPort("shape_quality", AbstractValue.Make(ShapeQuality()))
         self._observed = self.DeclareVectorInputPort("observed_error", 3)
         self._memory_in = self.DeclareAbstractInputPort("shape_memory", AbstractValue.Make(NO_MEMORY))
@@ -448,7 +463,7 @@ class ShapeServo(LeafSystem):
             m = self._shape.Eval(context)
             vm = self._vm.Eval(context)
             X = self._measured_poses(context)
-            X_MC = RigidTransform(self._X_MC.Eval(context)) if self._X_MC.HasValue(context) else None
+            icp = self._icp.Eval(context) if self._icp.HasValue(context) else None
             quality = self._quality.Eval(context) if self._quality.HasValue(context) else ShapeQuality()
             observed = self._observed.Eval(context).copy() if self._observed.HasValue(context) else None
             if self._memory_in.HasValue(context):
@@ -461,7 +476,7 @@ class ShapeServo(LeafSystem):
             if self._diagnostics.HasValue(context):  # what the stages just took (cached: nothing runs again)
                 st.log.diagnostics.append(self._diagnostics.Eval(context))
             sigma_of = (lambda: float(self._sigma.Eval(context)[0])) if self._sigma.HasValue(context) else None
-            self._iterate(st, m, vm, X, t, X_MC, quality, observed, sigma_of)
+            self._iterate(st, m, vm, X, t, icp, quality, observed, sigma_of)
             st.log.shape_ms.append(1e3 * (t1 - t0))
             st.log.servo_ms.append(1e3 * (time.perf_counter() - t1))
             st.log.wall_s.append(time.perf_counter())
@@ -514,7 +529,7 @@ class ShapeServo(LeafSystem):
         st.phase, st.stop_reason = "stopped", reason
 
     def _iterate(self, st: ServoState, m: np.ndarray, vm: np.ndarray, X: dict, t: float,
-                 X_MC: RigidTransform | None = None, quality: ShapeQuality | None = None,
+                 icp: IcpMeasurement | None = None, quality: ShapeQuality | None = None,
                  observed: np.ndarray | None = None, sigma_of=None) -> None:
         cfg = self.cfg
         st.window = dataclasses.replace(st.window)  # the window object is shared with the previous state
@@ -535,8 +550,8 @@ class ShapeServo(LeafSystem):
             st.window.push(m, X)
             self._learn(st)
         m_seen = m
-        if X_MC is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
-            X_CM = X_MC.inverse()
+        if icp is not None and self._cloud_frame:  # eq. 28 as printed: into the cloud's frame
+            X_CM = icp.transform().inverse()
             m_seen = np.ravel(m.reshape(-1, 3) @ X_CM.rotation().matrix().T + X_CM.translation())
         e = shape_error(m_seen, self._m_star_of(st))
         agreement = np.nan
@@ -557,9 +572,7 @@ class ShapeServo(LeafSystem):
         st.log.icp_fitness.append(q.fitness)
         st.log.corrections.append(q.corrections)
         st.log.vision_status.append(q.status)
-        st.log.icp_translation_m.append(float(np.linalg.norm(X_MC.translation())) if X_MC is not None else np.nan)
-        st.log.icp_rotation_deg.append(float(np.degrees(X_MC.rotation().ToAngleAxis().angle()))
-                                       if X_MC is not None else np.nan)
+        st.log.icp.append(icp)  # measured when the report reads it (in this frame where the cloud frame took it)
         st.log.time_s.append(t)
         st.log.estimated_error_m.append(e)
         st.log.max_von_mises_pa.append(float(vm.max()))
