@@ -222,10 +222,24 @@ def test_the_report_icp_is_taken_where_the_cloud_disagrees_and_measured_when_rea
     assert first.fit_passes == () and first.memory.icp is first.icp and not first.icp.measured and not calls
     X_first = first.X_MC  # read: measured now, once
     assert len(calls) == 1 and first.icp.measured and first.X_MC.IsExactlyEqualTo(X_first) and len(calls) == 1
-    # what the pass would have measured: the same alignment of the same inputs
+    # what the pass would have measured: the same alignment of the same inputs (to the bit at the
+    # controller's one thread; Open3D's parallel reductions differ in the last bits from call to call)
     few, targets, normals, align = calls[0]
     T_now, _, _ = real(few, targets, normals, align, evaluate=False)
-    np.testing.assert_array_equal(first.icp.matrix(), T_now)
+    np.testing.assert_allclose(first.icp.matrix(), T_now, rtol=0, atol=1e-12)
+    import open3d
+    before = open3d.utility.get_max_threads()
+    open3d.utility.set_max_threads(1)
+    try:
+        late = correction_module.fit_shape(x0, cloud, bent, st.model_mesh, sampler, fitter,
+                                           lambda X, c, x=None: est.predict(X, c, x0=x)[0], est.fem_for,
+                                           CorrectionParams(), None).icp
+        T_one, _, _ = real(few, targets, normals, align, evaluate=False)
+        np.testing.assert_array_equal(late.matrix(), T_one)
+    finally:
+        open3d.utility.set_max_threads(before)
+    calls.clear()
+    calls.append(None)
     assert len(few) == CorrectionParams().report_icp_points and align.icp_iterations == CorrectionParams().report_icp_iterations
     again = correct(cloud, first.memory)  # the cloud agrees: nothing to align
     assert again.icp is first.icp and again.X_MC.IsExactlyEqualTo(X_first) and len(calls) == 1

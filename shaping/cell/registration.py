@@ -164,7 +164,8 @@ class IcpMeasurement:
     report after the run. That took it off the measurement's path: 2-8 ms
     of every pass where the fit fired (the point-to-plane ICP falls back to
     point-to-point on a rod, whose slide and twist it cannot see). The same
-    inputs give the same transform whenever it is computed. Once computed
+    inputs give the same transform whenever it is computed (to the bit at the
+    controller's one Open3D thread). Once computed
     the inputs are dropped. Immutable to its readers: copies are the same
     object (Drake copies the abstract values it holds)."""
 
