@@ -507,6 +507,16 @@ def _assert_wire_row(name: str, r: dict) -> None:
     assert row["ok"], _timeline(r, row)
 
 
+def _claim_trail(rep: dict, robot: dict) -> str:
+    """What a claim the robot's truth contradicts needs to be read: each
+    measurement's model error, its sigma_e, the observed error and the
+    vision status, with the robot's scoring (as text, as `_timeline`)."""
+    keys = ("estimated_error_m", "sigma_e_m", "observed_error_m", "observed_coverage", "vision_status", "measured_at_s")
+    return json.dumps({"robot": {k: robot.get(k) for k in ("true_error_m", "sim_time_s", "realtime_factor")},
+                       "threshold": rep.get("error_threshold_m"), "iterations": rep.get("iterations"),
+                       **{k: rep.get(k) for k in keys}}, indent=1, default=str)
+
+
 def _timeline(r: dict, *more) -> str:
     """What a rehearsal that stopped for the wrong reason needs to be read,
     as text: pytest cuts the repr of a dict or tuple in an assertion's
@@ -876,7 +886,8 @@ def test_against_a_robot_of_drakes_own_drivers_the_task_converges_within_the_lim
     assert r["controller_rc"] == 0 and rep["stop_reason"] == "converged" and rep["success"], _timeline(r)
     assert rep["true_success"] is None  # on hardware the controller has no ground truth
     robot = r["robot"]
-    assert robot["true_error_m"] <= rep["error_threshold_m"], robot  # the robot's own scoring agrees
+    # the robot's own scoring agrees (its truth when it is stopped, after the controller has exited)
+    assert robot["true_error_m"] <= rep["error_threshold_m"], _claim_trail(rep, robot)
     received = r["robot_command_checks"]
     assert min(r["robot_commands"].values()) > 50, r["robot_commands"]  # both arms were driven
     assert received["bad"] == 0 and received["outside"] == 0, received
