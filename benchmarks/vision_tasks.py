@@ -21,6 +21,14 @@ Unknown Material Parameters, Tables 4 and 5, Fig. 20).
 2. The ICP-threshold study (Fig. 20) with the paper's correction (the
    least-squares fit has no fitness gate): thresholds on --threshold_task.
 
+The runs use the controller's thread counts (`shaping.controller.threads`,
+as `run_diagram.py`, claims.py and task_time.py do), so that CORREC is what
+the controller takes; until 2026-12-24 they ran with the libraries'
+defaults (OpenBLAS and Open3D on both cores: the noodle 2's CORREC 24.8 ms
+there, 28.1 at one thread in `correction_profile.py`, and two tasks'
+iteration counts differed, their claims not). The JSON's `threads` says
+what was set.
+
     python benchmarks/vision_tasks.py [--tasks NAME ...] [--thresholds 0.6 0.8 0.9]
 
 Prints the tables and writes benchmarks/results/vision_tasks.json.
@@ -96,9 +104,12 @@ def main() -> None:
                     help="run every task on a plant of at least this many vertices (see benchmarks/reachability.py)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "vision_tasks.json"))
     args = ap.parse_args()
+    from shaping.controller import threads
+
+    found = threads.configure()  # the controller's thread counts (module doc), before anything is built
     names = args.tasks or list(yaml.safe_load(TASKS.read_text()))
     out = {"benchmark": "vision_tasks", "date": time.strftime("%Y-%m-%d"),
-           **provenance(),
+           **provenance(), "threads": found,
            "paper_table5_s": PAPER_TABLE5}
     modes = {"off": "{vision: {enabled: false}}", "paper": "{vision: {correction: paper}}",
              "least_squares": "{vision: {correction: least_squares}}"}
