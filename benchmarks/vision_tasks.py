@@ -24,10 +24,11 @@ Unknown Material Parameters, Tables 4 and 5, Fig. 20).
 The runs use the controller's thread counts (`shaping.controller.threads`,
 as `run_diagram.py`, claims.py and task_time.py do), so that CORREC is what
 the controller takes; until 2026-12-24 they ran with the libraries'
-defaults (OpenBLAS and Open3D on both cores: the noodle 2's CORREC 24.8 ms
-there, 28.1 at one thread in `correction_profile.py`, and two tasks'
-iteration counts differed, their claims not). The JSON's `threads` says
-what was set.
+defaults (OpenBLAS and Open3D on both cores; at one thread two tasks'
+iteration counts differ, their claims and stops not, the least-squares
+CORREC is alike, 24.8 and 22.7 ms on the noodle 2, and the paper's
+correction, whose ICP Open3D ran on both cores, takes a third longer).
+The JSON's `threads` says what was set.
 
     python benchmarks/vision_tasks.py [--tasks NAME ...] [--thresholds 0.6 0.8 0.9]
 
