@@ -26,6 +26,11 @@ once per change meant to generalise, and reported as it falls).
 Prints a table and the summary (true-error success rate, success claimed,
 false successes, median iterations and task sim time) and writes
 benchmarks/results/heldout.json.
+
+The runs use the controller's thread counts (`shaping.controller.threads`,
+as run_diagram.py and claims.py set them; until 2026-12-24 they ran with
+the libraries' defaults, OpenBLAS and Open3D on both cores, whose
+reductions round differently); the JSON's `threads` says what was set.
 """
 
 from __future__ import annotations
@@ -95,8 +100,10 @@ def main() -> None:
         args.first = TEST_SEEDS if args.split == "test" else 0
     elif (args.split == "test") != (args.first >= TEST_SEEDS):
         ap.error(f"--first {args.first} is not in the {args.split} split (test: {TEST_SEEDS} and up)")
+    from shaping.controller import threads
     from shaping.report import strict_json
 
+    found = threads.configure()  # the controller's thread counts (module doc), before anything is built
     from shaping.progress import Progress
 
     rows = []
@@ -128,7 +135,7 @@ def main() -> None:
     print("  " + ", ".join(f"{k}: {v}" for k, v in by.items()))
     out = {"benchmark": "heldout", "date": time.strftime("%Y-%m-%d"), "overlay": args.overlay,
            "split": args.split, "first": args.first, "count": args.count,
-           **provenance(),
+           **provenance(), "threads": found,
            "summary": summary, "rows": rows}
     path = Path(args.out) if args.out.endswith(".json") else ROOT / "benchmarks" / "results" / f"{args.out}.json"
     path.write_text(json.dumps(strict_json(out), indent=2) + "\n")
