@@ -225,7 +225,6 @@ class ServoLog:
     step_scale: list = dataclasses.field(default_factory=list)  # the trust region's scale of the step bounds
     step_agreement: list = dataclasses.field(default_factory=list)  # the last step's actual / predicted e drop
 
-
     @property
     def icp_translation_m(self) -> list:
         """The ICP transform's translation [m] at each measurement (NaN: none);
