@@ -53,6 +53,7 @@ from shaping.controller.fem import CorotatedFem, FemError
 from shaping.cell.poses import SIDES
 from shaping.controller.knn import CloudNeighbourhood, knn
 from shaping.cell.mesh import ObjectMesh
+from shaping.cell.registration import IcpMeasurement
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,9 +109,9 @@ class FitState(ShapeMemory):
     nu_estimate: float
     nu_model: float
     x_last: np.ndarray | None = None  # the last corrected shape: the next re-solve starts there
-    # the report's ICP transform cloud -> model where it was last taken (a correction.IcpMeasurement: the
-    # correction takes it where the cloud disagrees with the model, and carries it where the cloud agrees)
-    icp: object | None = None
+    # the report's ICP transform cloud -> model where it was last taken (measured when read: the correction
+    # takes it where the cloud disagrees with the model, and carries it where the cloud agrees)
+    icp: IcpMeasurement | None = None
 
     @property
     def empty(self) -> bool:

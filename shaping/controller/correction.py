@@ -56,7 +56,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from shaping.controller.cloud_fit import CloudFit, FitParams, FitState
@@ -214,7 +214,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
     if len(cloud) < p.min_points:
         return CorrectionResult(x_pred, IcpMeasurement.identity(), float("nan"), float("nan"), 0, VisionStatus.NO_CLOUD, none)
     T, fit, rejected = robust_align(cloud, pts, nrm, p.align)
-    X_MC = RigidTransform(_rotation(T), T[:3, 3])  # reported either way
+    X_MC = rigid_transform(T)  # reported either way
     if not p.use_transform:  # the camera is calibrated: judge and correct the model where the cloud is
         T, rejected = np.eye(4), True
         fit = fitness(cloud, pts, T, p.fitness_distance)
@@ -264,7 +264,7 @@ def correct_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: Objec
         else:
             T, fit, rejected = robust_align(cloud, pts, nrm, p.align, init=T)
     if p.use_transform:
-        X_MC = RigidTransform(_rotation(T), T[:3, 3])
+        X_MC = rigid_transform(T)
     if failed:
         status = VisionStatus.CORRECTION_FAILED
     elif used and n_corr == 0:
@@ -380,10 +380,6 @@ def fit_shape(x_pred: np.ndarray, cloud: np.ndarray, X_WG: dict, mesh: ObjectMes
                      memory_used=used, nu_estimate=res.state.nu_estimate, residual_rms=res.residual_rms, cloud=judged,
                      neighbourhood=hood, explained=res.explained, material_changed=res.state.nu_model != state.nu_model,
                      fit_at_x=res.at_x, fit_design=res.design, fit_passes=res.passes)
-
-
-def _rotation(T: np.ndarray) -> RotationMatrix:
-    return rigid_transform(T).rotation()
 
 
 class CloudCorrection(LeafSystem):
