@@ -24,6 +24,26 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_id() -> dict:
+    """The CPU's family, model and stepping numbers and its clock [MHz], as
+    /proc/cpuinfo gives them: a VM's model name hides the part ("AMD EPYC"
+    named both the 2.45 GHz machine of the results until 2026-12-24 and a
+    2.6 GHz one of family 26, Zen 5, that ran the controller's frame 2x
+    faster), the numbers do not. Empty where /proc/cpuinfo is not there."""
+    keys = {"cpu family": "family", "model": "model", "stepping": "stepping", "cpu MHz": "mhz"}
+    out = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            name, _, value = (part.strip() for part in line.partition(":"))
+            if name in keys and keys[name] not in out:
+                out[keys[name]] = float(value) if name == "cpu MHz" else int(value)
+            if not line.strip() and out:  # the first processor's block only
+                break
+    except (OSError, ValueError):
+        pass
+    return out
+
+
 def _git(*args: str) -> str:
     try:
         return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
@@ -40,7 +60,7 @@ def provenance() -> dict:
     except ImportError:
         drake = ""
     return {
-        "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()},
+        "machine": {"cpu": cpu_model(), "cpu_id": cpu_id(), "cores": os.cpu_count(), "platform": platform.platform()},
         "software": {"python": platform.python_version(), "drake": drake},
         "commit": _git("rev-parse", "HEAD"),
         # uncommitted changes to the code; results files (this or an earlier benchmark of the same run

@@ -12,7 +12,8 @@ hardware_sim gives.
 
 Runs until SIGINT/SIGTERM or SECONDS of sim time; records every command
 the robot received (wall time, stamp, positions) and each status stamp it
-sent, and at the end scores the object against the default task's m*
+sent, and at the end, after holding the last command for the simulated
+runs' scoring hold, scores the object against the default task's m*
 (ground truth, this process only). Writes OUT.json.
 """
 
@@ -119,7 +120,7 @@ class Recorder:
 
 def main(out: str, seconds: float) -> int:
     from shaping.cell.loading import load_scenario
-    from shaping.sim.scoring import SimScoring
+    from shaping.sim.scoring import HOLD_SAMPLE_S, SCORING_HOLD_S, SimScoring
     from shaping.sim_server import _target_shape
 
     scenario = load_scenario(scenario_path(TASK[0]), TASK[1])
@@ -135,14 +136,29 @@ def main(out: str, seconds: float) -> int:
     print("drake_robot: serving", flush=True)
     t0 = time.perf_counter()
     root = simulator.get_context()
+    gt_context = gt.GetMyContextFromRoot(root)
+    scoring = SimScoring(scenario)
+
+    def true_error() -> float:
+        return scoring.true_error(gt.get_output_port(0).Eval(gt_context), m_star)[0]
+
     while not stop and root.get_time() < seconds:
         simulator.AdvanceTo(root.get_time() + 0.05)
+    # The score waits for the object, as the simulated runs' (SCORING_HOLD_S after the servo stops) and the
+    # LCM server's do: Drake's driver holds the last command received, and the sponge settles from the last
+    # step. Scored at once, the truth was the last step's transient (CI once: 0.052 where the controller had
+    # claimed 0.05, in a run that ended 5 s of sim time after it began)
+    t_stop, at_stop = root.get_time(), true_error()
+    trail = [(0.0, at_stop)]
+    simulator.set_target_realtime_rate(0.0)  # the controller has gone: the hold need not keep the wall clock
+    for k in range(1, int(round(SCORING_HOLD_S / HOLD_SAMPLE_S)) + 1):
+        simulator.AdvanceTo(t_stop + min(k * HOLD_SAMPLE_S, SCORING_HOLD_S))
+        trail.append((root.get_time() - t_stop, true_error()))
     recorder.stop()
-    truth = gt.get_output_port(0).Eval(gt.GetMyContextFromRoot(root))
-    e, _ = SimScoring(scenario).true_error(truth, m_star)
     Path(out).write_text(json.dumps({
-        "sim_time_s": root.get_time(), "realtime_factor": root.get_time() / (time.perf_counter() - t0),
-        "true_error_m": e, "commands": recorder.commands, "status_utimes": recorder.status_utimes}))
+        "sim_time_s": t_stop, "realtime_factor": t_stop / (time.perf_counter() - t0),
+        "true_error_m": trail[-1][1], "true_error_at_stop_m": at_stop, "scoring_hold_s": trail[-1][0],
+        "hold_trail": trail, "commands": recorder.commands, "status_utimes": recorder.status_utimes}))
     return 0
 
 

@@ -318,7 +318,8 @@ def main(mode: str, out_path: str) -> int:
     result["busy_processes"] = len(busy)
     if mode == "drake_robot" and (work / "robot.json").is_file():
         robot = json.loads((work / "robot.json").read_text())
-        result["robot"] = {k: robot[k] for k in ("sim_time_s", "realtime_factor", "true_error_m")}
+        result["robot"] = {k: robot[k] for k in ("sim_time_s", "realtime_factor", "true_error_m",
+                                                  "true_error_at_stop_m", "scoring_hold_s", "hold_trail")}
         # what the robot received, checked as the gate's output is; stamps against the robot's own
         result["robot_command_checks"] = command_checks({f"IIWA_COMMAND_{s.upper()}": robot["commands"][s]
                                                          for s in robot["commands"]})

@@ -512,7 +512,8 @@ def _claim_trail(rep: dict, robot: dict) -> str:
     measurement's model error, its sigma_e, the observed error and the
     vision status, with the robot's scoring (as text, as `_timeline`)."""
     keys = ("estimated_error_m", "sigma_e_m", "observed_error_m", "observed_coverage", "vision_status", "measured_at_s")
-    return json.dumps({"robot": {k: robot.get(k) for k in ("true_error_m", "sim_time_s", "realtime_factor")},
+    return json.dumps({"robot": {k: robot.get(k) for k in ("true_error_m", "true_error_at_stop_m", "hold_trail",
+                                                           "sim_time_s", "realtime_factor")},
                        "threshold": rep.get("error_threshold_m"), "iterations": rep.get("iterations"),
                        **{k: rep.get(k) for k in keys}}, indent=1, default=str)
 
@@ -886,7 +887,11 @@ def test_against_a_robot_of_drakes_own_drivers_the_task_converges_within_the_lim
     assert r["controller_rc"] == 0 and rep["stop_reason"] == "converged" and rep["success"], _timeline(r)
     assert rep["true_success"] is None  # on hardware the controller has no ground truth
     robot = r["robot"]
-    # the robot's own scoring agrees (its truth when it is stopped, after the controller has exited)
+    # the robot's own scoring agrees: its truth after the simulated runs' scoring hold (the last command held,
+    # once the controller has exited), the instant the in-process runs and the LCM server score
+    from shaping.sim.scoring import SCORING_HOLD_S
+
+    assert robot["scoring_hold_s"] == pytest.approx(SCORING_HOLD_S), robot
     assert robot["true_error_m"] <= rep["error_threshold_m"], _claim_trail(rep, robot)
     received = r["robot_command_checks"]
     assert min(r["robot_commands"].values()) > 50, r["robot_commands"]  # both arms were driven
