@@ -54,12 +54,14 @@ from shaping.sim.station import (  # noqa: E402
 URLS = {"left": "udpm://239.255.76.67:7667?ttl=0", "right": "udpm://239.255.76.67:7668?ttl=0"}
 TASK = ("shaping.yaml", "sponge_bend_z")
 # The controller's settings for this robot (run_diagram.py --hardware --scenario_text): Drake's channel
-# names, one bus per arm, Drake's camera channel on the left arm's bus
+# names, one bus per arm, Drake's camera channel on the left arm's bus, its depth's millimetres truncated
+# (ApplyCameraConfig publishes RgbdSensor's depth_image_16u, which ConvertDepth32FTo16U truncates)
 HARDWARE_KEYS = ("left_command_channel: IIWA_COMMAND, left_status_channel: IIWA_STATUS, "
                  "right_command_channel: IIWA_COMMAND, right_status_channel: IIWA_STATUS")
 OTHER_KEYS = ("lcm_buses: {left: {lcm_url: '%s'}, right: {lcm_url: '%s'}}, "
               "model_drivers: {iiwa_left: {lcm_bus: left}, iiwa_right: {lcm_bus: right}}, "
-              "camera: {lcm_bus: left, lcm_channel: DRAKE_RGBD_CAMERA_IMAGES_%%s}" % (URLS["left"], URLS["right"]))
+              "camera: {lcm_bus: left, lcm_channel: DRAKE_RGBD_CAMERA_IMAGES_%%s, depth_16u_rounding: down}"
+              % (URLS["left"], URLS["right"]))
 
 
 def build(scenario):

@@ -63,6 +63,7 @@ def test_missing_scenario_and_file_are_clear(tmp_path):
     ("{model_mesh: {target_nodes: 5}}", "model_mesh.target_nodes"),
     ("{plant_mesh: {target_nodes: 100, element_size: 0.01}}", "not both"),
     ("{camera: {look_at: [1.15, 0.0, 0.95]}}", "look_at must differ"),
+    ("{camera: {depth_16u_rounding: up}}", "camera.depth_16u_rounding must be one of nearest, down, got 'up'"),
     ("{station: {plant: {time_step: 1.0}}}", "station.plant.time_step"),
     ("{station: {plant: {discrete_contact_approximation: tamsi}}}", "must be sap"),
     ("{object: {position: [1, 2]}}", "object.position must be 3"),

@@ -327,6 +327,17 @@ def test_camera_frames_are_decoded_and_checked_where_they_arrive():
         rgba, depth = decode_frame(_frame_bytes(compress=compress), 4, 3)
         assert rgba.shape == (3, 4, 4) and (rgba == 200).all()
         assert depth.dtype == np.float32 and np.allclose(depth, 0.8)
+    # millimetres a sender truncated (camera.depth_16u_rounding: down, as Drake's RgbdSensor sends them) are read
+    # half a millimetre deeper; no return (0) stays none
+    assert np.allclose(decode_frame(_frame_bytes(depth_mm=800), 4, 3, 0.5)[1], 0.8005, atol=1e-7)
+    assert (decode_frame(_frame_bytes(depth_mm=0), 4, 3, 0.5)[1] == 0).all()
+    from pydrake.systems.sensors import ConvertDepth32FTo16U, ImageDepth16U, ImageDepth32F
+
+    # the convention is Drake's: 0.8009 m goes out as 800 mm
+    metres, mm = ImageDepth32F(1, 1), ImageDepth16U(1, 1)
+    np.array(metres.mutable_data, copy=False)[:] = 0.8009
+    ConvertDepth32FTo16U(metres, mm)
+    assert int(mm.data[0, 0, 0]) == 800
     for data, words in ((b"\x00" * 9, "does not decode as lcmt_image_array"),
                         (_frame_bytes(w=5), "the colour image is 5x3; the scenario's camera is 4x3"),
                         (_frame_bytes(data=b"abc", size=3), "zlib data do not decompress"),

@@ -152,6 +152,10 @@ class GraspConfig:
             raise ScenarioError(f"{at}.depth must be positive and {at}.margin >= 0")
 
 
+# camera.depth_16u_rounding: what a 16-bit depth reading of k millimetres means, as the offset [mm] added to k
+DEPTH_16U_ROUNDING = {"nearest": 0.0, "down": 0.5}
+
+
 @dataclasses.dataclass
 class CameraSettings:
     """A RealSense-D435-like RGB-D camera (colour and aligned depth share the
@@ -189,6 +193,12 @@ class CameraSettings:
     lcm_bus: str = "default"
     fps: float = 30.0  # the real camera's frame rate (hardware: settling lasts at least two frames)
     realsense_serial: str = ""
+    # How the sender quantised a 16-bit depth image's millimetres (camera.source lcm): "nearest" (rounded: a
+    # RealSense driver, shaping.sim_server) or "down" (truncated: Drake's RgbdSensor depth_image_16u, which
+    # ApplyCameraConfig publishes). A truncated reading is read half a millimetre deeper: taken as it is,
+    # the whole cloud sits 0.5 mm toward the camera, and on shaping.yaml's sponge_bend_z the corrected
+    # model ended 9.6 mm of e further from the object (0.0245 against 0.0149)
+    depth_16u_rounding: str = "nearest"
 
     def check(self, at: str) -> None:
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
@@ -213,6 +223,9 @@ class CameraSettings:
         _in(self.fps, 1.0, 120.0, f"{at}.fps", "frames per second")
         if self.source not in ("auto", "sim", "lcm", "realsense"):
             raise ScenarioError(f"{at}.source must be auto, sim, lcm or realsense, got '{self.source}'")
+        if self.depth_16u_rounding not in DEPTH_16U_ROUNDING:
+            raise ScenarioError(f"{at}.depth_16u_rounding must be one of {', '.join(DEPTH_16U_ROUNDING)}, "
+                                f"got '{self.depth_16u_rounding}'")
 
 
 @dataclasses.dataclass

@@ -69,10 +69,13 @@ def _pixels(image, channels: int, dtype: np.dtype, what: str) -> np.ndarray:
     return rows.copy().view(dtype).reshape(image.height, image.width, channels)
 
 
-def decode_frame(data: bytes, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def decode_frame(data: bytes, width: int, height: int, depth_16u_offset_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """An lcmt_image_array's colour image (h, w, 4) uint8 RGBA and depth
     (h, w) float32 in metres (0 where there is no reading: a non-finite
-    float depth too); FrameError (module doc) when it is not one."""
+    float depth too); FrameError (module doc) when it is not one.
+    `depth_16u_offset_mm`: added to every 16-bit reading of the millimetres
+    (camera.depth_16u_rounding: 0.5 where the sender truncated them, as
+    Drake's RgbdSensor does)."""
     try:
         msg = drake.lcmt_image_array.decode(data)
     except Exception as e:  # the generated decoder raises ValueError, struct.error, ...
@@ -96,7 +99,10 @@ def decode_frame(data: bytes, width: int, height: int) -> tuple[np.ndarray, np.n
         rgb = cv2.cvtColor(rgb, convert).reshape(height, width, channels)
     rgba = np.concatenate([rgb, np.full((height, width, 1), 255, np.uint8)], axis=2) if channels == 3 else rgb
     dtype, scale = _DEPTH[depth.channel_type]
-    z = _pixels(depth, 1, dtype, "depth")[:, :, 0].astype(np.float32) * np.float32(scale)
+    z = _pixels(depth, 1, dtype, "depth")[:, :, 0].astype(np.float32)
+    if depth.channel_type == _IMG.CHANNEL_TYPE_UINT16 and depth_16u_offset_mm:
+        z[z > 0] += np.float32(depth_16u_offset_mm)  # (0: no return)
+    z *= np.float32(scale)
     z[~np.isfinite(z)] = 0.0
     if (z < 0).any():
         raise FrameError(f"the depth image has negative depths (down to {float(z.min()):.3f} m)")
@@ -112,8 +118,9 @@ class FrameMonitor:
 
     KEEP = 4  # frames kept: a context a few frames old still reads its own
 
-    def __init__(self, lcm, channel: str, width: int, height: int):
+    def __init__(self, lcm, channel: str, width: int, height: int, depth_16u_offset_mm: float = 0.0):
         self.channel, self.width, self.height = channel, width, height
+        self.depth_16u_offset_mm = float(depth_16u_offset_mm)  # (decode_frame)
         self.count, self.last = 0, -np.inf
         self.fault, self.detail = RobotFault.NONE, ""
         # the arms' status monitor (set by the station): each frame's arrival is stamped on the robot's
@@ -141,7 +148,7 @@ class FrameMonitor:
         if self.fault != RobotFault.NONE:
             return
         try:
-            rgba, depth = decode_frame(data, self.width, self.height)
+            rgba, depth = decode_frame(data, self.width, self.height, self.depth_16u_offset_mm)
         except FrameError as e:
             self.fault, self.detail = RobotFault.CAMERA_MESSAGE_INVALID, f"camera frames on {self.channel}: {e}"
             return

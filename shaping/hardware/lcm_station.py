@@ -47,7 +47,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageRgba8U
 
 from shaping.cell.buses import LcmBusSet, arm_bus
-from shaping.cell.config import Scenario
+from shaping.cell.config import DEPTH_16U_ROUNDING, Scenario
 from shaping.cell.grasp import ARM, make_arms_plant
 from shaping.cell.poses import SIDES
 from shaping.cell.signals import ARM_SIGNALS, RobotFault
@@ -588,9 +588,10 @@ def _AddCamera(builder: DiagramBuilder, scenario: Scenario, buses: LcmBusSet, ro
     cam, h = scenario.camera, scenario.hardware
     fault = None
     if cam.source in ("auto", "lcm"):
-        key = ("frames", cam.lcm_bus, cam.lcm_channel)
+        key = ("frames", cam.lcm_bus, cam.lcm_channel, cam.depth_16u_rounding)
         if key not in buses.listeners:
-            buses.listeners[key] = FrameMonitor(buses[cam.lcm_bus], cam.lcm_channel, cam.width, cam.height)
+            buses.listeners[key] = FrameMonitor(buses[cam.lcm_bus], cam.lcm_channel, cam.width, cam.height,
+                                                DEPTH_16U_ROUNDING[cam.depth_16u_rounding])
         buses.listeners[key].robot_clock = robot_clock
         frames = builder.AddSystem(CameraInput(buses.listeners[key]))
         frames.set_name("camera_frames")
