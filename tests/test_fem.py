@@ -415,6 +415,50 @@ def test_the_factor_solves_vectors_and_blocks_and_falls_back_on_an_indefinite_ma
     np.testing.assert_allclose(ind @ g.solve(b), b, atol=1e-8)
 
 
+def test_a_pattern_refills_a_released_factor_to_the_bit_and_never_one_still_held():
+    """A factor of a pattern that no SpdFactor holds any more (a refreshed
+    preconditioner, and every sibling that borrowed it) is refilled by the
+    pattern's next factorisation, with no new symbolic analysis: its solves
+    are a new factor's to the bit. A factor still held, by its owner or by
+    a borrower, is never refilled under it; an indefinite matrix leaves the
+    refilled factor usable."""
+    import scipy.sparse as sp
+
+    from shaping.controller.fem import CholmodPattern, SpdFactor
+
+    rng = np.random.default_rng(1)
+    n = 400
+    lap = sp.diags([6.0 * np.ones(n), -np.ones(n - 1), -np.ones(n - 1), -np.ones(n - 20), -np.ones(n - 20)],
+                   [0, 1, -1, 20, -20]).tocsc()
+    lap.sort_indices()
+
+    def K(shift):  # one pattern, other values
+        return (lap + shift * sp.identity(n)).tocsc()
+
+    b = rng.normal(size=(n, 3))
+    fresh = {s: SpdFactor(K(s)).solve(b) for s in (0.1, 0.7, 2.0)}  # each with its own pattern: analysed anew
+    pat = CholmodPattern(K(0.1).indptr, K(0.1).indices, n, K(0.1).data)
+    first = SpdFactor(K(0.1), pattern=pat)
+    kept = first.borrowed()
+    held = first._f
+    del first  # the borrower still holds it: not the pattern's to refill
+    second = SpdFactor(K(0.7), pattern=pat)
+    assert second._f.F is not held.F
+    np.testing.assert_array_equal(kept.solve(b), fresh[0.1])
+    np.testing.assert_array_equal(second.solve(b), fresh[0.7])
+    released = held.F
+    del kept, held  # the last holder goes: the factor is the pattern's spare
+    third = SpdFactor(K(2.0), pattern=pat)
+    assert third._f.F is released  # refilled, not analysed again
+    np.testing.assert_array_equal(third.solve(b), fresh[2.0])
+    np.testing.assert_array_equal(second.solve(b), fresh[0.7])  # the factor still held is untouched
+    refused = SpdFactor((K(0.1) - 3.0 * sp.identity(n)).tocsc(), pattern=pat)  # indefinite: SuperLU
+    assert not refused._chol
+    del third
+    again = SpdFactor(K(0.1), pattern=pat)  # the spare that CHOLMOD refused is refilled as before
+    np.testing.assert_array_equal(again.solve(b), fresh[0.1])
+
+
 def test_warm_up_loads_every_compiled_loop_a_control_step_uses():
     """In a fresh process nothing is loaded; after `warm_up` (called by the
     estimator and the correction when they are built) every element loop

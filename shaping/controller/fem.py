@@ -170,6 +170,7 @@ class CholmodPattern:
         cols = np.repeat(np.arange(n), np.diff(indptr))
         lower = np.flatnonzero(indices >= cols)  # CSC order: by column, rows ascending within each
         self.n, self.lower = n, lower
+        self._spare = []  # factors of this pattern that no SpdFactor holds: refilled by the next `factorise`
         rows, cols = indices[lower].astype(np.int64), cols[lower].astype(np.int64)
         self.A = spmatrix(matrix(np.ascontiguousarray(data[lower], float)), matrix(rows), matrix(cols), (n, n))
         colptr, rowind, _ = self.A.CCS
@@ -182,6 +183,53 @@ class CholmodPattern:
         self.A.V = matrix(np.ascontiguousarray(data[self.lower], float))
         return self.A
 
+    # factors whose symbolic analysis a new factorisation may refill: 2 a model keeps one tangent factor
+    # and makes the next before it lets the last go
+    SPARE_FACTORS = 2
+
+    def factorise(self, data: np.ndarray) -> "_CholmodFactor":
+        """CHOLMOD's supernodal Cholesky of the pattern's matrix with these
+        values. The symbolic analysis (the AMD ordering, the elimination
+        tree, the supernodes) is the pattern's alone, so a factor that no
+        SpdFactor holds any more is refilled in place (`cholmod.numeric` on
+        a numeric factor) rather than analysed again: 2.7 ms where a new
+        factor took 4.4 at 565 nodes (1.7 of them the analysis), and the
+        same factor to the bit (tests/test_fem.py). Raises ArithmeticError
+        where the matrix is not positive definite (the factor stays
+        refillable: CHOLMOD keeps its analysis)."""
+        A = self.with_values(data)
+        cholmod.options["supernodal"] = 2  # supernodal always: the dense blocks go to BLAS
+        F = self._spare.pop() if self._spare else cholmod.symbolic(A, uplo="L")
+        try:
+            cholmod.numeric(A, F)
+        except ArithmeticError:
+            self._release(F)
+            raise
+        return _CholmodFactor(F, self)
+
+    def _release(self, F) -> None:
+        """A factor no SpdFactor holds: kept for the next factorisation to refill (up to SPARE_FACTORS)."""
+        if len(self._spare) < self.SPARE_FACTORS:
+            self._spare.append(F)
+
+
+class _CholmodFactor:
+    """A CHOLMOD factor (CVXOPT's opaque object) and the pattern it was made
+    on: when the last SpdFactor holding it goes (a refreshed
+    preconditioner, and every sibling that borrowed it), the factor goes
+    back to the pattern, whose next factorisation refills it."""
+
+    __slots__ = ("F", "pattern")
+
+    def __init__(self, F, pattern: CholmodPattern):
+        self.F, self.pattern = F, pattern
+
+    def __del__(self):
+        try:
+            self.pattern._release(self.F)
+        except Exception:  # interpreter shutdown: nothing to keep it for
+            pass
+
 
 class SpdFactor:
     """A factorisation of a symmetric positive definite matrix (CSC) with
@@ -189,7 +237,10 @@ class SpdFactor:
     Cholesky (SuiteSparse, through CVXOPT, whose OpenBLAS runs the dense
     supernodes). A tangent factor at 565, 2 026 and 4 969 nodes takes 5.0,
     30 and 125 ms where cholespy's CHOLMOD, which it replaced in 2026-12,
-    took 13.9, 140 and 843 with its reference BLAS; a solve 0.16, 0.76 and
+    took 13.9, 140 and 843 with its reference BLAS (since 2026-12-24 a
+    factor of a pattern whose earlier factor is no longer held refills that
+    factor, without a new symbolic analysis: 2.7 ms against 4.4 at 565
+    nodes, `CholmodPattern.factorise`); a solve 0.16, 0.76 and
     4.9 ms against 0.14, 0.94 and 5.7 (AMD EPYC, one thread, one process,
     assembly included). CVXOPT solves several right-hand sides one column
     at a time (a sensitivity block of 25 columns: 4 ms where cholespy took
@@ -209,11 +260,8 @@ class SpdFactor:
         if pattern is None:
             K.sort_indices()
             pattern = CholmodPattern(K.indptr, K.indices, self.n, K.data)
-        A = pattern.with_values(K.data)
-        cholmod.options["supernodal"] = 2  # supernodal always: the dense blocks go to BLAS
         try:
-            self._f = cholmod.symbolic(A, uplo="L")
-            cholmod.numeric(A, self._f)
+            self._f = pattern.factorise(K.data)
             self._chol = True
         except ArithmeticError:  # not positive definite: the general LU
             self._f, self._chol = spla.splu(K), False
@@ -265,7 +313,7 @@ class SpdFactor:
         if b.shape[0] != self.n:
             raise ValueError(f"right-hand side has {b.shape[0]} rows, the matrix {self.n}")
         X = matrix(b)  # a copy (column-major): CHOLMOD solves in place
-        cholmod.solve(self._f, X)
+        cholmod.solve(self._f.F, X)
         return np.asarray(X).reshape(b.shape)
 
 
