@@ -7,9 +7,11 @@ Unknown Material Parameters, Tables 4 and 5, Fig. 20).
    Success (eq. 28 below 0.05 m), iterations, final estimated and *true*
    error (the plant's ground truth at the model's nodes against the target),
    corrections, and the median time per stage: SIM (FEM solve), IMPROC
-   (render + cloud), CORREC (ICP and corrections), CTRL (the rest of an
-   iteration: servo, QP, the arms' motion and settling, in wall time of the
-   simulation).
+   (the frame's processing into the cloud), CORREC (ICP and corrections),
+   CTRL (the rest of an iteration: servo, QP, the arms' motion and
+   settling, in wall time of the simulation), and CAMERA, which the
+   paper's table has not: reading the frame, here the simulated camera's
+   render (until 2026-12-24 IMPROC counted it: 40-53 ms of its 41-54).
    Each task runs three ways: camera off, the paper's correction (eq.
    11-12) and the default whole-cloud least-squares fit; with the observed
    error, the true success and the false successes (success claimed while
@@ -153,14 +155,16 @@ def main() -> None:
               f"{sum(r['success'] and not r['true_success'] for r in sel)}")
     rows_cam = [r for r in rows if r["mode"] == "least_squares"]
     print("\nTable 5: median time per iteration and stage [s] (least-squares mode)")
-    print(f"{'task':42s} {'SIM':>7} {'IMPROC':>7} {'CORREC':>7} {'CTRL':>7} {'total':>7}")
+    print(f"{'task':42s} {'SIM':>7} {'IMPROC':>7} {'CORREC':>7} {'CTRL':>7} {'total':>7} {'CAMERA':>7}")
     for r in rows_cam:
         st = r["stages_s"]
-        print(f"{r['task']:42s} " + " ".join(f"{st[k]:7.3f}" for k in PAPER_TABLE5) + f" {r['iteration_ms_median'] / 1e3:7.3f}")
-    avg = {k: float(np.mean([r["stages_s"][k] for r in rows_cam])) for k in PAPER_TABLE5}
+        print(f"{r['task']:42s} " + " ".join(f"{st[k]:7.3f}" for k in PAPER_TABLE5)
+              + f" {r['iteration_ms_median'] / 1e3:7.3f} {st['CAMERA']:7.3f}")
+    avg = {k: float(np.mean([r["stages_s"][k] for r in rows_cam])) for k in (*PAPER_TABLE5, "CAMERA")}
     out["average_stages_s"] = avg
-    print(f"{'average (ours)':42s} " + " ".join(f"{avg[k]:7.3f}" for k in PAPER_TABLE5))
+    print(f"{'average (ours)':42s} " + " ".join(f"{avg[k]:7.3f}" for k in PAPER_TABLE5) + f" {'':7s} {avg['CAMERA']:7.3f}")
     print(f"{'paper (Table 5)':42s} " + " ".join(f"{PAPER_TABLE5[k]:7.3f}" for k in PAPER_TABLE5))
+    print("CAMERA (not in the paper's table): reading the frame, the simulated camera's render; CTRL is without it")
     out["correction_by_kind"] = pooled = correction_by_kind(rows_cam)
     print("\nCORREC by the kind of pass, pooled over the tasks (least-squares mode) [ms]; 'counted' is what"
           " CORREC's median counts (every pass but those that built a new material's model)")

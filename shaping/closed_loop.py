@@ -490,13 +490,18 @@ def _refits(s: ShapingSetup, root) -> int:
 
 def _stages(stage: dict, iteration_ms: float | None) -> dict:
     """The paper's Table 5 stages, per iteration (medians, seconds): SIM the
-    FEM solve, IMPROC the cloud (render included), CORREC the correction
-    without the passes that built a new material's model (a refactorisation,
-    counted apart), CTRL the rest of an iteration (servo, QP, the arms'
-    motion and settling)."""
-    sim, improc, correc = (stage[k] or 0.0 for k in ("fem_ms", "perception_ms", "correction_ms"))
-    return {"SIM": sim / 1e3, "IMPROC": improc / 1e3, "CORREC": correc / 1e3,
-            "CTRL": (iteration_ms - sim - improc - correc) / 1e3 if iteration_ms else None}
+    FEM solve, IMPROC the frame's processing into the cloud, CORREC the
+    correction without the passes that built a new material's model (a
+    refactorisation, counted apart), CTRL the rest of an iteration (servo,
+    QP, the arms' motion and settling); and CAMERA, which the paper's
+    table has not, reading the frame: in simulation the camera's render
+    (the station renders when the controller reads the images: 40-60 ms,
+    which until 2026-12-24 IMPROC counted, and no real camera costs the
+    controller), on hardware the frame's decode."""
+    keys = ("fem_ms", "camera_ms", "perception_ms", "correction_ms")
+    sim, camera, improc, correc = (stage.get(k) or 0.0 for k in keys)
+    return {"SIM": sim / 1e3, "CAMERA": camera / 1e3, "IMPROC": improc / 1e3, "CORREC": correc / 1e3,
+            "CTRL": (iteration_ms - sim - camera - improc - correc) / 1e3 if iteration_ms else None}
 
 
 def _correction_passes(stage: dict, vision: bool) -> dict:

@@ -61,9 +61,12 @@ def save_plots(report: dict, path) -> str:
         handles = (handles[0] + h2[0], handles[1] + h2[1])
     ax.legend(*handles, loc="upper right", fontsize=8)
     stages = {k: (v or 0.0) * 1e3 for k, v in report["stages_s"].items()}
-    bx.bar(list(stages), list(stages.values()), color=["tab:blue", "tab:orange", "tab:green", "tab:gray"])
+    colours = {"SIM": "tab:blue", "CAMERA": "tab:purple", "IMPROC": "tab:orange", "CORREC": "tab:green",
+               "CTRL": "tab:gray"}
+    bx.bar(list(stages), list(stages.values()), color=[colours.get(k, "tab:gray") for k in stages])
     bx.set_ylabel("median per iteration [ms]")
-    bx.set_title("stages (SIM: FEM, IMPROC: cloud, CORREC: fit, CTRL: rest)")
+    bx.set_title("stages (SIM: FEM, CAMERA: frame read (render in sim),\nIMPROC: cloud, CORREC: fit, CTRL: rest)",
+                 fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -100,7 +100,8 @@ class ShapingReport:
     icp_rotation_deg: list
     iterations_without_cloud: int
     timing_ms: dict  # median, p95 and count of reading the shape, the servo, a QP tick, a whole iteration
-    stages_s: dict  # the paper's Table 5 stages (SIM, IMPROC, CORREC, CTRL), medians per iteration
+    # the paper's Table 5 stages (SIM, IMPROC, CORREC, CTRL) and CAMERA (reading the frame), medians per iteration [s]
+    stages_s: dict
     # the target: gripper_displacements, or a goal shape (point_cloud, mesh, taught) and its fit
     method: str = "pca_servo"  # controller.method: how the pose step was chosen
     goal_kind: str = "gripper_displacements"

@@ -135,9 +135,10 @@ def test_the_stages_diagnostics_come_from_what_computed_them():
     assert d.GetOutputPort("diagnostics").Eval(ctx) == Diagnostics()  # nothing connected: nothing measured
     d.GetInputPort("fem_solution").FixValue(ctx, AbstractValue.Make(
         FemSolution(np.zeros((4, 3)), np.zeros(1), np.zeros(4), False, "the correction was dropped", 3.0)))
-    d.GetInputPort("perceived_frame").FixValue(ctx, AbstractValue.Make(PerceivedFrame(np.zeros((0, 3)), 7.0)))
+    d.GetInputPort("perceived_frame").FixValue(ctx, AbstractValue.Make(PerceivedFrame(np.zeros((0, 3)), 7.0, 40.0)))
     out = d.GetOutputPort("diagnostics").Eval(ctx)
-    assert (out.fem_ms, out.fem_error, out.perception_ms) == (3.0, "the correction was dropped", 7.0)
+    assert (out.fem_ms, out.fem_error, out.perception_ms, out.camera_ms) == (3.0, "the correction was dropped", 7.0,
+                                                                             40.0)
     assert math.isnan(out.correction_ms)
     # the correction's median leaves out the passes that built a new material's model
     m = medians([Diagnostics(correction_ms=10.0, correction_kind="not fired"),
@@ -174,7 +175,13 @@ def test_a_run_logs_what_each_stage_took_in_the_servos_log():
 
     r = run_shaping(load_scenario(scenario_text="{target: {left: {translation: [0, -0.005, 0]}}, "
                                                 "controller: {num_samples: 4, max_iterations: 2}}"))
-    assert r["stages_s"]["SIM"] > 0 and r["stages_s"]["IMPROC"] > 0 and r["stages_s"]["CORREC"] > 0
+    st = r["stages_s"]
+    assert st["SIM"] > 0 and st["IMPROC"] > 0 and st["CORREC"] > 0
+    # the simulated camera renders when the controller reads its frame: timed apart from the processing
+    # (until 2026-12-24 IMPROC counted the render, 40-60 ms, where the processing takes 1-3), and out of CTRL
+    assert st["CAMERA"] > st["IMPROC"]
+    assert math.isclose(sum(st[k] for k in ("SIM", "CAMERA", "IMPROC", "CORREC", "CTRL")),
+                        r["timing_ms"]["iteration"]["median"] / 1e3, rel_tol=1e-9)
     assert r["timing_ms"]["diffik_tick"]["n"] > r["iterations"]  # one QP time a tick, many ticks a step
     assert r["correction_passes"] == len(r["estimated_error_m"])  # one pass a measurement
     kinds = r["correction_ms_by_kind"]  # ... each counted once, by its kind

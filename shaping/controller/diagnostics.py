@@ -34,7 +34,8 @@ class Diagnostics:
 
     fem_ms: float = float("nan")  # the estimator's solve
     fem_error: str = ""  # the FEM's words when it failed, or dropped a correction
-    perception_ms: float = float("nan")  # the frame's processing (rendering included in simulation)
+    perception_ms: float = float("nan")  # the frame's processing (segmentation to cloud)
+    camera_ms: float = float("nan")  # reading the frame: the simulated camera's render, the decode on hardware
     correction_ms: float = float("nan")  # the correction's pass
     model_rebuilt: bool = False  # the pass built the FEM model of a new material (a refactorisation)
     correction_kind: str = ""  # the kind of pass (CorrectionResult.pass_kind): what its time bought
@@ -79,7 +80,8 @@ class StageDiagnostics(LeafSystem):
             s = self._fem.Eval(context)
             d.update(fem_ms=float(s.solve_ms), fem_error=s.error)
         if self._frame.HasValue(context):
-            d["perception_ms"] = float(self._frame.Eval(context).process_ms)
+            frame = self._frame.Eval(context)
+            d.update(perception_ms=float(frame.process_ms), camera_ms=float(frame.acquire_ms))
         if self._correction.HasValue(context):
             r = self._correction.Eval(context)
             d.update(correction_ms=float(r.correct_ms), model_rebuilt=bool(r.model_rebuilt),
@@ -103,5 +105,6 @@ def medians(diagnostics: list[Diagnostics]) -> dict:
             by_kind.setdefault(d.correction_kind, []).append(float(d.correction_ms))
     rebuilt = [d.correction_ms for d in diagnostics if d.model_rebuilt and np.isfinite(d.correction_ms)]
     return {"fem_ms": med([d.fem_ms for d in diagnostics]), "perception_ms": med([d.perception_ms for d in diagnostics]),
+            "camera_ms": med([d.camera_ms for d in diagnostics]),
             "correction_ms": med(plain), "correction_passes": sum(np.isfinite(d.correction_ms) for d in diagnostics),
             "rebuilt": len(rebuilt), "rebuilt_ms": med(rebuilt), "by_kind": by_kind}

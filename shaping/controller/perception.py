@@ -324,7 +324,10 @@ class PerceivedFrame:
     """One processed RGB-D frame: the object's cloud (k, 3), world frame."""
 
     cloud: np.ndarray
-    process_ms: float = float("nan")  # instrumentation: what processing it took (rendering included in sim)
+    process_ms: float = float("nan")  # instrumentation: what processing the frame took (segmentation to cloud)
+    # instrumentation: what reading the frames from the input ports took, before the processing: the simulated
+    # camera's render (the station computes its images when they are read), the frames' decode on hardware
+    acquire_ms: float = float("nan")
 
 
 class CameraPerception(LeafSystem):
@@ -383,9 +386,10 @@ class CameraPerception(LeafSystem):
     def _process(self, context, value):
         t0 = time.perf_counter()
         hue = context.get_abstract_state(self._hue).get_value()
-        rgb, depth = self._images(context)
+        rgb, depth = self._images(context)  # in simulation the camera renders here: timed apart
+        t1 = time.perf_counter()
         try:
             cloud, _ = object_cloud(rgb, depth, self.info, self.X_WC, hue if hue.center >= 0 else None, self.params)
         except PerceptionError:  # nothing of the object's colour between the grippers
             cloud = np.zeros((0, 3))
-        value.set_value(PerceivedFrame(cloud, 1e3 * (time.perf_counter() - t0)))
+        value.set_value(PerceivedFrame(cloud, 1e3 * (time.perf_counter() - t1), acquire_ms=1e3 * (t1 - t0)))
