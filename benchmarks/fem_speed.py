@@ -14,9 +14,17 @@ the largest node deviation between the two is printed too.
 
 At the last control step's solution, the preconditioner's parts are timed
 as the solve and the fit use them (medians): a tangent factor (the warped
-stiffness assembled and factorised by CHOLMOD), one solve with it, and a
-block of 24 right-hand sides (a fit's loads design; CVXOPT solves a block
-one column at a time).
+stiffness assembled and factorised by CHOLMOD) made fresh, with its own
+symbolic analysis, while the last one is still held, and one refilled
+(the last one released first: `CholmodPattern.factorise` refills it with
+no new analysis, what a run's factors mostly are), one solve with it, one
+Hessian product, and a block of 24 right-hand sides (a fit's loads
+design; CVXOPT solves a block one column at a time). A factor's cost in CG
+iterations (its time over a solve and a product) is printed beside the
+refresh rule's model of it (`SpdFactor.drifted`: 15 + dofs/2000, a count,
+not a timing, so that runs repeat). Until 2026-12-24 `factor_ms_median`
+was the median of five factors in a row, of which the last three refilled
+the factor two before.
 
     python benchmarks/fem_speed.py [--nodes 100 374 579 1000 2000 5000]
 
@@ -93,23 +101,43 @@ def main() -> None:
             its.append(info.iterations)
         state, _ = fem._element_state(x.ravel())
         fixed_dofs = (3 * np.sort(fixed)[:, None] + np.arange(3)).ravel()
-        factor_ms, lu = [], None
-        for _ in range(5):
+        fresh_ms, refill_ms, held = [], [], [fem._tangent_factor(state[0], fixed_dofs, at=x)]
+        for _ in range(5):  # fresh: every factor made so far still held, so none can be refilled
+            t0 = time.perf_counter()
+            held.append(fem._tangent_factor(state[0], fixed_dofs, at=x))
+            fresh_ms.append(1e3 * (time.perf_counter() - t0))
+        lu = held[-1]
+        del held
+        for _ in range(9):  # refilled: the last factor let go first, as a refreshed preconditioner is
+            lu = None
             t0 = time.perf_counter()
             lu = fem._tangent_factor(state[0], fixed_dofs, at=x)
-            factor_ms.append(1e3 * (time.perf_counter() - t0))
+            refill_ms.append(1e3 * (time.perf_counter() - t0))
         b = np.random.default_rng(0).standard_normal((lu.n, 24))
-        one_ms, block_ms = [], []
+        free = fem._pattern(fixed_dofs)[0]
+        v_full, hv = np.zeros(3 * fem.n), np.zeros(3 * fem.n)
+        v_full[free] = b[:, 0]
+        one_ms, block_ms, product_ms = [], [], []
         for _ in range(20):
             t0 = time.perf_counter()
             lu.solve(b[:, 0])
             one_ms.append(1e3 * (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            fem._hessian_vector(state, v_full, hv, True)
+            product_ms.append(1e3 * (time.perf_counter() - t0))
         for _ in range(5):
             t0 = time.perf_counter()
             lu.solve(b)
             block_ms.append(1e3 * (time.perf_counter() - t0))
+        iteration_ms = float(np.median(one_ms)) + float(np.median(product_ms))  # one CG iteration's two parts
         rows.append({"target_nodes": n, "nodes": m.num_nodes, "tets": m.num_tets, "setup_s": setup,
-                     "factor_ms_median": float(np.median(factor_ms)), "factor_solve_ms_median": float(np.median(one_ms)),
+                     "factor_ms_median": float(np.median(refill_ms)),
+                     "factor_fresh_ms_median": float(np.median(fresh_ms)),
+                     "factor_solve_ms_median": float(np.median(one_ms)),
+                     "hessian_product_ms_median": float(np.median(product_ms)),
+                     "factor_cost_iterations": {"refilled": float(np.median(refill_ms)) / iteration_ms,
+                                                "fresh": float(np.median(fresh_ms)) / iteration_ms,
+                                                "refresh_rule": 15 + len(free) / 2000},
                      "factor_solve_24_ms_median": float(np.median(block_ms)),
                      "cold_fig4_s": cold, "step_ms_median": 1e3 * float(np.median(times)),
                      "step_ms_p95": 1e3 * float(np.percentile(times, 95)),
@@ -119,14 +147,20 @@ def main() -> None:
     t = np.array([r["step_ms_median"] for r in rows])
     slope = float(np.polyfit(np.log(n), np.log(t), 1)[0]) if len(n) > 1 else None
     print(f"{'nodes':>6} {'tets':>6} {'setup s':>8} {'cold s':>7} {'step ms':>8} {'p95 ms':>7} {'iters':>5} "
-          f"{'factor':>7} {'solve':>6} {'24 rhs':>7} {'drake s':>8} {'ratio':>7} {'dev mm':>7}")
+          f"{'factor':>7} {'fresh':>6} {'solve':>6} {'24 rhs':>7} {'drake s':>8} {'ratio':>7} {'dev mm':>7}")
     for r in rows:
         d = r["drake"]
         tail = (f"{d['wall_s']:8.2f} {r['drake_over_ours']:7.0f} {1e3 * d['max_deviation_m']:7.3f}" if d
                 else f"{'-':>8} {'-':>7} {'-':>7}")
         print(f"{r['nodes']:6d} {r['tets']:6d} {r['setup_s']:8.3f} {r['cold_fig4_s']:7.3f} {r['step_ms_median']:8.1f} "
               f"{r['step_ms_p95']:7.1f} {r['step_iterations_median']:5.1f} {r['factor_ms_median']:7.1f} "
-              f"{r['factor_solve_ms_median']:6.2f} {r['factor_solve_24_ms_median']:7.2f} {tail}")
+              f"{r['factor_fresh_ms_median']:6.1f} {r['factor_solve_ms_median']:6.2f} "
+              f"{r['factor_solve_24_ms_median']:7.2f} {tail}")
+    print("a factor's cost in CG iterations (its time over a solve and a Hessian product), refilled / fresh, against "
+          "the refresh rule's 15 + dofs/2000:")
+    for r in rows:
+        c = r["factor_cost_iterations"]
+        print(f"  {r['nodes']:6d} nodes: {c['refilled']:5.1f} / {c['fresh']:5.1f} against {c['refresh_rule']:5.1f}")
     if slope is not None:
         print(f"control-step time grows as n^{slope:.2f}")
     out = Path(args.out)
