@@ -32,7 +32,11 @@ the libraries' defaults (`--threads 0`).
 
 Prints the table and writes benchmarks/results/controller_rate.json
 (`rows[].nodes`, `rows[].threads`, `rows[].total_ms_median`, `rows[].total_ms_p95`,
-`rows[].stages_ms_median`; with `--runs N`, `rows[].total_ms_run_medians`: each
+`rows[].stages_ms_median`; `rows[].reference_ms_median` and
+`rows[].total_over_reference_median`: a fixed workload of the libraries'
+own code timed before and after each replay, and the frame's median over
+it, which the VM's other tenants move about half as much as the
+milliseconds (`Reference`); with `--runs N`, `rows[].total_ms_run_medians`: each
 run's median, sorted; every sample's total and its correction pass,
 `rows[].total_ms` and `rows[].pass_kinds`, and the total's median by the kind
 of pass, `rows[].total_ms_by_kind`: a frame where the fit fires pays its
@@ -63,11 +67,60 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 STAGES = ("perception", "fem", "correction", "sigma", "servo", "qp")
+REFERENCE_PASSES = 15  # passes of the reference workload before the replay, and as many after
 
 
 def _busy():
     while True:
         pass
+
+
+class Reference:
+    """A fixed workload of the libraries' own code, none of ours: a sparse
+    product and a sparse LU solve (scipy), a KD-tree built and asked
+    (scipy), a small SVD (LAPACK) and a sort (numpy), about the mix of a
+    frame's work (memory-bound sparse passes, neighbour searches, small
+    dense algebra). It is timed just before and just after the replay
+    (not between frames: its caches would evict the controller's), beside
+    the same busy neighbour. The VM's other tenants move a run by up to
+    1.8x within an hour, and two machines that a VM names alike differ by
+    as much; the frame's median over the reference's moves about half as
+    much (three runs in one busy quarter hour: 17.9-21.6 ms, 3.42-3.79;
+    timed between the frames, four runs gave 16.8-21.8 and 3.30-3.80),
+    so it is what compares runs of other hours and machines: a change of
+    ours moves the ratio, the VM mostly the milliseconds."""
+
+    def __init__(self):
+        import numpy as np
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        rng = np.random.default_rng(0)
+        n = 14  # a 3D grid Laplacian of 14^3 = 2744 unknowns (a 565-node model has 1695 dofs)
+        lap = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+        eye = sp.identity(n)
+        self.A = (sp.kron(sp.kron(lap, eye), eye) + sp.kron(sp.kron(eye, lap), eye)
+                  + sp.kron(sp.kron(eye, eye), lap)).tocsc() + 0.1 * sp.identity(n ** 3, format="csc")
+        self.lu = spla.splu(self.A)
+        self.b = rng.standard_normal(n ** 3)
+        self.points = rng.random((3000, 3))
+        self.queries = rng.random((1500, 3))
+        self.M = rng.standard_normal((200, 40))
+        self.values = rng.random(50_000)
+
+    def __call__(self) -> float:
+        """One pass of the workload; its time [ms]."""
+        import numpy as np
+        from scipy.spatial import cKDTree
+
+        t0 = time.perf_counter()
+        for _ in range(10):
+            self.A @ self.b
+        self.lu.solve(self.b)
+        cKDTree(self.points).query(self.queries, k=8)
+        np.linalg.svd(self.M, full_matrices=False)
+        np.sort(self.values)
+        return 1e3 * (time.perf_counter() - t0)
 
 
 def _copy_image(img):
@@ -246,6 +299,9 @@ def main():
                 print(f"threads {threads}  nodes {row['nodes']:5d}  total {row['total_ms_median']:7.1f} ms "
                       f"(runs {lo:.1f}-{hi:.1f}, p95 {row['total_ms_p95']:7.1f}, {row['samples']} samples)  "
                       + "  ".join(f"{k} {st[k]:6.1f}" for k in STAGES), flush=True)
+                ratio = row["total_over_reference_run_medians"]
+                print(f"    over the reference workload ({row['reference_ms_median']:.2f} ms, before and after): "
+                      f"{row['total_over_reference_median']:.2f} (runs {ratio[0]:.2f}-{ratio[-1]:.2f})", flush=True)
                 print("    by the correction's pass: " + ", ".join(
                     f"{k} {v['median']:.1f} ms ({v['samples']})" for k, v in row["total_ms_by_kind"].items()),
                     flush=True)
@@ -273,6 +329,9 @@ def _combine(runs: list) -> dict:
     row["samples"] = sum(r["samples"] for r in runs)
     row["stages_ms_median"] = {k: float(np.median([r["stages_ms_median"][k] for r in runs])) for k in STAGES}
     row["stages_ms_p95"] = {k: max(r["stages_ms_p95"][k] for r in runs) for k in STAGES}
+    row["reference_ms_median"] = float(np.median([r["reference_ms_median"] for r in runs]))
+    row["total_over_reference_run_medians"] = sorted(r["total_over_reference_median"] for r in runs)
+    row["total_over_reference_median"] = float(np.median(row["total_over_reference_run_medians"]))
     # every sample of every run with its correction pass: the total's median by kind (a frame where the fit
     # fires pays its passes; where the camera agrees, "not fired", only the fixed part)
     row["total_ms"] = [v for r in runs for v in r["total_ms"]]
@@ -295,13 +354,20 @@ def worker(args):
     text = ("{camera: {depth_noise_std_at_1m: 0.0026, depth_dropout: 0.02}, model_mesh: {target_nodes: %d}}" % n)
     sc = load_scenario(HERE.parent / "diagrams" / "shaping.yaml", "sponge_bend_z", text)
     frames = record(sc, args.frames)
+    ref = Reference()
+    ref()  # its first pass pays the imports and the caches
+    reference = [ref() for _ in range(REFERENCE_PASSES)]
     times, nodes, kinds = replay(sc, frames, args.repeats)
+    reference += [ref() for _ in range(REFERENCE_PASSES)]
     total = np.sum([times[k] for k in STAGES], axis=0)
     row = {"nodes": nodes, "frames": len(frames), "samples": int(len(total)), "total_ms_median": float(np.median(total)),
            "total_ms": [float(v) for v in total], "pass_kinds": kinds,
            "total_ms_p95": float(np.percentile(total, 95)),
            "stages_ms_median": {k: float(np.median(v)) for k, v in times.items()},
-           "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in times.items()}}
+           "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in times.items()},
+           # the fixed workload before and after the replay, and the frames' median over its median
+           "reference_ms_median": float(np.median(reference)),
+           "total_over_reference_median": float(np.median(total)) / float(np.median(reference))}
     print(json.dumps(row))
 
 
