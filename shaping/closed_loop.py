@@ -497,7 +497,8 @@ def _stages(stage: dict, iteration_ms: float | None) -> dict:
     table has not, reading the frame: in simulation the camera's render
     (the station renders when the controller reads the images: 40-60 ms,
     which until 2026-12-24 IMPROC counted, and no real camera costs the
-    controller), on hardware the frame's decode."""
+    controller), on hardware the hand-over of the last frame (LCM frames
+    are decoded where they arrive, a RealSense's in its own system)."""
     keys = ("fem_ms", "camera_ms", "perception_ms", "correction_ms")
     sim, camera, improc, correc = (stage.get(k) or 0.0 for k in keys)
     return {"SIM": sim / 1e3, "CAMERA": camera / 1e3, "IMPROC": improc / 1e3, "CORREC": correc / 1e3,

@@ -35,7 +35,7 @@ class Diagnostics:
     fem_ms: float = float("nan")  # the estimator's solve
     fem_error: str = ""  # the FEM's words when it failed, or dropped a correction
     perception_ms: float = float("nan")  # the frame's processing (segmentation to cloud)
-    camera_ms: float = float("nan")  # reading the frame: the simulated camera's render, the decode on hardware
+    camera_ms: float = float("nan")  # reading the frame: the simulated camera's render; on hardware a hand-over
     correction_ms: float = float("nan")  # the correction's pass
     model_rebuilt: bool = False  # the pass built the FEM model of a new material (a refactorisation)
     correction_kind: str = ""  # the kind of pass (CorrectionResult.pass_kind): what its time bought

@@ -326,7 +326,8 @@ class PerceivedFrame:
     cloud: np.ndarray
     process_ms: float = float("nan")  # instrumentation: what processing the frame took (segmentation to cloud)
     # instrumentation: what reading the frames from the input ports took, before the processing: the simulated
-    # camera's render (the station computes its images when they are read), the frames' decode on hardware
+    # camera's render (the station computes its images when they are read), on hardware the hand-over of the
+    # last frame (decoded where it arrived)
     acquire_ms: float = float("nan")
 
 
