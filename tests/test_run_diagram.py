@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -118,10 +119,16 @@ def test_ctrl_c_holds_and_keeps_the_report(tmp_path, signum):
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
         try:
-            assert mid_run.wait(300), "the run printed no second iteration within 300 s"
+            # a run that ends before its second iteration fails here at once, with its words, not after 300 s
+            deadline = time.monotonic() + 300
+            while not mid_run.wait(0.5):
+                assert p.poll() is None, f"the run ended (exit {p.returncode}) before its second iteration: " \
+                                         + (tmp_path / "stderr.txt").read_text()[-2000:]
+                assert time.monotonic() < deadline, "the run printed no second iteration within 300 s"
             assert p.poll() is None
             p.send_signal(getattr(signal, signum))
-            assert p.wait(timeout=120) == 0, (tmp_path / "stderr.txt").read_text()[-3000:]
+            # the run stops at the simulator's next step and writes its report (no scoring hold): seconds
+            assert p.wait(timeout=60) == 0, (tmp_path / "stderr.txt").read_text()[-3000:]
         finally:
             if p.poll() is None:
                 p.kill()

@@ -12,7 +12,7 @@ match the code exactly once: a refactor that moves a guard makes the
 mutation fail loudly ("no longer in ..."), so the list follows the code.
 
 The scratch copy (`shaping/`, `tests/`, `models/`, `diagrams/`,
-`pyproject.toml`; the command's is one per user, the test suite's one per
+`pyproject.toml`, `run_diagram.py`; the command's is one per user, the test suite's one per
 test process) is one folder for all mutations, resynchronised from the
 checkout before each, so compiled caches (numba's, of files no mutation
 touches) survive from one mutation to the next. Only the named tests run
@@ -36,7 +36,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-COPIED = ("shaping", "tests", "models", "diagrams", "pyproject.toml")
+# what the mutated tests run: run_diagram.py too (until 2026-12-24 it was not copied, and ctrl_c_reraised was
+# "caught" after 300 s because the run it interrupts could not start, whatever the mutation)
+COPIED = ("shaping", "tests", "models", "diagrams", "pyproject.toml", "run_diagram.py")
 IGNORED = shutil.ignore_patterns("__pycache__", "*.pyc", ".pytest_cache")
 
 
@@ -131,9 +133,13 @@ MUTATIONS = (
           "if port.get_name() in OPTIONAL_INPUTS:"),),
         ("tests/test_controller_diagram.py::test_over_lcm_the_qp_reads_what_the_gates_sent_and_in_simulation_nothing",)),
     Mutation(
-        "ctrl_c_reraised", "Ctrl-C holds the arms and keeps the report: the interrupt re-raised",
-        (("shaping/closed_loop.py", "    except KeyboardInterrupt:\n        interrupted, wall = True,",
-          "    except KeyboardInterrupt:\n        raise\n        interrupted, wall = True,"),),
+        # the first Ctrl-C is a StopRequest that the loop's monitor honours (a KeyboardInterrupt comes only with a
+        # second): the monitor that ignores it breaks the promise (until 2026-12-24 this mutation re-raised the
+        # KeyboardInterrupt, which the first Ctrl-C never reaches, and was "caught" only because the scratch copy
+        # lacked run_diagram.py)
+        "ctrl_c_reraised", "Ctrl-C holds the arms and keeps the report: the loop's monitor ignores the stop request",
+        (("shaping/closed_loop.py", "        if request.signal is not None:  # Ctrl-C: the loop ends at this step",
+          "        if False:  # Ctrl-C: the loop ends at this step"),),
         ("tests/test_run_diagram.py::test_ctrl_c_holds_and_keeps_the_report[SIGINT]",)),
     Mutation(
         "report_written_in_place", "the report is kept whole: written in place, not through a rename",
