@@ -4,6 +4,8 @@ tests fail. A mutation that survives is a promise no test keeps."""
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -42,6 +44,18 @@ def test_a_mutation_whose_guard_moved_is_refused_by_name(scratch):
     with pytest.raises(mutations.MutationError, match="moved: the guard 'this text is in no file' is no longer in "
                                                       "shaping/report.py"):
         mutations.apply(scratch, moved)
+
+
+def test_each_mutations_tests_pass_in_the_scratch_copy_without_it(scratch):
+    """The control: a mutation is caught only where its tests pass without
+    it. Until 2026-12-24 the scratch copy lacked run_diagram.py, and the
+    Ctrl-C test failed there whatever the mutation (after 300 s)."""
+    mutations.sync(scratch)
+    env = {**os.environ, "PYTHONPATH": str(scratch), "PYTHONDONTWRITEBYTECODE": "1"}
+    tests = sorted({t for m in mutations.MUTATIONS for t in m.tests})
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *tests],
+                       cwd=scratch, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
 
 
 @pytest.mark.parametrize("mutation", mutations.MUTATIONS, ids=lambda m: m.name)
