@@ -4,8 +4,6 @@ tests fail. A mutation that survives is a promise no test keeps."""
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -51,10 +49,7 @@ def test_each_mutations_tests_pass_in_the_scratch_copy_without_it(scratch):
     it. Until 2026-12-24 the scratch copy lacked run_diagram.py, and the
     Ctrl-C test failed there whatever the mutation (after 300 s)."""
     mutations.sync(scratch)
-    env = {**os.environ, "PYTHONPATH": str(scratch), "PYTHONDONTWRITEBYTECODE": "1"}
-    tests = sorted({t for m in mutations.MUTATIONS for t in m.tests})
-    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *tests],
-                       cwd=scratch, env=env, capture_output=True, text=True, timeout=900)
+    p = mutations.run_tests(scratch, sorted({t for m in mutations.MUTATIONS for t in m.tests}), timeout=900)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
 
 

@@ -200,14 +200,20 @@ def run(m: Mutation, scratch: Path, timeout: float = 600.0) -> Outcome:
     t0 = time.perf_counter()
     try:
         apply(scratch, m)
-        env = {**os.environ, "PYTHONPATH": str(scratch), "PYTHONDONTWRITEBYTECODE": "1"}
-        # -n 0: the few tests of one mutation in one process (the suite's two workers would only add start-up)
-        p = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider", *m.tests],
-                           cwd=scratch, env=env, capture_output=True, text=True, timeout=timeout)
+        p = run_tests(scratch, m.tests, timeout)
         return Outcome(m.name, p.returncode == 1, p.returncode, time.perf_counter() - t0,
                        (p.stdout + p.stderr)[-3000:])
     finally:
         sync(scratch)  # the mutated files back as they were
+
+
+def run_tests(scratch: Path, tests, timeout: float = 600.0) -> subprocess.CompletedProcess:
+    """The named tests run in the scratch copy as it is (`-x`: the first
+    failure is enough); the control, unmutated, must pass them all."""
+    env = {**os.environ, "PYTHONPATH": str(scratch), "PYTHONDONTWRITEBYTECODE": "1"}
+    # -n 0: the few tests of one mutation in one process (the suite's two workers would only add start-up)
+    return subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider", *tests],
+                          cwd=scratch, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def scratch_folder() -> Path:
